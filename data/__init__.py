@@ -1,0 +1,1 @@
+"""Data stage: the synthetic feature cache, grain loaders (later: datasets, importers, augmentation)."""

@@ -1,0 +1,74 @@
+"""`iga`: the command line. A thin dispatcher over the stage modules' functions.
+
+Subcommands are imported lazily, only when run, so `iga --help` and the robot-side commands
+work on a machine that has only the base dependencies (numpy, onnxruntime, OpenCV).
+Every user-facing error is an IgaError: one line on stderr and a specific exit code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from iga_jax.errors import ConfigError, IgaError
+
+# name -> (module, one-line summary). The module provides add_arguments(parser) and run(args);
+# it must import only light modules at import time.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "train": ("train.cli", "train the decoder on a feature cache"),
+    "eval": ("train.cli_eval", "evaluate a run on a feature cache; writes RUN/eval.json"),
+    "cache": ("data.cli_cache", "feature caches: synth | verify | info"),
+}
+
+
+def parse_with_overrides(p: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespace:
+    """Flags as usual; every `section.field=value` (or `--section.field=value`) is an override."""
+    args, unknown = p.parse_known_args(argv)
+    bad = [u for u in unknown if not ("=" in u and "." in u.split("=")[0])]
+    if bad:
+        raise ConfigError(f"unrecognised argument(s): {' '.join(bad)} (overrides look like section.field=value)")
+    args.overrides = unknown
+    return args
+
+
+def _top_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="iga",
+        description="iga-jax: instruction-guided affordance (IGANet) training, export and robot control.",
+        epilog="Commands:\n" + "\n".join(f"  {k:<10}{v[1]}" for k, v in COMMANDS.items()) + "\n\nRun 'iga COMMAND --help' for its flags.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("command", nargs="?", help="one of: " + ", ".join(COMMANDS))
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        _top_parser().print_help()
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        import difflib
+
+        close = difflib.get_close_matches(name, list(COMMANDS), n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        print(f"iga: error: unknown command {name!r}{hint} (commands: {', '.join(COMMANDS)})", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name][0])
+    parser = argparse.ArgumentParser(prog=f"iga {name}", description=COMMANDS[name][1], formatter_class=argparse.RawDescriptionHelpFormatter)
+    module.add_arguments(parser)
+    try:
+        args = module.parse(parser, rest) if hasattr(module, "parse") else parser.parse_args(rest)
+        return int(module.run(args) or 0)
+    except IgaError as e:
+        print(f"iga {name}: error: {e}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        print(f"iga {name}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,109 @@
+"""The IGANet decoder (flax.nnx).
+
+    vision [B, h, w, Dv] --1x1 stem--> [B, h, w, C0]
+        for each block i:  (nearest upsample x s_i) -> 3x3 conv -> ReLU -> (fuse with g if i fused)
+    --1x1 conv--> logits [B, H, W]          affordance = ReLU(logits)
+
+The instruction embedding g [B, Dt] goes through one Dense layer per fused block (to that
+block's width), is tiled over space by broadcasting, and is combined elementwise with the
+block's output. The paper's fusion is the Hadamard product, at three consecutive blocks;
+`fusion` selects the CLIPort-style alternatives for ablation.
+
+Upsampling is `jnp.repeat` (nearest): it exports to ONNX with a symbolic batch, and its
+backward pass is cheap on CPU, unlike conv-transpose (see docs/DESIGN.md).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from iga_jax.config import FUSIONS, ModelConfig
+
+
+class Fusion(nnx.Module):
+    """Combines decoder features x [B, H, W, C] with an instruction embedding g [B, Dt]."""
+
+    def __init__(self, text_dim: int, width: int, kind: str, *, rngs: nnx.Rngs):
+        if kind not in FUSIONS or kind == "none":
+            raise ValueError(f"Fusion kind must be one of mult|film|add, got {kind!r}")
+        self.kind = kind
+        if kind == "mult":
+            # Bias 1: the gate starts near identity. With a zero bias the product of three
+            # small random gates shrinks the signal ~Dt^-1.5 and training stalls at init.
+            self.gate = nnx.Linear(text_dim, width, bias_init=nnx.initializers.ones, rngs=rngs)
+        elif kind == "film":
+            self.gamma = nnx.Linear(text_dim, width, bias_init=nnx.initializers.ones, rngs=rngs)
+            self.beta = nnx.Linear(text_dim, width, rngs=rngs)
+        else:  # add
+            self.shift = nnx.Linear(text_dim, width, rngs=rngs)
+
+    def __call__(self, x: jax.Array, g: jax.Array) -> jax.Array:
+        # [B, C] -> [B, 1, 1, C]: broadcasting is the "tile to the spatial size" of the paper.
+        if self.kind == "mult":
+            return x * self.gate(g)[:, None, None, :]
+        if self.kind == "film":
+            return x * self.gamma(g)[:, None, None, :] + self.beta(g)[:, None, None, :]
+        return x + self.shift(g)[:, None, None, :]
+
+
+def upsample_nearest(x: jax.Array, factor: int) -> jax.Array:
+    """[B, H, W, C] -> [B, H*f, W*f, C] by repetition (exports with a symbolic batch)."""
+    if factor == 1:
+        return x
+    return jnp.repeat(jnp.repeat(x, factor, axis=1), factor, axis=2)
+
+
+class IGANet(nnx.Module):
+    """Vision patch features + instruction embedding -> affordance logits [B, H, W]."""
+
+    def __init__(
+        self,
+        *,
+        feat_dim: int,
+        text_dim: int,
+        stem_width: int,
+        widths: tuple[int, ...],
+        upsample: tuple[int, ...],
+        fuse_blocks: tuple[int, ...],
+        fusion: str,
+        rngs: nnx.Rngs,
+    ):
+        self.upsample = tuple(upsample)
+        self.stem = nnx.Conv(feat_dim, stem_width, kernel_size=(1, 1), rngs=rngs)
+        chans = (stem_width, *widths)
+        self.blocks = nnx.List(
+            [nnx.Conv(chans[i], chans[i + 1], kernel_size=(3, 3), padding="SAME", rngs=rngs) for i in range(len(widths))]
+        )
+        # Only fused blocks own a Dense layer; `fused` maps block index -> position in `fusers`.
+        self.fused = tuple(sorted(set(fuse_blocks))) if fusion != "none" else ()
+        self.fusers = nnx.List([Fusion(text_dim, widths[i], fusion, rngs=rngs) for i in self.fused])
+        self.head = nnx.Conv(widths[-1], 1, kernel_size=(1, 1), rngs=rngs)
+
+    @classmethod
+    def from_config(cls, cfg: ModelConfig, seed: int = 0) -> IGANet:
+        return cls(
+            feat_dim=cfg.feat_dim,
+            text_dim=cfg.text_dim,
+            stem_width=cfg.stem_width,
+            widths=cfg.widths,
+            upsample=cfg.upsample,
+            fuse_blocks=cfg.fuse_blocks,
+            fusion=cfg.fusion,
+            rngs=nnx.Rngs(seed),
+        )
+
+    def __call__(self, vision: jax.Array, text: jax.Array) -> jax.Array:
+        """vision [B, h, w, Dv], text [B, Dt] -> logits [B, H, W] (H = h * prod(upsample))."""
+        x = jax.nn.relu(self.stem(vision))
+        for i, (conv, factor) in enumerate(zip(self.blocks, self.upsample, strict=True)):
+            x = jax.nn.relu(conv(upsample_nearest(x, factor)))
+            if i in self.fused:
+                x = self.fusers[self.fused.index(i)](x, text)
+        return self.head(x)[..., 0]
+
+
+def affordance(logits: jax.Array) -> jax.Array:
+    """The paper's output head: ReLU of the 1x1-conv logits, a non-negative map [B, H, W]."""
+    return jax.nn.relu(logits)

@@ -1,0 +1,109 @@
+"""The CLI as a user meets it: one-line errors, exit codes, refusals that change nothing."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+from tests.conftest import ROOT, iga
+
+TINY = ["--config", "tiny", "train.progress=false"]
+
+
+def _one_line_error(r):
+    assert r.returncode not in (0, 1), (r.returncode, r.stderr)  # 1 would be an uncaught traceback
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    return lines[0]
+
+
+def test_help_lists_every_config_field():
+    r = iga("train", "--help")
+    assert r.returncode == 0
+    from iga_jax import config
+
+    for key in config.all_fields():
+        assert key in r.stdout, key
+
+
+def test_unknown_config_and_field(tmp_path, tiny_cache):
+    msg = _one_line_error(iga("train", "--config", "tinyy", "--cache", str(tiny_cache), "--workdir", str(tmp_path / "r")))
+    assert "did you mean 'tiny'" in msg
+    msg = _one_line_error(iga("train", *TINY, "--cache", str(tiny_cache), "--workdir", str(tmp_path / "r"), "train.stepz=3"))
+    assert "train.steps" in msg
+    msg = _one_line_error(iga("train", *TINY, "--cache", str(tiny_cache), "--workdir", str(tmp_path / "r"), "train.steps=x"))
+    assert "train.steps: expected int" in msg
+    assert not (tmp_path / "r").exists()
+
+
+def test_missing_and_foreign_cache(tmp_path):
+    msg = _one_line_error(iga("train", *TINY, "--cache", str(tmp_path / "nope"), "--workdir", str(tmp_path / "r")))
+    assert "no such directory" in msg
+    (tmp_path / "foreign").mkdir()
+    (tmp_path / "foreign" / "manifest.json").write_text(json.dumps({"format": "something-else"}))
+    msg = _one_line_error(iga("cache", "verify", str(tmp_path / "foreign")))
+    assert "format: expected 'iga-feature-cache'" in msg
+
+
+def test_wrong_shape_cache_for_config(tmp_path, tiny_cache):
+    msg = _one_line_error(iga("train", "--config", "b32", "--cache", str(tiny_cache), "--workdir", str(tmp_path / "r")))
+    assert "expects (24, 24, 768)" in msg and "(8, 8, 32)" in msg
+
+
+def test_corrupt_shard_refused_by_verify_and_train(tmp_path, tiny_cache):
+    import shutil
+
+    cache = tmp_path / "cache"
+    shutil.copytree(tiny_cache, cache)
+    f = cache / "shards" / "shard-00001" / "vision.npy"
+    arr = np.load(f)
+    arr[0, 0, 0, 0] += 1
+    np.save(f, arr)  # same size, different bytes
+    msg = _one_line_error(iga("cache", "verify", str(cache)))
+    assert "shard-00001" in msg and "sha256" in msg
+    msg = _one_line_error(iga("train", *TINY, "--cache", str(cache), "--workdir", str(tmp_path / "r")))
+    assert "shard-00001" in msg
+    assert not (tmp_path / "r").exists()
+    f.write_bytes(f.read_bytes()[:100])
+    assert "shard-00001" in _one_line_error(iga("cache", "verify", str(cache)))
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, tiny_cache):
+    run = tmp_path / "r"
+    r = iga("train", *TINY, "--cache", str(tiny_cache), "--workdir", str(run), "train.lr=1e30", "train.warmup_steps=0",
+            "train.grad_clip=0", "train.ckpt_every=1", "train.steps=50", "train.eval_every=0")
+    msg = _one_line_error(r)
+    assert "non-finite loss" in msg and "at step" in msg and "last good checkpoint" in msg
+    step = int(msg.split("at step ")[1].split(";")[0])
+    kept = int(msg.split("(step ")[1].split(")")[0])
+    assert kept == step - 1
+    assert (run / "checkpoints" / str(kept)).is_dir()
+
+
+def test_eval_writes_eval_json(tmp_path, tiny_cache):
+    run = tmp_path / "r"
+    assert iga("train", *TINY, "--cache", str(tiny_cache), "--workdir", str(run), "train.steps=20", "train.eval_every=0").returncode == 0
+    r = iga("eval", "--run", str(run), "--cache", str(tiny_cache))
+    assert r.returncode == 0, r.stderr
+    result = json.loads((run / "eval.json").read_text())
+    assert set(result) >= {"train", "val"} and 0 <= result["val"]["top1_hit"] <= 1
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert any(row.get("split") == "val" for row in rows)
+    assert any(p.name.startswith("events") for p in (run / "tb").iterdir())
+
+
+def test_light_commands_work_without_jax(tiny_cache):
+    # Block the training stack at import time: `iga --help`, `iga cache info/verify` must still work.
+    code = (
+        "import sys\n"
+        "for m in ('jax', 'jaxlib', 'flax', 'optax', 'orbax', 'grain', 'torch', 'tensorflow'):\n"
+        "    sys.modules[m] = None\n"
+        "from iga_jax.cli import main\n"
+        f"assert main(['cache', 'info', {str(tiny_cache)!r}]) == 0\n"
+        f"assert main(['cache', 'verify', {str(tiny_cache)!r}]) == 0\n"
+        "assert main(['--help']) == 0\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, env=os.environ)
+    assert r.returncode == 0, r.stderr

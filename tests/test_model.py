@@ -1,0 +1,68 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from iga_jax import config, model
+from iga_jax.loss import cross_entropy
+
+
+@pytest.mark.parametrize("fusion", ["mult", "film", "add", "none"])
+def test_output_shape_and_fusion_params(fusion):
+    cfg = config.get_config("tiny", [f"model.fusion={fusion}"]).model
+    net = cfg.create(0)
+    x = cfg.fake_inputs(batch=3)
+    logits = net(x["vision"], x["text"])
+    assert logits.shape == (3, cfg.map_hw, cfg.map_hw)
+    n_fusers = len(net.fusers)
+    assert n_fusers == (0 if fusion == "none" else 3)
+    # The text changes the output exactly when there is a fusion.
+    other = net(x["vision"], x["text"][::-1])
+    moved = not np.allclose(np.asarray(logits[0]), np.asarray(other[0]))
+    assert moved == (fusion != "none")
+
+
+def test_spec_matches_fake_inputs():
+    cfg = config.get_config("b32").model
+    spec = cfg.inputs_spec(batch=2)
+    fake = cfg.fake_inputs(batch=2)
+    assert {k: (v.shape, v.dtype) for k, v in spec.items()} == {k: (v.shape, v.dtype) for k, v in fake.items()}
+    assert spec["vision"].shape == (2, 24, 24, 768)
+
+
+def test_hadamard_is_elementwise_product_of_tiled_dense():
+    f = model.Fusion(4, 3, "mult", rngs=nnx.Rngs(0))
+    x = jax.random.normal(jax.random.key(1), (2, 5, 5, 3))
+    g = jax.random.normal(jax.random.key(2), (2, 4))
+    gate = g @ f.gate.kernel[...] + f.gate.bias[...]
+    np.testing.assert_allclose(f(x, g), x * gate[:, None, None, :], rtol=1e-6)
+
+
+def test_upsample_nearest_repeats():
+    x = jnp.arange(4.0).reshape(1, 2, 2, 1)
+    y = model.upsample_nearest(x, 2)[0, :, :, 0]
+    np.testing.assert_array_equal(y, [[0, 0, 1, 1], [0, 0, 1, 1], [2, 2, 3, 3], [2, 2, 3, 3]])
+
+
+def test_relu_head():
+    logits = jnp.array([[[-1.0, 2.0]]])
+    np.testing.assert_array_equal(model.affordance(logits), [[[0.0, 2.0]]])
+
+
+def test_cross_entropy_matches_formula():
+    rng = np.random.default_rng(0)
+    logits = rng.normal(size=(2, 4, 4)).astype(np.float32)
+    target = rng.random((2, 4, 4)).astype(np.float32)
+    pg = target / target.sum(axis=(1, 2), keepdims=True)
+    z = logits.reshape(2, -1)
+    log_pa = (z - np.log(np.exp(z).sum(-1, keepdims=True))).reshape(2, 4, 4)
+    expect = -(pg * log_pa).sum(axis=(1, 2))
+    np.testing.assert_allclose(cross_entropy(jnp.asarray(logits), jnp.asarray(target)), expect, rtol=1e-5)
+    # Scaling the ground truth does not change the loss (it is normalised to a distribution).
+    np.testing.assert_allclose(cross_entropy(jnp.asarray(logits), jnp.asarray(target * 7)), expect, rtol=1e-5)
+    # A prediction concentrated on the target's peak has lower loss than the reverse.
+    t = np.zeros((1, 4, 4), np.float32)
+    t[0, 1, 2] = 1
+    good = np.where(t > 0, 5.0, 0.0).astype(np.float32)
+    assert float(cross_entropy(good, t)[0]) < float(cross_entropy(-good, t)[0])

@@ -1,0 +1,1 @@
+"""Training stage: one trainer, the checkpoint wrapper, metric writers, evaluation."""

@@ -1,0 +1,206 @@
+"""The one trainer: `train(config, workdir, cache_dir)`.
+
+    iga train --config tiny --cache /tmp/cache --workdir /tmp/run
+
+Run directory:
+  config.json        the full config (resume reads it back and refuses a different one)
+  cache.json         the cache's path and encoder fingerprints (export and control check them)
+  metrics.jsonl      one JSON row per logged step and per evaluation
+  tb/                TensorBoard events (scalars, predicted-vs-ground-truth heatmaps)
+  checkpoints/       orbax steps (train/checkpoint.py)
+  eval.json          written by `iga eval`
+
+Exact resume: params, optimizer state and the grain iterator state are all restored, and the
+step is deterministic given them, so a run killed at any point and resumed produces the same
+losses and parameters as an uninterrupted one (tests/test_resume.py).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+import optax
+from flax import nnx
+
+from data.loader import train_dataset
+from iga_jax import config as config_lib
+from iga_jax import io
+from iga_jax.errors import CacheError, RunDirError, TrainingDiverged
+from iga_jax.features import FeatureCache
+from iga_jax.loss import cross_entropy
+from train.checkpoint import Checkpointer
+from train.evaluate import evaluate
+from train.writers import MetricWriter, heatmap_panel
+
+# Fault injection for the resume and reliability tests: SIGKILL this process right after the
+# checkpoint of the given step is on disk. Real pre-emption, not a clean exit.
+_KILL_AFTER_STEP = "IGA_FAULT_KILL_AFTER_STEP"
+
+
+def make_optimizer(cfg: config_lib.TrainConfig) -> tuple[optax.GradientTransformation, optax.Schedule]:
+    warmup = min(cfg.warmup_steps, max(cfg.steps - 1, 0))
+    schedule = optax.warmup_cosine_decay_schedule(
+        init_value=0.0,
+        peak_value=cfg.lr,
+        warmup_steps=warmup,
+        decay_steps=max(cfg.steps, warmup + 1),
+        end_value=cfg.lr * cfg.end_lr_frac,
+    )
+    parts = [optax.clip_by_global_norm(cfg.grad_clip)] if cfg.grad_clip > 0 else []
+    parts.append(optax.adamw(schedule, weight_decay=cfg.weight_decay))
+    return optax.chain(*parts), schedule
+
+
+def loss_fn(model: nnx.Module, batch: dict[str, jax.Array]) -> jax.Array:
+    return cross_entropy(model(batch["vision"], batch["text"]), batch["target"]).mean()
+
+
+@nnx.jit(donate_argnums=(0, 1))
+def train_step(model: nnx.Module, optimizer: nnx.Optimizer, batch: dict[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
+    """One AdamW step; model and optimizer state are donated (updated in place)."""
+    loss, grads = nnx.value_and_grad(loss_fn)(model, batch)
+    optimizer.update(model, grads)
+    return loss, optax.tree.norm(grads)
+
+
+def _prepare_workdir(cfg: config_lib.Config, workdir: Path, resume: bool, overwrite: bool) -> None:
+    exists = workdir.exists() and any(workdir.iterdir())
+    if resume and overwrite:
+        raise RunDirError("--resume and --overwrite are mutually exclusive")
+    if exists and not (resume or overwrite):
+        raise RunDirError(f"{workdir} exists; pass --resume to continue that run or --overwrite to replace it")
+    if exists and overwrite:
+        shutil.rmtree(workdir)
+    if resume and exists:
+        saved_path = workdir / "config.json"
+        if not saved_path.exists():
+            raise RunDirError(f"{workdir}: cannot resume, no config.json")
+        saved = config_lib.to_dict(config_lib.from_dict(json.loads(saved_path.read_text())))
+        given = config_lib.to_dict(cfg)
+        # Bookkeeping fields may change on resume; anything that changes the numbers may not.
+        free = {"progress", "log_every", "eval_every", "eval_images"}
+        diffs = [
+            f"{s}.{k}: run has {saved[s][k]!r}, given {given[s][k]!r}"
+            for s in ("model", "data", "train")
+            for k in saved[s]
+            if saved[s][k] != given[s][k] and not (s == "train" and k in free)
+        ]
+        if diffs:
+            raise RunDirError(f"{workdir}: cannot resume with a different config: " + "; ".join(diffs))
+    workdir.mkdir(parents=True, exist_ok=True)
+    io.atomic_write_json(workdir / "config.json", config_lib.to_dict(cfg))
+
+
+def _open_cache(cfg: config_lib.Config, cache_dir: str | Path) -> FeatureCache:
+    cache = FeatureCache(cache_dir)
+    m = cfg.model
+    cache.check_model(m.feat_hw, m.feat_dim, m.text_dim, m.map_hw, where=f"config {cfg.name!r}")
+    if cfg.data.verify_on_start:
+        cache.verify()
+    if not cache.manifest.get("splits", {}).get("train"):
+        raise CacheError(f"{cache_dir}: the cache has no 'train' split (splits: {cache.manifest.get('splits')})")
+    return cache
+
+
+def _eval_and_log(model, cache, cfg, writer: MetricWriter, step: int) -> dict[str, Any] | None:
+    if not cache.manifest.get("splits", {}).get("val"):
+        return None
+    result, out = evaluate(model, cache, "val", cfg.train.eval_batch)
+    writer.write({"step": step, "split": "val", **result})
+    k = min(cfg.train.eval_images, len(out["logits"]))
+    panels = [heatmap_panel(out["target"][i], out["logits"][i]) for i in range(k)]
+    writer.images("val/gt_vs_pred", panels, step)
+    return result
+
+
+def train(
+    cfg: config_lib.Config,
+    workdir: str | Path,
+    cache_dir: str | Path,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+) -> dict[str, Any]:
+    """Train `cfg` on the cache at `cache_dir`; returns the final val metrics (or {})."""
+    workdir = Path(workdir)
+    tc = cfg.train
+    cache = _open_cache(cfg, cache_dir)  # before touching the run directory: a bad cache changes nothing
+    _prepare_workdir(cfg, workdir, resume, overwrite)
+    io.atomic_write_json(workdir / "cache.json", {"path": str(Path(cache_dir).absolute()), "encoders": cache.encoders, "shapes": cache.manifest["shapes"]})
+
+    model = cfg.model.create(tc.seed)
+    tx, schedule = make_optimizer(tc)
+    optimizer = nnx.Optimizer(model, tx, wrt=nnx.Param)
+    dataset = train_dataset(cache, "train", tc.batch_size, tc.seed)
+    data_iter = iter(dataset)
+
+    ckpt = Checkpointer(workdir / "checkpoints", keep=tc.keep_ckpts)
+    start = 0
+    if resume:
+        params_like = nnx.to_pure_dict(nnx.state(model, nnx.Param))
+        opt_like = nnx.to_pure_dict(nnx.state(optimizer))
+        restored = ckpt.restore(params_like, opt_like)
+        if restored is not None:
+            start, params, opt_state, data_state, _ = restored
+            for obj, tree, filt in ((model, params, nnx.Param), (optimizer, opt_state, None)):
+                state = nnx.state(obj, filt) if filt is not None else nnx.state(obj)
+                nnx.replace_by_pure_dict(state, tree)
+                nnx.update(obj, state)
+            data_iter.set_state(data_state)
+    writer = MetricWriter(workdir, resume_step=start if resume else None)
+    kill_after = int(os.environ.get(_KILL_AFTER_STEP, "0") or 0)
+
+    bar = None
+    if tc.progress and start < tc.steps:
+        from tqdm import tqdm
+
+        bar = tqdm(total=tc.steps, initial=start, desc=f"train {cfg.name}", unit="step", dynamic_ncols=True, file=sys.stderr, disable=None)
+    last_val: dict[str, Any] = {}
+    t0 = time.perf_counter()
+    try:
+        for step in range(start + 1, tc.steps + 1):
+            batch = next(data_iter)
+            loss, gnorm = train_step(model, optimizer, {k: batch[k] for k in ("vision", "text", "target")})
+            loss = float(loss)  # syncs every step: cheap next to the step, and needed for the NaN guard
+            if not np.isfinite(loss):
+                ckpt.wait()
+                kept = ckpt.steps()
+                raise TrainingDiverged(
+                    f"non-finite loss ({loss}) at step {step}; stopped. "
+                    + (f"The last good checkpoint (step {kept[-1]}) is kept in {ckpt.directory}." if kept else "No checkpoint was written yet.")
+                )
+            if step % tc.log_every == 0 or step == tc.steps:
+                writer.write({"step": step, "loss": loss, "grad_norm": float(gnorm), "lr": float(schedule(step - 1)), "time": time.perf_counter() - t0})
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{loss:.4f}")
+            if tc.eval_every and step % tc.eval_every == 0 and step != tc.steps:
+                last_val = _eval_and_log(model, cache, cfg, writer, step) or last_val
+            if step % tc.ckpt_every == 0 or step == tc.steps:
+                ckpt.save(
+                    step,
+                    params=nnx.to_pure_dict(nnx.state(model, nnx.Param)),
+                    opt=nnx.to_pure_dict(nnx.state(optimizer)),
+                    data=data_iter.get_state(),
+                    meta={"step": step, "loss": loss, "config": cfg.name},
+                )
+                if kill_after and step == kill_after:
+                    ckpt.wait()
+                    os.kill(os.getpid(), signal.SIGKILL)
+        if start < tc.steps:
+            last_val = _eval_and_log(model, cache, cfg, writer, tc.steps) or last_val
+    finally:
+        if bar is not None:
+            bar.close()
+        ckpt.close()
+        writer.close()
+    return last_val
