@@ -19,6 +19,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("train.cli", "train the decoder on a feature cache"),
     "eval": ("train.cli_eval", "evaluate a run on a feature cache; writes RUN/eval.json"),
     "cache": ("data.cli_cache", "feature caches: synth | verify | info"),
+    "export": ("export.cli", "export a run as an ONNX bundle for the robot (decoder, vision, text, model card)"),
+    "control": ("deploy.cli", "run the onnxruntime controller: image + instruction -> grasp or push action.json"),
+    "calibrate": ("deploy.cli_calibrate", "camera calibration: handeye (ChArUco, eye-to-hand) -> camera-to-base extrinsics"),
 }
 
 

@@ -40,3 +40,56 @@ class TrainingDiverged(IgaError):
     """A non-finite loss; the last good checkpoint is kept."""
 
     exit_code = 6
+
+
+# --- export and robot-side errors (issue 6). Each kind of bad input has its own exit code so a
+# robot supervisor can tell "refused for safety" (3) from "the camera sent garbage" (10/11/13).
+# 7 is left to the encoders (issue 3); 15 is a robot that rejected a motion.
+
+
+class SafetyRefusal(IgaError):
+    """An action outside the workspace, or built from too few valid depth pixels: not executed."""
+
+    exit_code = 3
+
+
+class BundleError(IgaError):
+    """An export bundle that is missing files, tampered with (sha256) or internally mismatched."""
+
+    exit_code = 8
+
+
+class ExportError(IgaError):
+    """An export whose ONNX model does not match the reference (parity check failed)."""
+
+    exit_code = 9
+
+
+class ImageError(IgaError):
+    """An RGB image of the wrong dtype, channel count or size, or one that cannot be read."""
+
+    exit_code = 10
+
+
+class DepthError(IgaError):
+    """A depth image that is all zeros, non-finite, of the wrong size or in the wrong units."""
+
+    exit_code = 11
+
+
+class InstructionError(IgaError):
+    """An empty or over-long instruction, or one not in a table-only bundle."""
+
+    exit_code = 12
+
+
+class CameraError(IgaError):
+    """Camera intrinsics/extrinsics that are missing, malformed or do not match the image."""
+
+    exit_code = 13
+
+
+class PlannerError(IgaError):
+    """A planner that cannot produce a decision (the LLM planner falls back to rules instead)."""
+
+    exit_code = 14

@@ -1,0 +1,194 @@
+"""The controller: RGB (+ depth, camera, scene) + instruction -> a checked grasp or push.
+
+    perception = Perception(bundle)
+    result = control(perception, rgb, "push the mug to the left", depth=d, camera=cam)
+
+Stages (each timed into result["timings_ms"]): preprocess, vision, text, decoder, plan, target,
+action, safety. A refused action raises SafetyRefusal (exit code 3); nothing non-finite is
+ever returned.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import cv2
+import numpy as np
+
+from deploy import geometry
+from deploy.inputs import Camera, SceneObject, check_camera_matches, check_instruction, check_rgb
+from deploy.planner import Decision, SceneSummary, rules_plan
+from deploy.safety import SafetyConfig, check_action
+from iga_jax.errors import SafetyRefusal
+
+ACTION_FORMAT = "iga-action"
+ACTION_VERSION = 1
+COMPONENT_THRESHOLD = 0.5  # without detections, the target is the region >= this fraction of the peak
+
+
+class Timer:
+    def __init__(self):
+        self.ms: dict[str, float] = {}
+        self._t = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.ms[name] = round((now - self._t) * 1e3, 3)
+        self._t = now
+
+
+def peak_in(aff: np.ndarray, mask: np.ndarray) -> tuple[int, int]:
+    """(u, v) of the affordance maximum inside `mask` (the mask's centre-most pixel if all zero)."""
+    masked = np.where(mask, aff, -np.inf)
+    v, u = np.unravel_index(int(np.argmax(masked)), aff.shape)
+    if not np.isfinite(masked[v, u]) or masked[v, u] <= 0:
+        # No affordance on the object: take the pixel deepest inside the mask rather than a corner.
+        dist = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 3)
+        v, u = np.unravel_index(int(np.argmax(dist)), dist.shape)
+    return int(u), int(v)
+
+
+def affordance_component(aff: np.ndarray, threshold: float = COMPONENT_THRESHOLD) -> np.ndarray:
+    """The connected region around the global peak where aff >= threshold * peak."""
+    top = float(aff.max())
+    if not np.isfinite(top) or top <= 0:
+        raise SafetyRefusal("the affordance map is zero everywhere: the model sees nothing to act on")
+    v, u = np.unravel_index(int(np.argmax(aff)), aff.shape)
+    _, labels = cv2.connectedComponents((aff >= threshold * top).astype(np.uint8), connectivity=8)
+    return labels == labels[v, u]
+
+
+def select_target(aff: np.ndarray, objects: Sequence[SceneObject], decision: Decision) -> tuple[int | None, np.ndarray, str]:
+    """(object index or None, target mask, how it was chosen)."""
+    if objects:
+        if decision.target is not None:
+            return decision.target, objects[decision.target].mask, "named in the instruction" if decision.planner == "rules" else "chosen by the planner"
+        mass = [float(aff[o.mask].sum()) for o in objects]
+        i = int(np.argmax(mass))
+        return i, objects[i].mask, "most affordance inside its mask"
+    return None, affordance_component(aff), "affordance connected component"
+
+
+def _scene_summary(objects: Sequence[SceneObject], image_size: tuple[int, int]) -> SceneSummary:
+    return SceneSummary([o.category for o in objects], [o.box for o in objects], image_size)
+
+
+def control(
+    perception: Any,
+    rgb: np.ndarray,
+    instruction: str,
+    *,
+    depth: np.ndarray | None = None,
+    camera: Camera | None = None,
+    scene: Sequence[SceneObject] = (),
+    planner: Any = None,
+    safety: SafetyConfig | None = None,
+) -> dict[str, Any]:
+    """Run the whole perception-to-action path; see the module docstring."""
+    safety = safety or SafetyConfig()
+    timer = Timer()
+    instruction = check_instruction(instruction)
+    rgb = check_rgb(rgb)
+    h, w = rgb.shape[:2]
+    three_d = depth is not None and camera is not None
+    if three_d:
+        check_camera_matches(camera, rgb, depth)
+    # The text lookup is cheap and may refuse the instruction: do it before the vision tower.
+    timer.lap("checks")
+    text = perception.text_embedding(instruction)
+    timer.lap("text")
+    pixels = perception.pixels(rgb)
+    timer.lap("preprocess")
+    feats = perception.vision_features(pixels)
+    timer.lap("vision")
+    aff = perception.affordance(feats, text, (h, w))
+    if not np.isfinite(aff).all():
+        raise SafetyRefusal("the affordance map has non-finite values (a corrupt model or input)")
+    timer.lap("decoder")
+
+    gv, gu = np.unravel_index(int(np.argmax(aff)), aff.shape)
+    summary = _scene_summary(scene, (w, h))
+    # For 2-D the push length in pixels is the configured scale; in 3-D only the direction of
+    # the planner's end point matters, so any length on screen will do.
+    push_len_px = safety.push_length_m * safety.pixels_per_metre if not three_d else 0.25 * min(w, h)
+    if planner is None:
+        decision = rules_plan(instruction, summary, (float(gu), float(gv)), push_len_px)
+    else:
+        decision = planner.plan(instruction, summary, rgb, (float(gu), float(gv)), push_len_px)
+    timer.lap("plan")
+
+    index, mask, how = select_target(aff, scene, decision)
+    u, v = peak_in(aff, mask)
+    box = geometry.rotated_box(mask)
+    target = {
+        "source": "scene" if scene else "affordance",
+        "index": index,
+        "category": scene[index].category if index is not None else None,
+        "box": [float(x) for x in scene[index].box] if index is not None else _mask_box(mask),
+        "chosen_by": how,
+        "mask_area_px": int(mask.sum()),
+        "peak_px": [u, v],
+        "peak_value": float(aff[v, u]),
+        "rotated_box_px": box.corners.round(2).tolist(),
+    }
+    timer.lap("target")
+
+    end_hint = None
+    if decision.primitive == "push":
+        end_hint = decision.end_point
+        if decision.planner == "rules" or decision.fallback:
+            if decision.reason.startswith("direction"):
+                # Direction words are relative: re-anchor at the target's own affordance peak.
+                end_hint = (u + end_hint[0] - gu, v + end_hint[1] - gv)
+    if three_d:
+        K, T = camera.intrinsics, camera.T_base_camera
+        common = dict(radius=safety.depth_window_px, max_depth=safety.max_depth_m, min_valid=safety.min_valid_depth_pixels)
+        if decision.primitive == "grasp":
+            action = geometry.grasp_3d(box, (u, v), depth, K, T, z_offset=safety.grasp_z_offset_m, **common)
+        else:
+            action = geometry.push_3d((u, v), end_hint, depth, K, T, z_offset=safety.push_z_offset_m, length_m=safety.push_length_m, **common)
+    else:
+        if decision.primitive == "grasp":
+            action = geometry.grasp_2d(box, (u, v), safety.pixels_per_metre)
+        else:
+            action = geometry.push_2d((float(u), float(v)), end_hint, safety.push_length_m, safety.pixels_per_metre)
+    timer.lap("action")
+    check_action(action, safety, (w, h))
+    timer.lap("safety")
+    timings = dict(timer.ms)
+    timings["total"] = round(sum(timings.values()), 3)
+    return {
+        "format": ACTION_FORMAT,
+        "version": ACTION_VERSION,
+        "mode": "3d" if three_d else "2d",
+        "instruction": instruction,
+        "action": action,
+        "target": target,
+        "planner": decision.to_dict(),
+        "fallback": bool(decision.fallback),
+        "image_size": [w, h],
+        "overlay": _overlay_geometry(action, box, (u, v), end_hint, camera if three_d else None),
+        "timings_ms": timings,
+        "_affordance": aff,  # for --overlay; removed before writing action.json
+    }
+
+
+def _mask_box(mask: np.ndarray) -> list[float]:
+    ys, xs = np.nonzero(mask)
+    return [float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)]
+
+
+def _overlay_geometry(action, box, peak, end_hint, camera) -> dict[str, Any]:
+    """Image-space drawing hints: where the grasp and jaw axis, or the push arrow, are on screen."""
+    if action["primitive"] == "grasp":
+        return {"point": list(peak), "jaw_dir": list(box.short_dir), "jaw_len_px": max(box.short_len * 1.4, 12.0)}
+    if camera is None:
+        return {"start": action["start"], "end": action["end"]}
+    s = np.asarray(peak, np.float64)
+    d = np.asarray(end_hint, np.float64) - s
+    n = float(np.linalg.norm(d))
+    length_px = action["length"] * camera.intrinsics.fx / max(action["depth"], 1e-6)
+    e = s + d / max(n, 1e-9) * length_px
+    return {"start": s.tolist(), "end": e.tolist()}

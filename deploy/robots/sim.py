@@ -1,0 +1,34 @@
+"""The simulator adapter: the same waypoints as the real robot, on any backend.
+
+A backend (the closed-loop PyBullet evaluation provides one) implements:
+    move_linear(pose: [x, y, z, rx, ry, rz]) -> None     straight-line tool motion in the base frame
+    set_gripper(closed: bool) -> None
+`SimRobot.execute` records what it sent, so an evaluation can log the executed path.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Protocol
+
+from deploy.robots.base import Waypoint
+
+
+class SimBackend(Protocol):
+    def move_linear(self, pose: Sequence[float]) -> None: ...
+
+    def set_gripper(self, closed: bool) -> None: ...
+
+
+class SimRobot:
+    def __init__(self, backend: SimBackend):
+        self.backend = backend
+        self.log: list[dict] = []
+
+    def execute(self, path: Sequence[Waypoint]) -> None:
+        for w in path:
+            if w.gripper is not None:
+                self.backend.set_gripper(w.gripper == "close")
+            if w.pose is not None:
+                self.backend.move_linear(list(w.pose))
+            self.log.append(w.to_dict())

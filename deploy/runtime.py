@@ -1,0 +1,131 @@
+"""The bundle on onnxruntime: RGB + instruction -> affordance map at image resolution.
+
+Everything (tensor names, sizes, preprocessing constants, the text kind) comes from the
+bundle's model card, which `Perception.open` checks first: the sha256 of every file and the
+fit of the parts (iga_jax.bundle.check_bundle). numpy, onnxruntime, OpenCV and tokenizers only.
+"""
+
+from __future__ import annotations
+
+import difflib
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from iga_jax import bundle as bundle_fmt
+from iga_jax.errors import BundleError, InstructionError
+
+
+def _session(path: Path, threads: int | None):
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    if threads:
+        opts.intra_op_num_threads = threads
+    opts.log_severity_level = 3
+    try:
+        return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+    except Exception as e:  # noqa: BLE001 - onnxruntime raises its own exception types
+        raise BundleError(f"{path}: onnxruntime cannot load it ({str(e).splitlines()[0]})") from None
+
+
+def _key(s: str) -> str:
+    return " ".join(s.lower().split())
+
+
+class TextTable:
+    """instructions.npz: exact (case- and whitespace-insensitive) lookup, nearest names on a miss."""
+
+    def __init__(self, path: Path):
+        with np.load(path, allow_pickle=False) as z:
+            self.instructions = [str(s) for s in z["instructions"]]
+            self.embeddings = np.asarray(z["embeddings"], np.float32)
+        self._rows: dict[str, int] = {}
+        for i, s in enumerate(self.instructions):
+            self._rows.setdefault(_key(s), i)
+
+    def __call__(self, instruction: str) -> np.ndarray:
+        row = self._rows.get(_key(instruction))
+        if row is None:
+            near = difflib.get_close_matches(_key(instruction), list(self._rows), n=3, cutoff=0.0)
+            names = [self.instructions[self._rows[k]] for k in near]
+            raise InstructionError(
+                f"instruction {instruction!r} is not in this bundle's table ({len(self.instructions)} known, the text "
+                f"encoder cannot run on the robot); nearest: {'; '.join(repr(n) for n in names)}"
+            )
+        return self.embeddings[row : row + 1]
+
+
+class TextOnnx:
+    """text.onnx + tokenizer.json, tokenised with the `tokenizers` package (no torch)."""
+
+    def __init__(self, root: Path, entry: dict[str, Any], threads: int | None):
+        from tokenizers import Tokenizer
+
+        self.tok = Tokenizer.from_file(str(root / entry["tokenizer"]))
+        self.tok.enable_truncation(int(entry["max_length"]))
+        self.tok.no_padding()
+        self.sess = _session(root / entry["file"], threads)
+        self.names = list(entry["input_names"])
+        self.output = entry["output_name"]
+
+    def __call__(self, instruction: str) -> np.ndarray:
+        enc = self.tok.encode(instruction)
+        feeds = {
+            "input_ids": np.asarray([enc.ids], np.int64),
+            "attention_mask": np.asarray([enc.attention_mask], np.int64),
+            "token_type_ids": np.asarray([enc.type_ids], np.int64),
+        }
+        return self.sess.run([self.output], {k: feeds[k] for k in self.names})[0]
+
+
+class Perception:
+    """The three ONNX parts of a bundle, ready to run."""
+
+    def __init__(self, root: str | Path, threads: int | None = None):
+        self.root = Path(root)
+        t0 = time.perf_counter()
+        self.card = bundle_fmt.check_bundle(self.root)
+        self.verify_ms = (time.perf_counter() - t0) * 1e3
+        c = self.card
+        self.vision_entry, self.decoder_entry = c["vision"], c["decoder"]
+        self.size = int(c["vision"]["input_size"])
+        pp = c["vision"]["preprocessing"]
+        self.mean = np.asarray(pp["mean"], np.float32)
+        self.std = np.asarray(pp["std"], np.float32)
+        self.vision = _session(self.root / c["vision"]["file"], threads)
+        self.decoder = _session(self.root / c["decoder"]["file"], threads)
+        text = c["text"]
+        self.text_kind = text["kind"]
+        self.text = TextTable(self.root / text["file"]) if text["kind"] == "table" else TextOnnx(self.root, text, threads)
+
+    def pixels(self, rgb: np.ndarray) -> np.ndarray:
+        """[1, 3, S, S] float32: training's own preprocessing function (iga_jax.preprocess)."""
+        from iga_jax import preprocess
+
+        # The card records the constants the bundle was exported with; a robot running another
+        # iga-jax version whose constants differ would feed the tower the wrong pixels.
+        for name, have in (("mean", self.mean), ("std", self.std)):
+            want = np.asarray(getattr(preprocess, f"CLIP_{name.upper()}"), np.float32)
+            if have.shape != want.shape or not np.allclose(have, want, rtol=0, atol=1e-7):
+                raise BundleError(f"bundle {self.root}: preprocessing {name} {have.tolist()} differs from this iga-jax's {want.tolist()}")
+        return np.asarray(preprocess.owlvit_pixels(rgb, self.size), np.float32)[None]
+
+    def vision_features(self, pixels: np.ndarray) -> np.ndarray:
+        e = self.vision_entry
+        return self.vision.run([e["output_name"]], {e["input_name"]: pixels})[0]
+
+    def text_embedding(self, instruction: str) -> np.ndarray:
+        return np.asarray(self.text(instruction), np.float32)
+
+    def affordance(self, features: np.ndarray, text: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
+        """relu(decoder logits), resized to the image (the square map covers the whole image)."""
+        e = self.decoder_entry
+        names = e["input_names"]
+        logits = self.decoder.run([e["output_name"]], {names[0]: features, names[1]: text})[0][0]
+        aff = np.maximum(logits, 0.0).astype(np.float32)
+        h, w = image_hw
+        return cv2.resize(aff, (w, h), interpolation=cv2.INTER_LINEAR)

@@ -1,0 +1,129 @@
+"""Safety limits of the controller, from a JSON file, and the final check on every action.
+
+    {
+      "workspace": {"x": [-0.6, 0.6], "y": [-0.8, -0.2], "z": [0.0, 0.4]},   base frame, metres
+      "max_depth_m": 1.5,            depth readings farther than this are treated as invalid
+      "min_valid_depth_pixels": 15,  a point needs this many valid pixels in its depth window
+      "depth_window_px": 5,          the window is (2r+1)^2 around the point
+      "grasp_z_offset_m": 0.02,      z_g = h_g - offset (the paper's 2 cm)
+      "push_z_offset_m": 0.02,       the push runs this far below the surface seen at its start
+      "push_length_m": 0.13,         fixed straight push length (the paper's 13 cm)
+      "pixels_per_metre": 1000,      scale of 2-D actions (no depth or camera)
+      "image_margin_px": 0           2-D actions must stay this far inside the image
+    }
+
+Every field is optional; missing ones take the defaults below (deploy/default_safety.json is the
+same table, for copying). A refused action raises SafetyRefusal (exit code 3) with the reason;
+nothing non-finite ever leaves `check_action`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from iga_jax.errors import ConfigError, SafetyRefusal
+
+
+@dataclasses.dataclass(frozen=True)
+class SafetyConfig:
+    workspace: dict[str, tuple[float, float]] = dataclasses.field(
+        default_factory=lambda: {"x": (-1.0, 1.0), "y": (-1.0, 1.0), "z": (-0.05, 0.8)}
+    )
+    max_depth_m: float = 2.0
+    min_valid_depth_pixels: int = 15
+    depth_window_px: int = 5
+    grasp_z_offset_m: float = 0.02
+    push_z_offset_m: float = 0.02
+    push_length_m: float = 0.13
+    pixels_per_metre: float = 1000.0
+    image_margin_px: int = 0
+    source: str = "built-in defaults"
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["workspace"] = {k: list(v) for k, v in self.workspace.items()}
+        return d
+
+
+def load_safety(path: str | Path | None) -> SafetyConfig:
+    if path is None:
+        return SafetyConfig()
+    p = Path(path)
+    try:
+        raw = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"safety config {p}: no such file") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(f"safety config {p}: not valid JSON ({e})") from None
+    if not isinstance(raw, dict):
+        raise ConfigError(f"safety config {p}: expected a JSON object")
+    fields = {f.name for f in dataclasses.fields(SafetyConfig)} - {"source"}
+    unknown = set(raw) - fields
+    if unknown:
+        raise ConfigError(f"safety config {p}: unknown field(s) {sorted(unknown)} (known: {sorted(fields)})")
+    kw: dict[str, Any] = {"source": str(p)}
+    if "workspace" in raw:
+        ws = raw["workspace"]
+        if not isinstance(ws, dict) or set(ws) != {"x", "y", "z"}:
+            raise ConfigError(f"safety config {p}: workspace: expected {{'x': [min, max], 'y': [...], 'z': [...]}}")
+        bounds = {}
+        for axis, b in ws.items():
+            if not (isinstance(b, list) and len(b) == 2 and all(isinstance(x, int | float) for x in b) and b[0] < b[1]):
+                raise ConfigError(f"safety config {p}: workspace.{axis}: expected [min, max] with min < max, found {b!r}")
+            bounds[axis] = (float(b[0]), float(b[1]))
+        kw["workspace"] = bounds
+    for name in fields - {"workspace"}:
+        if name in raw:
+            value = raw[name]
+            if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value) or value < 0:
+                raise ConfigError(f"safety config {p}: {name}: expected a non-negative number, found {value!r}")
+            kw[name] = int(value) if name in ("min_valid_depth_pixels", "depth_window_px", "image_margin_px") else float(value)
+    cfg = SafetyConfig(**kw)
+    if cfg.max_depth_m <= 0 or cfg.push_length_m <= 0 or cfg.pixels_per_metre <= 0:
+        raise ConfigError(f"safety config {p}: max_depth_m, push_length_m and pixels_per_metre must be positive")
+    return cfg
+
+
+def _finite(values: list[float], what: str) -> None:
+    if not all(math.isfinite(float(x)) for x in values):
+        raise SafetyRefusal(f"the {what} is not finite ({values}); refusing to emit it")
+
+
+def _points(action: dict[str, Any]) -> list[tuple[str, list[float]]]:
+    if action["primitive"] == "grasp":
+        return [("grasp point", action["position"])]
+    return [("push start", action["start"]), ("push end", action["end"])]
+
+
+def check_action(action: dict[str, Any], cfg: SafetyConfig, image_size: tuple[int, int] | None = None) -> None:
+    """Refuse (SafetyRefusal, exit 3) a non-finite action or one outside its bounds.
+
+    3-D actions are checked against the workspace box; 2-D ones against the image (`image_size`
+    = (width, height)) less `image_margin_px`.
+    """
+    for key in ("angle_deg", "length"):
+        if key in action:
+            _finite([action[key]], key.replace("_deg", " angle"))
+    if "direction" in action:
+        _finite(action["direction"], "push direction")
+    for what, p in _points(action):
+        _finite(p, what)
+        if action["frame"] == "base":
+            for axis, x in zip("xyz", p, strict=True):
+                lo, hi = cfg.workspace[axis]
+                if not lo <= x <= hi:
+                    raise SafetyRefusal(
+                        f"the {what} {[round(c, 4) for c in p]} is outside the workspace: {axis}={x:.4f} not in "
+                        f"[{lo}, {hi}] ({cfg.source})"
+                    )
+        else:
+            w, h = image_size
+            m = cfg.image_margin_px
+            if not (m <= p[0] <= w - 1 - m and m <= p[1] <= h - 1 - m):
+                raise SafetyRefusal(
+                    f"the {what} ({p[0]:.1f}, {p[1]:.1f}) px is outside the image {w}x{h} (margin {m} px)"
+                )

@@ -1,0 +1,45 @@
+"""iga export --run RUN --out BUNDLE [--vision-size PX]"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Export a trained run as a self-contained bundle for the robot: decoder.onnx (jax2onnx), "
+        "vision.onnx (OWL-ViT dense map), text.onnx + tokenizer.json (MiniLM) or instructions.npz "
+        "(table), and model_card.json with the sha256 of every file. Each ONNX file must match its "
+        "reference at batch 1 and 4 (max relative error 1e-4) or nothing is written."
+    )
+    p.add_argument("--run", required=True, help="run directory written by 'iga train'")
+    p.add_argument("--out", required=True, help="bundle directory to write (replaced atomically with --overwrite)")
+    p.add_argument(
+        "--vision-size", type=int, default=None, metavar="PX",
+        help="input side of vision.onnx in pixels (default: the training encoder's, e.g. 768; 384 is the fast mode)",
+    )
+    p.add_argument(
+        "--vision-encoder", default=None, metavar="DIR",
+        help="OWL-ViT model (transformers directory or id) to export instead of the run's; needed for runs on synthetic features",
+    )
+    p.add_argument(
+        "--text-encoder", default=None, metavar="DIR",
+        help="sentence-transformers MiniLM directory to export as text.onnx (default: the run's text encoder, "
+        "or its cache's instruction table)",
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace an existing bundle directory")
+
+
+def run(args: argparse.Namespace) -> int:
+    from export.bundle import build_bundle
+
+    card = build_bundle(
+        args.run, args.out, vision_size=args.vision_size, vision_encoder=args.vision_encoder,
+        text_encoder=args.text_encoder, overwrite=args.overwrite,
+    )
+    sizes = {k: v["bytes"] for k, v in card["files"].items()}
+    print(json.dumps({"bundle": str(args.out), "files": sizes, "parity": {
+        "decoder": card["decoder"]["parity"], "vision": card["vision"]["parity"], "text": card["text"].get("parity"),
+    }}, indent=2))
+    return 0

@@ -1,0 +1,119 @@
+"""Export bundle format v1: what `iga export` writes and `iga control` reads.
+
+    BUNDLE/
+      model_card.json     format/version, encoders, preprocessing, I/O names and shapes, opset,
+                          training config, eval metrics, and the sha256 + size of every file below
+      decoder.onnx        IGANet decoder (jax2onnx), symbolic batch "B"
+      vision.onnx         OWL-ViT dense-map tower (torch.onnx.export), pixels -> [B, h, w, Dv]
+      text.onnx + tokenizer.json     MiniLM sentence embedding (text kind "onnx"), or
+      instructions.npz               precomputed embeddings for known instructions (text kind "table")
+
+The card is the single source of truth on the robot: the controller takes every size,
+constant and tensor name from it, never from defaults of its own, and refuses the bundle when a
+file's hash differs or when the parts do not fit together (`check_bundle`). numpy + json only.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from iga_jax import io
+from iga_jax.errors import BundleError
+
+FORMAT = "iga-bundle"
+VERSION = 1
+CARD = "model_card.json"
+TEXT_KINDS = ("onnx", "table")
+
+
+def file_entry(path: str | os.PathLike) -> dict[str, Any]:
+    p = Path(path)
+    return {"sha256": io.sha256_file(p), "bytes": p.stat().st_size}
+
+
+def read_card(bundle: str | os.PathLike) -> dict[str, Any]:
+    """The parsed model card of a bundle directory (structure checked, files not yet hashed)."""
+    root = Path(bundle)
+    path = root / CARD
+    if not root.is_dir():
+        raise BundleError(f"bundle {root}: no such directory")
+    if not path.exists():
+        raise BundleError(f"{root} is not an iga bundle: it has no {CARD}")
+    try:
+        card = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise BundleError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(card, dict) or card.get("format") != FORMAT:
+        found = card.get("format") if isinstance(card, dict) else type(card).__name__
+        raise BundleError(f"{path}: format: expected {FORMAT!r}, found {found!r}")
+    if card.get("version") != VERSION:
+        raise BundleError(f"{path}: version: expected {VERSION}, found {card.get('version')!r} (re-export the bundle)")
+    for key in ("files", "decoder", "vision", "text", "encoders"):
+        if key not in card:
+            raise BundleError(f"{path}: missing field {key!r}")
+    return card
+
+
+def verify_files(bundle: str | os.PathLike, card: dict[str, Any]) -> None:
+    """Every listed file exists with its recorded size and sha256, and every referenced file is listed."""
+    root = Path(bundle)
+    files = card["files"]
+    for name, info in files.items():
+        # Names are plain file names: a card cannot point the controller outside its bundle.
+        if Path(name).name != name or name in (".", ".."):
+            raise BundleError(f"{root / CARD}: files: {name!r} is not a plain file name")
+        p = root / name
+        if not p.is_file():
+            raise BundleError(f"bundle {root}: file {name} is missing")
+        size = p.stat().st_size
+        if size != info.get("bytes"):
+            raise BundleError(f"bundle {root}: file {name} has {size} bytes, the card says {info.get('bytes')} (tampered or truncated)")
+        digest = io.sha256_file(p)
+        if digest != info.get("sha256"):
+            raise BundleError(
+                f"bundle {root}: file {name}: sha256 mismatch (card {str(info.get('sha256'))[:12]}…, "
+                f"found {digest[:12]}…); the bundle was altered, re-export it"
+            )
+    for name in referenced_files(card):
+        if name not in files:
+            raise BundleError(f"{root / CARD}: {name} is used but has no hash in files")
+
+
+def referenced_files(card: dict[str, Any]) -> list[str]:
+    out = [card["decoder"]["file"], card["vision"]["file"]]
+    text = card["text"]
+    out += [text["file"]] + ([text["tokenizer"]] if text.get("kind") == "onnx" else [])
+    return out
+
+
+def check_consistency(card: dict[str, Any], where: str = "bundle") -> None:
+    """The parts fit together: vision output = decoder vision input, text size = decoder text input."""
+    dec_in = card["decoder"]["inputs"]
+    names = card["decoder"]["input_names"]
+    v_in, t_in = dec_in[names[0]], dec_in[names[1]]
+    v_out = card["vision"]["output_shape"]
+    if list(v_out[1:]) != list(v_in[1:]):
+        raise BundleError(
+            f"{where}: vision.onnx gives features {v_out[1:]}, decoder.onnx expects {v_in[1:]} (mismatched bundle)"
+        )
+    t_dim = int(card["text"]["dim"])
+    if t_dim != int(t_in[1]):
+        raise BundleError(f"{where}: the text encoder gives {t_dim}-d embeddings, decoder.onnx expects {t_in[1]} (mismatched bundle)")
+    kind = card["text"].get("kind")
+    if kind not in TEXT_KINDS:
+        raise BundleError(f"{where}: text.kind: expected one of {TEXT_KINDS}, found {kind!r}")
+    for role in ("vision", "text"):
+        fp = card["encoders"].get(role)
+        if not isinstance(fp, dict) or "name" not in fp:
+            raise BundleError(f"{where}: encoders.{role}: missing fingerprint")
+
+
+def check_bundle(bundle: str | os.PathLike) -> dict[str, Any]:
+    """read_card + verify_files + check_consistency: the card of a bundle that is safe to run."""
+    card = read_card(bundle)
+    verify_files(bundle, card)
+    check_consistency(card, where=f"bundle {bundle}")
+    return card

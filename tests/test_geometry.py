@@ -1,0 +1,193 @@
+"""Action geometry against hand-derived values, and a hypothesis fuzz of the whole action builder."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from deploy import geometry
+from deploy.safety import SafetyConfig, check_action
+from iga_jax.errors import SafetyRefusal
+
+
+def rect_mask(theta_short_deg: float, short: float = 40, long: float = 120, size: int = 320) -> np.ndarray:
+    """A filled rectangle whose short side points at `theta_short_deg` (counter-clockwise on screen)."""
+    t = math.radians(theta_short_deg)
+    s = np.array([math.cos(t), -math.sin(t)])  # image v grows downward
+    lg = np.array([-s[1], s[0]])
+    c = np.array([size / 2, size / 2])
+    corners = [c + a * s * short / 2 + b * lg * long / 2 for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+    m = np.zeros((size, size), np.uint8)
+    cv2.fillPoly(m, [np.round(np.array(corners) * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
+    return m
+
+
+def angle_diff(a: float, b: float) -> float:
+    """Distance between two jaw-axis angles (mod 180)."""
+    d = (a - b) % 180.0
+    return min(d, 180.0 - d)
+
+
+@pytest.mark.parametrize("theta", [-80, -60, -45, -30, -10, -1, 0, 1, 10, 30, 45, 60, 80, 89.6, -89.6, 90])
+def test_short_side_angle_of_rotated_rectangles(theta):
+    box = geometry.rotated_box(rect_mask(theta))
+    assert -90.0 <= box.angle_deg < 90.0
+    assert angle_diff(box.angle_deg, theta) <= 0.5
+    assert box.short_len == pytest.approx(40, abs=2.0)
+    assert box.long_len == pytest.approx(120, abs=2.0)
+
+
+def test_normalize_angle_wraps_to_the_half_open_range():
+    assert geometry.normalize_angle(90) == -90
+    assert geometry.normalize_angle(-90) == -90
+    assert geometry.normalize_angle(135) == pytest.approx(-45)
+    assert geometry.normalize_angle(-100) == pytest.approx(80)
+    assert geometry.normalize_angle(180) == 0
+
+
+def test_deprojection_matches_hand_derived_point_within_1mm():
+    K = geometry.Intrinsics(640, 480, fx=600.0, fy=610.0, cx=320.0, cy=240.0)
+    # Camera 0.8 m above the base origin looking straight down: camera x = base x,
+    # camera y = -base y, camera z = -base z.
+    T = np.array([[1, 0, 0, 0.1], [0, -1, 0, -0.5], [0, 0, -1, 0.8], [0, 0, 0, 1]], float)
+    u, v, z = 440.0, 180.0, 0.75
+    p_cam = geometry.deproject(K, u, v, z)
+    # By hand: x = (440-320)*0.75/600 = 0.15, y = (180-240)*0.75/610 = -0.0737705
+    assert p_cam == pytest.approx([0.15, -0.07377049, 0.75], abs=1e-6)
+    p_base = geometry.to_base(T, p_cam)
+    expect = np.array([0.1 + 0.15, -0.5 + 0.07377049, 0.8 - 0.75])
+    assert np.abs(p_base - expect).max() < 1e-3
+
+
+def _flat_scene(h=0.05, cam_height=0.8):
+    K = geometry.Intrinsics(320, 240, fx=300.0, fy=300.0, cx=160.0, cy=120.0)
+    T = np.array([[1, 0, 0, 0.0], [0, -1, 0, 0.0], [0, 0, -1, cam_height], [0, 0, 0, 1]], float)
+    depth = np.full((240, 320), cam_height - h, np.float32)
+    return K, T, depth
+
+
+def test_grasp_z_is_exactly_h_minus_2cm_and_angle_maps_to_base():
+    K, T, depth = _flat_scene(h=0.05)
+    depth[::7, ::5] = 0.0  # RealSense-like holes must not move the median
+    box = geometry.rotated_box(rect_mask(30, size=240))
+    a = geometry.grasp_3d(box, (120, 120), depth, K, T, radius=5, max_depth=2.0, min_valid=15, z_offset=0.02)
+    h = a["surface_height"]
+    assert h == pytest.approx(0.05, abs=1e-6)
+    assert a["position"][2] == h - 0.02
+    # By hand: on-screen direction (cos30, -sin30) -> camera (cos30, -sin30, 0) -> base (cos30, sin30, 0),
+    # i.e. +30 deg about base z for this downward-looking camera.
+    assert angle_diff(a["angle_deg"], 30.0) < 0.5
+
+
+def test_too_few_valid_depth_pixels_is_a_refusal():
+    K, T, depth = _flat_scene()
+    depth[100:140, 100:140] = 0.0
+    box = geometry.rotated_box(rect_mask(0, size=240))
+    with pytest.raises(SafetyRefusal, match="valid depth pixels"):
+        geometry.grasp_3d(box, (120, 120), depth, K, T, radius=5, max_depth=2.0, min_valid=15, z_offset=0.02)
+
+
+def test_robust_depth_ignores_zeros_nan_and_far_readings():
+    d = np.full((21, 21), 0.5, np.float32)
+    d[::2] = 0.0
+    d[1, :] = np.nan
+    d[3, :] = 9.0
+    med, n = geometry.robust_depth(d, 10, 10, 3, max_depth=2.0)
+    assert med == pytest.approx(0.5)
+    assert n == 4 * 7  # window rows 7..13: the odd ones (7, 9, 11, 13) are valid, 7 columns each
+
+
+def test_push_2d_left_is_minus_u_unit_and_13cm_long():
+    a = geometry.push_2d((100.0, 80.0), (40.0, 80.0), 0.13, pixels_per_metre=500.0)
+    assert a["direction"] == pytest.approx([-1.0, 0.0])
+    assert math.hypot(*a["direction"]) == pytest.approx(1.0)
+    assert a["length"] == pytest.approx(0.13 * 500.0)
+    assert a["end"] == pytest.approx([100.0 - 65.0, 80.0])
+
+
+def test_push_3d_is_horizontal_unit_and_013m():
+    K, T, depth = _flat_scene(h=0.04)
+    a = geometry.push_3d((160, 120), (100.0, 140.0), depth, K, T, radius=4, max_depth=2.0, min_valid=10, z_offset=0.02, length_m=0.13)
+    d = np.asarray(a["direction"])
+    assert np.linalg.norm(d) == pytest.approx(1.0)
+    assert d[2] == 0.0
+    assert np.linalg.norm(np.subtract(a["end"], a["start"])) == pytest.approx(0.13)
+    # Image -u is base -x for this camera, image +v is base -y.
+    assert d[0] < 0 and d[1] < 0
+    assert a["start"][2] == pytest.approx(0.04 - 0.02)
+
+
+def test_push_without_direction_is_refused():
+    with pytest.raises(SafetyRefusal, match="no direction"):
+        geometry.push_2d((10.0, 10.0), (10.0, 10.0), 0.13, 100.0)
+
+
+# --- fuzz: whatever the inputs, an action is finite and inside its bounds, or it is refused -------------
+
+_ws = SafetyConfig(workspace={"x": (-0.4, 0.4), "y": (-0.4, 0.4), "z": (-0.02, 0.3)}, min_valid_depth_pixels=10)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    theta=st.floats(-180, 180),
+    short=st.floats(1, 60),
+    long_=st.floats(1, 150),
+    cu=st.floats(0, 160),
+    cv=st.floats(0, 120),
+    cam_h=st.floats(0.2, 1.5),
+    tilt=st.floats(-0.6, 0.6),
+    f=st.floats(60, 900),
+    hole_frac=st.floats(0, 1),
+    nan_frac=st.floats(0, 0.5),
+    end=st.tuples(st.floats(-400, 600), st.floats(-400, 600)),
+    push=st.booleans(),
+    seed=st.integers(0, 2**16),
+)
+def test_fuzz_actions_are_finite_and_in_bounds(theta, short, long_, cu, cv, cam_h, tilt, f, hole_frac, nan_frac, end, push, seed):
+    rng = np.random.default_rng(seed)
+    w, h = 160, 120
+    mask = np.zeros((h, w), np.uint8)
+    t = math.radians(theta)
+    rect = ((cu, cv), (short, long_), math.degrees(t))
+    cv2.fillPoly(mask, [np.round(cv2.boxPoints(rect)).astype(np.int32)], 1)
+    K = geometry.Intrinsics(w, h, fx=f, fy=f, cx=w / 2, cy=h / 2)
+    c, s = math.cos(tilt), math.sin(tilt)
+    R = np.array([[1, 0, 0], [0, -1, 0], [0, 0, -1]]) @ np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, [0, 0, cam_h]
+    depth = (cam_h + rng.normal(0, 0.05, (h, w))).astype(np.float32)
+    depth[rng.random((h, w)) < hole_frac] = 0.0
+    depth[rng.random((h, w)) < nan_frac] = np.nan
+    try:
+        box = geometry.rotated_box(mask)
+        ys, xs = np.nonzero(mask)
+        peak = (int(xs[len(xs) // 2]), int(ys[len(ys) // 2]))
+        common = dict(radius=3, max_depth=_ws.max_depth_m, min_valid=_ws.min_valid_depth_pixels)
+        for three_d in (True, False):
+            if push:
+                a = (geometry.push_3d(peak, end, depth, K, T, z_offset=0.02, length_m=0.13, **common) if three_d
+                     else geometry.push_2d(peak, end, 0.13, 400.0))
+            else:
+                a = geometry.grasp_3d(box, peak, depth, K, T, z_offset=0.02, **common) if three_d else geometry.grasp_2d(box, peak, 400.0)
+            try:
+                check_action(a, _ws, (w, h))
+            except SafetyRefusal:
+                continue
+            values = [v for k in ("position", "start", "end", "direction") if k in a for v in a[k]]
+            values += [a[k] for k in ("angle_deg", "length") if k in a]
+            assert all(math.isfinite(v) for v in values)
+            pts = [a["position"]] if a["primitive"] == "grasp" else [a["start"], a["end"]]
+            for p in pts:
+                if three_d:
+                    assert all(_ws.workspace[ax][0] <= x <= _ws.workspace[ax][1] for ax, x in zip("xyz", p, strict=True))
+                else:
+                    assert 0 <= p[0] <= w - 1 and 0 <= p[1] <= h - 1
+            if "angle_deg" in a:
+                assert -90 <= a["angle_deg"] < 90
+    except SafetyRefusal:
+        pass
