@@ -1,0 +1,108 @@
+"""Train-step throughput of the IGANet decoder on this CPU, against the measured matmul peak.
+
+    .venv/bin/python benchmarks/train_throughput.py                       # b32 at batch 8 and 32
+    .venv/bin/python benchmarks/train_throughput.py --configs b32 b16 --batches 8 32 --steps 10
+
+For each (config, batch) it reports, in one run and side by side:
+  - compile time of the jitted train step (separately from the step time),
+  - median step time and train samples/s,
+  - the step's FLOPs from XLA's cost analysis and the achieved GFLOP/s,
+  - that against the matmul peak measured in the same process (f32, 2048^3 and 4096^3, best),
+  - peak RSS of the process.
+Prints a markdown table (paste into docs/BENCHMARKS.md) and, with --json, the raw numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from iga_jax import config as config_lib
+from train.trainer import make_optimizer, train_step
+
+
+def matmul_peak_gflops(sizes=(2048, 4096), reps: int = 5) -> float:
+    """Best f32 matmul GFLOP/s over a few sizes: the practical compute peak of this machine."""
+    best = 0.0
+    for n in sizes:
+        a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+        b = jax.random.normal(jax.random.key(1), (n, n), jnp.float32)
+        f = jax.jit(jnp.dot)
+        f(a, b).block_until_ready()
+        times = []
+        for _ in range(reps):
+            t = time.perf_counter()
+            f(a, b).block_until_ready()
+            times.append(time.perf_counter() - t)
+        best = max(best, 2 * n**3 / statistics.median(times) / 1e9)
+    return best
+
+
+def bench(cfg: config_lib.Config, batch: int, steps: int, warmup: int = 2) -> dict:
+    m = cfg.model
+    model = m.create(0)
+    tx, _ = make_optimizer(cfg.train)
+    optimizer = nnx.Optimizer(model, tx, wrt=nnx.Param)
+    rng = np.random.default_rng(0)
+    data = {
+        "vision": rng.normal(size=(batch, m.feat_hw, m.feat_hw, m.feat_dim)).astype(np.float32),
+        "text": rng.normal(size=(batch, m.text_dim)).astype(np.float32),
+        "target": rng.random((batch, m.map_hw, m.map_hw)).astype(np.float32),
+    }
+    t = time.perf_counter()
+    compiled = train_step.lower(model, optimizer, data).compile()
+    compile_s = time.perf_counter() - t
+    flops = float(compiled.cost_analysis().get("flops", float("nan")))
+    for _ in range(warmup):
+        float(train_step(model, optimizer, data)[0])
+    times = []
+    for _ in range(steps):
+        t = time.perf_counter()
+        float(train_step(model, optimizer, data)[0])  # same sync as the trainer
+        times.append(time.perf_counter() - t)
+    step_s = statistics.median(times)
+    return {
+        "config": cfg.name,
+        "batch": batch,
+        "compile_s": compile_s,
+        "step_s": step_s,
+        "samples_per_s": batch / step_s,
+        "step_gflop": flops / 1e9,
+        "gflops_per_s": flops / step_s / 1e9,
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--configs", nargs="+", default=["b32"], help="registry configs to time")
+    p.add_argument("--batches", nargs="+", type=int, default=[8, 32], help="batch sizes to time")
+    p.add_argument("--steps", type=int, default=8, help="timed steps per (config, batch); the median is reported")
+    p.add_argument("--json", action="store_true", help="also print the raw results as JSON")
+    args = p.parse_args()
+
+    peak = matmul_peak_gflops()
+    rows = [bench(config_lib.get_config(c), b, args.steps) for c in args.configs for b in args.batches]
+    rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, jax {jax.__version__}, "
+          f"matmul peak {peak:.0f} GFLOP/s (f32), peak RSS {rss_mb:.0f} MB")
+    print("| config | batch | compile (s) | step (s, median) | samples/s | GFLOP/step | GFLOP/s | % of matmul peak |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['config']} | {r['batch']} | {r['compile_s']:.2f} | {r['step_s']:.3f} | {r['samples_per_s']:.1f} | "
+              f"{r['step_gflop']:.1f} | {r['gflops_per_s']:.0f} | {100 * r['gflops_per_s'] / peak:.0f}% |")
+    if args.json:
+        print(json.dumps({"peak_gflops": peak, "peak_rss_mb": rss_mb, "rows": rows}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
