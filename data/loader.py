@@ -1,11 +1,14 @@
 """grain pipelines over a feature cache.
 
-Training: seeded per-epoch shuffle, infinite repeat, fixed-size batches, fp16 -> fp32. The
-iterator's `get_state()` goes into every checkpoint, so a resumed run sees exactly the batches
-an uninterrupted run would have seen (tests/test_resume.py).
+Training: a seeded per-epoch shuffle of sample *indices*, repeated forever, cut into global
+batches; each process then keeps its own contiguous slice of every global batch and reads only
+those samples (memmap). All processes therefore share one iterator state, and a run on N
+processes sees exactly the global batches of a run on one (tests/test_scaling.py). The
+iterator's `get_state()` goes into every checkpoint, so a resumed run continues with the exact
+next batch (tests/test_resume.py).
 
-Loading runs in-process: on 2 cores, worker processes were slower than the main thread and the
-loader is already >10x faster than a train step (docs/BENCHMARKS.md).
+Loading runs in-process: on 2 cores, worker processes were slower than the main thread, and
+the loader is already far faster than a train step (docs/BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from typing import Any
 import grain
 import numpy as np
 
+from iga_jax.errors import CacheError
 from iga_jax.features import CacheSource, FeatureCache
 
 
@@ -28,20 +32,47 @@ def to_float32(batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     }
 
 
-def train_dataset(cache: FeatureCache, split: str, batch_size: int, seed: int) -> grain.MapDataset:
-    """Shuffled (reshuffled every epoch), repeated forever, batched, converted."""
+def gather(source: CacheSource, indices: np.ndarray) -> dict[str, np.ndarray]:
+    """Read the samples at `indices` and stack them into a batch."""
+    samples = [source[int(i)] for i in indices]
+    return {k: np.stack([s[k] for s in samples]) for k in samples[0]}
+
+
+class _Gather:
+    """The per-process slice of a global batch of indices, read from the cache (repr-stable for grain)."""
+
+    def __init__(self, source: CacheSource, lo: int, hi: int):
+        self.source, self.lo, self.hi = source, lo, hi
+
+    def __call__(self, indices: np.ndarray) -> dict[str, np.ndarray]:
+        return to_float32(gather(self.source, indices[self.lo : self.hi]))
+
+    def __repr__(self) -> str:
+        return f"_Gather({self.source!r}, {self.lo}, {self.hi})"
+
+
+def train_dataset(
+    cache: FeatureCache,
+    split: str,
+    batch_size: int,
+    seed: int,
+    process_index: int = 0,
+    process_count: int = 1,
+) -> grain.MapDataset:
+    """Global batches of `batch_size`, reshuffled every epoch; this process's slice of each."""
     source = CacheSource(cache, split)
     if len(source) < batch_size:
-        from iga_jax.errors import CacheError
-
         raise CacheError(f"{cache.root}: split {split!r} has {len(source)} samples, fewer than train.batch_size={batch_size}")
+    if batch_size % process_count:
+        raise CacheError(f"train.batch_size={batch_size} is not divisible by the {process_count} processes")
+    local = batch_size // process_count
     return (
-        grain.MapDataset.source(source)
+        grain.MapDataset.range(len(source))
         .seed(seed)
         .shuffle()
         .repeat(None)
         .batch(batch_size, drop_remainder=True)
-        .map(to_float32)
+        .map(_Gather(source, process_index * local, (process_index + 1) * local))
     )
 
 

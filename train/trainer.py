@@ -37,6 +37,7 @@ from iga_jax import io
 from iga_jax.errors import CacheError, RunDirError, TrainingDiverged
 from iga_jax.features import FeatureCache
 from iga_jax.loss import cross_entropy
+from train import parallel
 from train.checkpoint import Checkpointer
 from train.evaluate import evaluate
 from train.writers import MetricWriter, heatmap_panel
@@ -111,10 +112,13 @@ def _open_cache(cfg: config_lib.Config, cache_dir: str | Path) -> FeatureCache:
     return cache
 
 
-def _eval_and_log(model, cache, cfg, writer: MetricWriter, step: int) -> dict[str, Any] | None:
+def _eval_and_log(model, cache, cfg, writer: MetricWriter | None, step: int) -> dict[str, Any] | None:
+    # Every process evaluates its local copy (cheap at val size); only the primary one writes.
     if not cache.manifest.get("splits", {}).get("val"):
         return None
     result, out = evaluate(model, cache, "val", cfg.train.eval_batch)
+    if writer is None:
+        return result
     writer.write({"step": step, "split": "val", **result})
     k = min(cfg.train.eval_images, len(out["logits"]))
     panels = [heatmap_panel(out["target"][i], out["logits"][i]) for i in range(k)]
@@ -134,13 +138,21 @@ def train(
     workdir = Path(workdir)
     tc = cfg.train
     cache = _open_cache(cfg, cache_dir)  # before touching the run directory: a bad cache changes nothing
-    _prepare_workdir(cfg, workdir, resume, overwrite)
-    io.atomic_write_json(workdir / "cache.json", {"path": str(Path(cache_dir).absolute()), "encoders": cache.encoders, "shapes": cache.manifest["shapes"]})
+    primary = jax.process_index() == 0
+    if primary:
+        _prepare_workdir(cfg, workdir, resume, overwrite)
+        io.atomic_write_json(workdir / "cache.json", {"path": str(Path(cache_dir).absolute()), "encoders": cache.encoders, "shapes": cache.manifest["shapes"]})
+    parallel.barrier("workdir")
 
+    mesh = parallel.make_mesh()
+    if mesh is not None and tc.batch_size % mesh.size:
+        raise RunDirError(f"train.batch_size={tc.batch_size} is not divisible by the {mesh.size} devices")
     model = cfg.model.create(tc.seed)
     tx, schedule = make_optimizer(tc)
     optimizer = nnx.Optimizer(model, tx, wrt=nnx.Param)
-    dataset = train_dataset(cache, "train", tc.batch_size, tc.seed)
+    parallel.replicate(model, mesh)
+    parallel.replicate(optimizer, mesh)
+    dataset = train_dataset(cache, "train", tc.batch_size, tc.seed, jax.process_index(), jax.process_count())
     data_iter = iter(dataset)
 
     ckpt = Checkpointer(workdir / "checkpoints", keep=tc.keep_ckpts)
@@ -156,11 +168,11 @@ def train(
                 nnx.replace_by_pure_dict(state, tree)
                 nnx.update(obj, state)
             data_iter.set_state(data_state)
-    writer = MetricWriter(workdir, resume_step=start if resume else None)
+    writer = MetricWriter(workdir, resume_step=start if resume else None) if primary else None
     kill_after = int(os.environ.get(_KILL_AFTER_STEP, "0") or 0)
 
     bar = None
-    if tc.progress and start < tc.steps:
+    if tc.progress and start < tc.steps and primary:
         from tqdm import tqdm
 
         bar = tqdm(total=tc.steps, initial=start, desc=f"train {cfg.name}", unit="step", dynamic_ncols=True, file=sys.stderr, disable=None)
@@ -169,7 +181,8 @@ def train(
     try:
         for step in range(start + 1, tc.steps + 1):
             batch = next(data_iter)
-            loss, gnorm = train_step(model, optimizer, {k: batch[k] for k in ("vision", "text", "target")})
+            inputs = parallel.shard_batch({k: batch[k] for k in ("vision", "text", "target")}, mesh)
+            loss, gnorm = train_step(model, optimizer, inputs)
             loss = float(loss)  # syncs every step: cheap next to the step, and needed for the NaN guard
             if not np.isfinite(loss):
                 ckpt.wait()
@@ -178,13 +191,13 @@ def train(
                     f"non-finite loss ({loss}) at step {step}; stopped. "
                     + (f"The last good checkpoint (step {kept[-1]}) is kept in {ckpt.directory}." if kept else "No checkpoint was written yet.")
                 )
-            if step % tc.log_every == 0 or step == tc.steps:
+            if writer is not None and (step % tc.log_every == 0 or step == tc.steps):
                 writer.write({"step": step, "loss": loss, "grad_norm": float(gnorm), "lr": float(schedule(step - 1)), "time": time.perf_counter() - t0})
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss=f"{loss:.4f}")
             if tc.eval_every and step % tc.eval_every == 0 and step != tc.steps:
-                last_val = _eval_and_log(model, cache, cfg, writer, step) or last_val
+                last_val = _eval_and_log(parallel.local_model(model, mesh), cache, cfg, writer, step) or last_val
             if step % tc.ckpt_every == 0 or step == tc.steps:
                 ckpt.save(
                     step,
@@ -197,10 +210,11 @@ def train(
                     ckpt.wait()
                     os.kill(os.getpid(), signal.SIGKILL)
         if start < tc.steps:
-            last_val = _eval_and_log(model, cache, cfg, writer, tc.steps) or last_val
+            last_val = _eval_and_log(parallel.local_model(model, mesh), cache, cfg, writer, tc.steps) or last_val
     finally:
         if bar is not None:
             bar.close()
         ckpt.close()
-        writer.close()
+        if writer is not None:
+            writer.close()
     return last_val
