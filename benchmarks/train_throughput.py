@@ -8,7 +8,9 @@ For each (config, batch) it reports, in one run and side by side:
   - median step time and train samples/s,
   - the step's FLOPs from XLA's cost analysis and the achieved GFLOP/s,
   - that against the matmul peak measured in the same process (f32, 2048^3 and 4096^3, best),
-  - peak RSS of the process.
+  - peak RSS of the process,
+  - the same step in the PyTorch twin (benchmarks/torch_reference.py), eager and torch.compile,
+    with its samples/s and the JAX/torch ratio ("vs JAX" > 1 means JAX is faster).
 Prints a markdown table (paste into docs/BENCHMARKS.md) and, with --json, the raw numbers.
 """
 
@@ -20,6 +22,7 @@ import os
 import platform
 import resource
 import statistics
+import sys
 import time
 
 import jax
@@ -29,6 +32,8 @@ from flax import nnx
 
 from iga_jax import config as config_lib
 from train.trainer import make_optimizer, train_step
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # torch_reference lives beside this script
 
 
 def matmul_peak_gflops(sizes=(2048, 4096), reps: int = 5) -> float:
@@ -82,24 +87,78 @@ def bench(cfg: config_lib.Config, batch: int, steps: int, warmup: int = 2) -> di
     }
 
 
+def bench_torch(cfg: config_lib.Config, batch: int, steps: int, compiled: bool, warmup: int = 2) -> dict:
+    """The same decoder, loss and AdamW step in PyTorch (eager or torch.compile), same threads."""
+    import torch
+    import torch_reference as tr
+
+    torch.set_num_threads(os.cpu_count() or 1)
+    m = cfg.model
+    net = tr.from_jax(m, m.create(0))
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+    rng = np.random.default_rng(0)
+    v = torch.from_numpy(rng.normal(size=(batch, m.feat_hw, m.feat_hw, m.feat_dim)).astype(np.float32))
+    t = torch.from_numpy(rng.normal(size=(batch, m.text_dim)).astype(np.float32))
+    y = torch.from_numpy(rng.random((batch, m.map_hw, m.map_hw)).astype(np.float32))
+
+    def step():
+        opt.zero_grad(set_to_none=True)
+        loss = tr.cross_entropy(net(v, t), y)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.train.grad_clip)
+        opt.step()
+        return float(loss)
+
+    fn = torch.compile(step) if compiled else step
+    t0 = time.perf_counter()
+    fn()  # the first call compiles (torch.compile) or warms up (eager)
+    compile_s = time.perf_counter() - t0
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    step_s = statistics.median(times)
+    return {"config": cfg.name, "batch": batch, "impl": "torch.compile" if compiled else "torch eager",
+            "compile_s": compile_s, "step_s": step_s, "samples_per_s": batch / step_s}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--configs", nargs="+", default=["b32"], help="registry configs to time")
     p.add_argument("--batches", nargs="+", type=int, default=[8, 32], help="batch sizes to time")
     p.add_argument("--steps", type=int, default=8, help="timed steps per (config, batch); the median is reported")
     p.add_argument("--json", action="store_true", help="also print the raw results as JSON")
+    p.add_argument("--torch", choices=["none", "eager", "both"], default="both",
+                   help="also time the PyTorch twin (benchmarks/torch_reference.py): eager, and torch.compile with 'both'")
     args = p.parse_args()
 
     peak = matmul_peak_gflops()
-    rows = [bench(config_lib.get_config(c), b, args.steps) for c in args.configs for b in args.batches]
+    rows = []
+    for c in args.configs:
+        for b in args.batches:
+            cfg = config_lib.get_config(c)
+            rows.append({"impl": "jax", **bench(cfg, b, args.steps)})
+            if args.torch != "none":
+                rows.append(bench_torch(cfg, b, args.steps, compiled=False))
+            if args.torch == "both":
+                rows.append(bench_torch(cfg, b, args.steps, compiled=True))
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, jax {jax.__version__}, "
           f"matmul peak {peak:.0f} GFLOP/s (f32), peak RSS {rss_mb:.0f} MB")
-    print("| config | batch | compile (s) | step (s, median) | samples/s | GFLOP/step | GFLOP/s | % of matmul peak |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| config | batch | impl | compile (s) | step (s, median) | samples/s | vs JAX | GFLOP/step | GFLOP/s | % of matmul peak |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    jax_rate = {}
     for r in rows:
-        print(f"| {r['config']} | {r['batch']} | {r['compile_s']:.2f} | {r['step_s']:.3f} | {r['samples_per_s']:.1f} | "
-              f"{r['step_gflop']:.1f} | {r['gflops_per_s']:.0f} | {100 * r['gflops_per_s'] / peak:.0f}% |")
+        key = (r["config"], r["batch"])
+        if r["impl"] == "jax":
+            jax_rate[key] = r["samples_per_s"]
+            flops = r["step_gflop"]
+        gflops = flops / r["step_s"]  # the same work: the torch twin computes the same step
+        print(f"| {r['config']} | {r['batch']} | {r['impl']} | {r['compile_s']:.2f} | {r['step_s']:.3f} | {r['samples_per_s']:.2f} | "
+              f"{jax_rate[key] / r['samples_per_s']:.2f}x | {flops:.1f} | {gflops:.0f} | {100 * gflops / peak:.0f}% |")
     if args.json:
         print(json.dumps({"peak_gflops": peak, "peak_rss_mb": rss_mb, "rows": rows}, indent=2))
 
