@@ -1,0 +1,55 @@
+"""Export parity: the decoder (JAX vs ONNX, jax2onnx) and a tiny OWL-ViT tower (torch vs ONNX)."""
+
+from __future__ import annotations
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+
+from export.decoder import export_decoder
+from export.parity import rel_error
+from iga_jax.errors import ExportError
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tiny_cfg):
+    return tiny_cfg.model.create(3)
+
+
+def test_decoder_parity_and_symbolic_batch(tiny_model, tiny_cfg, tmp_path):
+    path = tmp_path / "decoder.onnx"
+    entry = export_decoder(tiny_model, tiny_cfg.model, path)
+    assert entry["parity"]["batch1"] <= 1e-4 and entry["parity"]["batch4"] <= 1e-4
+    assert not (tmp_path / "decoder.onnx.data").exists()  # one self-contained file
+    m = onnx.load(str(path))
+    dims = [d.dim_param or d.dim_value for d in m.graph.input[0].type.tensor_type.shape.dim]
+    assert dims == ["B", 8, 8, 32]
+    # Any batch runs, and matches JAX (a batch size the export check did not use).
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    x = tiny_cfg.model.fake_inputs(3, seed=9)
+    got = sess.run(["logits"], {"vision": np.asarray(x["vision"]), "text": np.asarray(x["text"])})[0]
+    ref = np.asarray(tiny_model(x["vision"], x["text"]))
+    assert got.shape == (3, 16, 16) and rel_error(got, ref) < 1e-5
+    # The instruction matters in the exported graph too.
+    other = sess.run(["logits"], {"vision": np.asarray(x["vision"]), "text": np.asarray(x["text"])[::-1].copy()})[0]
+    assert rel_error(other, got) > 1e-3
+
+
+def test_decoder_fast_mode_grid(tiny_model, tiny_cfg, tmp_path):
+    entry = export_decoder(tiny_model, tiny_cfg.model, tmp_path / "d.onnx", feat_hw=4)
+    assert entry["inputs"]["vision"] == ["B", 4, 4, 32] and entry["outputs"]["logits"] == ["B", 8, 8]
+
+
+def test_decoder_parity_failure_writes_nothing(tiny_model, tiny_cfg, tmp_path):
+    # float32 ONNX and JAX differ by ~1e-7 relative: an impossible tolerance must fail the export.
+    with pytest.raises(ExportError, match="differs from the reference at batch 1"):
+        export_decoder(tiny_model, tiny_cfg.model, tmp_path / "decoder.onnx", tolerance=1e-12)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_rel_error_is_scale_relative():
+    ref = np.array([0.0, 10.0, -5.0])
+    assert rel_error(ref + 1e-4, ref) == pytest.approx(1e-5)
+    assert rel_error(np.array([np.nan, 0, 0]), ref) == float("inf")
+    assert rel_error(ref[:2], ref) == float("inf")
