@@ -37,8 +37,10 @@ def render(rgb: np.ndarray, aff: np.ndarray, result: dict[str, Any]) -> np.ndarr
         cv2.arrowedLine(out, _pt(g["start"]), _pt(g["end"]), (0, 255, 255), thick + 1, cv2.LINE_AA, tipLength=0.2)
         cv2.circle(out, _pt(g["start"]), thick + 2, (0, 0, 255), -1, cv2.LINE_AA)
     label = f"{result['action']['primitive']} | {result['instruction'][:60]}"
-    cv2.putText(out, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(out, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    scale = min(max(min(h, w) / 800.0, 0.3), 1.0)
+    org = (4, int(8 + 22 * scale))
+    cv2.putText(out, label, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(out, label, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
     return out
 
 

@@ -1,0 +1,64 @@
+"""Tiny bundles for the controller tests, made the way users make them: train -> `iga export`.
+
+The run is the `tiny` config trained a few steps on the synthetic cache; the vision tower is a
+random-weight OWL-ViT of the tiny width saved with save_pretrained (no pretrained vision weights
+are available offline) and loaded back through from_pretrained by the exporter.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+W, H = 160, 120  # test images: not square and not the tower's size, so the resize is exercised
+
+
+def tiny_owlvit(path: Path, image_size: int = 128, patch: int = 16, width: int = 32) -> Path:
+    from transformers import OwlViTConfig, OwlViTForObjectDetection
+
+    cfg = OwlViTConfig(
+        vision_config=dict(image_size=image_size, patch_size=patch, hidden_size=width, num_hidden_layers=1,
+                           num_attention_heads=2, intermediate_size=64),
+        text_config=dict(vocab_size=1000, hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
+                         max_position_embeddings=16, pad_token_id=0, bos_token_id=1, eos_token_id=2),
+        projection_dim=16,
+    )
+    import torch
+
+    torch.manual_seed(0)
+    OwlViTForObjectDetection(cfg).eval().save_pretrained(path)
+    return path
+
+
+def tiny_run(root: Path, cache: Path, overrides: list[str] = ()) -> Path:
+    from iga_jax import config
+    from train.trainer import train
+
+    cfg = config.get_config("tiny", ["train.progress=false", "train.steps=10", "train.ckpt_every=10", "train.eval_every=0", *overrides])
+    train(cfg, root, cache)
+    return root
+
+
+def scene_files(d: Path, *, depth_m: float = 0.70, cam_height: float = 0.75) -> dict[str, str]:
+    """A frame with two coloured blocks, its depth, a camera looking straight down, and a scene file."""
+    d.mkdir(parents=True, exist_ok=True)
+    rgb = np.full((H, W, 3), 200, np.uint8)
+    rgb[30:60, 20:70] = (220, 40, 40)  # "red block"
+    rgb[70:100, 100:140] = (40, 40, 220)  # "blue mug"
+    cv2.imwrite(str(d / "rgb.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    depth = np.full((H, W), int(round(depth_m * 1000)), np.uint16)
+    depth[::9, ::7] = 0  # RealSense-style holes
+    cv2.imwrite(str(d / "depth.png"), depth)
+    # Camera cam_height above the base origin looking down: camera x = base x, y = -base y, z = -base z.
+    T = [[1, 0, 0, 0.0], [0, -1, 0, 0.0], [0, 0, -1, cam_height], [0, 0, 0, 1]]
+    cam = {"width": W, "height": H, "fx": 150.0, "fy": 150.0, "cx": W / 2, "cy": H / 2, "depth_scale": 0.001, "T_base_camera": T}
+    (d / "cam.json").write_text(json.dumps(cam))
+    scene = {"objects": [
+        {"category": "red block", "box": [20, 30, 70, 60], "score": 0.9},
+        {"category": "blue mug", "box": [100, 70, 140, 100], "polygon": [[100, 70], [140, 70], [140, 100], [100, 100]]},
+    ]}
+    (d / "scene.json").write_text(json.dumps(scene))
+    return {"rgb": str(d / "rgb.png"), "depth": str(d / "depth.png"), "camera": str(d / "cam.json"), "scene": str(d / "scene.json"), "dir": str(d)}

@@ -1,0 +1,260 @@
+"""`iga control` end to end on exported tiny bundles: actions, overlay, LLM fallback, bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from tests.bundles import H, W, scene_files
+from tests.conftest import ROOT, iga
+
+GRASP = "pick up the handle of object 0 (v0)"  # in the synthetic cache's instruction table
+
+
+@pytest.fixture(scope="module")
+def frame(tmp_path_factory):
+    return scene_files(tmp_path_factory.mktemp("frame"))
+
+
+def control(bundle, frame, out, *extra, instruction=GRASP, three_d=False, env=None):
+    args = ["control", "--bundle", str(bundle), "--rgb", frame["rgb"], "--instruction", instruction, "--out", str(out), *extra]
+    if three_d:
+        args += ["--depth", frame["depth"], "--camera", frame["camera"]]
+    return iga(*args, env=env)
+
+
+def one_line_error(r, code):
+    assert r.returncode == code, (r.returncode, r.stderr)
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("iga control: error:"), r.stderr
+    assert "Traceback" not in r.stderr
+    return lines[0]
+
+
+# --- the card and the preprocessing -------------------------------------------------------------------
+
+
+def test_card_records_what_the_robot_needs(table_bundle):
+    from iga_jax import bundle, preprocess
+
+    card = bundle.check_bundle(table_bundle)
+    assert set(card["files"]) == {"decoder.onnx", "vision.onnx", "instructions.npz"}
+    assert card["decoder"]["input_names"] == ["vision", "text"] and card["decoder"]["opset"] == 17
+    assert card["decoder"]["inputs"]["vision"] == ["B", 8, 8, 32]
+    assert card["vision"]["preprocessing"]["mean"] == list(preprocess.CLIP_MEAN)
+    assert card["training"]["config"]["name"] == "tiny" and card["step"] == 10
+    assert card["encoders"]["vision"]["output_shape"] == [8, 8, 32]
+    for part in ("decoder", "vision"):
+        assert card[part]["parity"]["batch1"] <= 1e-4 and card[part]["parity"]["batch4"] <= 1e-4
+
+
+def test_robot_preprocessing_and_features_match_training(table_bundle, tiny_owlvit_dir, frame):
+    """The controller's pixels are training's function's, bit for bit; its features match torch."""
+    import torch
+    from transformers import OwlViTForObjectDetection
+
+    from deploy.inputs import load_rgb
+    from deploy.runtime import Perception
+    from iga_jax.preprocess import owlvit_pixels
+
+    p = Perception(table_bundle)
+    rgb = load_rgb(frame["rgb"])
+    px = p.pixels(rgb)
+    np.testing.assert_array_equal(px[0], owlvit_pixels(rgb, 128))
+    model = OwlViTForObjectDetection.from_pretrained(str(tiny_owlvit_dir)).eval()
+    with torch.no_grad():
+        ref = model.image_embedder(pixel_values=torch.from_numpy(px))[0].numpy()
+    got = p.vision_features(px)
+    assert np.abs(got - ref).max() / np.abs(ref).max() < 1e-4
+
+
+# --- actions -----------------------------------------------------------------------------------------
+
+
+def test_2d_grasp_with_overlay_and_timings(table_bundle, frame, tmp_path):
+    r = control(table_bundle, frame, tmp_path / "a.json", "--overlay", str(tmp_path / "o.png"), "--timing")
+    assert r.returncode == 0, r.stderr
+    a = json.loads((tmp_path / "a.json").read_text())
+    assert a["mode"] == "2d" and a["action"]["frame"] == "image" and a["action"]["primitive"] == "grasp"
+    u, v = a["action"]["position"]
+    assert 0 <= u < W and 0 <= v < H
+    assert -90 <= a["action"]["angle_deg"] < 90
+    assert a["target"]["source"] == "affordance" and a["planner"]["planner"] == "rules" and a["fallback"] is False
+    for stage in ("text", "preprocess", "vision", "decoder", "plan", "target", "action", "bundle_load", "total"):
+        assert a["timings_ms"][stage] >= 0
+    assert "vision" in r.stderr and " ms" in r.stderr  # --timing table
+    img = cv2.imread(str(tmp_path / "o.png"))
+    assert img.shape == (H, W, 3)
+
+
+def test_3d_grasp_in_base_frame_z_is_h_minus_2cm(table_bundle, frame, tmp_path):
+    r = control(table_bundle, frame, tmp_path / "a.json", "--scene", frame["scene"], three_d=True)
+    assert r.returncode == 0, r.stderr
+    a = json.loads((tmp_path / "a.json").read_text())
+    act = a["action"]
+    assert a["mode"] == "3d" and act["frame"] == "base" and act["units"] == "m"
+    # Flat depth 0.70 m under a camera 0.75 m up: the surface is at h = 0.05 m, so z = 0.03 m.
+    assert act["surface_height"] == pytest.approx(0.05, abs=1e-6)
+    assert act["position"][2] == pytest.approx(act["surface_height"] - 0.02, abs=1e-12)
+    # The grasp point is the affordance peak inside the chosen detection's box.
+    x0, y0, x1, y1 = a["target"]["box"]
+    u, v = act["pixel"]
+    assert x0 <= u < x1 and y0 <= v < y1
+    # Base x/y by hand from the pixel: x = (u - cx) z / fx, y = -(v - cy) z / fy.
+    assert act["position"][0] == pytest.approx((u - W / 2) * 0.70 / 150.0, abs=1e-3)
+    assert act["position"][1] == pytest.approx(-(v - H / 2) * 0.70 / 150.0, abs=1e-3)
+
+
+def test_scene_target_follows_the_instruction(minilm_bundle, frame, tmp_path):
+    r = control(minilm_bundle, frame, tmp_path / "a.json", "--scene", frame["scene"], instruction="grab the blue mug")
+    assert r.returncode == 0, r.stderr
+    a = json.loads((tmp_path / "a.json").read_text())
+    assert a["target"]["category"] == "blue mug" and a["target"]["chosen_by"] == "named in the instruction"
+    u, v = a["action"]["position"]
+    assert 100 <= u < 140 and 70 <= v < 100
+    # The blue mug's mask is a 40x30 box: the jaws close across its short side (vertical on screen).
+    assert abs(abs(a["action"]["angle_deg"]) - 90) < 1.0
+
+
+def test_push_left_in_2d_and_3d(minilm_bundle, frame, tmp_path):
+    # At the default 1000 px/m a 13 cm push leaves this 160 px image: refused, not clipped.
+    r = control(minilm_bundle, frame, tmp_path / "a.json", "--scene", frame["scene"], instruction="push the red block to the left")
+    assert "outside the image" in one_line_error(r, 3)
+    safety = tmp_path / "safety.json"
+    safety.write_text(json.dumps({"pixels_per_metre": 100}))
+    r = control(minilm_bundle, frame, tmp_path / "a.json", "--scene", frame["scene"], "--safety", str(safety),
+                instruction="push the red block to the left")
+    assert r.returncode == 0, r.stderr
+    act = json.loads((tmp_path / "a.json").read_text())["action"]
+    assert act["primitive"] == "push" and act["direction"] == pytest.approx([-1.0, 0.0])
+    assert act["length"] == pytest.approx(0.13 * 100)
+    r = control(minilm_bundle, frame, tmp_path / "b.json", "--scene", frame["scene"], "--safety", str(safety),
+                instruction="push the red block to the left", three_d=True)
+    assert r.returncode == 0, r.stderr
+    act = json.loads((tmp_path / "b.json").read_text())["action"]
+    d = np.asarray(act["direction"])
+    assert np.linalg.norm(d) == pytest.approx(1.0) and d == pytest.approx([-1.0, 0.0, 0.0], abs=1e-9)  # image -u = base -x here
+    assert np.linalg.norm(np.subtract(act["end"], act["start"])) == pytest.approx(0.13)
+
+
+def test_llm_planner_fallback_is_logged_in_the_action(minilm_bundle, frame, tmp_path):
+    from tests.test_planner import FakeLLM
+
+    server = FakeLLM()
+    server.mode = "invalid"
+    try:
+        env = {"OPENAI_BASE_URL": server.url, "OPENAI_API_KEY": "k", "IGA_LLM_CACHE": str(tmp_path / "cache")}
+        r = control(minilm_bundle, frame, tmp_path / "a.json", "--scene", frame["scene"], "--planner", "llm:test-vlm",
+                    "--llm-retries", "1", instruction="push the red block toward the blue mug", env=env)
+        assert r.returncode == 0, r.stderr
+        a = json.loads((tmp_path / "a.json").read_text())
+        assert a["fallback"] is True and "invalid reply" in a["planner"]["fallback_reason"]
+        assert a["planner"]["planner"] == "llm:test-vlm" and len(server.requests) == 2
+        assert "falling back to rules" in r.stderr
+        # Rules: toward the mug's box centre (120, 85) from the block, i.e. right and down.
+        dx, dy = a["action"]["direction"]
+        assert dx > 0 and dy > 0
+        server.mode = "valid"
+        server.reply = {"primitive": "grasp", "target": 1, "end_point": None, "reason": "mug"}
+        r = control(minilm_bundle, frame, tmp_path / "b.json", "--scene", frame["scene"], "--planner", "llm:test-vlm",
+                    instruction="push the red block toward the blue mug", env=env)
+        b = json.loads((tmp_path / "b.json").read_text())
+        assert b["fallback"] is False and b["action"]["primitive"] == "grasp" and b["target"]["category"] == "blue mug"
+    finally:
+        server.close()
+
+
+# --- bad input: one line, a specific exit code --------------------------------------------------------
+
+
+def test_bad_rgb(table_bundle, frame, tmp_path):
+    cv2.imwrite(str(tmp_path / "rgb16.png"), np.zeros((H, W, 3), np.uint16))
+    f = {**frame, "rgb": str(tmp_path / "rgb16.png")}
+    assert "uint8" in one_line_error(control(table_bundle, f, tmp_path / "a.json"), 10)
+    cv2.imwrite(str(tmp_path / "gray.png"), np.zeros((H, W), np.uint8))
+    f = {**frame, "rgb": str(tmp_path / "gray.png")}
+    assert "3 colour channels" in one_line_error(control(table_bundle, f, tmp_path / "a.json"), 10)
+    cv2.imwrite(str(tmp_path / "rgba.png"), np.zeros((H, W, 4), np.uint8))
+    f = {**frame, "rgb": str(tmp_path / "rgba.png")}
+    assert "4-channel" in one_line_error(control(table_bundle, f, tmp_path / "a.json"), 10)
+
+
+def test_bad_depth(table_bundle, frame, tmp_path):
+    cv2.imwrite(str(tmp_path / "zeros.png"), np.zeros((H, W), np.uint16))
+    np.save(tmp_path / "nan.npy", np.full((H, W), np.nan, np.float32))
+    np.save(tmp_path / "mm.npy", np.full((H, W), 700.0, np.float32))  # millimetres given as float "metres"
+    for name, text in (("zeros.png", "zero"), ("nan.npy", "NaN"), ("mm.npy", "millimetres")):
+        f = {**frame, "depth": str(tmp_path / name)}
+        assert text in one_line_error(control(table_bundle, f, tmp_path / "a.json", three_d=True), 11)
+
+
+def test_bad_instruction(table_bundle, frame, tmp_path):
+    assert "empty" in one_line_error(control(table_bundle, frame, tmp_path / "a.json", instruction="   "), 12)
+    assert "10000 characters" in one_line_error(control(table_bundle, frame, tmp_path / "a.json", instruction="x" * 10000), 12)
+    line = one_line_error(control(table_bundle, frame, tmp_path / "a.json", instruction="pick up the handel of object 0 (v0)"), 12)
+    assert "not in this bundle's table" in line and "nearest" in line and "pick up the handle of object 0 (v0)" in line
+
+
+def test_tampered_and_mismatched_bundles(table_bundle, frame, tmp_path):
+    b = tmp_path / "b"
+    shutil.copytree(table_bundle, b)
+    data = bytearray((b / "decoder.onnx").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (b / "decoder.onnx").write_bytes(bytes(data))
+    assert "sha256 mismatch" in one_line_error(control(b, frame, tmp_path / "a.json"), 8)
+    shutil.rmtree(b)
+    shutil.copytree(table_bundle, b)
+    card = json.loads((b / "model_card.json").read_text())
+    card["text"]["dim"] = 384
+    (b / "model_card.json").write_text(json.dumps(card))
+    assert "mismatched bundle" in one_line_error(control(b, frame, tmp_path / "a.json"), 8)
+    (b / "instructions.npz").unlink()
+    assert "missing" in one_line_error(control(b, frame, tmp_path / "a.json"), 8)
+
+
+def test_intrinsics_that_do_not_match_the_image(table_bundle, frame, tmp_path):
+    cam = json.loads(open(frame["camera"]).read())
+    cam["width"], cam["height"] = 640, 480
+    (tmp_path / "cam.json").write_text(json.dumps(cam))
+    f = {**frame, "camera": str(tmp_path / "cam.json")}
+    assert "640x480" in one_line_error(control(table_bundle, f, tmp_path / "a.json", three_d=True), 13)
+
+
+def test_target_outside_the_workspace_is_refused_with_exit_3(table_bundle, frame, tmp_path):
+    safety = tmp_path / "safety.json"
+    safety.write_text(json.dumps({"workspace": {"x": [0.5, 0.9], "y": [-0.2, 0.2], "z": [0.0, 0.3]}}))
+    r = control(table_bundle, frame, tmp_path / "a.json", "--safety", str(safety), three_d=True)
+    assert "outside the workspace" in one_line_error(r, 3)
+    a = json.loads((tmp_path / "a.json").read_text())
+    assert a["refused"] is True and a["action"] is None and "outside the workspace" in a["reason"]
+
+
+# --- the robot side imports no training stack ---------------------------------------------------------
+
+HEAVY = ("jax", "flax", "torch", "tensorflow", "transformers", "optax", "orbax")
+
+
+def test_control_help_and_imports_without_jax(table_bundle, frame, tmp_path):
+    code = f"""
+import sys
+for m in {HEAVY!r}:
+    sys.modules[m] = None  # any import of them now fails
+from iga_jax.cli import main
+try:
+    main(["control", "--help"])
+except SystemExit as e:
+    assert e.code == 0, e.code
+rc = main(["control", "--bundle", {str(table_bundle)!r}, "--rgb", {frame["rgb"]!r}, "--instruction", {GRASP!r},
+           "--out", {str(tmp_path / "a.json")!r}, "--depth", {frame["depth"]!r}, "--camera", {frame["camera"]!r}])
+assert rc == 0, rc
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "--planner" in r.stdout and "--overlay" in r.stdout
+    assert json.loads((tmp_path / "a.json").read_text())["mode"] == "3d"
