@@ -1,0 +1,86 @@
+"""The robot PC: a fresh venv with only the base install runs `iga control` on an exported bundle.
+
+The venv gets `pip install <repo>` and nothing else (numpy, onnxruntime, OpenCV, tokenizers),
+and runs from a directory outside the repository, so nothing can come from the source tree or
+the development venv. It asserts that no training-stack module was imported.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import venv
+
+import pytest
+
+from tests.bundles import scene_files
+from tests.conftest import ROOT
+
+HEAVY = ("jax", "jaxlib", "flax", "optax", "orbax", "grain", "torch", "tensorflow", "transformers", "jax2onnx", "onnx")
+
+RUNNER = """
+import json, sys
+from iga_jax.cli import main
+rc = main(sys.argv[1:])
+heavy = sorted(m for m in sys.modules if m.split(".")[0] in {heavy!r})
+print(json.dumps({{"rc": rc, "heavy": heavy, "iga_jax": sys.modules["iga_jax"].__file__}}))
+"""
+
+
+@pytest.fixture(scope="module")
+def light_python(tmp_path_factory):
+    d = tmp_path_factory.mktemp("light-venv")
+    venv.create(d / "venv", with_pip=True)
+    py = d / "venv" / "bin" / "python"
+    r = subprocess.run([str(py), "-m", "pip", "install", "-q", "--disable-pip-version-check", "-c", str(ROOT / "constraints.txt"), str(ROOT)],
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return py
+
+
+@pytest.mark.slow
+def test_base_install_runs_the_controller_without_the_training_stack(light_python, minilm_bundle, table_bundle, tmp_path):
+    frame = scene_files(tmp_path / "frame")
+    r = subprocess.run([str(light_python), "-c", "import sys; import importlib.util as u; "
+                        f"print([m for m in {HEAVY!r} if u.find_spec(m)])"], capture_output=True, text=True, cwd=tmp_path)
+    assert r.stdout.strip() == "[]", f"the base install pulled in {r.stdout}"
+    cases = [
+        (minilm_bundle, "push the red block to the left", ["--safety", str(_safety(tmp_path))]),
+        (table_bundle, "pick up the handle of object 0 (v0)", []),
+    ]
+    for i, (bundle, instruction, extra) in enumerate(cases):
+        out = tmp_path / f"action{i}.json"
+        args = ["control", "--bundle", str(bundle), "--rgb", frame["rgb"], "--depth", frame["depth"], "--camera", frame["camera"],
+                "--scene", frame["scene"], "--instruction", instruction, "--out", str(out), "--overlay", str(tmp_path / f"o{i}.png")]
+        r = subprocess.run([str(light_python), "-c", RUNNER.format(heavy=set(HEAVY)), *args, *extra],
+                           capture_output=True, text=True, cwd=tmp_path, timeout=300)
+        assert r.returncode == 0, r.stderr[-3000:]
+        report = json.loads(r.stdout.strip().splitlines()[-1])
+        assert report["rc"] == 0 and report["heavy"] == []
+        assert str(ROOT) not in report["iga_jax"]  # the installed copy, not the source tree
+        action = json.loads(out.read_text())
+        assert action["mode"] == "3d" and action["refused"] is False
+        assert action["action"]["primitive"] == ("push" if i == 0 else "grasp")
+        assert (tmp_path / f"o{i}.png").stat().st_size > 0
+
+
+def _safety(d):
+    p = d / "safety.json"
+    p.write_text(json.dumps({"workspace": {"x": [-0.5, 0.5], "y": [-0.5, 0.5], "z": [-0.05, 0.5]}}))
+    return p
+
+
+def test_deploy_modules_import_no_training_stack():
+    """Fast check in this venv: importing every deploy module pulls in none of the heavy packages."""
+    code = (
+        "import sys, pkgutil, importlib, deploy, deploy.robots, deploy.cameras\n"
+        "for pkg in (deploy, deploy.robots, deploy.cameras):\n"
+        "    for m in pkgutil.iter_modules(pkg.__path__, pkg.__name__ + '.'):\n"
+        "        importlib.import_module(m.name)\n"
+        "import iga_jax.cli, iga_jax.bundle\n"
+        f"print(sorted(m for m in sys.modules if m.split('.')[0] in {set(HEAVY)!r}))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"
