@@ -121,8 +121,14 @@ def bench_torch(cfg: config_lib.Config, batch: int, steps: int, compiled: bool, 
         fn()
         times.append(time.perf_counter() - t0)
     step_s = statistics.median(times)
+    # The twin materialises the upsampled input like upsample_impl=repeat: count that step's FLOPs.
+    ref = config_lib.apply_overrides(cfg, ["model.upsample_impl=repeat"])
+    jm = ref.model.create(0)
+    jopt = nnx.Optimizer(jm, make_optimizer(ref.train)[0], wrt=nnx.Param)
+    data = {"vision": v.numpy(), "text": t.numpy(), "target": y.numpy()}
+    flops = float(train_step.lower(jm, jopt, data).compile().cost_analysis().get("flops", float("nan")))
     return {"config": cfg.name, "batch": batch, "impl": "torch.compile" if compiled else "torch eager",
-            "compile_s": compile_s, "step_s": step_s, "samples_per_s": batch / step_s}
+            "compile_s": compile_s, "step_s": step_s, "samples_per_s": batch / step_s, "step_gflop": flops / 1e9}
 
 
 def main() -> None:
@@ -131,6 +137,8 @@ def main() -> None:
     p.add_argument("--batches", nargs="+", type=int, default=[8, 32], help="batch sizes to time")
     p.add_argument("--steps", type=int, default=8, help="timed steps per (config, batch); the median is reported")
     p.add_argument("--json", action="store_true", help="also print the raw results as JSON")
+    p.add_argument("--variants", nargs="*", default=[], metavar="OVERRIDE",
+                   help="extra JAX rows with a config override each, e.g. model.upsample_impl=repeat")
     p.add_argument("--torch", choices=["none", "eager", "both"], default="both",
                    help="also time the PyTorch twin (benchmarks/torch_reference.py): eager, and torch.compile with 'both'")
     args = p.parse_args()
@@ -141,6 +149,8 @@ def main() -> None:
         for b in args.batches:
             cfg = config_lib.get_config(c)
             rows.append({"impl": "jax", **bench(cfg, b, args.steps)})
+            for v in args.variants:
+                rows.append({**bench(config_lib.apply_overrides(cfg, [v]), b, args.steps), "impl": f"jax {v}"})
             if args.torch != "none":
                 rows.append(bench_torch(cfg, b, args.steps, compiled=False))
             if args.torch == "both":
@@ -156,9 +166,10 @@ def main() -> None:
         if r["impl"] == "jax":
             jax_rate[key] = r["samples_per_s"]
             flops = r["step_gflop"]
-        gflops = flops / r["step_s"]  # the same work: the torch twin computes the same step
+        # The torch twin computes the same function; GFLOP/s are counted on the JAX step's FLOPs.
+        gflops = r.get("step_gflop", flops) / r["step_s"]
         print(f"| {r['config']} | {r['batch']} | {r['impl']} | {r['compile_s']:.2f} | {r['step_s']:.3f} | {r['samples_per_s']:.2f} | "
-              f"{jax_rate[key] / r['samples_per_s']:.2f}x | {flops:.1f} | {gflops:.0f} | {100 * gflops / peak:.0f}% |")
+              f"{jax_rate[key] / r['samples_per_s']:.2f}x | {r.get('step_gflop', flops):.1f} | {gflops:.0f} | {100 * gflops / peak:.0f}% |")
     if args.json:
         print(json.dumps({"peak_gflops": peak, "peak_rss_mb": rss_mb, "rows": rows}, indent=2))
 

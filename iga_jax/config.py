@@ -39,10 +39,13 @@ class ModelConfig:
     upsample: tuple[int, ...] = (1, 2, 2, 1)  # nearest-neighbour upsampling factor before each block
     fuse_blocks: tuple[int, ...] = (0, 1, 2)  # blocks whose output is fused with the instruction
     fusion: str = "mult"  # language fusion: mult (Hadamard, the paper) | film | add | none
+    upsample_impl: str = "subpixel"  # x2 upsample+conv as folded 2x2 convs (subpixel, same function) | repeat
 
     def __post_init__(self):
         if self.fusion not in FUSIONS:
             raise ConfigError(f"model.fusion: expected one of {'|'.join(FUSIONS)}, found {self.fusion!r}")
+        if self.upsample_impl not in ("subpixel", "repeat"):
+            raise ConfigError(f"model.upsample_impl: expected subpixel|repeat, found {self.upsample_impl!r}")
         if len(self.widths) != len(self.upsample):
             raise ConfigError(
                 f"model.widths and model.upsample: expected the same length, found "

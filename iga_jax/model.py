@@ -48,6 +48,28 @@ class Fusion(nnx.Module):
         return x + self.shift(g)[:, None, None, :]
 
 
+# Row (and column) tap weights of "nearest x2 upsample, then 3x3 conv" seen from the low-resolution
+# grid: output row 2i+a reads input rows i-1+a and i+a with these combinations of the kernel rows.
+_PHASE_TAPS = jnp.array([[[1, 0, 0], [0, 1, 1]], [[1, 1, 0], [0, 0, 1]]], jnp.float32)  # [phase a, tap t, kernel row]
+
+
+def upsample2_conv3x3(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
+    """conv3x3_SAME(upsample_nearest(x, 2)) without materialising the upsampled input.
+
+    Each of the 4 output phases (a, b) is a 2x2 conv of x with a kernel folded from the 3x3 one,
+    so the layer costs 4 taps per output pixel instead of 9 (2.25x fewer FLOPs, forward and
+    backward) and computes exactly the same function: x [B,h,w,C] -> [B,2h,2w,O].
+    """
+    b, h, w, c = x.shape
+    o = kernel.shape[-1]
+    folded = jnp.einsum("ati,bsj,ijco->tscabo", _PHASE_TAPS, _PHASE_TAPS, kernel).reshape(2, 2, c, 4 * o)
+    xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    y = jax.lax.conv_general_dilated(xp, folded, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    y = y.reshape(b, h + 1, w + 1, 2, 2, o)
+    rows = [jnp.stack([y[:, a : a + h, bb : bb + w, a, bb] for bb in range(2)], axis=3) for a in range(2)]
+    return jnp.stack(rows, axis=2).reshape(b, 2 * h, 2 * w, o) + bias
+
+
 def upsample_nearest(x: jax.Array, factor: int) -> jax.Array:
     """[B, H, W, C] -> [B, H*f, W*f, C] by repetition (exports with a symbolic batch)."""
     if factor == 1:
@@ -69,8 +91,10 @@ class IGANet(nnx.Module):
         fuse_blocks: tuple[int, ...],
         fusion: str,
         rngs: nnx.Rngs,
+        upsample_impl: str = "subpixel",
     ):
         self.upsample = tuple(upsample)
+        self.upsample_impl = upsample_impl
         self.stem = nnx.Conv(feat_dim, stem_width, kernel_size=(1, 1), rngs=rngs)
         chans = (stem_width, *widths)
         self.blocks = nnx.List(
@@ -92,13 +116,17 @@ class IGANet(nnx.Module):
             fuse_blocks=cfg.fuse_blocks,
             fusion=cfg.fusion,
             rngs=nnx.Rngs(seed),
+            upsample_impl=cfg.upsample_impl,
         )
 
     def __call__(self, vision: jax.Array, text: jax.Array) -> jax.Array:
         """vision [B, h, w, Dv], text [B, Dt] -> logits [B, H, W] (H = h * prod(upsample))."""
         x = jax.nn.relu(self.stem(vision))
         for i, (conv, factor) in enumerate(zip(self.blocks, self.upsample, strict=True)):
-            x = jax.nn.relu(conv(upsample_nearest(x, factor)))
+            if factor == 2 and self.upsample_impl == "subpixel":
+                x = jax.nn.relu(upsample2_conv3x3(x, conv.kernel[...], conv.bias[...]))
+            else:
+                x = jax.nn.relu(conv(upsample_nearest(x, factor)))
             if i in self.fused:
                 x = self.fusers[self.fused.index(i)](x, text)
         return self.head(x)[..., 0]

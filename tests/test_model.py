@@ -66,3 +66,25 @@ def test_cross_entropy_matches_formula():
     t[0, 1, 2] = 1
     good = np.where(t > 0, 5.0, 0.0).astype(np.float32)
     assert float(cross_entropy(good, t)[0]) < float(cross_entropy(-good, t)[0])
+
+
+def test_subpixel_upsample_conv_equals_repeat_then_conv():
+    x = jax.random.normal(jax.random.key(0), (2, 5, 6, 3))
+    k = jax.random.normal(jax.random.key(1), (3, 3, 3, 4))
+    bias = jnp.arange(4.0)
+    ref = jax.lax.conv_general_dilated(model.upsample_nearest(x, 2), k, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")) + bias
+    np.testing.assert_allclose(model.upsample2_conv3x3(x, k, bias), ref, atol=1e-5)
+
+
+def test_upsample_impls_give_the_same_model():
+    cfg_a = config.get_config("tiny", ["model.upsample_impl=subpixel"]).model
+    cfg_b = config.get_config("tiny", ["model.upsample_impl=repeat"]).model
+    a, b = cfg_a.create(0), cfg_b.create(0)
+    x = cfg_a.fake_inputs(2)
+    np.testing.assert_allclose(a(x["vision"], x["text"]), b(x["vision"], x["text"]), atol=1e-5)
+    # and the same gradients, since training runs through the folded kernel
+    ga = nnx.grad(lambda m: m(x["vision"], x["text"]).sum())(a)
+    gb = nnx.grad(lambda m: m(x["vision"], x["text"]).sum())(b)
+    for (ka, va), (kb, vb) in zip(nnx.to_flat_state(ga), nnx.to_flat_state(gb), strict=True):
+        assert ka == kb
+        np.testing.assert_allclose(va[...], vb[...], rtol=1e-4, atol=1e-5)
