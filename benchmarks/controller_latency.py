@@ -189,7 +189,8 @@ def main() -> None:
     ap.add_argument("--json", default=None, help="also write the raw numbers here")
     args = ap.parse_args()
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-    res: dict = {"decoder": decoder_latency(args.runs * 2)}
+    res: dict = {"load_before": os.getloadavg(), "cores": os.cpu_count()}
+    res["decoder"] = decoder_latency(args.runs * 2)
     work = Path(tempfile.mkdtemp(prefix="iga-bench-"))
     try:
         res["controller"] = controller_latency(work, args.runs)
@@ -197,8 +198,11 @@ def main() -> None:
             res["base_install"] = base_install_bytes(work)
     finally:
         shutil.rmtree(work, ignore_errors=True)
+    res["load_after"] = os.getloadavg()
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2, default=str))
+    # The machine is shared: the load average says how many other processes competed for the cores.
+    print(f"{res['cores']} cores; 1-min load average {res['load_before'][0]:.1f} before, {res['load_after'][0]:.1f} after\n")
     d = res["decoder"]
     print("| decoder, batch 1 (24x24x768 + 384 -> 96x96) | onnxruntime | jitted JAX | JAX / ORT |")
     print("|---|---|---|---|")

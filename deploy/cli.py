@@ -63,6 +63,10 @@ def run(args: argparse.Namespace) -> int:
 
     if (args.depth is None) != (args.camera is None):
         raise (DepthError if args.camera else CameraError)("3-D actions need both --depth and --camera (give both, or neither for 2-D)")
+    if args.robot and args.depth is None:
+        from iga_jax.errors import ConfigError
+
+        raise ConfigError("--robot needs a 3-D action in the base frame: give --depth and --camera")
     safety = load_safety(args.safety)
     instruction = inputs.check_instruction(args.instruction)
     planner = make_planner(args.planner, timeout=args.llm_timeout, retries=args.llm_retries, cache_dir=args.llm_cache)

@@ -43,10 +43,13 @@ def rotated_box(mask: np.ndarray) -> RotatedBox:
     OpenCV's own angle changed convention between 4.5.1 and later versions (and width/height
     swap with it), so the short side is found by measuring the box's edges instead.
     """
-    pts = cv2.findNonZero(np.asarray(mask, np.uint8))
-    if pts is None:
+    m = np.asarray(mask, np.uint8)
+    # minAreaRect depends only on the convex hull, so the outer contours' points give the same
+    # box as every pixel, at a fraction of the points (a 640x480 mask can hold 100k pixels).
+    contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
         raise SafetyRefusal("the target mask is empty: no pixel to grasp")
-    rect = cv2.minAreaRect(pts)
+    rect = cv2.minAreaRect(np.concatenate(contours))
     corners = cv2.boxPoints(rect).astype(np.float64)
     e0, e1 = corners[1] - corners[0], corners[2] - corners[1]
     l0, l1 = float(np.hypot(*e0)), float(np.hypot(*e1))

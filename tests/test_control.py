@@ -258,3 +258,16 @@ assert rc == 0, rc
     assert r.returncode == 0, r.stderr
     assert "--planner" in r.stdout and "--overlay" in r.stdout
     assert json.loads((tmp_path / "a.json").read_text())["mode"] == "3d"
+
+
+def test_ur5_dry_run_prints_the_waypoints(table_bundle, frame, tmp_path):
+    r = control(table_bundle, frame, tmp_path / "a.json", "--robot", "ur5", "--dry-run", three_d=True)
+    assert r.returncode == 0, r.stderr
+    lines = [json.loads(x) for x in r.stdout.splitlines() if x.startswith('{"robot"')]
+    assert [x["name"] for x in lines] == ["open", "pre_grasp", "descend", "close", "lift"]
+    a = json.loads((tmp_path / "a.json").read_text())
+    assert lines[2]["pose"][:3] == pytest.approx(a["action"]["position"], abs=1e-6)
+    assert a["waypoints"][1]["pose"][2] == pytest.approx(a["action"]["position"][2] + 0.10, abs=1e-6)
+    # 2-D actions cannot drive a robot: a clear error, not a crash.
+    r = control(table_bundle, frame, tmp_path / "b.json", "--robot", "ur5", "--dry-run")
+    assert "3-D action" in one_line_error(r, 2)
