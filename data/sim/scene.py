@@ -1,0 +1,512 @@
+"""Tabletop scenes in PyBullet: sample a spec, build it, settle it, render RGB-D + segmentation,
+and turn the segmentation into exact object and part labels and tasks.
+
+A *spec* (`sim.json` next to each scene) holds everything needed to rebuild a scene exactly:
+the URDF text of every body, its settled pose, textures, friction, the camera and the light.
+`reload_scene(spec)` rebuilds it in a fresh pybullet client (see `LiveScene`), which is what the
+closed-loop evaluation acts in. Generation itself ends by applying the settled poses through the
+same code path as a reload, so a reloaded scene renders the stored image.
+
+Determinism: each scene draws from its own generator seeded by (seed, scene index), and each
+scene is built in a freshly reset simulation with light parameters passed on every render, so
+the bytes do not depend on which worker process built it or what it built before.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from data.dataset import affordance_png, encode_png, mask_axis, mask_boxes, mask_to_affordance
+from data.sim import grammar, objects, textures
+
+SPEC_VERSION = 1
+TIME_STEP = 1.0 / 240.0
+SOLVER_ITERATIONS = 50
+SETTLE_STEPS = 120  # 0.5 s: objects spawn resting, this only lets contacts settle
+TABLE_SIZE = (1.6, 1.4, 0.04)
+TABLE_CENTER = (0.5, 0.0)
+WORKSPACE_X = (0.33, 0.67)
+WORKSPACE_Y = (-0.22, 0.22)
+NEAR, FAR = 0.1, 3.0
+OBJECT_FRICTION = 0.8
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneConfig:
+    width: int = 640
+    height: int = 480
+    targets: tuple[int, int] = (3, 5)  # labeled objects per scene (inclusive range)
+    distractors: tuple[int, int] = (1, 3)  # random_urdfs meshes and cubes, no tasks
+    scale_jitter: float = 0.12  # relative size jitter of every model
+    texture_prob: float = 0.3  # chance that an object's main part gets a texture
+    min_part_frac: float = 1.5e-4  # a part needs this fraction of the image's pixels to get a task
+    min_part_px: int = 12
+
+
+# ---------------------------------------------------------------- colours and sampling
+
+
+def _hsv(h: float, s: float, v: float) -> list[float]:
+    i = int(h * 6) % 6
+    f = h * 6 - int(h * 6)
+    p, q, t = v * (1 - s), v * (1 - f * s), v * (1 - (1 - f) * s)
+    return [round(c, 4) for c in [(v, t, p), (q, v, p), (p, v, t), (p, q, v), (t, p, v), (v, p, q)][i]]
+
+
+# Handles, heads and caps are often wood, black or metal; bodies can be any colour.
+_PLAIN = [[0.08, 0.08, 0.08], [0.45, 0.28, 0.14], [0.62, 0.62, 0.64], [0.85, 0.85, 0.82]]
+
+
+def _part_colour(rng: np.random.Generator, part_index: int) -> list[float]:
+    if part_index > 0 and rng.random() < 0.5:
+        base = _PLAIN[int(rng.integers(len(_PLAIN)))]
+        return [round(float(np.clip(c + rng.normal(0, 0.04), 0, 1)), 4) for c in base]
+    return _hsv(float(rng.random()), float(rng.uniform(0.35, 0.9)), float(rng.uniform(0.45, 0.95)))
+
+
+def _camera(rng: np.random.Generator, width: int, height: int) -> dict:
+    tilt = math.radians(rng.uniform(25, 45))  # from vertical
+    az = math.radians(rng.uniform(-10, 10))
+    dist = rng.uniform(0.72, 0.86)
+    target = [TABLE_CENTER[0] + rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), 0.0]
+    eye = [target[0] - dist * math.sin(tilt) * math.cos(az), target[1] - dist * math.sin(tilt) * math.sin(az), dist * math.cos(tilt)]
+    up = [math.cos(az), math.sin(az), 0.0]
+    return {"width": width, "height": height, "eye": eye, "target": target, "up": up, "fov_deg": float(rng.uniform(42, 50)), "near": NEAR, "far": FAR}
+
+
+def _light(rng: np.random.Generator) -> dict:
+    az, el = rng.uniform(0, 2 * math.pi), math.radians(rng.uniform(35, 80))
+    warm = rng.uniform(-0.08, 0.08)
+    return {
+        "direction": [math.cos(az) * math.cos(el), math.sin(az) * math.cos(el), math.sin(el)],
+        "color": [1.0 + warm, 1.0, 1.0 - warm], "distance": 2.0, "ambient": float(rng.uniform(0.45, 0.65)),
+        "diffuse": float(rng.uniform(0.35, 0.55)), "specular": float(rng.uniform(0.0, 0.15)), "shadow": 1,
+    }
+
+
+def _table(rng: np.random.Generator) -> dict:
+    kind = textures.TABLE_KINDS[int(rng.integers(len(textures.TABLE_KINDS)))]
+    palette = {"wood": (0.07, 0.5, 0.65), "checker": (None, 0.25, 0.8), "marble": (None, 0.06, 0.85), "plain": (None, 0.2, 0.7), "linen": (0.1, 0.15, 0.82)}
+    h, s, v = palette[kind]
+    colour = _hsv(float(rng.random()) if h is None else h + float(rng.uniform(-0.03, 0.03)), s * float(rng.uniform(0.6, 1.2)), v * float(rng.uniform(0.85, 1.1)))
+    tex = {"kind": kind, "seed": int(rng.integers(2**31)), "colour": [min(1.0, c) for c in colour]}
+    if kind == "checker":
+        tex["cells"] = int(rng.integers(4, 12))
+    urdf = objects.box_urdf("table", TABLE_SIZE, [1, 1, 1], 0.0)
+    pos = [TABLE_CENTER[0], TABLE_CENTER[1], -TABLE_SIZE[2] / 2]
+    return {"instance": 0, "kind": "table", "urdf": urdf, "fixed": True, "position": pos, "orientation": [0, 0, 0, 1], "textures": {"-1": tex}, "lateral_friction": 0.6}
+
+
+def _model_body(rng: np.random.Generator, model: objects.Model, instance: int, cfg: SceneConfig) -> dict:
+    scale = float(1.0 + rng.uniform(-cfg.scale_jitter, cfg.scale_jitter))
+    parts = objects.lift(model.parts(scale))
+    colours = {name: _part_colour(rng, i) for i, (name, _) in enumerate(parts)}
+    tex = {}
+    if rng.random() < cfg.texture_prob:
+        kind = textures.OBJECT_KINDS[int(rng.integers(len(textures.OBJECT_KINDS)))]
+        tex["-1"] = {"kind": kind, "seed": int(rng.integers(2**31)), "colour": [1.0, 1.0, 1.0]}
+    return {
+        "instance": instance, "kind": "parts", "model": model.name, "category": model.category, "scale": scale,
+        "urdf": objects.build_urdf(model.name, parts, colours), "links": {str(i - 1): name for i, (name, _) in enumerate(parts)},
+        "colours": colours, "textures": tex, "lateral_friction": OBJECT_FRICTION, "unseen": model.unseen,
+    }
+
+
+def _distractor_body(rng: np.random.Generator, instance: int) -> dict:
+    if rng.random() < 0.5:
+        s = float(rng.uniform(0.03, 0.05))
+        rgba = _hsv(float(rng.random()), float(rng.uniform(0.3, 0.9)), float(rng.uniform(0.4, 0.95)))
+        return {"instance": instance, "kind": "parts", "model": "cube", "category": "cube", "scale": s, "urdf": objects.box_urdf("cube", (s, s, s), rgba, 0.05 * (s / 0.04) ** 3, 0.0), "links": {}, "textures": {}, "lateral_friction": OBJECT_FRICTION, "distractor": True, "z_offset": s / 2}
+    k = int(rng.integers(1000))
+    return {"instance": instance, "kind": "urdf_file", "model": f"random_urdf_{k:03d}", "category": "random_urdf", "file": f"random_urdfs/{k:03d}/{k:03d}.urdf", "size": float(rng.uniform(0.04, 0.07)), "links": {}, "textures": {}, "lateral_friction": OBJECT_FRICTION, "distractor": True}
+
+
+def sample_spec(rng: np.random.Generator, cfg: SceneConfig, *, unseen_objects: bool | None) -> dict:
+    """A scene spec before physics: table, bodies (poses still unset), camera, light.
+
+    unseen_objects: False -> training models only; True -> held-out models only; None -> both.
+    """
+    pool = objects.models(unseen=unseen_objects)
+    cats = sorted({m.category for m in pool})
+    n = int(rng.integers(cfg.targets[0], cfg.targets[1] + 1))
+    chosen = [cats[i] for i in rng.permutation(len(cats))[: min(n, len(cats))]]  # one instance per category: instructions stay unambiguous
+    bodies = []
+    for i, cat in enumerate(chosen):
+        options = [m for m in pool if m.category == cat]
+        bodies.append(_model_body(rng, options[int(rng.integers(len(options)))], i + 1, cfg))
+    for j in range(int(rng.integers(cfg.distractors[0], cfg.distractors[1] + 1))):
+        bodies.append(_distractor_body(rng, len(chosen) + j + 1))
+    return {
+        "version": SPEC_VERSION, "time_step": TIME_STEP, "solver_iterations": SOLVER_ITERATIONS, "gravity": -9.81,
+        "table": _table(rng), "bodies": bodies, "camera": _camera(rng, cfg.width, cfg.height), "light": _light(rng),
+    }
+
+
+# ---------------------------------------------------------------- pybullet plumbing
+
+
+def _quat_yaw(yaw: float) -> list[float]:
+    return [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]
+
+
+def _urdf_path(text: str) -> str:
+    d = Path(tempfile.gettempdir()) / f"iga-urdf-{os.getuid()}"
+    d.mkdir(parents=True, exist_ok=True)
+    path = d / (hashlib.sha1(text.encode()).hexdigest()[:20] + ".urdf")
+    if not path.exists():
+        tmp = d / f".{path.name}.{os.getpid()}"
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    return str(path)
+
+
+def connect():
+    """A fresh DIRECT (no display) pybullet client."""
+    import pybullet as p
+    from pybullet_utils import bullet_client
+
+    return bullet_client.BulletClient(connection_mode=p.DIRECT)
+
+
+def _reset_world(pb, spec: dict) -> None:
+    pb.resetSimulation()
+    pb.setGravity(0, 0, spec["gravity"])
+    pb.setPhysicsEngineParameter(fixedTimeStep=spec["time_step"], numSolverIterations=spec["solver_iterations"], deterministicOverlappingPairs=1)
+
+
+def _load_body(pb, b: dict, data_path: str) -> int:
+    import pybullet as p
+
+    pos = b.get("position", [0, 0, -5])
+    orn = b.get("orientation", [0, 0, 0, 1])
+    if b["kind"] == "urdf_file":
+        uid = pb.loadURDF(os.path.join(data_path, b["file"]), pos, orn, globalScaling=float(b["global_scaling"]), useFixedBase=False)
+    else:
+        uid = pb.loadURDF(_urdf_path(b["urdf"]), pos, orn, useFixedBase=bool(b.get("fixed")), flags=p.URDF_USE_IMPLICIT_CYLINDER)
+    for link in range(-1, pb.getNumJoints(uid)):
+        pb.changeDynamics(uid, link, lateralFriction=float(b["lateral_friction"]))
+    for link, desc in b.get("textures", {}).items():
+        pb.changeVisualShape(uid, int(link), textureUniqueId=pb.loadTexture(str(textures.texture_file(desc))))
+    return uid
+
+
+def _apply_poses(pb, uids: dict[int, int], bodies: list[dict]) -> None:
+    for b in bodies:
+        pb.resetBasePositionAndOrientation(uids[b["instance"]], b["position"], b["orientation"])
+        pb.resetBaseVelocity(uids[b["instance"]], [0, 0, 0], [0, 0, 0])
+
+
+def camera_matrices(cam: dict) -> tuple[list[float], list[float]]:
+    import pybullet as p
+
+    view = p.computeViewMatrix(cam["eye"], cam["target"], cam["up"])
+    proj = p.computeProjectionMatrixFOV(cam["fov_deg"], cam["width"] / cam["height"], cam["near"], cam["far"])
+    return list(view), list(proj)
+
+
+def intrinsics(cam: dict) -> dict:
+    """Pinhole intrinsics and camera-to-base extrinsics (OpenCV axes) of a spec camera.
+
+    TinyRenderer samples pixel (u, v) at (u, v + 1) rather than the pixel centre, hence
+    cy = H/2 - 1 and cx = W/2 (measured: deprojection is unbiased with these).
+    """
+    view, proj = camera_matrices(cam)
+    P = np.reshape(proj, (4, 4)).T
+    V = np.reshape(view, (4, 4)).T  # world -> OpenGL camera (x right, y up, looking down -z)
+    gl_to_cv = np.diag([1.0, -1.0, -1.0, 1.0])
+    cam_to_base = np.linalg.inv(gl_to_cv @ V)
+    w, h = cam["width"], cam["height"]
+    return {"width": w, "height": h, "fx": float(P[0, 0] * w / 2), "fy": float(P[1, 1] * h / 2), "cx": w / 2.0, "cy": h / 2.0 - 1.0, "cam_to_base": cam_to_base.tolist()}
+
+
+def render(pb, spec: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rgb [H,W,3] uint8, depth [H,W] float32 metres (0 = background), seg [H,W] int32)."""
+    import pybullet as p
+
+    cam, light = spec["camera"], spec["light"]
+    view, proj = camera_matrices(cam)
+    w, h = cam["width"], cam["height"]
+    # All light parameters on every call: pybullet keeps the last ones otherwise, even across resets.
+    _, _, rgba, zbuf, seg = pb.getCameraImage(
+        w, h, viewMatrix=view, projectionMatrix=proj, lightDirection=light["direction"], lightColor=light["color"],
+        lightDistance=light["distance"], shadow=int(light["shadow"]), lightAmbientCoeff=light["ambient"],
+        lightDiffuseCoeff=light["diffuse"], lightSpecularCoeff=light["specular"], renderer=p.ER_TINY_RENDERER,
+        flags=p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
+    )
+    rgb = np.asarray(rgba, np.uint8).reshape(h, w, 4)[..., :3].copy()
+    z = np.asarray(zbuf, np.float64).reshape(h, w)
+    near, far = cam["near"], cam["far"]
+    depth = (far * near / (far - (far - near) * z)).astype(np.float32)
+    seg = np.asarray(seg, np.int64).reshape(h, w).astype(np.int32)
+    depth[seg < 0] = 0.0
+    return rgb, depth, seg
+
+
+def decode_seg(seg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(object unique id, link index) per pixel; background is (-1, -1), a base link is -1."""
+    seg = seg.astype(np.int64)
+    bg = seg < 0
+    obj = np.where(bg, -1, seg & ((1 << 24) - 1))
+    link = np.where(bg, -1, (seg >> 24) - 1)
+    return obj, link
+
+
+@dataclasses.dataclass
+class LiveScene:
+    """A scene rebuilt in a live pybullet client. `p` is a BulletClient (call pybullet functions on it)."""
+
+    p: Any
+    spec: dict
+    bodies: dict[int, int]  # instance id -> pybullet body unique id (0 is the table)
+    links: dict[int, dict[str, int]]  # instance id -> part name -> link index (-1 = base)
+
+    def render(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(rgb, depth in metres, seg) from the scene's camera and light."""
+        return render(self.p, self.spec)
+
+    def camera(self) -> dict:
+        return intrinsics(self.spec["camera"])
+
+    def pose(self, instance: int) -> tuple[list[float], list[float]]:
+        pos, orn = self.p.getBasePositionAndOrientation(self.bodies[instance])
+        return list(pos), list(orn)
+
+    def close(self) -> None:
+        self.p.disconnect()
+
+
+def build(spec: dict, pb=None) -> LiveScene:
+    """Build a spec whose poses are all set (a stored sim.json) into `pb` or a new client."""
+    import pybullet_data
+
+    pb = pb or connect()
+    _reset_world(pb, spec)
+    data_path = pybullet_data.getDataPath()
+    uids = {0: _load_body(pb, spec["table"], data_path)}
+    for b in spec["bodies"]:
+        uids[b["instance"]] = _load_body(pb, b, data_path)
+    _apply_poses(pb, uids, spec["bodies"])
+    links = {b["instance"]: {name: int(k) for k, name in b["links"].items()} for b in spec["bodies"]}
+    return LiveScene(pb, spec, uids, links)
+
+
+def reload_scene(spec: dict | str | os.PathLike, pb=None) -> LiveScene:
+    """Rebuild a stored scene (a sim.json dict or path) exactly, in a fresh DIRECT client."""
+    if not isinstance(spec, dict):
+        import json
+
+        spec = json.loads(Path(spec).read_text())
+    if spec.get("version") != SPEC_VERSION:
+        from data.dataset import DatasetError
+
+        raise DatasetError(f"sim spec: version: expected {SPEC_VERSION}, found {spec.get('version')!r}")
+    return build(spec, pb)
+
+
+def _place(pb, rng: np.random.Generator, spec: dict) -> dict[int, int]:
+    """Load the bodies one by one at random free poses (resampling overlaps), settle, record poses.
+
+    Bodies that find no free spot in 30 tries or leave the table while settling are dropped.
+    """
+    import pybullet_data
+
+    data_path = pybullet_data.getDataPath()
+    _reset_world(pb, spec)
+    uids = {0: _load_body(pb, spec["table"], data_path)}
+    kept = []
+    for b in spec["bodies"]:
+        if b["kind"] == "urdf_file":  # scale a random mesh to the sampled size
+            probe = pb.loadURDF(os.path.join(data_path, b["file"]), [0, 0, -5])
+            lo, hi = pb.getAABB(probe)
+            pb.removeBody(probe)
+            b["global_scaling"] = float(b["size"] / max(1e-3, max(h - lo_ for h, lo_ in zip(hi, lo, strict=True))))
+        uid = _load_body(pb, b, data_path)
+        ok = False
+        for _ in range(30):
+            x, y, yaw = rng.uniform(*WORKSPACE_X), rng.uniform(*WORKSPACE_Y), rng.uniform(-math.pi, math.pi)
+            if b["kind"] == "urdf_file":
+                pb.resetBasePositionAndOrientation(uid, [x, y, 0.2], _quat_yaw(yaw))
+                lo, _ = pb.getAABB(uid)
+                z = 0.2 - lo[2] + 0.001 - float(pb.getDynamicsInfo(uid, -1)[3][2])
+            else:
+                z = b.get("z_offset", 0.0) + 0.001
+            # pybullet poses are of the base's centre of mass, not of the URDF frame: shift by it.
+            com = np.asarray(_quat_matrix(_quat_yaw(yaw))) @ np.asarray(pb.getDynamicsInfo(uid, -1)[3])
+            pb.resetBasePositionAndOrientation(uid, [x + com[0], y + com[1], z + com[2]], _quat_yaw(yaw))
+            pb.performCollisionDetection()
+            # 5 mm clearance from every body placed so far; the table is not checked (objects rest on it).
+            if all(not pb.getClosestPoints(uid, uids[o["instance"]], 0.005) for o in kept):
+                ok = True
+                break
+        if not ok:
+            pb.removeBody(uid)
+            continue
+        uids[b["instance"]] = uid
+        kept.append(b)
+    for _ in range(SETTLE_STEPS):
+        pb.stepSimulation()
+    final = []
+    for b in kept:
+        pos, orn = pb.getBasePositionAndOrientation(uids[b["instance"]])
+        if pos[2] < -0.02 or not (TABLE_CENTER[0] - 0.7 < pos[0] < TABLE_CENTER[0] + 0.7 and abs(pos[1]) < 0.65):
+            pb.removeBody(uids.pop(b["instance"]))
+            continue
+        b["position"], b["orientation"] = [float(v) for v in pos], [float(v) for v in orn]
+        com = np.asarray(_quat_matrix(orn)) @ np.asarray(pb.getDynamicsInfo(uids[b["instance"]], -1)[3])
+        b["frame_position"] = [float(v) for v in np.asarray(pos) - com]  # the URDF frame's origin
+        final.append(b)
+    spec["bodies"] = final
+    # Render from the same state a reload produces: poses applied, velocities zero.
+    _apply_poses(pb, uids, final)
+    return uids
+
+
+# ---------------------------------------------------------------- labels and tasks
+
+
+def _project(point: list[float], cam: dict) -> list[float]:
+    K = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1]])
+    base_to_cam = np.linalg.inv(np.asarray(cam["cam_to_base"]))
+    pc = base_to_cam @ np.r_[point, 1.0]
+    uv = K @ (pc[:3] / pc[2])
+    return [float(uv[0]), float(uv[1])]
+
+
+def _base_axis(b: dict, part: str) -> tuple[list[float], list[float]]:
+    """Centre and major axis (unit, base frame) of a part, from its primitives' points and the pose."""
+    model = objects.MODELS[b["model"]]
+    parts = dict(objects.lift(model.parts(b["scale"])))
+    pts = objects.part_points([(part, parts[part])])[part]
+    R = np.asarray(_quat_matrix(b["orientation"]))
+    world = pts @ R.T + np.asarray(b["frame_position"])
+    c = (world.max(0) + world.min(0)) / 2
+    w, v = np.linalg.eigh(np.cov((world - world.mean(0)).T))
+    axis = v[:, int(np.argmax(w))]
+    if axis[np.argmax(np.abs(axis))] < 0:  # an axis has no sign: make its largest component positive
+        axis = -axis
+    return c.tolist(), (axis / np.linalg.norm(axis)).tolist()
+
+
+def _quat_matrix(q: list[float]) -> list[list[float]]:
+    x, y, z, w = q
+    return [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ]
+
+
+def _plan_tasks(rng: np.random.Generator, labeled: list[dict], n_tasks: int | None, unseen_instructions: bool | None) -> list[tuple[dict, grammar.Instruction, bool]]:
+    """(body, instruction, unseen-phrasing) triples.
+
+    n_tasks None: one task per (object, instructable part), so every two-part object gets tasks on
+    two different parts (disjoint maps). An int: that many tasks over all (object, intent) pairs.
+    """
+    targets = [b for b in labeled if b["category"] in grammar.CATEGORY_INTENTS and b["visible_parts"]]
+    pairs = []
+    for b in targets:
+        others = [o for o in labeled if o["instance"] != b["instance"] and not o.get("distractor")]
+        by_part: dict[str, list[str]] = {}
+        for intent, part in grammar.CATEGORY_INTENTS[b["category"]].items():
+            if part in b["visible_parts"] and (intent != "push_toward" or others):
+                by_part.setdefault(part, []).append(intent)
+        if n_tasks is None:
+            for part in sorted(by_part):
+                opts = by_part[part]
+                pairs.append((b, opts[int(rng.integers(len(opts)))], others))
+        else:
+            pairs += [(b, i, others) for part in sorted(by_part) for i in by_part[part]]
+    if n_tasks is not None and pairs:
+        order = [pairs[i] for i in rng.permutation(len(pairs))]
+        pairs = [order[i % len(order)] for i in range(n_tasks)]
+    out = []
+    for b, intent, others in pairs:
+        unseen = bool(rng.random() < 0.5) if unseen_instructions is None else unseen_instructions
+        goal = others[int(rng.integers(len(others)))] if intent == "push_toward" else None
+        ins = grammar.instruct(rng, b["category"], intent, unseen, goal_category=goal["category"] if goal else None, goal_object=goal["instance"] if goal else None)
+        out.append((b, ins, unseen))
+    return out
+
+
+def generate(scene_id: str, split: str, rng: np.random.Generator, cfg: SceneConfig, *, unseen_objects: bool | None = False,
+             unseen_instructions: bool | None = False, n_tasks: int | None = None, pb=None) -> tuple[dict, dict[str, bytes], dict]:
+    """One scene: (scene.json dict, {file name: PNG bytes}, sim spec). Deterministic in `rng`."""
+    spec = sample_spec(rng, cfg, unseen_objects=unseen_objects)
+    own = pb is None
+    pb = pb or connect()
+    try:
+        uids = _place(pb, rng, spec)
+        rgb, depth, seg = render(pb, spec)
+    finally:
+        if own:
+            pb.disconnect()
+    cam = intrinsics(spec["camera"])
+    obj_ids, link_ids = decode_seg(seg)
+    min_px = max(cfg.min_part_px, int(cfg.min_part_frac * cfg.width * cfg.height))
+    images = {"rgb.png": encode_png(rgb, rgb=True), "depth.png": encode_png(np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16))}
+    objects_json, labeled, part_masks = [], [], {}
+    for b in spec["bodies"]:
+        mask = obj_ids == uids[b["instance"]]
+        if mask.sum() < min_px:
+            continue
+        inst = b["instance"]
+        bbox, obb = mask_boxes(mask)
+        parts_json, visible = {}, []
+        for link, pname in b["links"].items():
+            pm = mask & (link_ids == int(link))
+            if not pm.any():
+                continue
+            fname = f"mask_{inst}_{pname}.png"
+            images[fname] = encode_png(pm)
+            parts_json[pname] = fname
+            part_masks[(inst, pname)] = pm
+            if pm.sum() >= min_px:
+                visible.append(pname)
+        images[f"mask_{inst}.png"] = encode_png(mask)
+        aabb = _aabb_of(b)
+        objects_json.append({
+            "id": inst, "category": b["category"], "name": f"{b['model']}#{inst}", "model": b["model"],
+            "split": "unseen" if b.get("unseen") else "seen", "mask": f"mask_{inst}.png", "bbox": bbox, "obb": obb,
+            "aabb_base": aabb, "parts": parts_json,
+        })
+        labeled.append({**b, "visible_parts": visible})
+    tasks = []
+    for k, (b, ins, unseen_phr) in enumerate(_plan_tasks(rng, labeled, n_tasks, unseen_instructions)):
+        tid = f"t{k:02d}"
+        pm = part_masks[(b["instance"], ins.part)]
+        images[f"affordance_{tid}.png"] = encode_png(affordance_png(mask_to_affordance(pm)))
+        task = {
+            "id": tid, "instruction": ins.text, "action": ins.action, "target": b["instance"], "part": ins.part,
+            "intent": ins.intent, "affordance": f"affordance_{tid}.png",
+            "split": {"object": "unseen" if b.get("unseen") else "seen", "instruction": "unseen" if unseen_phr else "seen"},
+            "template": ins.template,
+        }
+        if ins.action == "grasp":
+            c_img, ang = mask_axis(pm)
+            c3, v3 = _base_axis(b, ins.part)
+            task["axis"] = {"image_center": c_img, "image_angle_deg": ang, "base_center": c3, "base_vector": v3}
+        elif ins.direction is not None:
+            task["goal"] = {"type": "direction", "name": ins.direction, "vector": list(grammar.DIRECTIONS[ins.direction][0])}
+        else:
+            g = next(o for o in labeled if o["instance"] == ins.goal_object)
+            task["goal"] = {"type": "point", "point": g["frame_position"], "object": g["instance"], "pixel": _project(g["frame_position"], cam)}
+        tasks.append(task)
+    scene = {"id": scene_id, "split": split, "rgb": "rgb.png", "depth": "depth.png", "camera": cam, "objects": objects_json, "tasks": tasks, "sim": "sim.json"}
+    return scene, images, spec
+
+
+def _aabb_of(b: dict) -> list[list[float]] | None:
+    if b["kind"] != "parts" or b["model"] not in objects.MODELS:
+        return None
+    model = objects.MODELS[b["model"]]
+    pts = np.concatenate(list(objects.part_points(objects.lift(model.parts(b["scale"]))).values()))
+    world = pts @ np.asarray(_quat_matrix(b["orientation"])).T + np.asarray(b["frame_position"])
+    return [world.min(0).tolist(), world.max(0).tolist()]

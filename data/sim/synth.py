@@ -1,0 +1,135 @@
+"""`iga data synth`: many scenes in parallel processes, written as a format-v1 dataset.
+
+Scene i is drawn from `np.random.default_rng([seed, i])` in a freshly reset simulation, so the
+output is byte-identical whatever the worker count or order. Each scene folder is written
+atomically and dataset.json last; a rerun with the same arguments skips finished scenes
+(resume after a kill), and one with other arguments is refused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing as mp
+import os
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from data.dataset import DatasetError, scene_complete, write_dataset_json, write_scene
+from data.sim import scene as scene_lib
+
+# The six evaluation scenes mirror the paper's: 1-3 seen objects and instructions, 4-6 unseen.
+# Fixed seeds, independent of --seed, so every user evaluates on the same six scenes.
+EVAL_SEEDS = {1: 910001, 2: 910002, 3: 910003, 4: 910004, 5: 910005, 6: 910006}
+EVAL_TARGETS = (5, 6)
+
+
+def plan(n: int, val_frac: float, test_frac: float) -> list[str]:
+    """Split of each scene index: the last scenes go to test, those before them to val."""
+    n_test = int(round(n * test_frac))
+    n_val = int(round(n * val_frac))
+    return ["train"] * (n - n_val - n_test) + ["val"] * n_val + ["test"] * n_test
+
+
+def _job(args: tuple) -> tuple[str, str, int]:
+    out, seed, index, split, cfg_dict = args
+    sid = f"{index:06d}"
+    scenes_dir = Path(out) / "scenes"
+    if scene_complete(scenes_dir, sid):
+        return sid, split, -1
+    cfg = scene_lib.SceneConfig(**cfg_dict)
+    held_out = split == "test"
+    # Train and val: training models and phrasings only. Test: everything mixed, so all four
+    # (object, instruction) x (seen, unseen) combinations occur.
+    sc, images, spec = scene_lib.generate(
+        sid, split, np.random.default_rng([seed, index]), cfg,
+        unseen_objects=None if held_out else False, unseen_instructions=None if held_out else False, pb=_client(),
+    )
+    sc["source"] = {"generator": "iga data synth", "seed": seed, "index": index}
+    write_scene(scenes_dir, sc, images, {"sim.json": spec})
+    return sid, split, sum(len(v) for v in images.values())
+
+
+_PB = None
+
+
+def _client():
+    """One pybullet client per worker process, reset before every scene."""
+    global _PB
+    if _PB is None:
+        _PB = scene_lib.connect()
+    return _PB
+
+
+def _eval_job(args: tuple) -> tuple[str, str, int]:
+    out, k, n_tasks, cfg_dict = args
+    sid = f"eval-{k}"
+    scenes_dir = Path(out) / "scenes"
+    if scene_complete(scenes_dir, sid):
+        return sid, "test", -1
+    cfg = dataclasses.replace(scene_lib.SceneConfig(**cfg_dict), targets=EVAL_TARGETS)
+    unseen = k >= 4
+    sc, images, spec = scene_lib.generate(sid, "test", np.random.default_rng(EVAL_SEEDS[k]), cfg, unseen_objects=unseen, unseen_instructions=unseen, n_tasks=n_tasks, pb=_client())
+    sc["source"] = {"generator": "iga data synth --eval-scenes", "eval_scene": k, "seed": EVAL_SEEDS[k], "seen": not unseen}
+    write_scene(scenes_dir, sc, images, {"sim.json": spec})
+    return sid, "test", sum(len(v) for v in images.values())
+
+
+def _check_args(out: Path, args: dict, overwrite: bool) -> None:
+    f = out / "synth.json"
+    if out.exists() and any(out.iterdir()):
+        if overwrite:
+            import shutil
+
+            shutil.rmtree(out)
+        elif not f.is_file():
+            raise DatasetError(f"{out}: exists and was not written by `iga data synth`; pass --overwrite to replace it")
+        elif json.loads(f.read_text()) != args:
+            raise DatasetError(f"{out / 'synth.json'}: written with other arguments {json.loads(f.read_text())}; pass --overwrite, or the same arguments to resume")
+    out.mkdir(parents=True, exist_ok=True)
+    from iga_jax import io
+
+    io.atomic_write_json(f, args)
+
+
+def synthesize(out: str | os.PathLike, *, scenes: int, seed: int = 0, workers: int = 1, width: int = 640, height: int = 480,
+               val_frac: float = 0.1, test_frac: float = 0.1, eval_scenes: bool = False, tasks: int = 20,
+               overwrite: bool = False, progress: bool = False) -> dict:
+    """Write a dataset of `scenes` random scenes (or the six evaluation scenes). Returns a summary."""
+    out = Path(out)
+    cfg = dataclasses.asdict(scene_lib.SceneConfig(width=width, height=height))
+    if eval_scenes:
+        args = {"eval_scenes": True, "tasks": tasks, "width": width, "height": height}
+        jobs = [(str(out), k, tasks, cfg) for k in range(1, 7)]
+        fn = _eval_job
+    else:
+        if scenes < 1:
+            raise DatasetError(f"--scenes: expected at least 1, found {scenes}")
+        args = {"scenes": scenes, "seed": seed, "width": width, "height": height, "val_frac": val_frac, "test_frac": test_frac}
+        jobs = [(str(out), seed, i, split, cfg) for i, split in enumerate(plan(scenes, val_frac, test_frac))]
+        fn = _job
+    _check_args(out, args, overwrite)
+    from tqdm import tqdm
+
+    results = []
+    bar = tqdm(total=len(jobs), desc="scenes", unit="scene", disable=None if progress else True)
+    if workers <= 1:
+        for j in jobs:
+            results.append(fn(j))
+            bar.update()
+    else:
+        # spawn: a clean interpreter per worker (no inherited pybullet state); chunks keep order cheap.
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+            for r in ex.map(fn, jobs, chunksize=max(1, min(8, len(jobs) // (4 * workers)))):
+                results.append(r)
+                bar.update()
+    bar.close()
+    splits: dict[str, list[str]] = {}
+    for sid, split, _ in results:
+        splits.setdefault(split, []).append(sid)
+    name = "iga-synth-eval" if eval_scenes else f"iga-synth-seed{seed}"
+    write_dataset_json(out, splits, name=name, created_by="iga data synth", generator={"name": "iga data synth (pybullet TinyRenderer)", **args})
+    written = [b for _, _, b in results if b >= 0]
+    return {"path": str(out), "scenes": len(results), "written": len(written), "skipped": len(results) - len(written), "bytes_written": int(sum(written))}
