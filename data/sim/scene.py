@@ -445,6 +445,7 @@ def generate(scene_id: str, split: str, rng: np.random.Generator, cfg: SceneConf
     try:
         uids = _place(pb, rng, spec)
         rgb, depth, seg = render(pb, spec)
+        aabbs = {b["instance"]: _aabb(pb, uids[b["instance"]]) for b in spec["bodies"]}
     finally:
         if own:
             pb.disconnect()
@@ -471,7 +472,7 @@ def generate(scene_id: str, split: str, rng: np.random.Generator, cfg: SceneConf
             if pm.sum() >= min_px:
                 visible.append(pname)
         images[f"mask_{inst}.png"] = encode_png(mask)
-        aabb = _aabb_of(b)
+        aabb = aabbs[inst]
         objects_json.append({
             "id": inst, "category": b["category"], "name": f"{b['model']}#{inst}", "model": b["model"],
             "split": "unseen" if b.get("unseen") else "seen", "mask": f"mask_{inst}.png", "bbox": bbox, "obb": obb,
@@ -503,10 +504,9 @@ def generate(scene_id: str, split: str, rng: np.random.Generator, cfg: SceneConf
     return scene, images, spec
 
 
-def _aabb_of(b: dict) -> list[list[float]] | None:
-    if b["kind"] != "parts" or b["model"] not in objects.MODELS:
-        return None
-    model = objects.MODELS[b["model"]]
-    pts = np.concatenate(list(objects.part_points(objects.lift(model.parts(b["scale"]))).values()))
-    world = pts @ np.asarray(_quat_matrix(b["orientation"])).T + np.asarray(b["frame_position"])
-    return [world.min(0).tolist(), world.max(0).tolist()]
+def _aabb(pb, uid: int) -> list[list[float]]:
+    """World axis-aligned box of a body over all its links."""
+    boxes = [pb.getAABB(uid, link) for link in range(-1, pb.getNumJoints(uid))]
+    lo = np.min([b[0] for b in boxes], 0)
+    hi = np.max([b[1] for b in boxes], 0)
+    return [[float(v) for v in lo], [float(v) for v in hi]]
