@@ -1,0 +1,249 @@
+"""The PyBullet scene generator: determinism, exact part labels, instruction-dependent maps,
+held-out splits, the six evaluation scenes and exact reloads. Small images (160x120) keep it fast."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+
+from data.dataset import Dataset, validate  # noqa: E402
+from data.sim import grammar, objects, scene, synth  # noqa: E402
+
+W, H = 160, 120
+
+
+def _digest(root: Path) -> dict[str, str]:
+    return {str(f.relative_to(root)): hashlib.sha256(f.read_bytes()).hexdigest() for f in sorted(root.rglob("*")) if f.is_file()}
+
+
+@pytest.fixture(scope="module")
+def ds_dir(tmp_path_factory) -> Path:
+    # Half the scenes are test scenes, so held-out models and phrasings occur too.
+    out = tmp_path_factory.mktemp("synth") / "ds"
+    synth.synthesize(out, scenes=24, seed=0, workers=1, width=W, height=H, test_frac=0.5)
+    return out
+
+
+@pytest.fixture(scope="module")
+def eval_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("eval") / "ds"
+    synth.synthesize(out, scenes=0, eval_scenes=True, tasks=8, width=W, height=H)
+    return out
+
+
+def test_model_table_meets_the_spec():
+    assert len(objects.MODELS) >= 30
+    assert len(objects.CATEGORIES) >= 10
+    for m in objects.MODELS.values():
+        assert len(m.part_names) >= 2, m.name
+        # every part an intent refers to exists on every model of the category
+        for part in grammar.CATEGORY_INTENTS[m.category].values():
+            assert part in m.part_names, (m.name, part)
+        urdf = objects.build_urdf(m.name, objects.lift(m.parts()), {p: (0.5, 0.5, 0.5) for p in m.part_names})
+        for p in m.part_names:
+            assert f'<link name="{p}">' in urdf
+    assert {m.category for m in objects.models(unseen=True)} >= {"teapot", "ladle"}
+    assert not {m.category for m in objects.models(unseen=False)} & {"teapot", "ladle"}
+
+
+def test_dataset_is_valid_and_readable(ds_dir):
+    assert validate(ds_dir) == []
+    ds = Dataset(ds_dir)
+    s = next(ds.samples())
+    assert s.rgb.shape == (H, W, 3) and s.rgb.dtype == np.uint8
+    assert s.affordance.shape == (H, W) and abs(float(s.affordance.sum()) - 1) < 1e-5
+    assert s.region.dtype == bool and s.region.any()
+    sc = ds.scene(s.scene_id)
+    depth = sc.load_depth()
+    assert depth.shape == (H, W) and 0.3 < float(np.median(depth[depth > 0])) < 1.5  # metres, camera ~0.8 m away
+
+
+def test_same_seed_same_bytes_with_one_and_two_workers(tmp_path):
+    a, b = tmp_path / "w1", tmp_path / "w2"
+    synth.synthesize(a, scenes=5, seed=7, workers=1, width=W, height=H)
+    synth.synthesize(b, scenes=5, seed=7, workers=2, width=W, height=H)
+    da, db = _digest(a), _digest(b)
+    da.pop("synth.json"), db.pop("synth.json")
+    assert da == db and len(da) > 5 * 8
+    c = tmp_path / "other-seed"
+    synth.synthesize(c, scenes=5, seed=8, workers=1, width=W, height=H)
+    assert _digest(c)["scenes/000000/rgb.png"] != da["scenes/000000/rgb.png"]
+
+
+def test_resume_skips_finished_scenes_and_refuses_other_arguments(tmp_path):
+    out = tmp_path / "ds"
+    synth.synthesize(out, scenes=3, seed=1, workers=1, width=W, height=H)
+    before = _digest(out)
+    import shutil
+
+    shutil.rmtree(out / "scenes" / "000001")  # as if killed before this scene was renamed into place
+    res = synth.synthesize(out, scenes=3, seed=1, workers=1, width=W, height=H)
+    assert res["written"] == 1 and res["skipped"] == 2
+    assert _digest(out) == before
+    from data.dataset import DatasetError
+
+    with pytest.raises(DatasetError, match="other arguments"):
+        synth.synthesize(out, scenes=3, seed=2, workers=1, width=W, height=H)
+
+
+def test_part_masks_agree_with_segmentation_and_ray_casts(ds_dir):
+    ds = Dataset(ds_dir)
+    hits = total = 0
+    for sc in list(ds.scenes())[:6]:
+        live = scene.reload_scene(sc.load_sim())
+        try:
+            _, _, seg = live.render()
+            obj, link = scene.decode_seg(seg)
+            cam = sc.camera
+            origin = cam.cam_to_base[:3, 3]
+            rays_from, rays_to, expect = [], [], []
+            rng = np.random.default_rng(0)
+            for o in sc.objects:
+                uid = live.bodies[o.id]
+                for part, link_idx in live.links[o.id].items():
+                    if part not in o.part_paths:
+                        continue
+                    m = sc.load_mask(o.id, part)
+                    # exact: the stored part mask is the (object, link) segmentation
+                    assert np.array_equal(m, (obj == uid) & (link == link_idx)), (sc.id, o.name, part)
+                    ys, xs = np.nonzero(m)
+                    for k in rng.choice(len(xs), size=min(10, len(xs)), replace=False):
+                        d = np.linalg.solve(cam.K, [xs[k], ys[k], 1.0])
+                        rays_from.append(origin)
+                        rays_to.append(origin + 3.0 * cam.cam_to_base[:3, :3] @ (d / np.linalg.norm(d)))
+                        expect.append((uid, link_idx))
+            for r, e in zip(live.p.rayTestBatch(rays_from, rays_to), expect, strict=True):
+                total += 1
+                hits += (r[0], r[1]) == e
+        finally:
+            live.close()
+    # independent geometry: a ray through the pixel (intrinsics + extrinsics) hits that very part
+    assert total > 100 and hits / total >= 0.95, (hits, total)
+
+
+def test_affordance_mass_lies_on_the_instructed_part(ds_dir):
+    ds = Dataset(ds_dir)
+    n = 0
+    for sc in ds.scenes():
+        for t in sc.tasks:
+            a = sc.load_affordance(t)
+            part = sc.load_mask(t.target, t.part)
+            assert float(a[part].sum()) >= 0.95, (sc.id, t.id)
+            n += 1
+            if t.action == "grasp":
+                assert -90 <= t.axis["image_angle_deg"] < 90 and abs(np.linalg.norm(t.axis["base_vector"]) - 1) < 1e-6
+            else:
+                assert t.goal["type"] in ("direction", "point")
+    assert n > 50
+
+
+def test_same_object_two_instructions_give_disjoint_maps_in_every_category(ds_dir):
+    ds = Dataset(ds_dir)
+    covered = set()
+    for sc in ds.scenes():
+        for o in sc.objects:
+            maps = [(t.part, sc.load_affordance(t) > 0) for t in sc.tasks if t.target == o.id]
+            if any(p1 != p2 and not (m1 & m2).any() for i, (p1, m1) in enumerate(maps) for p2, m2 in maps[i + 1 :]):
+                covered.add(o.category)
+    two_part = {c for c, intents in grammar.CATEGORY_INTENTS.items() if len(set(intents.values())) >= 2}
+    assert two_part == covered, two_part - covered
+
+
+def test_unseen_split_shares_no_instruction_and_no_model_with_training(ds_dir, eval_dir):
+    assert not grammar.all_phrasings(True) & grammar.all_phrasings(False)
+    ds = Dataset(ds_dir)
+    train_instr, train_models = set(), set()
+    for sc in ds.scenes("train"):
+        train_models |= {o.model for o in sc.objects if o.category in objects.CATEGORIES}
+        train_instr |= {t.instruction for t in sc.tasks}
+        assert all(t.object_split == "seen" and t.instruction_split == "seen" for t in sc.tasks)
+    unseen_instr, unseen_models = set(), set()
+    for d in (ds, Dataset(eval_dir)):
+        for sc in d.scenes():
+            unseen_instr |= {t.instruction for t in sc.tasks if t.instruction_split == "unseen"}
+            unseen_models |= {sc.object(t.target).model for t in sc.tasks if t.object_split == "unseen"}
+    assert unseen_instr and unseen_models
+    assert not unseen_instr & train_instr
+    assert not unseen_models & train_models
+
+
+def test_six_evaluation_scenes(eval_dir):
+    ds = Dataset(eval_dir)
+    assert validate(eval_dir) == []
+    ids = ds.scene_ids()
+    assert ids == [f"eval-{k}" for k in range(1, 7)]
+    for k, sc in enumerate(ds.scenes(), start=1):
+        assert len(sc.tasks) == 8
+        want = "unseen" if k >= 4 else "seen"
+        assert {t.object_split for t in sc.tasks} == {want} and {t.instruction_split for t in sc.tasks} == {want}
+        assert sc.raw["source"]["seed"] == synth.EVAL_SEEDS[k]
+
+
+def test_reloaded_scene_renders_the_stored_image_and_is_live(ds_dir, eval_dir):
+    for d in (ds_dir, eval_dir):
+        for sc in list(Dataset(d).scenes())[:3]:
+            live = scene.reload_scene(sc.sim_path)
+            try:
+                rgb, depth, _ = live.render()
+                assert np.abs(rgb.astype(int) - sc.load_rgb()).mean() <= 1.0
+                stored = sc.load_depth()
+                assert np.abs(depth - stored)[stored > 0].max() < 0.002
+                # the live client steps physics; a resting object stays put
+                inst = sc.objects[0].id
+                p0, _ = live.pose(inst)
+                for _ in range(60):
+                    live.p.stepSimulation()
+                assert np.linalg.norm(np.subtract(live.pose(inst)[0], p0)) < 0.01
+            finally:
+                live.close()
+
+
+def test_intrinsics_deproject_the_table_to_z_zero(ds_dir):
+    sc = next(Dataset(ds_dir).scenes())
+    depth = sc.load_depth()
+    table = np.ones_like(depth, bool)
+    for o in sc.objects:
+        table &= ~sc.load_mask(o.id)
+    table &= depth > 0
+    ys, xs = np.nonzero(table)
+    z = depth[ys, xs]
+    pc = np.linalg.solve(sc.camera.K, np.stack([xs, ys, np.ones_like(xs)]).astype(float)) * z
+    pb = sc.camera.cam_to_base[:3, :3] @ pc + sc.camera.cam_to_base[:3, 3:4]
+    assert abs(float(np.median(pb[2]))) < 0.003  # table top at z = 0 (mm depth quantisation, 1-px offsets)
+
+
+def test_sim_json_is_self_contained(ds_dir):
+    spec = json.loads((ds_dir / "scenes" / "000000" / "sim.json").read_text())
+    assert spec["version"] == scene.SPEC_VERSION
+    for b in spec["bodies"]:
+        assert ("urdf" in b) or ("file" in b and "global_scaling" in b)
+        assert len(b["position"]) == 3 and len(b["orientation"]) == 4
+    assert {"eye", "target", "up", "fov_deg", "width", "height"} <= set(spec["camera"])
+    assert {"direction", "color", "distance", "ambient", "diffuse", "specular"} <= set(spec["light"])
+
+
+def test_cli_synth_validate_show(tmp_path):
+    from tests.conftest import iga
+
+    out = tmp_path / "ds"
+    r = iga("data", "synth", "--out", str(out), "--scenes", "2", "--seed", "3", "--size", "160x120", "--workers", "1")
+    assert r.returncode == 0, r.stderr
+    assert "wrote 2 scenes" in r.stdout
+    r = iga("data", "validate", str(out))
+    assert r.returncode == 0 and "2 scenes" in r.stdout
+    r = iga("data", "show", str(out), "--out", str(tmp_path / "sheets"))
+    assert r.returncode == 0, r.stderr
+    import cv2
+
+    sheet = cv2.imread(str(tmp_path / "sheets" / "000000.png"))
+    n_tasks = len(json.loads((out / "scenes/000000/scene.json").read_text())["tasks"])
+    rows = -(-(n_tasks + 1) // 4)
+    assert sheet.shape == (rows * 240, 4 * 320, 3)
+    r = iga("data", "synth", "--out", str(out), "--scenes", "2", "--size", "12x3")
+    assert r.returncode != 0 and "--size" in r.stderr and "Traceback" not in r.stderr
