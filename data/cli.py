@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
         if problems:
             for line in problems[:200]:
                 print(line, file=sys.stderr)
-            more = f" (first 200 shown)" if len(problems) > 200 else ""
+            more = " (first 200 shown)" if len(problems) > 200 else ""
             raise dataset.DatasetError(f"{args.dir}: {len(problems)} problem(s){more}")
         info = dataset.Dataset(args.dir).info()
         print(f"ok: {args.dir}: {sum(info['scenes'].values())} scenes {info['scenes']}, {info['objects']} objects, {info['tasks']} tasks")

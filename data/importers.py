@@ -26,7 +26,14 @@ import cv2
 import numpy as np
 
 from data.dataset import (
-    DatasetError, affordance_png, encode_png, mask_boxes, mask_to_affordance, read_png, write_dataset_json, write_scene,
+    DatasetError,
+    affordance_png,
+    encode_png,
+    mask_boxes,
+    mask_to_affordance,
+    read_png,
+    write_dataset_json,
+    write_scene,
 )
 from data.sim.grammar import DIRECTIONS
 
