@@ -6,38 +6,47 @@ PIP    := $(BIN)/python -m pip
 # constraints.txt pins the versions CI and the benchmarks were run with.
 INSTALL := $(PIP) install -q --disable-pip-version-check -c constraints.txt
 
-.PHONY: test demo lint bench venv clean
+.PHONY: test demo demo-data lint bench venv clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install -q --disable-pip-version-check -U pip "setuptools>=77.0.3,<81" wheel
 
 # One stamp per set of extras: editing pyproject.toml or constraints.txt reinstalls.
-$(VENV)/.stamp-train: pyproject.toml constraints.txt | $(BIN)/python
-	$(INSTALL) -e ".[train,export,dev]"
+$(VENV)/.stamp-train-sim: pyproject.toml constraints.txt | $(BIN)/python
+	$(INSTALL) -e ".[train,export,sim,dev]"
 	touch $@
 
-venv: $(VENV)/.stamp-train
+venv: $(VENV)/.stamp-train-sim
 
-test: $(VENV)/.stamp-train
+test: $(VENV)/.stamp-train-sim
 	$(BIN)/python -m pytest -q
 
-lint: $(VENV)/.stamp-train
+lint: $(VENV)/.stamp-train-sim
 	$(BIN)/ruff check .
 
 DEMO_DIR    ?= demo_out
 DEMO_CONFIG ?= b32
 DEMO_ARGS   ?= data.synth_train=384 data.synth_val=64 train.steps=150 train.eval_every=50 train.ckpt_every=50
 
-# For now the demo runs the stages that exist: synthetic cache -> training -> evaluation summary.
-demo: $(VENV)/.stamp-train
+DEMO_SCENES ?= 300
+
+# The default training set (PyBullet scenes, format v1), the six evaluation scenes and contact
+# sheets. Rerunning resumes: finished scenes are skipped.
+demo-data: $(VENV)/.stamp-train-sim
+	$(BIN)/iga data synth --out $(DEMO_DIR)/data --scenes $(DEMO_SCENES) --seed 0
+	$(BIN)/iga data synth --eval-scenes --out $(DEMO_DIR)/eval_scenes
+	$(BIN)/iga data show $(DEMO_DIR)/data --out $(DEMO_DIR)/data_sheets --max-scenes 8
+
+# For now the demo runs the stages that exist: scenes; synthetic cache -> training -> evaluation summary.
+demo: demo-data $(VENV)/.stamp-train-sim
 	@echo "iga demo: config $(DEMO_CONFIG), $(DEMO_ARGS); a few minutes on 2 cores. Output in $(DEMO_DIR)/"
 	$(BIN)/iga cache synth --config $(DEMO_CONFIG) --out $(DEMO_DIR)/cache --overwrite $(DEMO_ARGS)
 	$(BIN)/iga train --config $(DEMO_CONFIG) --cache $(DEMO_DIR)/cache --workdir $(DEMO_DIR)/run --overwrite $(DEMO_ARGS)
 	$(BIN)/iga eval --run $(DEMO_DIR)/run --cache $(DEMO_DIR)/cache
 	@echo "iga demo: metrics in $(DEMO_DIR)/run/eval.json, TensorBoard events in $(DEMO_DIR)/run/tb (pip install tensorboard to view)"
 
-bench: $(VENV)/.stamp-train
+bench: $(VENV)/.stamp-train-sim
 	$(BIN)/python benchmarks/train_throughput.py
 
 clean:

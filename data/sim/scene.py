@@ -14,10 +14,12 @@ the bytes do not depend on which worker process built it or what it built before
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import math
 import os
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -168,12 +170,31 @@ def _urdf_path(text: str) -> str:
     return str(path)
 
 
-def connect():
-    """A fresh DIRECT (no display) pybullet client."""
-    import pybullet as p
-    from pybullet_utils import bullet_client
+@contextlib.contextmanager
+def _quiet_stdout():
+    """pybullet's C code prints its build time and argv (fds 1 and 2) on import and connect."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = [os.dup(1), os.dup(2)]
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in (*saved, devnull):
+            os.close(fd)
 
-    return bullet_client.BulletClient(connection_mode=p.DIRECT)
+
+def connect():
+    """A fresh DIRECT (no display, CPU TinyRenderer) pybullet client."""
+    with _quiet_stdout():
+        import pybullet as p
+        from pybullet_utils import bullet_client
+
+        return bullet_client.BulletClient(connection_mode=p.DIRECT)
 
 
 def _reset_world(pb, spec: dict) -> None:
