@@ -212,14 +212,20 @@ def read_png(path: Path, channels: int) -> np.ndarray:
     return img
 
 
-def encode_png(img: np.ndarray, *, rgb: bool = False) -> bytes:
-    """PNG bytes of a uint8/uint16 [H, W] or RGB [H, W, 3] array (deterministic, level 3)."""
+def encode_png(img: np.ndarray, *, rgb: bool = False, smooth: bool | None = None) -> bytes:
+    """PNG bytes of a uint8/uint16 [H, W] or RGB [H, W, 3] array (deterministic).
+
+    Photos and depth (`smooth`, default for 3 channels) use the UP filter at level 3; masks and
+    maps, mostly zeros, use no filter at level 1, which encodes twice as fast at the same size.
+    """
     img = np.ascontiguousarray(img)
     if img.dtype == bool:
         img = img.astype(np.uint8) * 255
     if rgb:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    smooth = img.ndim == 3 if smooth is None else smooth
+    params = [cv2.IMWRITE_PNG_COMPRESSION, 3, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP] if smooth else [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+    ok, buf = cv2.imencode(".png", img, params)
     if not ok:
         raise DatasetError(f"could not encode a PNG of shape {img.shape} {img.dtype}")
     return buf.tobytes()
@@ -247,8 +253,13 @@ def mask_to_affordance(mask: np.ndarray, sigma_frac: float = 0.35) -> np.ndarray
     if area == 0:
         raise DatasetError("cannot derive an affordance map from an empty mask")
     sigma = max(1.0, sigma_frac * float(np.sqrt(area / np.pi)))
-    blur = cv2.GaussianBlur(m.astype(np.float32), (0, 0), sigma, borderType=cv2.BORDER_CONSTANT)
-    a = blur * m
+    # Blur only the mask's bounding box: outside it M is zero, so with a zero border the values
+    # inside M are the same as blurring the whole image, at a fraction of the cost.
+    ys, xs = np.nonzero(m)
+    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+    crop = m[y0:y1, x0:x1]
+    a = np.zeros(m.shape, np.float32)
+    a[y0:y1, x0:x1] = cv2.GaussianBlur(crop.astype(np.float32), (0, 0), sigma, borderType=cv2.BORDER_CONSTANT) * crop
     if a.sum() <= 0:  # a 1-px sliver can blur to nothing representable
         a = m.astype(np.float32)
     return (a / a.sum()).astype(np.float32)
@@ -519,7 +530,9 @@ def _validate_scene(d: Path, sid: str, split: str, scene_val, check_images: bool
         if o["id"] in parts_of:
             problems.append(f"{f}: objects[{i}].id: duplicate object id {o['id']}")
         parts_of[o["id"]] = set(o["parts"])
-        check(f"objects[{i}].mask", o["mask"])
+        m = check(f"objects[{i}].mask", o["mask"])
+        if m is not None and not m.any():
+            problems.append(f"{d / o['mask']}: objects[{i}].mask: mask is empty (all zero)")
         for pname, pfile in o["parts"].items():
             if not _SAFE.match(pname):
                 problems.append(f"{f}: objects[{i}].parts: part name {pname!r} is not a plain name")

@@ -473,7 +473,7 @@ def generate(scene_id: str, split: str, rng: np.random.Generator, cfg: SceneConf
     cam = intrinsics(spec["camera"])
     obj_ids, link_ids = decode_seg(seg)
     min_px = max(cfg.min_part_px, int(cfg.min_part_frac * cfg.width * cfg.height))
-    images = {"rgb.png": encode_png(rgb, rgb=True), "depth.png": encode_png(np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16))}
+    images = {"rgb.png": encode_png(rgb, rgb=True), "depth.png": encode_png(np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16), smooth=True)}
     objects_json, labeled, part_masks = [], [], {}
     for b in spec["bodies"]:
         mask = obj_ids == uids[b["instance"]]
