@@ -145,7 +145,7 @@ def test_validate_names_each_problem(labelme_ds, tmp_path):
     assert "img0/mask_1_handle.png" in p and "objects[0].parts.handle" in p and "missing" in p
 
     size = _break(labelme_ds, tmp_path, "size")
-    cv2.imwrite(str(size / "scenes/img0" / mug["mask"]), np.zeros((H // 2, W), np.uint8))
+    cv2.imwrite(str(size / "scenes/img0" / mug["mask"]), np.full((H // 2, W), 255, np.uint8))
     (p,) = validate(size)
     assert "img0/mask_1.png" in p and "objects[0].mask" in p and "128x48" in p and "128x96" in p
 
