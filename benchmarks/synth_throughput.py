@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import statistics
 import tempfile
@@ -31,6 +32,13 @@ def _bytes_by_kind(root: Path) -> dict[str, float]:
     return {k: v / len(scenes) for k, v in sorted(kinds.items())}
 
 
+def _cpu() -> float:
+    import resource
+
+    a, b = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", type=int, default=40)
@@ -42,17 +50,22 @@ def main() -> None:
     from data.sim import scene, synth
 
     tmp = Path(tempfile.mkdtemp(prefix="iga-synth-bench-"))
-    res: dict = {"size": "640x480", "scenes": args.scenes}
+    res: dict = {"size": "640x480", "scenes": args.scenes, "load_average_at_start": os.getloadavg()}
     try:
         for workers in (1, 2):
-            rates = []
+            rates, cpu = [], []
             for r in range(args.repeats):
                 out = tmp / f"w{workers}-{r}"
                 t = time.perf_counter()
+                c0 = _cpu()
                 synth.synthesize(out, scenes=args.scenes, seed=r, workers=workers, width=640, height=480)
                 rates.append(args.scenes / (time.perf_counter() - t))
+                cpu.append((_cpu() - c0) / args.scenes)
                 if r < args.repeats - 1 or workers == 1:
                     shutil.rmtree(out)
+            # CPU seconds per scene (this process and its reaped workers) is what the shared
+            # machine's load does not distort much; 2 / cpu_s is the rate on 2 idle cores.
+            res[f"cpu_s_per_scene_{workers}w"] = statistics.median(cpu)
             res[f"scenes_per_s_{workers}w"] = statistics.median(rates)
             res[f"scenes_per_s_{workers}w_all"] = rates
         keep = tmp / f"w2-{args.repeats - 1}"
@@ -84,8 +97,10 @@ def main() -> None:
         shutil.rmtree(tmp, ignore_errors=True)
     print(json.dumps(res, indent=2, default=float))
     print()
+    print(f"load average at start: {res['load_average_at_start']}")
     print(f"| scenes/s, 1 worker | {res['scenes_per_s_1w']:.1f} |")
     print(f"| scenes/s, 2 workers | {res['scenes_per_s_2w']:.1f} (x{res['scenes_per_s_2w'] / res['scenes_per_s_1w']:.2f}) |")
+    print(f"| CPU s per scene, 1 / 2 workers | {res['cpu_s_per_scene_1w']:.3f} / {res['cpu_s_per_scene_2w']:.3f} (2 idle cores: ~{2 / res['cpu_s_per_scene_2w']:.1f} scenes/s) |")
     print(f"| one render call (RGB-D + seg) | {res['render_ms_median']:.0f} ms |")
     print(f"| bytes per scene | {res['bytes_per_scene'] / 1e3:.0f} kB ({', '.join(f'{k} {v / 1e3:.0f} kB' for k, v in res['bytes_per_scene_by_kind'].items())}) |")
     print(f"| tasks per scene | {res['tasks_per_scene']:.1f} |")
