@@ -247,3 +247,32 @@ def test_cli_synth_validate_show(tmp_path):
     assert sheet.shape == (rows * 240, 4 * 320, 3)
     r = iga("data", "synth", "--out", str(out), "--scenes", "2", "--size", "12x3")
     assert r.returncode != 0 and "--size" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.slow
+def test_killed_synth_resumes_to_the_same_bytes(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from tests.conftest import ROOT
+
+    ref, out = tmp_path / "ref", tmp_path / "killed"
+    args = ["--scenes", "16", "--seed", "4", "--size", "160x120", "--workers", "2"]
+    cmd = [sys.executable, "-m", "iga_jax.cli", "data", "synth", "--out"]
+    proc = subprocess.Popen([*cmd, str(out), *args], cwd=ROOT, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list((out / "scenes").glob("0*"))) < 3:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)  # the workers too, mid-scene
+    proc.wait()
+    assert not (out / "dataset.json").exists()
+    done = len(list((out / "scenes").glob("0*")))
+    assert 3 <= done < 16
+    r = subprocess.run([*cmd, str(out), *args], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert f"({done} already there)" in r.stdout
+    synth.synthesize(ref, scenes=16, seed=4, workers=1, width=W, height=H)
+    assert _digest(out) == _digest(ref)

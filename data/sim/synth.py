@@ -111,6 +111,10 @@ def synthesize(out: str | os.PathLike, *, scenes: int, seed: int = 0, workers: i
         jobs = [(str(out), seed, i, split, cfg) for i, split in enumerate(plan(scenes, val_frac, test_frac))]
         fn = _job
     _check_args(out, args, overwrite)
+    for stale in (out / "scenes").glob(".tmp-*"):  # half-written scenes of a killed run
+        import shutil
+
+        shutil.rmtree(stale, ignore_errors=True)
     from tqdm import tqdm
 
     results = []
