@@ -276,3 +276,13 @@ def test_killed_synth_resumes_to_the_same_bytes(tmp_path):
     assert f"({done} already there)" in r.stdout
     synth.synthesize(ref, scenes=16, seed=4, workers=1, width=W, height=H)
     assert _digest(out) == _digest(ref)
+
+
+def test_eval_scene_in_memory_matches_the_written_one(eval_dir):
+    from data.sim import eval_scene
+
+    sc, images, spec = eval_scene(5, tasks=8, width=W, height=H)
+    stored = eval_dir / "scenes" / "eval-5"
+    assert images["rgb.png"] == (stored / "rgb.png").read_bytes()
+    assert sc["tasks"] == json.loads((stored / "scene.json").read_text())["tasks"]
+    assert spec == json.loads((stored / "sim.json").read_text())

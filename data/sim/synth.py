@@ -63,16 +63,24 @@ def _client():
     return _PB
 
 
+def eval_scene(k: int, tasks: int = 20, width: int = 640, height: int = 480, pb=None) -> tuple[dict, dict[str, bytes], dict]:
+    """Evaluation scene k (1-6) in memory: (scene.json dict, {file: PNG bytes}, sim spec)."""
+    if k not in EVAL_SEEDS:
+        raise DatasetError(f"evaluation scene: expected 1-6, found {k}")
+    cfg = dataclasses.replace(scene_lib.SceneConfig(width=width, height=height), targets=EVAL_TARGETS)
+    unseen = k >= 4
+    sc, images, spec = scene_lib.generate(f"eval-{k}", "test", np.random.default_rng(EVAL_SEEDS[k]), cfg, unseen_objects=unseen, unseen_instructions=unseen, n_tasks=tasks, pb=pb)
+    sc["source"] = {"generator": "iga data synth --eval-scenes", "eval_scene": k, "seed": EVAL_SEEDS[k], "seen": not unseen}
+    return sc, images, spec
+
+
 def _eval_job(args: tuple) -> tuple[str, str, int]:
     out, k, n_tasks, cfg_dict = args
     sid = f"eval-{k}"
     scenes_dir = Path(out) / "scenes"
     if scene_complete(scenes_dir, sid):
         return sid, "test", -1
-    cfg = dataclasses.replace(scene_lib.SceneConfig(**cfg_dict), targets=EVAL_TARGETS)
-    unseen = k >= 4
-    sc, images, spec = scene_lib.generate(sid, "test", np.random.default_rng(EVAL_SEEDS[k]), cfg, unseen_objects=unseen, unseen_instructions=unseen, n_tasks=n_tasks, pb=_client())
-    sc["source"] = {"generator": "iga data synth --eval-scenes", "eval_scene": k, "seed": EVAL_SEEDS[k], "seen": not unseen}
+    sc, images, spec = eval_scene(k, n_tasks, cfg_dict["width"], cfg_dict["height"], pb=_client())
     write_scene(scenes_dir, sc, images, {"sim.json": spec})
     return sid, "test", sum(len(v) for v in images.values())
 
