@@ -32,19 +32,13 @@ import cv2
 import numpy as np
 
 from iga_jax import io
-from iga_jax.errors import IgaError
+from iga_jax.errors import DatasetError
 
 FORMAT = "iga-dataset"
 VERSION = 1
 SPLITS = ("train", "val", "test")
 SCHEMA_PATH = Path(__file__).with_name("schema") / "dataset-v1.schema.json"
 DEPTH_UNIT_M = 0.001
-
-
-class DatasetError(IgaError):
-    """A dataset that is missing, of another format, or fails validation."""
-
-    exit_code = 3
 
 
 # ---------------------------------------------------------------- records

@@ -24,6 +24,12 @@ class ConfigError(IgaError):
     exit_code = 2
 
 
+class DatasetError(IgaError):
+    """A dataset (format v1) that is missing, of another format, or fails validation; bad importer input."""
+
+    exit_code = 3
+
+
 class CacheError(IgaError):
     """A feature cache that is missing, foreign, corrupt or of the wrong shape."""
 
