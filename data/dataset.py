@@ -428,7 +428,10 @@ def write_dataset_json(root: Path, splits: dict[str, list[str]], **meta: Any) ->
 
 @lru_cache(maxsize=1)
 def _validators():
-    import jsonschema
+    try:
+        import jsonschema
+    except ImportError:
+        raise DatasetError("validation needs the jsonschema package: pip install -c constraints.txt -e '.[train]'") from None
 
     schema = json.loads(SCHEMA_PATH.read_text())
     scene_schema = {**schema["$defs"]["scene"], "$defs": schema["$defs"]}
