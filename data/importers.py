@@ -29,6 +29,7 @@ from data.dataset import (
     DatasetError,
     affordance_png,
     encode_png,
+    mask_axis,
     mask_boxes,
     mask_to_affordance,
     read_png,
@@ -83,6 +84,12 @@ def _goal(value, where: str) -> dict | None:
     if m:
         return {"type": "pixel", "pixel": [float(m.group(1)), float(m.group(2))]}
     raise DatasetError(f"{where}: goal: expected one of {list(DIRECTIONS)} or 'u,v' pixels, found {s!r}")
+
+
+def _axis(region: np.ndarray) -> dict:
+    """The grasp region's principal axis in the image (no 3-D axis without a simulator)."""
+    c, ang = mask_axis(region)
+    return {"image_center": c, "image_angle_deg": ang}
 
 
 def _affordance_from(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -196,6 +203,8 @@ def import_folder(src: str | Path, out: str | Path, *, overwrite: bool = False) 
             tid = f"t{k:02d}"
             files[f"affordance_{tid}.png"] = encode_png(amap)
             task = {"id": tid, "instruction": r["instruction"], "action": r["action"], "target": o["id"], "part": part, "affordance": f"affordance_{tid}.png", "split": _task_split(r, where)}
+            if r["action"] == "grasp":
+                task["axis"] = _axis(region)
             goal = _goal(r.get("goal"), where)
             if r["action"] == "push" and goal is None:
                 raise DatasetError(f"{where}: goal: a push needs a goal (a direction or 'u,v' pixels)")
@@ -352,6 +361,8 @@ def import_labelme(src: str | Path, out: str | Path, *, overwrite: bool = False)
             task = {"id": tid, "instruction": r["instruction"], "action": r["action"], "target": o["id"], "affordance": f"affordance_{tid}.png", "split": _task_split(r, where)}
             if part:
                 task["part"] = part
+            if r["action"] == "grasp":
+                task["axis"] = _axis(region)
             goal = _goal(r.get("goal"), where)
             if r["action"] == "push" and goal is None:
                 raise DatasetError(f"{where}: goal: a push needs a goal (a direction or 'u,v' pixels)")

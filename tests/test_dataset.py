@@ -82,6 +82,7 @@ def test_labelme_round_trip(labelme_ds):
     assert set(tasks) == {"pick up the mug with hot coffee", "push the mug to the left", "hand me the knife safely"}
     grasp, push = tasks["pick up the mug with hot coffee"], tasks["push the mug to the left"]
     assert grasp.target == mug.id and grasp.part == "handle" and grasp.action == "grasp"
+    assert grasp.axis["image_angle_deg"] == pytest.approx(-90.0, abs=1e-6)  # the handle polygon is upright
     assert push.goal == {"type": "direction", "name": "left", "vector": [0.0, 1.0, 0.0]}
     assert tasks["hand me the knife safely"].instruction_split == "unseen"
     a = sc.load_affordance(grasp)
