@@ -141,9 +141,13 @@ def controller_latency(work: Path, runs: int) -> dict:
         cam = inputs.load_camera(frame["camera"])
         depth = inputs.load_depth(frame["depth"], cam.depth_scale)
         stages: dict[str, list[float]] = {}
+        cpu_ms = []
         for i in range(runs + 1):
+            c0 = time.process_time()
             r = control(perception, rgb, "pick up the mug by its handle", depth=depth, camera=cam)
+            c1 = time.process_time()
             if i:  # the first call warms onnxruntime's allocations
+                cpu_ms.append((c1 - c0) * 1e3)
                 for k, v in r["timings_ms"].items():
                     stages.setdefault(k, []).append(v)
         # Cold: the whole `iga control` process, imports and bundle hashing included.
@@ -159,6 +163,9 @@ def controller_latency(work: Path, runs: int) -> dict:
             "files": files,
             "bundle_bytes": sum(files.values()),
             "warm_ms": {k: statistics.median(v) for k, v in stages.items()},
+            # CPU time of all threads per call: load inflates wall time, much less CPU time. On 2
+            # idle cores the wall time lies between cpu/2 (perfect 2-thread scaling) and cpu.
+            "cpu_ms_per_call": statistics.median(cpu_ms),
             "cold_process_ms": statistics.median(cold),
             "cold_stages_ms": act["timings_ms"],
             "parity": {"vision": perception.card["vision"]["parity"], "decoder": perception.card["decoder"]["parity"],
@@ -214,6 +221,7 @@ def main() -> None:
     print("|---|" + "---|" * len(c))
     for s in stages:
         print(f"| {s} | " + " | ".join(f"{c[k]['warm_ms'].get(s, 0):.1f}" for k in c) + " |")
+    print("| CPU time per warm call (all threads) | " + " | ".join(f"{c[k]['cpu_ms_per_call']:.0f}" for k in c) + " |")
     print("| cold `iga control` process | " + " | ".join(f"{c[k]['cold_process_ms']:.0f}" for k in c) + " |")
     print("| of which bundle hash + load | " + " | ".join(f"{c[k]['cold_stages_ms']['bundle_load']:.0f}" for k in c) + " |")
     print("| bundle size (MB) | " + " | ".join(f"{c[k]['bundle_bytes'] / 1e6:.1f}" for k in c) + " |")
