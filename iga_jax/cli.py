@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "data": ("data.cli", "datasets: validate | import | synth | show"),
     "export": ("export.cli", "export a run as an ONNX bundle for the robot (decoder, vision, text, model card)"),
     "control": ("deploy.cli", "run the onnxruntime controller: image + instruction -> grasp or push action.json"),
+    "serve": ("deploy.cli_serve", "serve the controller over HTTP/JSON (POST /v1/act), bundle loaded once"),
     "calibrate": ("deploy.cli_calibrate", "camera calibration: handeye (ChArUco, eye-to-hand) -> camera-to-base extrinsics"),
 }
 

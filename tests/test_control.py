@@ -271,3 +271,50 @@ def test_ur5_dry_run_prints_the_waypoints(table_bundle, frame, tmp_path):
     # 2-D actions cannot drive a robot: a clear error, not a crash.
     r = control(table_bundle, frame, tmp_path / "b.json", "--robot", "ur5", "--dry-run")
     assert "3-D action" in one_line_error(r, 2)
+
+
+def test_serve_over_http(table_bundle, frame, tmp_path):
+    import base64
+    import urllib.error
+    import urllib.request
+
+    safety = tmp_path / "safety.json"
+    safety.write_text(json.dumps({"workspace": {"x": [0.5, 0.9], "y": [-0.2, 0.2], "z": [0.0, 0.3]}}))
+    proc = subprocess.Popen([sys.executable, "-m", "iga_jax.cli", "serve", "--bundle", str(table_bundle), "--camera", frame["camera"],
+                             "--port", "0"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        url = json.loads(proc.stdout.readline())["listening"]
+
+        def post(body):
+            req = urllib.request.Request(f"{url}/v1/act", data=json.dumps(body).encode(), headers={"Content-Type": "application/json"})
+            try:
+                with urllib.request.urlopen(req, timeout=60) as r:
+                    return r.status, json.loads(r.read())
+            except urllib.error.HTTPError as e:
+                return e.code, json.loads(e.read())
+
+        rgb = base64.b64encode(open(frame["rgb"], "rb").read()).decode()
+        depth = base64.b64encode(open(frame["depth"], "rb").read()).decode()
+        code, a = post({"rgb_png": rgb, "instruction": GRASP, "scene": json.loads(open(frame["scene"]).read())})
+        assert code == 200 and a["mode"] == "2d" and a["action"]["primitive"] == "grasp" and a["target"]["source"] == "scene"
+        code, a = post({"rgb_png": rgb, "depth_png": depth, "instruction": GRASP})
+        assert code == 200 and a["mode"] == "3d" and a["action"]["position"][2] == pytest.approx(0.03, abs=1e-6)
+        code, e = post({"rgb_png": rgb, "instruction": ""})
+        assert code == 422 and e["exit_code"] == 12
+        code, e = post({"rgb_png": "!!", "instruction": GRASP})
+        assert code == 422 and e["exit_code"] == 10
+        with urllib.request.urlopen(f"{url}/v1/health", timeout=10) as r:
+            assert json.loads(r.read())["step"] == 10
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+    # A server with a workspace that excludes the target refuses with 409.
+    proc = subprocess.Popen([sys.executable, "-m", "iga_jax.cli", "serve", "--bundle", str(table_bundle), "--camera", frame["camera"],
+                             "--safety", str(safety), "--port", "0"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        url = json.loads(proc.stdout.readline())["listening"]
+        code, e = post({"rgb_png": rgb, "depth_png": depth, "instruction": GRASP})
+        assert code == 409 and e["exit_code"] == 3 and "outside the workspace" in e["error"]
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
