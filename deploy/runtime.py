@@ -32,6 +32,22 @@ def _session(path: Path, threads: int | None):
         raise BundleError(f"{path}: onnxruntime cannot load it ({str(e).splitlines()[0]})") from None
 
 
+def _check_io(sess, path: Path, inputs: dict[str, list], outputs: dict[str, list]) -> None:
+    """The ONNX file's tensor names and shapes agree with the card.
+
+    Only dimensions the file fixes are compared: exporters leave some symbolic (the batch, and
+    every output dim of an OWL-ViT traced with interpolated position embeddings).
+    """
+    for kind, declared, args in (("input", inputs, sess.get_inputs()), ("output", outputs, sess.get_outputs())):
+        actual = {a.name: list(a.shape) for a in args}
+        for name, shape in declared.items():
+            if name not in actual:
+                raise BundleError(f"{path}: model_card.json names {kind} {name!r}, the ONNX file has {sorted(actual)} (mismatched bundle)")
+            have = actual[name]
+            if len(have) != len(shape) or any(isinstance(a, int) and a != d for a, d in zip(have, shape, strict=True)):
+                raise BundleError(f"{path}: {kind} {name!r} is {have} in the ONNX file, {shape} in model_card.json (mismatched bundle)")
+
+
 def _key(s: str) -> str:
     return " ".join(s.lower().split())
 
@@ -96,8 +112,11 @@ class Perception:
         pp = c["vision"]["preprocessing"]
         self.mean = np.asarray(pp["mean"], np.float32)
         self.std = np.asarray(pp["std"], np.float32)
-        self.vision = _session(self.root / c["vision"]["file"], threads)
-        self.decoder = _session(self.root / c["decoder"]["file"], threads)
+        v, d = c["vision"], c["decoder"]
+        self.vision = _session(self.root / v["file"], threads)
+        _check_io(self.vision, self.root / v["file"], {v["input_name"]: v["input_shape"]}, {v["output_name"]: v["output_shape"]})
+        self.decoder = _session(self.root / d["file"], threads)
+        _check_io(self.decoder, self.root / d["file"], d["inputs"], d["outputs"])
         text = c["text"]
         self.text_kind = text["kind"]
         self.text = TextTable(self.root / text["file"]) if text["kind"] == "table" else TextOnnx(self.root, text, threads)
@@ -116,7 +135,12 @@ class Perception:
 
     def vision_features(self, pixels: np.ndarray) -> np.ndarray:
         e = self.vision_entry
-        return self.vision.run([e["output_name"]], {e["input_name"]: pixels})[0]
+        feats = self.vision.run([e["output_name"]], {e["input_name"]: pixels})[0]
+        want = self.decoder_entry["inputs"][self.decoder_entry["input_names"][0]][1:]
+        if list(feats.shape[1:]) != list(want):
+            # The tower's output dims can be symbolic in the file, so this is the first point to see them.
+            raise BundleError(f"bundle {self.root}: vision.onnx gave features {list(feats.shape[1:])}, decoder.onnx expects {want}")
+        return feats
 
     def text_embedding(self, instruction: str) -> np.ndarray:
         return np.asarray(self.text(instruction), np.float32)

@@ -49,6 +49,7 @@ def test_card_records_what_the_robot_needs(table_bundle):
     assert card["decoder"]["inputs"]["vision"] == ["B", 8, 8, 32]
     assert card["vision"]["preprocessing"]["mean"] == list(preprocess.CLIP_MEAN)
     assert card["training"]["config"]["name"] == "tiny" and card["step"] == 10
+    assert 0 <= card["metrics"]["val"]["top1_hit"] <= 1  # RUN/eval.json
     assert card["encoders"]["vision"]["output_shape"] == [8, 8, 32]
     for part in ("decoder", "vision"):
         assert card[part]["parity"]["batch1"] <= 1e-4 and card[part]["parity"]["batch4"] <= 1e-4
@@ -216,6 +217,13 @@ def test_tampered_and_mismatched_bundles(table_bundle, frame, tmp_path):
     assert "mismatched bundle" in one_line_error(control(b, frame, tmp_path / "a.json"), 8)
     (b / "instructions.npz").unlink()
     assert "missing" in one_line_error(control(b, frame, tmp_path / "a.json"), 8)
+    # A card edited to another input size than vision.onnx was exported at.
+    shutil.rmtree(b)
+    shutil.copytree(table_bundle, b)
+    card = json.loads((b / "model_card.json").read_text())
+    card["vision"]["input_size"], card["vision"]["input_shape"] = 256, ["B", 3, 256, 256]
+    (b / "model_card.json").write_text(json.dumps(card))
+    assert "in the ONNX file" in one_line_error(control(b, frame, tmp_path / "a.json"), 8)
 
 
 def test_intrinsics_that_do_not_match_the_image(table_bundle, frame, tmp_path):
