@@ -135,6 +135,24 @@ class TrainConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class EncoderConfig:
+    """The frozen encoders `iga cache build` runs (specs: see iga_jax/encoders/__init__.py)."""
+
+    vision: str = "owlvit:google/owlvit-base-patch32"  # vision encoder spec: owlvit:<hub-id-or-dir> | owlvit-random:<variant>
+    text: str = "use:https://tfhub.dev/google/universal-sentence-encoder/4"  # text encoder spec: use:<handle-or-dir> | minilm
+    image_size: int = 0  # square input size in px (0: the checkpoint's own, 768 for B/32; 384 gives a 12x12 grid)
+    threads: int = 2  # torch CPU threads for the encoders
+    batch: int = 4  # images per vision forward pass in `iga cache build`
+
+    def __post_init__(self):
+        if self.image_size < 0 or self.threads <= 0 or self.batch <= 0:
+            raise ConfigError(
+                f"encoders: expected image_size >= 0, threads > 0 and batch > 0, found "
+                f"{self.image_size}, {self.threads}, {self.batch}"
+            )
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     """A complete experiment: model, data and training."""
 
@@ -142,6 +160,7 @@ class Config:
     model: ModelConfig = ModelConfig()  # the decoder
     data: DataConfig = DataConfig()  # the feature cache and the synthetic task
     train: TrainConfig = TrainConfig()  # optimisation and bookkeeping
+    encoders: EncoderConfig = EncoderConfig()  # the frozen encoders the cache builder runs
 
 
 def _tiny() -> Config:
@@ -163,6 +182,8 @@ def _tiny() -> Config:
             batch_size=16, steps=300, lr=3e-3, warmup_steps=20, log_every=10, eval_every=100,
             ckpt_every=100, eval_batch=64, eval_images=2,
         ),
+        # An 8x8x32 random OWL-ViT matches the decoder; MiniLM needs model.text_dim=384.
+        encoders=EncoderConfig(vision="owlvit-random:tiny", text="minilm"),
     )
 
 
@@ -182,7 +203,21 @@ def _b16() -> Config:
     )
 
 
-REGISTRY: dict[str, typing.Callable[[], Config]] = {"tiny": _tiny, "b32": _b32, "b16": _b16}
+def _demo() -> Config:
+    # The embedded default: a small random-weight OWL-ViT (24x24x128 at 768 px, generated from
+    # a seed on first use; no pretrained vision weights exist offline) and the real MiniLM (384-d).
+    # `iga cache build --vision owlvit:google/owlvit-base-patch32` with --config b32 switches to
+    # real OWL-ViT weights.
+    return Config(
+        name="demo",
+        model=ModelConfig(feat_hw=24, feat_dim=128, text_dim=384, stem_width=128, widths=(128, 64, 32, 32)),
+        data=DataConfig(shard_size=128),
+        train=TrainConfig(batch_size=16, steps=600, lr=2e-3, warmup_steps=50, eval_every=200, ckpt_every=200),
+        encoders=EncoderConfig(vision="owlvit-random:demo", text="minilm", image_size=768, batch=8),
+    )
+
+
+REGISTRY: dict[str, typing.Callable[[], Config]] = {"tiny": _tiny, "b32": _b32, "b16": _b16, "demo": _demo}
 
 
 def names() -> list[str]:
@@ -203,7 +238,7 @@ def get_config(name: str, overrides: Sequence[str] = ()) -> Config:
 
 # --- overrides -------------------------------------------------------------------------------
 
-_SECTIONS = {"model": ModelConfig, "data": DataConfig, "train": TrainConfig}
+_SECTIONS = {"model": ModelConfig, "data": DataConfig, "train": TrainConfig, "encoders": EncoderConfig}
 
 
 def all_fields() -> list[str]:

@@ -40,3 +40,15 @@ class TrainingDiverged(IgaError):
     """A non-finite loss; the last good checkpoint is kept."""
 
     exit_code = 6
+
+
+class InputError(IgaError):
+    """An input file or array that cannot be used: missing, corrupt, wrong dtype or channels."""
+
+    exit_code = 3
+
+
+class EncoderError(IgaError):
+    """An unknown encoder spec, or weights that cannot be found or loaded (e.g. offline)."""
+
+    exit_code = 7
