@@ -18,7 +18,7 @@ from iga_jax.errors import ConfigError, IgaError
 COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("train.cli", "train the decoder on a feature cache"),
     "eval": ("train.cli_eval", "evaluate a run on a feature cache; writes RUN/eval.json"),
-    "cache": ("data.cli_cache", "feature caches: synth | verify | info"),
+    "cache": ("data.cli_cache", "feature caches: build | merge | synth | verify | info"),
 }
 
 

@@ -137,6 +137,9 @@ class CacheWriter:
             self.sample_ids = set()
         self._text_rows = {s: i for i, s in enumerate(self._instructions)}
 
+    def has_instruction(self, instruction: str) -> bool:
+        return instruction in self._text_rows
+
     def text_row(self, instruction: str, embedding: np.ndarray) -> int:
         """Row of `instruction` in the text table, adding it (once) if new."""
         row = self._text_rows.get(instruction)

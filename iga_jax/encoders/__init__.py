@@ -39,8 +39,16 @@ class VisionEncoder(Protocol):
     grid: tuple[int, int, int]  # (h, w, Dv) of the dense map
     fingerprint: dict[str, Any]
 
+    def pixels(self, images: list[np.ndarray]) -> np.ndarray:
+        """uint8 RGB [H, W, 3] images (any sizes) -> model input [N, 3, S, S] float32."""
+        ...
+
+    def encode_pixels(self, pixels: np.ndarray) -> np.ndarray:
+        """Model input -> [N, h, w, Dv] float32."""
+        ...
+
     def encode(self, images: list[np.ndarray]) -> np.ndarray:
-        """uint8 RGB [H, W, 3] images (any sizes) -> [N, h, w, Dv] float32."""
+        """uint8 RGB [H, W, 3] images (any sizes) -> [N, h, w, Dv] float32 (pixels, then encode_pixels)."""
         ...
 
 

@@ -149,9 +149,13 @@ class OwlViTEncoder:
             feats, _ = self.model.image_embedder(pixel_values=torch.from_numpy(pixels), interpolate_pos_encoding=self.interpolate)
         return feats.numpy()
 
+    def pixels(self, images: list[np.ndarray]) -> np.ndarray:
+        """uint8 RGB [H, W, 3] images (any sizes) -> [N, 3, S, S] float32 (numpy; the builder overlaps it)."""
+        return preprocess.owlvit_pixels_batch(images, self.image_size)
+
     def encode(self, images: list[np.ndarray]) -> np.ndarray:
         """uint8 RGB [H, W, 3] images (any sizes) -> [N, h, w, Dv] float32."""
-        return self.encode_pixels(preprocess.owlvit_pixels_batch(images, self.image_size))
+        return self.encode_pixels(self.pixels(images))
 
 
 def build_random(out: Path, variant: str, seed: int = 0) -> Path:
