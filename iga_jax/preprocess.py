@@ -97,12 +97,17 @@ def _resample_axis(img: np.ndarray, out_size: int, axis: int) -> np.ndarray:
 
 def resize_bicubic(rgb: np.ndarray, height: int, width: int) -> np.ndarray:
     """Pillow's `Image.resize((width, height), BICUBIC)` on a uint8 [H, W, C] array, bit-exact."""
+    h0, w0 = rgb.shape[:2]
+    # Each pass runs only when its size changes. The order matters (the intermediate is rounded
+    # to uint8): Pillow >= 13 (python-pillow/Pillow#9549) runs the vertical pass first when the
+    # height shrinks by more than twice what the width does, otherwise horizontal first.
+    # tests/test_preprocess.py pins both sides of that rule against Pillow itself.
+    vertical_first = height < h0 and (h0 - height) > 2 * (w0 - width)
+    passes = [(height, 0), (width, 1)] if vertical_first else [(width, 1), (height, 0)]
     out = rgb
-    # Pillow does the horizontal pass first, then the vertical one, each only when the size changes.
-    if width != rgb.shape[1]:
-        out = _resample_axis(out, width, axis=1)
-    if height != rgb.shape[0]:
-        out = _resample_axis(out, height, axis=0)
+    for size, axis in passes:
+        if size != out.shape[axis]:
+            out = _resample_axis(out, size, axis=axis)
     return out
 
 

@@ -196,15 +196,18 @@ def test_refusals_other_fingerprint(built, dataset, encs, env, tmp_path):
     # Training with a config that expects other dims is refused before the run dir is made.
     msg = _one_line_error(iga("train", "--config", "b32", "--cache", str(built), "--workdir", str(tmp_path / "run"), env=env))
     assert "expects (24, 24, 768)" in msg and "(8, 8, 32)" in msg and not (tmp_path / "run").exists()
-    msg = _one_line_error(iga("train", "--config", "tiny", "--cache", str(built), "--workdir", str(tmp_path / "run"), env=env))
-    assert "text embedding size" in msg and "384" in msg
 
 
-def test_trains_on_built_cache(built, tmp_path, env):
-    r = iga("train", *TINY, "--cache", str(built), "--workdir", str(tmp_path / "run"), "train.steps=4", "train.batch_size=4",
-            "train.eval_every=0", "train.progress=false", env=env)
-    assert r.returncode == 0, r.stderr
+def test_trains_on_built_cache(built, tmp_path):
+    from iga_jax import config
+    from iga_jax.errors import CacheError
+    from train.trainer import train
+
+    cfg = config.get_config("tiny", ["model.text_dim=384", "train.steps=3", "train.batch_size=4", "train.eval_every=0", "train.progress=false"])
+    train(cfg, tmp_path / "run", built)
     assert json.loads((tmp_path / "run" / "cache.json").read_text())["encoders"]["vision"]["name"] == "owlvit-random:tiny"
+    with pytest.raises(CacheError, match="text embedding size: the config 'tiny' expects 16, the cache holds 384"):
+        train(config.get_config("tiny"), tmp_path / "run2", built)
 
 
 def test_bad_records_and_specs(dataset, encs, env, tmp_path):
