@@ -13,8 +13,10 @@ $(BIN)/python:
 	$(PIP) install -q --disable-pip-version-check -U pip "setuptools>=77.0.3,<81" wheel
 
 # One stamp per set of extras: editing pyproject.toml or constraints.txt reinstalls.
+# [encoders] brings torch (CPU), transformers, tensorflow + tensorflow-hub and MiniLM: the cache
+# builder and its tests need them. setuptools is pinned again because torch would upgrade it.
 $(VENV)/.stamp-train: pyproject.toml constraints.txt | $(BIN)/python
-	$(INSTALL) -e ".[train,export,dev]"
+	$(INSTALL) -e ".[train,export,encoders,dev]" "setuptools>=77.0.3,<81"
 	touch $@
 
 venv: $(VENV)/.stamp-train

@@ -24,6 +24,17 @@ from iga_jax.errors import EncoderError
 from iga_jax.features import fingerprint
 
 
+def _import_hub():
+    import warnings
+
+    with warnings.catch_warnings():
+        # tensorflow_hub 0.16 imports pkg_resources (hence setuptools<81), which warns on import.
+        warnings.filterwarnings("ignore", message="pkg_resources is deprecated", category=UserWarning)
+        import tensorflow_hub
+
+    return tensorflow_hub
+
+
 def _dedup_encode(texts: list[str], fn) -> np.ndarray:
     uniq, inverse = unique_rows(list(texts))
     if not uniq:
@@ -59,8 +70,7 @@ class USEEncoder:
             if not (path / "saved_model.pb").exists():
                 raise EncoderError(f"text encoder {spec!r}: {path} has no saved_model.pb (expected a TensorFlow SavedModel directory)")
             return path
-        import tensorflow_hub as hub
-
+        hub = _import_hub()
         cache = os.environ.get("TFHUB_CACHE_DIR", "")
         sha1 = hashlib.sha1(target.encode("utf8")).hexdigest()
         hint = (
@@ -78,7 +88,8 @@ class USEEncoder:
         os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
         path = cls.resolve(target, spec)
         import tensorflow as tf
-        import tensorflow_hub as hub
+
+        hub = _import_hub()
 
         try:
             tf.config.threading.set_intra_op_parallelism_threads(int(threads))
