@@ -55,28 +55,37 @@ def bench_size(size: int, images: list[np.ndarray], data: Path, out: Path, repea
     batches = [images[i : i + batch] for i in range(0, len(images), batch)]
     pixels = [vision.pixels(b) for b in batches]
     vision.encode_pixels(pixels[0][:1])  # warm up (allocator, oneDNN kernels)
-    bare, ours = [], []
-    for _ in range(repeats):
-        for b, px in zip(batches, pixels, strict=True):
-            t = time.perf_counter()
-            with torch.inference_mode():
-                vision.model.image_embedder(pixel_values=torch.from_numpy(px), interpolate_pos_encoding=vision.interpolate)
-            bare.append((time.perf_counter() - t) / len(b))
-            t = time.perf_counter()
-            vision.encode(b)
-            ours.append((time.perf_counter() - t) / len(b))
-    builds = []
+    # Wall time, and this process's CPU time: on a shared machine the second is the steadier
+    # measure of how much work each path does (other jobs stretch wall time, not our CPU time).
+    wall = {"bare": [], "encode": [], "build": []}
+    cpu = {"bare": [], "encode": [], "build": []}
+
+    def timed(key, n, fn):
+        w, c = time.perf_counter(), time.process_time()
+        fn()
+        wall[key].append((time.perf_counter() - w) / n)
+        cpu[key].append((time.process_time() - c) / n)
+
+    def bare(px):
+        with torch.inference_mode():
+            vision.model.image_embedder(pixel_values=torch.from_numpy(px), interpolate_pos_encoding=vision.interpolate)
+
     for r in range(repeats):
-        t = time.perf_counter()
-        build_cache(read_records(data), out / f"{size}-{r}", vision=vision, text=text, map_hw=96, batch=batch, progress=False)
-        builds.append((time.perf_counter() - t) / len(images))
-    med = {k: statistics.median(v) for k, v in (("bare", bare), ("encode", ours), ("build", builds))}
+        for b, px in zip(batches, pixels, strict=True):
+            timed("bare", len(b), lambda px=px: bare(px))
+            timed("encode", len(b), lambda b=b: vision.encode(b))
+        timed("build", len(images), lambda r=r: build_cache(read_records(data), out / f"{size}-{r}", vision=vision, text=text,
+                                                          map_hw=96, batch=batch, progress=False))
+    med = {k: statistics.median(v) for k, v in wall.items()}
+    cmed = {k: statistics.median(v) for k, v in cpu.items()}
     return {
         "size": size,
         "grid": list(vision.grid),
         "s_per_image": {k: round(v, 4) for k, v in med.items()},
         "images_per_s": {k: round(1 / v, 3) for k, v in med.items()},
         "overhead_vs_bare": {"encode": round(med["encode"] / med["bare"] - 1, 3), "build": round(med["build"] / med["bare"] - 1, 3)},
+        "cpu_s_per_image": {k: round(v, 4) for k, v in cmed.items()},
+        "cpu_overhead_vs_bare": {"encode": round(cmed["encode"] / cmed["bare"] - 1, 3), "build": round(cmed["build"] / cmed["bare"] - 1, 3)},
         "preprocess_s_per_image": round(statistics.median(_time_preprocess(vision, images)), 4),
     }
 
