@@ -210,6 +210,22 @@ def test_trains_on_built_cache(built, tmp_path):
         train(config.get_config("tiny"), tmp_path / "run2", built)
 
 
+def test_resume_refuses_other_encoders(built, dataset, env, encs, tmp_path):
+    # Same dims, other vision weights: resuming a run on it would mix two feature spaces.
+    from iga_jax import config, encoders
+    from iga_jax.errors import RunDirError
+    from train.trainer import train
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("IGA_HOME", env["IGA_HOME"])
+        other = encoders.load_vision("owlvit-random:tiny@1")
+    _build(dataset, tmp_path / "other", (other, encs[1]))
+    cfg = config.get_config("tiny", ["model.text_dim=384", "train.steps=2", "train.batch_size=4", "train.eval_every=0", "train.progress=false"])
+    train(cfg, tmp_path / "run", built)
+    with pytest.raises(RunDirError, match="cannot resume.*vision encoder fingerprint differs.*weights_sha256"):
+        train(cfg, tmp_path / "run", tmp_path / "other", resume=True)
+
+
 def test_bad_records_and_specs(dataset, encs, env, tmp_path):
     from data.cache_build import read_records
     from iga_jax.errors import InputError

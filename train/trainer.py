@@ -100,6 +100,22 @@ def _prepare_workdir(cfg: config_lib.Config, workdir: Path, resume: bool, overwr
     io.atomic_write_json(workdir / "config.json", config_lib.to_dict(cfg))
 
 
+def _check_same_encoders(workdir: Path, cache: FeatureCache, resume: bool) -> None:
+    """A resumed run must keep reading features of the encoders it started with (same dims is not enough)."""
+    saved = workdir / "cache.json"
+    if not (resume and saved.exists()):
+        return
+    from iga_jax.features import _fingerprint_diff
+
+    old = json.loads(saved.read_text()).get("encoders", {})
+    for role in sorted(set(old) | set(cache.encoders)):
+        if old.get(role) != cache.encoders.get(role):
+            raise RunDirError(
+                f"{workdir}: cannot resume on {cache.root}: its {role} encoder fingerprint differs from the run's "
+                f"({_fingerprint_diff(old.get(role) or {}, cache.encoders.get(role) or {})})"
+            )
+
+
 def _open_cache(cfg: config_lib.Config, cache_dir: str | Path) -> FeatureCache:
     cache = FeatureCache(cache_dir)
     m = cfg.model
@@ -135,6 +151,7 @@ def train(
     tc = cfg.train
     cache = _open_cache(cfg, cache_dir)  # before touching the run directory: a bad cache changes nothing
     _prepare_workdir(cfg, workdir, resume, overwrite)
+    _check_same_encoders(workdir, cache, resume)
     io.atomic_write_json(workdir / "cache.json", {"path": str(Path(cache_dir).absolute()), "encoders": cache.encoders, "shapes": cache.manifest["shapes"]})
 
     model = cfg.model.create(tc.seed)
