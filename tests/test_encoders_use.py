@@ -96,3 +96,16 @@ def test_cache_built_with_use(use_dir, tmp_path, monkeypatch):
     c = FeatureCache(tmp_path / "c")
     assert c.verify()["samples"] == 4 and c.text_table.shape == (len(c.instructions), 512)
     assert c.encoders["text"]["name"] == f"use:{use_dir}"
+
+
+def test_cli_offline_handle_is_one_line(tmp_path):
+    # TensorFlow's import-time C++ logging must not bury the error a user sees.
+    from tests.conftest import iga
+    from tests.test_cache_build import TINY, make_dataset
+
+    ds = make_dataset(tmp_path / "ds", n_images=1, per_image=1)
+    r = iga("cache", "build", *TINY, "--data", str(ds), "--out", str(tmp_path / "c"), "--text", "use:http://127.0.0.1:9/use/4",
+            env={"IGA_HOME": str(tmp_path / "home"), "TFHUB_CACHE_DIR": str(tmp_path / "tfhub"), "TF_CPP_MIN_LOG_LEVEL": "0"})
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 7 and len(lines) == 1, r.stderr
+    assert "TFHUB_CACHE_DIR" in lines[0] and "use:/path/to/saved_model_dir" in lines[0]

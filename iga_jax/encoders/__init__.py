@@ -23,11 +23,16 @@ The heavy libraries (torch, transformers, tensorflow) are imported only when an 
 from __future__ import annotations
 
 import difflib
+import os
 from typing import Any, Protocol
 
 import numpy as np
 
 from iga_jax.errors import EncoderError
+
+# TensorFlow (USE) logs C++ INFO lines to stderr on import, which would bury our one-line errors.
+# Set here, before torch/transformers/tensorflow load, since any of them may import it first.
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 VISION_KINDS = ("owlvit", "owlvit-random")
 TEXT_KINDS = ("use", "minilm")

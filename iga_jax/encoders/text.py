@@ -25,13 +25,30 @@ from iga_jax.features import fingerprint
 
 
 def _import_hub():
+    """tensorflow + tensorflow_hub, imported with stderr (fd 2) silenced.
+
+    TF 2.22 logs absl INFO lines from C++ at import time regardless of TF_CPP_MIN_LOG_LEVEL; on a
+    failing command they would bury the one-line error. Python exceptions still propagate.
+    """
+    import sys
     import warnings
 
-    with warnings.catch_warnings():
-        # tensorflow_hub 0.16 imports pkg_resources (hence setuptools<81), which warns on import.
-        warnings.filterwarnings("ignore", message="pkg_resources is deprecated", category=UserWarning)
-        import tensorflow_hub
-
+    if "tensorflow_hub" in sys.modules:
+        return sys.modules["tensorflow_hub"]
+    sys.stderr.flush()
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        with warnings.catch_warnings():
+            # tensorflow_hub 0.16 imports pkg_resources (hence setuptools<81), which warns on import.
+            warnings.filterwarnings("ignore", message="pkg_resources is deprecated", category=UserWarning)
+            import tensorflow  # noqa: F401
+            import tensorflow_hub
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
     return tensorflow_hub
 
 
@@ -73,10 +90,8 @@ class USEEncoder:
         hub = _import_hub()
         cache = os.environ.get("TFHUB_CACHE_DIR", "")
         sha1 = hashlib.sha1(target.encode("utf8")).hexdigest()
-        hint = (
-            f"on an offline machine, unpack the model into $TFHUB_CACHE_DIR/{sha1}/ "
-            f"(TFHUB_CACHE_DIR is {cache!r}) or pass use:/path/to/saved_model_dir"
-        )
+        where = f"TFHUB_CACHE_DIR is {cache!r}" if cache else "set TFHUB_CACHE_DIR first; it is not set"
+        hint = f"on an offline machine, unpack the model into $TFHUB_CACHE_DIR/{sha1}/ ({where}) or pass use:/path/to/saved_model_dir"
         try:
             return Path(hub.resolve(target))
         except Exception as e:  # urllib/HTTP/OS/ValueError from the resolvers: all mean "not obtainable here"
