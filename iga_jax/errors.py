@@ -48,6 +48,18 @@ class TrainingDiverged(IgaError):
     exit_code = 6
 
 
+class InputError(IgaError):
+    """An input file or array that cannot be used: missing, corrupt, wrong dtype or channels."""
+
+    exit_code = 3
+
+
+class EncoderError(IgaError):
+    """An unknown encoder spec, or weights that cannot be found or loaded (e.g. offline)."""
+
+    exit_code = 7
+
+
 # --- export and robot-side errors (issue 6). Each kind of bad input has its own exit code so a
 # robot supervisor can tell "refused for safety" (3) from "the camera sent garbage" (10/11/13).
 # 7 is left to the encoders (issue 3); 15 is a robot that rejected a motion.
