@@ -21,22 +21,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--vision-encoder", default=None, metavar="DIR",
-        help="OWL-ViT model (transformers directory or id) to export instead of the run's; needed for runs on synthetic features",
+        help="vision encoder spec (owlvit:DIR, owlvit-random:tiny, or a save_pretrained DIR) to export instead of the run's; "
+        "needed for runs on synthetic features",
     )
     p.add_argument(
         "--text-encoder", default=None, metavar="DIR",
         help="sentence-transformers MiniLM directory to export as text.onnx (default: the run's text encoder, "
         "or its cache's instruction table)",
     )
+    p.add_argument(
+        "--instructions", default=None, metavar="FILE",
+        help="table bundles (USE): the instructions the robot may receive, one per line or a JSON list; embedded now "
+        "with the run's text encoder into instructions.npz (default: the training cache's instruction table)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing bundle directory")
 
 
 def run(args: argparse.Namespace) -> int:
-    from export.bundle import build_bundle
+    from export.bundle import build_bundle, read_instructions
 
     card = build_bundle(
         args.run, args.out, vision_size=args.vision_size, vision_encoder=args.vision_encoder,
         text_encoder=args.text_encoder, overwrite=args.overwrite,
+        instructions=read_instructions(args.instructions) if args.instructions else None,
     )
     sizes = {k: v["bytes"] for k, v in card["files"].items()}
     print(json.dumps({"bundle": str(args.out), "files": sizes, "parity": {
