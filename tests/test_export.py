@@ -91,3 +91,27 @@ def test_minilm_text_onnx_matches_sentence_transformers(minilm_bundle):
     got = np.concatenate([text(s) for s in sentences])
     assert got.shape == (3, 384)
     assert np.abs(got - ref).max() < 1e-5
+
+
+@pytest.mark.slow
+def test_export_follows_the_runs_encoder_and_refuses_other_weights(table_bundle, tiny_owlvit_dir, tmp_path):
+    """A run trained on OWL-ViT features exports that encoder; different weights are a mismatch."""
+    import json
+    import shutil
+
+    from export.bundle import build_bundle
+    from iga_jax import encoders
+
+    run = tmp_path / "run"
+    shutil.copytree(table_bundle.parent / "run", run)
+    fp = encoders.load_vision(f"owlvit:{tiny_owlvit_dir}").fingerprint
+    info = json.loads((run / "cache.json").read_text())
+    info["encoders"]["vision"] = fp
+    (run / "cache.json").write_text(json.dumps(info))
+    card = build_bundle(run, tmp_path / "bundle", progress=False)  # no --vision-encoder: the run's own
+    assert card["encoders"]["vision"] == fp and card["vision"]["input_size"] == 128
+    info["encoders"]["vision"] = {**fp, "weights_sha256": "0" * 64}
+    (run / "cache.json").write_text(json.dumps(info))
+    with pytest.raises(ExportError, match="not the ones the run was trained on"):
+        build_bundle(run, tmp_path / "bundle2", progress=False)
+    assert not (tmp_path / "bundle2").exists()
