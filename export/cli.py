@@ -14,13 +14,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "reference at batch 1 and 4 (max relative error 1e-4) or nothing is written."
     )
     p.add_argument("--run", required=True, help="run directory written by 'iga train'")
-    p.add_argument("--out", required=True, help="bundle directory to write (replaced atomically with --overwrite)")
+    p.add_argument("--out", required=True, metavar="BUNDLE", help="bundle directory to write (replaced atomically with --overwrite)")
     p.add_argument(
         "--vision-size", type=int, default=None, metavar="PX",
         help="input side of vision.onnx in pixels (default: the training encoder's, e.g. 768; 384 is the fast mode)",
     )
     p.add_argument(
-        "--vision-encoder", default=None, metavar="DIR",
+        "--vision-encoder", default=None, metavar="SPEC",
         help="vision encoder spec (owlvit:DIR, owlvit-random:tiny, or a save_pretrained DIR) to export instead of the run's; "
         "needed for runs on synthetic features",
     )
