@@ -1,4 +1,4 @@
-"""iga data validate | import | synth | show"""
+"""iga data validate | import | synth | show | augment"""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from iga_jax.errors import IgaError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    sub = p.add_subparsers(dest="action", required=True, metavar="{validate,import,synth,show}")
+    sub = p.add_subparsers(dest="action", required=True, metavar="{validate,import,synth,show,augment}")
     v = sub.add_parser("validate", help="check a dataset: schema, files, sizes, ids, non-empty maps")
     v.add_argument("dir", help="dataset directory (holds dataset.json)")
     v.add_argument("--quick", action="store_true", help="check that files exist without decoding images")
@@ -35,6 +35,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     w.add_argument("--out", required=True, help="folder for the PNG sheets (one per scene)")
     w.add_argument("--max-scenes", type=int, default=16, help="sheets for at most this many scenes")
     w.add_argument("--split", choices=["train", "val", "test"], default=None, help="only scenes of this split")
+    w.add_argument("--generated", action="store_true", help="only generated (augmented) scenes, each sheet with its before/after pair")
+    a = sub.add_parser("augment", help="rotations, restyles and paraphrases of a dataset's train scenes, with provenance (format v1 out)",
+                       description="Writes --out: every source scene (val/test unchanged, train with paraphrased tasks <task>-p<m>) "
+                                   "and per train scene <id>-r<k> (rotations) and <id>-s<n> (restyles). Rerun the same command to resume.")
+    a.add_argument("--in", dest="src", required=True, help="source dataset directory (format v1)")
+    a.add_argument("--out", required=True, help="output dataset directory (rerun with the same arguments to resume)")
+    a.add_argument("--rotations", type=int, default=0, metavar="K", help="K rotated copies of every train scene (labels warped with the pixels)")
+    a.add_argument("--rotation-mode", choices=["object", "image"], default="object", help="object: one labeled object turns about its centre, the vacated background is inpainted; image: the whole image turns (marked 2-D only: no intrinsics)")
+    a.add_argument("--max-image-angle", type=float, default=30.0, help="largest |angle| of a whole-image rotation, degrees")
+    a.add_argument("--restyle", type=int, default=0, metavar="N", help="N restyled copies of every train scene: everything outside the labeled objects regenerated from a prompt")
+    a.add_argument("--inpaint", default="opencv", metavar="BACKEND", help="opencv (offline: cv2.inpaint + procedural textures + colour transfer from the prompt's words) or diffusers:<hub-id-or-local-dir> (any diffusers inpainting pipeline; CUDA when present)")
+    a.add_argument("--prompts", default="templates", metavar="SOURCE", help="restyle prompts: templates (offline grammar) or llm:<model> (OpenAI-compatible server at OPENAI_BASE_URL)")
+    a.add_argument("--paraphrases", type=int, default=0, metavar="M", help="M paraphrases of every train task (never an instruction of the unseen split)")
+    a.add_argument("--llm", default="templates", metavar="SOURCE", help="paraphraser: templates (offline synonyms and frames) or openai:<model> (OPENAI_BASE_URL, OPENAI_API_KEY)")
+    a.add_argument("--llm-cache", default=None, help="LLM answer cache folder (default OUT/llm_cache); a rerun with a full cache sends no request")
+    a.add_argument("--llm-timeout", type=float, default=60.0, help="seconds per LLM request before the client retries")
+    a.add_argument("--llm-retries", type=int, default=4, help="retries per LLM request on timeout, 429 and 5xx (exponential backoff)")
+    a.add_argument("--steps", type=int, default=25, help="diffusers: inference steps")
+    a.add_argument("--guidance", type=float, default=7.5, help="diffusers: guidance scale")
+    a.add_argument("--batch", type=int, default=4, help="diffusers: images per pipeline call")
+    a.add_argument("--inpaint-size", type=int, default=None, help="diffusers: longer image side the pipeline works at (default: the image's own)")
+    a.add_argument("--seed", type=int, default=0, help="seed: every choice for scene i is drawn from (seed, i, operation, k), whatever the worker count")
+    a.add_argument("--workers", type=int, default=None, help="processes (default: the number of CPU cores; each loads the backend once)")
+    a.add_argument("--overwrite", action="store_true", help="replace an existing output directory")
 
 
 def _size(s: str) -> tuple[int, int]:
@@ -83,8 +107,31 @@ def run(args: argparse.Namespace) -> int:
         info = dataset.Dataset(args.out).info()
         print(f"wrote {res['written']} scenes ({res['skipped']} already there) to {res['path']}: {info['scenes']}, {info['tasks']} tasks, {res['bytes_written'] / 1e6:.1f} MB written")
         return 0
+    if args.action == "augment":
+        from data.augment import Options, augment
+
+        opts = Options(rotations=args.rotations, rotation_mode=args.rotation_mode, max_image_angle=args.max_image_angle, restyle=args.restyle,
+                       inpaint=args.inpaint, prompts=args.prompts, paraphrases=args.paraphrases, llm=args.llm, seed=args.seed,
+                       steps=args.steps, guidance=args.guidance, batch=args.batch, size=args.inpaint_size)
+        workers = args.workers or os.cpu_count() or 1
+        res = augment(args.src, args.out, opts, workers=workers, llm_cache=args.llm_cache, llm_timeout=args.llm_timeout,
+                      llm_retries=args.llm_retries, overwrite=args.overwrite, progress=True)
+        problems = dataset.validate(args.out)
+        if problems:
+            for line in problems[:50]:
+                print(line, file=sys.stderr)
+            raise dataset.DatasetError(f"{args.out}: the augmented dataset has {len(problems)} problem(s)")
+        c = res["counts"]
+        print(f"wrote {res['path']}: {res['scenes']} scenes {res['splits']}; {c.get('rotations', 0)} rotations, {c.get('restyles', 0)} restyles, {c.get('paraphrases', 0)} paraphrases", flush=True)
+        dropped = {k: v for k, v in c.items() if k not in ("rotations", "restyles", "paraphrases") and v}
+        if dropped:
+            print(f"warning: dropped or skipped: {dropped}", file=sys.stderr)
+        llm = res["llm"]
+        if llm["requests"] or llm["cache_hits"]:
+            print(f"llm: {llm['requests']} requests, {llm['cache_hits']} cache hits, {llm['repairs']} repaired, {llm['invalid']} invalid, {llm['transport_failures']} transport failures")
+        return 0
     from data.show import show
 
-    paths = show(args.dir, args.out, max_scenes=args.max_scenes, split=args.split, progress=True)
+    paths = show(args.dir, args.out, max_scenes=args.max_scenes, split=args.split, generated=args.generated, progress=True)
     print(f"wrote {len(paths)} contact sheets to {args.out}")
     return 0

@@ -75,13 +75,36 @@ def task_tile(sc: SceneRecord, rgb: np.ndarray, t) -> np.ndarray:
     if t.goal:
         goal = f" goal={t.goal.get('name') or t.goal['type']}" if t.goal["type"] == "direction" else f" goal=object {t.goal.get('object', '?')}"
     tags = f"[{t.id} {t.action} {sc.object(t.target).category}/{t.part or '-'}{goal}; obj {t.object_split}, instr {t.instruction_split}]"
-    _text(tile, textwrap.wrap(t.instruction, 44) + [tags])
+    orig = (t.raw.get("source") or {}).get("original_instruction")
+    lines = textwrap.wrap(t.instruction, 44) + ([f"paraphrase of: {orig}"[:60]] if orig else [])
+    _text(tile, lines + [tags])
     return tile
 
 
-def contact_sheet(sc: SceneRecord, cols: int = 4) -> np.ndarray:
+def _op_text(src: dict) -> str:
+    op = (src.get("ops") or [{}])[0]
+    if op.get("op") == "restyle":
+        return f"restyle: {src.get('prompt') or ''}"
+    if op.get("op", "").startswith("rotate"):
+        what = f"object {op['object']}" if "object" in op else "image"
+        return f"{op['op']}: {what} by {op['angle_deg']:.1f} deg" + (" (2-D only)" if src.get("two_d_only") else "")
+    return str(op.get("op", "?"))
+
+
+def before_tile(ds: Dataset, sc: SceneRecord) -> np.ndarray | None:
+    """The source scene's RGB of a generated scene (the 'before' of a before/after pair), if it is in the dataset."""
+    src = sc.raw.get("source") or {}
+    if src.get("generator") != "iga data augment" or not src.get("from") or src["from"] not in ds.scene_ids():
+        return None
+    tile = _fit(ds.scene(src["from"]).load_rgb())
+    _text(tile, [f"before: {src['from']}", "after (next tile): " + _op_text(src)[:48]])
+    return tile
+
+
+def contact_sheet(sc: SceneRecord, cols: int = 4, ds: Dataset | None = None) -> np.ndarray:
     rgb = sc.load_rgb()
-    tiles = [parts_tile(sc)] + [task_tile(sc, rgb, t) for t in sc.tasks]
+    before = before_tile(ds, sc) if ds is not None else None
+    tiles = ([before] if before is not None else []) + [parts_tile(sc)] + [task_tile(sc, rgb, t) for t in sc.tasks]
     h = tiles[0].shape[0]
     tiles = [t if t.shape[0] == h else cv2.resize(t, (TILE_W, h)) for t in tiles]
     while len(tiles) % cols:
@@ -90,17 +113,22 @@ def contact_sheet(sc: SceneRecord, cols: int = 4) -> np.ndarray:
     return np.concatenate(rows, 0)
 
 
-def show(dataset: str | Path, out: str | Path, *, max_scenes: int = 16, split: str | None = None, progress: bool = False) -> list[Path]:
-    """Write one contact sheet per scene (the first `max_scenes`) to `out`; returns the paths."""
+def show(dataset: str | Path, out: str | Path, *, max_scenes: int = 16, split: str | None = None, generated: bool = False, progress: bool = False) -> list[Path]:
+    """Write one contact sheet per scene (the first `max_scenes`) to `out`; returns the paths.
+    A generated scene's sheet starts with its source's RGB (before) next to it (after);
+    generated=True: only generated scenes."""
     from tqdm import tqdm
 
     from data.dataset import encode_png
 
     ds = Dataset(dataset)
-    ids = ds.scene_ids(split)[:max_scenes]
+    ids = ds.scene_ids(split)
+    if generated:
+        ids = [s for s in ids if ds.scene(s).raw.get("source", {}).get("generator") == "iga data augment"]
+    ids = ids[:max_scenes]
     written = []
     for sid in tqdm(ids, desc="sheets", unit="scene", disable=None if progress else True):
-        sheet = contact_sheet(ds.scene(sid))
+        sheet = contact_sheet(ds.scene(sid), ds=ds)
         path = Path(out) / f"{sid}.png"
         io.atomic_write_bytes(path, encode_png(sheet, rgb=True))
         written.append(path)

@@ -19,7 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("train.cli", "train the decoder on a feature cache"),
     "eval": ("train.cli_eval", "evaluate a run on a feature cache; writes RUN/eval.json"),
     "cache": ("data.cli_cache", "feature caches: synth | verify | info"),
-    "data": ("data.cli", "datasets: validate | import | synth | show"),
+    "data": ("data.cli", "datasets: validate | import | synth | show | augment"),
 }
 
 
