@@ -308,8 +308,10 @@ def _rotations(sc: SceneRecord, arr: rot_lib.SceneArrays, files: dict, opts: Opt
         else:
             new = rot_lib.apply_image_rotation(arr, plan, lambda rgb, m, key=key: backend.fill([restyle_lib.Request(rgb, m, restyle_lib.FILL_PROMPT, _seed(*key), None)])[0])
             for tid, (target, part) in task_parts.items():
-                region = new.parts[target][part] if part in new.parts.get(target, {}) else new.masks[target]
-                new.maps[tid] = rot_lib.restrict_map(new.maps[tid], region)
+                has_part = part in new.parts.get(target, {})
+                src_region = arr.parts[target][part] if has_part else arr.masks[target]
+                region = new.parts[target][part] if has_part else new.masks[target]
+                new.maps[tid] = rot_lib.restrict_map(rot_lib.warp_map(arr.maps[tid], plan.A, src_region), region)
             changed_o, changed_t = set(new.masks), {t.id for t in sc.tasks}
             op = {"op": "rotate_image", "angle_deg": round(plan.angle_deg, 4), "center": plan.center, "seed": key, "attempts": attempts, "fill": backend.name}
             two_d = True

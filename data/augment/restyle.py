@@ -260,16 +260,21 @@ class DiffusersBackend:
 
     def __init__(self, source: str, *, steps: int = 25, guidance: float = 7.5, batch: int = 4, size: int | None = None, device: str | None = None):
         try:
-            import diffusers
             import torch
+            import transformers
+
+            transformers.utils.logging.set_verbosity_error()  # import-time notices (torchvision, processors) are not the user's business
+            import diffusers
         except ImportError:
             raise IgaError("--inpaint diffusers:... needs diffusers and torch: pip install 'iga-jax[augment]'") from None
         self.source, self.steps, self.guidance, self.batch, self.size = source, int(steps), float(guidance), int(batch), size
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         self.dtype = torch.float16 if self.device == "cuda" else torch.float32
+        diffusers.utils.logging.set_verbosity_error()
+        diffusers.utils.logging.disable_progress_bar()
         local = Path(source).expanduser()
         try:
-            self.pipe = diffusers.AutoPipelineForInpainting.from_pretrained(str(local) if local.is_dir() else source, torch_dtype=self.dtype)
+            self.pipe = diffusers.AutoPipelineForInpainting.from_pretrained(str(local) if local.is_dir() else source, dtype=self.dtype)
         except (OSError, ValueError, EnvironmentError) as e:
             raise IgaError(f"--inpaint diffusers:{source}: cannot load an inpainting pipeline ({str(e).splitlines()[0]})") from None
         self.pipe = self.pipe.to(self.device)

@@ -15,6 +15,7 @@ Two kinds:
   labels stay untouched). Intrinsics stay valid; the object's 3-D fields (aabb_base, the grasp
   axis' base_center/base_vector) are dropped because an image-plane turn is not a known 3-D pose.
 - image rotation: the whole image turns about its centre; the corners it vacates are filled.
+  (`apply_image_rotation` leaves the maps to the caller, which warps each on its part.)
   Intrinsics and cam_to_base no longer describe the image, so the sample is marked 2-D only.
 
 Angles follow cv2.getRotationMatrix2D: positive = counter-clockwise on screen. An image-axis
@@ -61,9 +62,18 @@ def warp_mask(mask: np.ndarray, A: np.ndarray) -> np.ndarray:
     return _warp(mask.astype(np.uint8), A, cv2.INTER_NEAREST) > 0
 
 
-def warp_map(amap: np.ndarray, A: np.ndarray) -> np.ndarray:
-    """[H, W] float32, bilinear, not renormalised (mass that leaves the image is lost)."""
-    return _warp(amap.astype(np.float32), A, cv2.INTER_LINEAR)
+def warp_map(amap: np.ndarray, A: np.ndarray, region: np.ndarray | None = None) -> np.ndarray:
+    """[H, W] float32, bilinear, not renormalised (mass that leaves the image is lost).
+
+    With `region` (the map's part mask) the map is interpolated from the part's pixels only and
+    lands exactly on the nearest-neighbour warp of that mask: a plain bilinear warp would smear
+    5-15% of a thin part's mass (a 3-px handle) onto the pixels around it."""
+    if region is None:
+        return _warp(amap.astype(np.float32), A, cv2.INTER_LINEAR)
+    m = region.astype(np.float32)
+    num = _warp(amap.astype(np.float32) * m, A, cv2.INTER_LINEAR)
+    den = _warp(m, A, cv2.INTER_LINEAR)
+    return np.where(warp_mask(region, A), num / np.maximum(den, 1e-6), 0).astype(np.float32)
 
 
 def warp_rgb(rgb: np.ndarray, mask: np.ndarray, A: np.ndarray) -> np.ndarray:
@@ -151,8 +161,8 @@ def apply_object_rotation(arr: SceneArrays, rot: ObjectRotation, filled_rgb: np.
     for tid, (target, part) in task_parts.items():
         if target != rot.obj:
             continue
-        region = parts[rot.obj][part] if part in parts[rot.obj] else m2
-        new = restrict_map(warp_map(arr.maps[tid], A), region)
+        src_region, region = (arr.parts[rot.obj][part], parts[rot.obj][part]) if part in parts[rot.obj] else (m, m2)
+        new = restrict_map(warp_map(arr.maps[tid], A, src_region), region)
         maps[tid] = new if new is not None else arr.maps[tid] * 0  # caught by the caller
     masks = {**arr.masks, rot.obj: m2}
     return SceneArrays(rgb, depth, masks, parts, maps)
@@ -192,8 +202,7 @@ def apply_image_rotation(arr: SceneArrays, rot: ImageRotation, filled_rgb_of) ->
         depth = cv2.inpaint(depth, rot.fill.astype(np.uint8), 3, cv2.INPAINT_TELEA)
     masks = {o: warp_mask(m, A) for o, m in arr.masks.items()}
     parts = {o: {p: warp_mask(pm, A) & masks[o] for p, pm in ps.items()} for o, ps in arr.parts.items()}
-    maps = {tid: warp_map(a, A) for tid, a in arr.maps.items()}
-    return SceneArrays(rgb, depth, masks, parts, maps)
+    return SceneArrays(rgb, depth, masks, parts, dict(arr.maps))
 
 
 def update_object_json(o: dict, mask: np.ndarray) -> dict:
