@@ -13,16 +13,16 @@ $(BIN)/python:
 	$(PIP) install -q --disable-pip-version-check -U pip "setuptools>=77.0.3,<81" wheel
 
 # One stamp per set of extras: editing pyproject.toml or constraints.txt reinstalls.
-$(VENV)/.stamp-train-sim: pyproject.toml constraints.txt | $(BIN)/python
-	$(INSTALL) -e ".[train,export,sim,dev]"
+$(VENV)/.stamp-train-sim-augment: pyproject.toml constraints.txt | $(BIN)/python
+	$(INSTALL) -e ".[train,export,sim,augment,dev]"
 	touch $@
 
-venv: $(VENV)/.stamp-train-sim
+venv: $(VENV)/.stamp-train-sim-augment
 
-test: $(VENV)/.stamp-train-sim
+test: $(VENV)/.stamp-train-sim-augment
 	$(BIN)/python -m pytest -q
 
-lint: $(VENV)/.stamp-train-sim
+lint: $(VENV)/.stamp-train-sim-augment
 	$(BIN)/ruff check .
 
 DEMO_DIR    ?= demo_out
@@ -33,20 +33,20 @@ DEMO_SCENES ?= 300
 
 # The default training set (PyBullet scenes, format v1), the six evaluation scenes and contact
 # sheets. Rerunning resumes: finished scenes are skipped.
-demo-data: $(VENV)/.stamp-train-sim
+demo-data: $(VENV)/.stamp-train-sim-augment
 	$(BIN)/iga data synth --out $(DEMO_DIR)/data --scenes $(DEMO_SCENES) --seed 0
 	$(BIN)/iga data synth --eval-scenes --out $(DEMO_DIR)/eval_scenes
 	$(BIN)/iga data show $(DEMO_DIR)/data --out $(DEMO_DIR)/data_sheets --max-scenes 8
 
 # For now the demo runs the stages that exist: scenes; synthetic cache -> training -> evaluation summary.
-demo: demo-data $(VENV)/.stamp-train-sim
+demo: demo-data $(VENV)/.stamp-train-sim-augment
 	@echo "iga demo: config $(DEMO_CONFIG), $(DEMO_ARGS); a few minutes on 2 cores. Output in $(DEMO_DIR)/"
 	$(BIN)/iga cache synth --config $(DEMO_CONFIG) --out $(DEMO_DIR)/cache --overwrite $(DEMO_ARGS)
 	$(BIN)/iga train --config $(DEMO_CONFIG) --cache $(DEMO_DIR)/cache --workdir $(DEMO_DIR)/run --overwrite $(DEMO_ARGS)
 	$(BIN)/iga eval --run $(DEMO_DIR)/run --cache $(DEMO_DIR)/cache
 	@echo "iga demo: metrics in $(DEMO_DIR)/run/eval.json, TensorBoard events in $(DEMO_DIR)/run/tb (pip install tensorboard to view)"
 
-bench: $(VENV)/.stamp-train-sim
+bench: $(VENV)/.stamp-train-sim-augment
 	$(BIN)/python benchmarks/train_throughput.py
 
 clean:
