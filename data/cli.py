@@ -57,7 +57,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     a.add_argument("--batch", type=int, default=4, help="diffusers: images per pipeline call")
     a.add_argument("--inpaint-size", type=int, default=None, help="diffusers: longer image side the pipeline works at (default: the image's own)")
     a.add_argument("--seed", type=int, default=0, help="seed: every choice for scene i is drawn from (seed, i, operation, k), whatever the worker count")
-    a.add_argument("--workers", type=int, default=None, help="processes (default: the number of CPU cores; each loads the backend once)")
+    a.add_argument("--workers", type=int, default=None, help="processes (default: the number of CPU cores, or 1 with a diffusers backend; each process loads the backend once)")
     a.add_argument("--overwrite", action="store_true", help="replace an existing output directory")
 
 
@@ -113,7 +113,8 @@ def run(args: argparse.Namespace) -> int:
         opts = Options(rotations=args.rotations, rotation_mode=args.rotation_mode, max_image_angle=args.max_image_angle, restyle=args.restyle,
                        inpaint=args.inpaint, prompts=args.prompts, paraphrases=args.paraphrases, llm=args.llm, seed=args.seed,
                        steps=args.steps, guidance=args.guidance, batch=args.batch, size=args.inpaint_size)
-        workers = args.workers or os.cpu_count() or 1
+        # One process holds a diffusers pipeline (GBs for real weights) and batches; opencv work scales with cores.
+        workers = args.workers or (1 if args.inpaint.startswith("diffusers:") and (args.restyle or args.rotations) else os.cpu_count() or 1)
         res = augment(args.src, args.out, opts, workers=workers, llm_cache=args.llm_cache, llm_timeout=args.llm_timeout,
                       llm_retries=args.llm_retries, overwrite=args.overwrite, progress=True)
         problems = dataset.validate(args.out)
