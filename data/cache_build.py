@@ -69,9 +69,38 @@ class SampleRecord:
 # --- input -----------------------------------------------------------------------------------
 
 
+def read_dataset_v1(data: Path) -> Iterator[SampleRecord]:
+    """The tasks of a dataset in format v1 (docs/DATA.md) as sample records, one per task.
+
+    The region is the instructed part's mask (the map's support when the task names no part);
+    the image id is the scene id, so the tasks of one scene share their vision features.
+    """
+    from data.dataset import Dataset
+
+    ds = Dataset(data)
+    for sc in ds.scenes():
+        for t in sc.tasks:
+            obj = sc.object(t.target)
+            region = obj.part_paths.get(t.part) if t.part else None
+            yield SampleRecord(
+                image=sc.rgb_path,
+                instruction=t.instruction.strip(),
+                affordance=t.affordance_path,
+                region=Path(region) if region else None,
+                split=sc.split,
+                image_id=sc.id,
+                sample_id=f"{sc.id}/{t.id}",
+                where=f"{sc.dir / 'scene.json'}: task {t.id}",
+            )
+
+
 def read_records(data: str | os.PathLike) -> Iterator[SampleRecord]:
-    """The samples of a dataset (a dir with records.jsonl, or the .jsonl itself), validated line by line."""
+    """The samples of a dataset: format v1 (a dir with dataset.json), or a dir with records.jsonl
+    (or the .jsonl itself), validated line by line."""
     data = Path(data)
+    if (data / "dataset.json").exists():
+        yield from read_dataset_v1(data)
+        return
     path = data / RECORDS_FILE if data.is_dir() else data
     if not path.exists():
         raise InputError(f"dataset {data}: no {RECORDS_FILE} (expected a directory holding it, or a .jsonl file)")

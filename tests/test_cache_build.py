@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
+from iga_jax.features import FeatureCache
 from tests.conftest import iga
 
 # The tiny decoder config with MiniLM's width: 8x8x32 features, 384-d text, 16x16 maps.
@@ -276,3 +277,28 @@ def test_wrong_dtype_or_channels_named(tmp_path, image, why):
     np.save(tmp_path / "bad.npy", image.astype(np.float32))
     with pytest.raises(InputError, match="bad.npy: expected 8-bit RGB"):
         load_rgb(tmp_path / "bad.npy")
+
+
+def test_build_from_dataset_v1(tmp_path, env, encs):
+    """`iga cache build --data` reads dataset format v1: one sample per task, regions = part masks."""
+    pytest.importorskip("pybullet")
+    from data.cache_build import read_records, resize_map, sample_maps
+    from data.dataset import Dataset
+    from data.sim.synth import synthesize
+
+    ds_dir = tmp_path / "ds"
+    synthesize(ds_dir, scenes=2, seed=3, width=160, height=120)
+    ds = Dataset(ds_dir)
+    records = list(read_records(ds_dir))
+    tasks = [(sc, t) for sc in ds.scenes() for t in sc.tasks]
+    assert len(records) == len(tasks) > 0
+    assert {r.sample_id for r in records} == {f"{sc.id}/{t.id}" for sc, t in tasks}
+    sc, t = tasks[0]
+    rec = next(r for r in records if r.sample_id == f"{sc.id}/{t.id}")
+    assert rec.image_id == sc.id and rec.split == sc.split and rec.instruction == t.instruction
+    target, region = sample_maps(rec, 16)
+    np.testing.assert_array_equal(region, resize_map(sc.load_region(t), 16, mask=True))
+    assert target.argmax() in np.flatnonzero(resize_map(sc.load_affordance(t), 16, mask=False) > 0)
+    info = _build(ds_dir, tmp_path / "cache", encs)
+    assert info["added"] == len(tasks)
+    assert FeatureCache(tmp_path / "cache").count == len(tasks)
