@@ -46,6 +46,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--no-diffusers", action="store_true")
+    ap.add_argument("--only", default=None, help="run only the configurations whose name contains this")
     args = ap.parse_args()
     w, h = (int(v) for v in args.size.split("x"))
     tmp = Path(tempfile.mkdtemp(prefix="iga-augbench-"))
@@ -61,8 +62,10 @@ def main() -> None:
         if not args.no_diffusers:
             from tests.tiny_diffusers import build_tiny_inpaint_pipeline
 
-            pipe = build_tiny_inpaint_pipeline(tmp / "tiny-sd")
+            pipe = build_tiny_inpaint_pipeline(tmp / "tiny-sd")  # cheap: built even when --only skips it
             configs["restyle diffusers tiny random SD-inpaint, 2 steps (N=2)"] = Options(restyle=2, inpaint=f"diffusers:{pipe}", steps=2, batch=2)
+        if args.only:
+            configs = {k: v for k, v in configs.items() if args.only in k}
         results = {}
         for name, opts in configs.items():
             rates, secs = [], []
