@@ -283,12 +283,9 @@ class DiffusersBackend:
             "backend": "diffusers", "source": source, "pipeline": type(self.pipe).__name__, "diffusers": diffusers.__version__,
             "torch": torch.__version__, "device": self.device, "dtype": str(self.dtype).replace("torch.", ""),
             "steps": self.steps, "guidance": self.guidance,
-            "weights": _dir_fingerprint(local) if local.is_dir() else getattr(self.pipe.config, "_name_or_path", source),
+            # A local folder is hashed; a hub id is recorded as given (pin a revision by passing its snapshot folder).
+            "weights": _dir_fingerprint(local) if local.is_dir() else source,
         }
-        # A hub id resolves to a snapshot folder named by its commit: that is the exact weights.
-        cfg_path = getattr(self.pipe, "_internal_dict", {}).get("_name_or_path") if hasattr(self.pipe, "_internal_dict") else None
-        if cfg_path and "snapshots" in str(cfg_path):
-            self._fp["revision"] = Path(cfg_path).name
 
     def fingerprint(self) -> dict:
         return dict(self._fp)
