@@ -19,7 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("train.cli", "train the decoder on a feature cache"),
     "eval": ("train.cli_eval", "evaluate a run on a feature cache; writes RUN/eval.json"),
     "cache": ("data.cli_cache", "feature caches: build | merge | synth | verify | info"),
-    "data": ("data.cli", "datasets: validate | import | synth | show"),
+    "data": ("data.cli", "datasets: validate | import | synth | show | augment"),
     "export": ("export.cli", "export a run as an ONNX bundle for the robot (decoder, vision, text, model card)"),
     "control": ("deploy.cli", "run the onnxruntime controller: image + instruction -> grasp or push action.json"),
     "serve": ("deploy.cli_serve", "serve the controller over HTTP/JSON (POST /v1/act), bundle loaded once"),
