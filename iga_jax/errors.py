@@ -27,7 +27,7 @@ class ConfigError(IgaError):
 class DatasetError(IgaError):
     """A dataset (format v1) that is missing, of another format, or fails validation; bad importer input."""
 
-    exit_code = 3
+    exit_code = 16
 
 
 class CacheError(IgaError):
@@ -51,7 +51,7 @@ class TrainingDiverged(IgaError):
 class InputError(IgaError):
     """An input file or array that cannot be used: missing, corrupt, wrong dtype or channels."""
 
-    exit_code = 3
+    exit_code = 17
 
 
 class EncoderError(IgaError):

@@ -178,7 +178,7 @@ def test_cli_validate_and_import(labelme_ds, tmp_path):
     bad = _break(labelme_ds, tmp_path, "bad")
     (bad / "scenes/img1/rgb.png").unlink()
     r = iga("data", "validate", str(bad))
-    assert r.returncode == 3
+    assert r.returncode == 16
     assert "img1/rgb.png: rgb: file missing" in r.stderr and "Traceback" not in r.stderr
     assert r.stderr.strip().splitlines()[-1].startswith("iga data: error:")
     (tmp_path / "x").mkdir()
@@ -187,7 +187,7 @@ def test_cli_validate_and_import(labelme_ds, tmp_path):
     assert r.returncode == 0, r.stderr
     assert "missing depth" in r.stdout and "missing intrinsics" in r.stdout
     r = iga("data", "import", "--format", "labelme", str(src), "--out", str(tmp_path / "imported"))
-    assert r.returncode == 3 and "--overwrite" in r.stderr
+    assert r.returncode == 16 and "--overwrite" in r.stderr
 
 
 def test_importer_errors_name_the_file(tmp_path):
