@@ -1,0 +1,104 @@
+"""The simulated executor and the success criteria (docs/EVAL.md), on evaluation scene 1.
+
+Scripted actions, placed from the scene's own geometry: a grasp on the instructed part succeeds,
+the same grasp on another part of the same object is a failure, and a push along the instructed
+direction succeeds while the reverse push fails.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+
+from data.sim import eval_scene, reload_scene  # noqa: E402
+from data.sim import execute as ex  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def scene1():
+    sc, _, spec = eval_scene(1, tasks=20, width=320, height=240)
+    return sc, spec
+
+
+def _task(sc, action, part=None, goal_type=None):
+    for t in sc["tasks"]:
+        if t["action"] == action and (part is None or t["part"] == part) and (goal_type is None or t["goal"]["type"] == goal_type):
+            cat = next(o["category"] for o in sc["objects"] if o["id"] == t["target"])
+            if action == "push" or cat == "pan":
+                return t
+    raise AssertionError(f"scene 1 has no {action} task on {part}")
+
+
+def _scripted_grasp(spec, task, part):
+    """Grasp the centre of `part` (its link's box), jaws across its longer horizontal side, 2 cm below its top."""
+    live = reload_scene(spec)
+    lo, hi = (np.asarray(v) for v in live.p.getAABB(live.bodies[task["target"]], live.links[task["target"]][part]))
+    c, ext = (lo + hi) / 2, hi - lo
+    yaw = 0.0 if ext[0] < ext[1] else math.pi / 2
+    out, backend = ex.execute(live, ex.grasp_path((c[0], c[1], max(hi[2] - 0.02, 0.005)), yaw), task, ex.Criteria())
+    live.close()
+    return out, backend
+
+
+def _scripted_push(sc, spec, task, reverse=False):
+    live = reload_scene(spec)
+    lo, hi = (np.asarray(v) for v in next(o for o in sc["objects"] if o["id"] == task["target"])["aabb_base"])
+    d = np.asarray(task["goal"]["vector"][:2], np.float64) * (-1 if reverse else 1)
+    half = abs(d[0]) * (hi[0] - lo[0]) / 2 + abs(d[1]) * (hi[1] - lo[1]) / 2
+    start = np.r_[(lo + hi)[:2] / 2 - d * (half + 0.02), 0.005]
+    out, _ = ex.execute(live, ex.push_path(start, d, 0.13), task, ex.Criteria())
+    live.close()
+    return out
+
+
+def test_grasp_on_instructed_part_succeeds(scene1):
+    sc, spec = scene1
+    t = _task(sc, "grasp", part="handle")
+    out, backend = _scripted_grasp(spec, t, "handle")
+    assert out.success, out.reason
+    assert out.metrics["rise_after_hold_m"] >= 0.05
+    assert out.metrics["first_contact_parts"] == ["handle"]
+    # Real contacts: the gripper touched the pan during the close, not before it descended.
+    assert {c["phase"] for c in backend.contacts if c["body"] == backend.scene.bodies[t["target"]]} <= {"descend", "close", "lift", "hold"}
+
+
+def test_grasp_on_wrong_part_fails(scene1):
+    sc, spec = scene1
+    t = _task(sc, "grasp", part="handle")
+    out, _ = _scripted_grasp(spec, t, "pan")  # the pan itself, not its handle
+    assert not out.success
+    assert "pan" in out.metrics["first_contact_parts"] and "handle" not in out.metrics["first_contact_parts"]
+    # The criterion alone decides: with the part check off, the same outcome is judged on lift only.
+    relaxed = ex.judge_grasp(reload_scene(spec), t, ex.Criteria(grasp_first_contact_on_part=False), first=[{"link": 0, "step": 1}],
+                             rise_lift=0.08, rise_end=0.08, fingers={0, 1})
+    assert relaxed.success
+
+
+def test_push_direction_is_judged(scene1):
+    sc, spec = scene1
+    t = _task(sc, "push", goal_type="direction")
+    good = _scripted_push(sc, spec, t)
+    assert good.success, good.reason
+    bad = _scripted_push(sc, spec, t, reverse=True)
+    assert not bad.success
+    assert bad.metrics["moved_m"] >= 0.06 and bad.metrics["angle_deg"] > 150  # it moved, the wrong way
+
+
+def test_judge_push_thresholds():
+    t = {"goal": {"type": "direction", "vector": [0, 1, 0]}}
+    up = [0, 0, 0, 1]
+    c = ex.Criteria()
+    assert ex.judge_push(t, c, [0, 0, 0], up, [0.0, 0.07, 0], up, None, None).success
+    assert not ex.judge_push(t, c, [0, 0, 0], up, [0.0, 0.05, 0], up, None, None).success  # too short
+    assert not ex.judge_push(t, c, [0, 0, 0], up, [0.06, 0.06, 0], up, None, None).success  # 45 deg off
+    tipped = [math.sin(math.radians(20)), 0, 0, math.cos(math.radians(20))]  # 40 deg about x
+    assert "toppled" in ex.judge_push(t, c, [0, 0, 0], up, [0.0, 0.1, 0], tipped, None, None).reason
+    g = {"goal": {"type": "point", "point": [0.3, 0, 0]}}
+    goal = np.array([0.3, 0, 0])
+    # 3 cm closer to the goal but only 3 cm of motion, off-axis: the "closer" rule decides.
+    assert ex.judge_push(g, c, [0, 0, 0], up, [0.03, 0.0, 0], up, goal, goal).success
+    assert not ex.judge_push(g, c, [0, 0, 0], up, [-0.03, 0.0, 0], up, goal, goal).success
