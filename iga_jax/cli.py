@@ -17,7 +17,7 @@ from iga_jax.errors import ConfigError, IgaError
 # it must import only light modules at import time.
 COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("train.cli", "train the decoder on a feature cache"),
-    "eval": ("train.cli_eval", "evaluate a run on a feature cache; writes RUN/eval.json"),
+    "eval": ("train.cli_eval", "evaluate a run on a feature cache (RUN/eval.json), or `eval sim`: closed loop in simulation"),
     "cache": ("data.cli_cache", "feature caches: synth | verify | info"),
     "data": ("data.cli", "datasets: validate | import | synth | show"),
     "export": ("export.cli", "export a run as an ONNX bundle for the robot (decoder, vision, text, model card)"),

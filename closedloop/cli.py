@@ -1,0 +1,114 @@
+"""iga eval sim --bundle B --scenes 1-6 --tasks 20 --methods iganet,iganet-noaug,box-center-owl,box-center-gt --report DIR [--seed S] [--workers W]"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+from pathlib import Path
+
+from iga_jax.errors import ConfigError
+
+DEFAULT_METHODS = "iganet,iganet-noaug,box-center-owl,box-center-gt"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Closed-loop evaluation: each of the six evaluation scenes is reloaded in PyBullet, rendered, the method "
+        "chooses an action through the controller, a floating parallel-jaw gripper executes it and the outcome is "
+        "judged (docs/EVAL.md). Writes DIR/results.json, DIR/report.md, DIR/success.png and DIR/strips/. "
+        "Success thresholds are overrides: criteria.grasp_lift_m=0.05 (see data/sim/execute.py Criteria)."
+    )
+    p.add_argument("--bundle", default=None, help="bundle directory (from 'iga export') for the method iganet")
+    p.add_argument("--bundle-noaug", default=None, help="bundle trained with the same budget on the unaugmented set, for iganet-noaug")
+    p.add_argument("--owl", default=None, help="OWL-ViT detector (transformers directory or hub id, with its processor) for box-center-owl")
+    p.add_argument("--scenes", default="1-6", help="evaluation scenes: a range '1-6' or a list '1,4'")
+    p.add_argument("--tasks", type=int, default=20, help="tasks per scene (the first N of the scene's task list)")
+    p.add_argument("--methods", default=DEFAULT_METHODS, help=f"comma-separated methods (default: {DEFAULT_METHODS})")
+    p.add_argument("--report", required=True, help="output directory: results.json, report.md, success.png, strips/")
+    p.add_argument("--seed", type=int, default=0, help="seed recorded with every task and used to sample the report's strips")
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes (each runs whole (method, scene) jobs)")
+    p.add_argument("--eval-data", default=None, help="dataset from 'iga data synth --eval-scenes' to read the scenes from (default: generate them in memory)")
+    p.add_argument("--size", default="640x480", help="render size WxH when the scenes are generated in memory")
+    p.add_argument("--strip-samples", type=int, default=2, help="successes and failures shown per scene in report.md")
+    p.add_argument("--overwrite", action="store_true", help="discard finished jobs in DIR/jobs instead of resuming from them")
+
+
+def parse_scenes(s: str) -> list[int]:
+    out: list[int] = []
+    try:
+        for part in s.split(","):
+            if "-" in part:
+                a, b = (int(x) for x in part.split("-"))
+                out += list(range(a, b + 1))
+            else:
+                out.append(int(part))
+    except ValueError:
+        raise ConfigError(f"--scenes: expected a range like 1-6 or a list like 1,4, found {s!r}") from None
+    bad = [k for k in out if not 1 <= k <= 6]
+    if bad or not out:
+        raise ConfigError(f"--scenes: the evaluation scenes are 1-6, found {s!r}")
+    return sorted(set(out))
+
+
+def criteria_from(overrides: list[str]) -> dict:
+    from data.sim.execute import Criteria
+
+    fields = {f.name: f for f in dataclasses.fields(Criteria)}
+    vals = {}
+    for o in overrides:
+        key, _, v = o.lstrip("-").partition("=")
+        sec, _, name = key.partition(".")
+        if sec != "criteria" or name not in fields:
+            raise ConfigError(f"override {o!r}: expected criteria.<field>=value with a field of {', '.join(fields)}")
+        typ = type(getattr(Criteria(), name))
+        try:
+            vals[name] = (v.lower() in ("1", "true", "yes")) if typ is bool else typ(v)
+        except ValueError:
+            raise ConfigError(f"override {o!r}: expected a {typ.__name__}") from None
+    return dataclasses.asdict(Criteria(**vals))
+
+
+def run(args: argparse.Namespace) -> int:
+    import shutil
+
+    from closedloop.methods import METHODS
+    from closedloop.report import write_report
+    from closedloop.run import EvalSpec, evaluate
+
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown or not methods:
+        raise ConfigError(f"--methods: unknown {', '.join(unknown) or 'empty list'} (expected some of {', '.join(METHODS)})")
+    if args.tasks < 1:
+        raise ConfigError(f"--tasks: expected >= 1, found {args.tasks}")
+    try:
+        w, h = (int(x) for x in args.size.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"--size: expected WxH like 640x480, found {args.size!r}") from None
+    kw = {"bundle": args.bundle, "bundle_noaug": args.bundle_noaug, "owl": args.owl}
+    # Fail before any work when a method lacks its input (the checks are in make_method).
+    for m in methods:
+        if m in ("iganet", "iganet-noaug") and not kw["bundle" if m == "iganet" else "bundle_noaug"]:
+            raise ConfigError(f"method {m} needs {'--bundle' if m == 'iganet' else '--bundle-noaug'}")
+        if m == "box-center-owl" and not args.owl:
+            raise ConfigError("method box-center-owl needs --owl (an OWL-ViT detector with its processor); leave it out of --methods otherwise")
+    for b in (args.bundle, args.bundle_noaug):
+        if b and not Path(b, "model_card.json").is_file():
+            raise ConfigError(f"bundle {b}: no model_card.json (write a bundle with 'iga export')")
+    report = Path(args.report)
+    if args.overwrite and (report / "jobs").exists():
+        shutil.rmtree(report / "jobs")
+    spec = EvalSpec(methods, parse_scenes(args.scenes), args.tasks, args.seed, max(1, args.workers), report, {**kw, "threads": 1},
+                    criteria_from(args.overrides), args.eval_data, (w, h))
+    res = evaluate(spec)
+    out = write_report(res, report, per=args.strip_samples)
+    from closedloop.report import tally
+
+    t = tally(res["results"])
+    for m in methods:
+        k = sum(t[(m, s)][0] for s in spec.scenes)
+        n = sum(t[(m, s)][1] for s in spec.scenes)
+        print(f"{m:<16} {k}/{n} ({100 * k / max(n, 1):.0f}%)")
+    print(f"iga eval sim: {len(res['results'])} tasks in {res['wall_s']:.0f} s ({res['tasks_per_s']} tasks/s); report: {out}")
+    return 0

@@ -1,0 +1,219 @@
+"""The methods compared in closed loop: each maps an observation to a controller result.
+
+An observation is what a robot has (`Observation`): RGB, metric depth, the camera, the
+instruction, and the scene's detections (category, box, mask). Every method runs the same
+controller (`deploy.controller.control`: the rules planner, target selection, grasp/push
+geometry, safety check); only the affordance map differs:
+
+    iganet, iganet-noaug   the bundle's affordance map (onnxruntime), acted on where it peaks
+    box-center-gt          a map peaked at the centre of the target's ground-truth box
+    box-center-owl         the same at the centre of an OWL-ViT detection of the target's category
+
+The box-centre methods are the paper's GPT+ViT / GPT+DINO analogues: the instruction's target
+is found by the same planner (the rules planner here, not GPT-4), then the robot acts at the
+centre of that object's box with the jaws across its short side. Detections are passed to the
+planner only (to name objects and push goals); the controller acts on the affordance map, so the
+model's part-level map, not a detector's mask, chooses where the gripper goes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from iga_jax.errors import ConfigError
+
+METHODS = ("iganet", "iganet-noaug", "box-center-owl", "box-center-gt")
+LABELS = {
+    "iganet": "IGANet (bundle)",
+    "iganet-noaug": "IGANet w/o augmentation",
+    "box-center-owl": "Box centre, OWL-ViT boxes (GPT+ViT/DINO analogue, rules planner)",
+    "box-center-gt": "Box centre, ground-truth boxes (upper bound of box-centre methods, rules planner)",
+}
+
+
+@dataclasses.dataclass
+class Detection:
+    category: str
+    box: tuple[float, float, float, float]  # x0, y0, x1, y1 pixels (x1, y1 exclusive)
+    mask: np.ndarray | None = None
+
+
+@dataclasses.dataclass
+class Observation:
+    rgb: np.ndarray  # [H, W, 3] uint8
+    depth: np.ndarray  # [H, W] float32 metres, 0 = no reading
+    camera: Any  # deploy.inputs.Camera
+    instruction: str
+    detections: Sequence[Detection]
+
+
+class ScenePlanner:
+    """The rules planner, told the scene's detections (the controller then acts on the map alone)."""
+
+    def __init__(self, detections: Sequence[Detection], image_size: tuple[int, int]):
+        from deploy.planner import SceneSummary
+
+        self.summary = SceneSummary([d.category for d in detections], [d.box for d in detections], image_size)
+
+    def plan(self, instruction, summary, rgb, start, push_len_px):
+        from deploy.planner import rules_plan
+
+        return rules_plan(instruction, self.summary, start, push_len_px)
+
+
+def box_map(box: Sequence[float], hw: tuple[int, int]) -> np.ndarray:
+    """A map over `box` that peaks at its centre: 1 - max(|dx| / half width, |dy| / half height).
+
+    Its >= 50% region (the controller's target component) is the box shrunk by half around
+    its centre, with the box's aspect, so the grasp lands on the centre, jaws across the short side.
+    """
+    h, w = hw
+    x0, y0, x1, y1 = box
+    cx, cy = (x0 + x1 - 1) / 2.0, (y0 + y1 - 1) / 2.0
+    hx, hy = max((x1 - x0) / 2.0, 1.0), max((y1 - y0) / 2.0, 1.0)
+    u = np.arange(w, dtype=np.float32)[None, :]
+    v = np.arange(h, dtype=np.float32)[:, None]
+    return np.clip(1.0 - np.maximum(np.abs(u - cx) / hx, np.abs(v - cy) / hy), 0.0, None).astype(np.float32)
+
+
+class BoxCenterPerception:
+    """The controller's perception interface (text_embedding, pixels, vision_features, affordance)
+    answering with `box_map` of the target's box; the target is the planner's reading of the instruction."""
+
+    def __init__(self, boxes_for: Any):
+        self.boxes_for = boxes_for  # (instruction) -> box or None
+        self._instruction = None
+
+    def text_embedding(self, instruction: str) -> np.ndarray:
+        self._instruction = instruction
+        return np.zeros((1, 1), np.float32)
+
+    def pixels(self, rgb: np.ndarray) -> np.ndarray:
+        return rgb
+
+    def vision_features(self, pixels: np.ndarray) -> np.ndarray:
+        return pixels
+
+    def affordance(self, features: np.ndarray, text: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
+        box = self.boxes_for(self._instruction)
+        return np.zeros(image_hw, np.float32) if box is None else box_map(box, image_hw)
+
+
+def planner_target(instruction: str, detections: Sequence[Detection], image_size: tuple[int, int]) -> int | None:
+    """The detection the rules planner reads as the instruction's target (None if it names none)."""
+    from deploy.planner import SceneSummary, rules_plan
+    from iga_jax.errors import IgaError
+
+    summary = SceneSummary([d.category for d in detections], [d.box for d in detections], image_size)
+    try:
+        return rules_plan(instruction, summary, (0.0, 0.0), 1.0).target
+    except IgaError:
+        # A push with no direction the planner understands still names its object.
+        from deploy.planner import _find_category
+
+        return _find_category(instruction, summary.categories)
+
+
+class Method:
+    """name, and act(obs) -> the controller's result dict (with "_affordance"); raises IgaError to refuse."""
+
+    name: str
+
+    def act(self, obs: Observation) -> dict[str, Any]:
+        raise NotImplementedError
+
+
+def _control(perception, obs: Observation) -> dict[str, Any]:
+    from deploy.controller import control
+
+    h, w = obs.rgb.shape[:2]
+    return control(perception, obs.rgb, obs.instruction, depth=obs.depth, camera=obs.camera, scene=(), planner=ScenePlanner(obs.detections, (w, h)))
+
+
+class BundleMethod(Method):
+    def __init__(self, name: str, bundle: str, threads: int | None = 1):
+        from deploy.runtime import Perception
+
+        self.name, self.bundle = name, bundle
+        self.perception = Perception(bundle, threads=threads)
+
+    def act(self, obs: Observation) -> dict[str, Any]:
+        return _control(self.perception, obs)
+
+
+class BoxCenterGT(Method):
+    name = "box-center-gt"
+
+    def act(self, obs: Observation) -> dict[str, Any]:
+        h, w = obs.rgb.shape[:2]
+
+        def boxes_for(instruction):
+            i = planner_target(instruction, obs.detections, (w, h))
+            return None if i is None else obs.detections[i].box
+
+        return _control(BoxCenterPerception(boxes_for), obs)
+
+
+class BoxCenterOwl(Method):
+    """OWL-ViT's detection head (transformers, from_pretrained) queried with the target's category."""
+
+    name = "box-center-owl"
+
+    def __init__(self, model: str, threshold: float = 0.0):
+        try:
+            import torch  # noqa: F401
+            from transformers import OwlViTForObjectDetection, OwlViTProcessor
+        except ImportError:
+            raise ConfigError("box-center-owl needs torch and transformers: pip install 'iga-jax[encoders]'") from None
+        try:
+            self.processor = OwlViTProcessor.from_pretrained(model)
+            self.model = OwlViTForObjectDetection.from_pretrained(model).eval()
+        except OSError as e:
+            raise ConfigError(f"--owl {model}: cannot load an OWL-ViT detector with its processor ({str(e).splitlines()[0]})") from None
+        self.threshold = threshold
+
+    def detect(self, rgb: np.ndarray, query: str) -> tuple[float, float, float, float] | None:
+        """The highest-scoring box for `query` ("a photo of a <category>"), in pixels."""
+        import torch
+
+        h, w = rgb.shape[:2]
+        inputs = self.processor(text=[[f"a photo of a {query}"]], images=rgb, return_tensors="pt")
+        with torch.no_grad():
+            out = self.model(**inputs)
+        res = self.processor.post_process_object_detection(out, threshold=self.threshold, target_sizes=torch.tensor([[h, w]]))[0]
+        if len(res["scores"]) == 0:
+            return None
+        x0, y0, x1, y1 = (float(v) for v in res["boxes"][int(torch.argmax(res["scores"]))])
+        x0, y0, x1, y1 = max(0.0, x0), max(0.0, y0), min(float(w), x1), min(float(h), y1)
+        return None if x1 - x0 < 1 or y1 - y0 < 1 else (x0, y0, x1, y1)
+
+    def act(self, obs: Observation) -> dict[str, Any]:
+        h, w = obs.rgb.shape[:2]
+
+        def boxes_for(instruction):
+            i = planner_target(instruction, obs.detections, (w, h))
+            return None if i is None else self.detect(obs.rgb, obs.detections[i].category)
+
+        return _control(BoxCenterPerception(boxes_for), obs)
+
+
+def make_method(name: str, *, bundle: str | None, bundle_noaug: str | None, owl: str | None, threads: int | None = 1) -> Method:
+    if name == "iganet":
+        if not bundle:
+            raise ConfigError("method iganet needs --bundle (a directory written by 'iga export')")
+        return BundleMethod(name, bundle, threads)
+    if name == "iganet-noaug":
+        if not bundle_noaug:
+            raise ConfigError("method iganet-noaug needs --bundle-noaug (a bundle trained with the same budget on the unaugmented set)")
+        return BundleMethod(name, bundle_noaug, threads)
+    if name == "box-center-gt":
+        return BoxCenterGT()
+    if name == "box-center-owl":
+        if not owl:
+            raise ConfigError("method box-center-owl needs --owl (an OWL-ViT detector directory or hub id, with its processor)")
+        return BoxCenterOwl(owl)
+    raise ConfigError(f"--methods: unknown method {name!r} (expected some of {', '.join(METHODS)})")

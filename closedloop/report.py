@@ -1,0 +1,210 @@
+"""results.json -> report.md: the paper's table with Wilson intervals, a bar chart, image strips.
+
+Drawing is OpenCV only (no plotting dependency): the chart and the strips are PNGs.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from iga_jax import io
+
+SEEN, UNSEEN = (1, 2, 3), (4, 5, 6)
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion k/n (95% for z = 1.96); (0, 1) when n = 0."""
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def cell(k: int, n: int) -> str:
+    if n == 0:
+        return "–"
+    lo, hi = wilson(k, n)
+    return f"{k}/{n} ({100 * k / n:.0f}%) [{100 * lo:.0f}–{100 * hi:.0f}]"
+
+
+def tally(results: list[dict]) -> dict[tuple[str, int], tuple[int, int]]:
+    out: dict[tuple[str, int], list[int]] = {}
+    for r in results:
+        c = out.setdefault((r["method"], r["scene"]), [0, 0])
+        c[0] += int(bool(r["success"]))
+        c[1] += 1
+    return {k: (v[0], v[1]) for k, v in out.items()}
+
+
+def table(res: dict[str, Any]) -> str:
+    from closedloop.methods import LABELS
+
+    t = tally(res["results"])
+    scenes = res["scenes"]
+    head = ["method"] + [f"scene {k}{' (seen)' if k in SEEN else ' (unseen)'}" for k in scenes] + ["seen mean", "unseen mean"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for m in res["methods"]:
+        row = [f"{m}: {LABELS.get(m, m)}"]
+        for k in scenes:
+            row.append(cell(*t.get((m, k), (0, 0))))
+        for group in (SEEN, UNSEEN):
+            ks = [t[(m, k)] for k in scenes if k in group and (m, k) in t]
+            kk, nn = sum(a for a, _ in ks), sum(b for _, b in ks)
+            row.append(cell(kk, nn))
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def by_action(res: dict[str, Any]) -> str:
+    lines = ["| method | grasp | push | refused or wrong primitive |", "|---|---|---|---|"]
+    for m in res["methods"]:
+        rs = [r for r in res["results"] if r["method"] == m]
+        g = [r for r in rs if r["action"] == "grasp"]
+        p = [r for r in rs if r["action"] == "push"]
+        bad = sum(1 for r in rs if r["reason"].startswith(("refused", "planner chose")))
+        lines.append(f"| {m} | {cell(sum(r['success'] for r in g), len(g))} | {cell(sum(r['success'] for r in p), len(p))} | {bad}/{len(rs)} |")
+    return "\n".join(lines)
+
+
+COLOURS = [(66, 133, 244), (219, 68, 55), (244, 180, 0), (15, 157, 88), (171, 71, 188), (0, 172, 193)]  # BGR-ish palette
+
+
+def bar_chart(res: dict[str, Any], path: Path) -> None:
+    """Grouped bars: success % per scene (groups) and method (colours), with Wilson whiskers."""
+    import cv2
+
+    t = tally(res["results"])
+    scenes, methods = res["scenes"], res["methods"]
+    W, H, left, bottom, top = 1100, 520, 70, 70, 40
+    legend_h = 24 * len(methods) + 10
+    img = np.full((H + legend_h, W, 3), 255, np.uint8)
+    ph = H - bottom - top
+    y_of = lambda f: int(round(top + ph * (1 - f)))  # noqa: E731
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    for f in np.linspace(0, 1, 6):
+        y = y_of(f)
+        cv2.line(img, (left, y), (W - 20, y), (225, 225, 225), 1)
+        cv2.putText(img, f"{100 * f:.0f}%", (10, y + 5), font, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
+    gw = (W - 20 - left) / max(len(scenes), 1)
+    bw = gw * 0.8 / max(len(methods), 1)
+    for gi, k in enumerate(scenes):
+        x0 = left + gi * gw + gw * 0.1
+        for mi, m in enumerate(methods):
+            kk, nn = t.get((m, k), (0, 0))
+            if nn == 0:
+                continue
+            f = kk / nn
+            xa, xb = int(x0 + mi * bw), int(x0 + (mi + 1) * bw - 2)
+            c = COLOURS[mi % len(COLOURS)][::-1]
+            cv2.rectangle(img, (xa, y_of(f)), (xb, y_of(0)), c, -1)
+            lo, hi = wilson(kk, nn)
+            xm = (xa + xb) // 2
+            cv2.line(img, (xm, y_of(lo)), (xm, y_of(hi)), (30, 30, 30), 1, cv2.LINE_AA)
+            for yy in (y_of(lo), y_of(hi)):
+                cv2.line(img, (xm - 4, yy), (xm + 4, yy), (30, 30, 30), 1, cv2.LINE_AA)
+        label = f"scene {k} ({'seen' if k in SEEN else 'unseen'})"
+        cv2.putText(img, label, (int(left + gi * gw + gw * 0.15), H - bottom + 25), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.line(img, (left, y_of(0)), (W - 20, y_of(0)), (0, 0, 0), 1)
+    cv2.putText(img, "closed-loop success per scene (whiskers: Wilson 95%)", (left, 25), font, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
+    for mi, m in enumerate(methods):
+        y = H + 10 + 24 * mi
+        cv2.rectangle(img, (left, y), (left + 18, y + 14), COLOURS[mi % len(COLOURS)][::-1], -1)
+        cv2.putText(img, m, (left + 26, y + 12), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    ok, buf = cv2.imencode(".png", img)
+    io.atomic_write_bytes(path, buf.tobytes())
+
+
+def _caption(img: np.ndarray, lines: list[str]) -> np.ndarray:
+    import cv2
+
+    h = 18 * len(lines) + 6
+    band = np.full((h, img.shape[1], 3), 255, np.uint8)
+    for i, s in enumerate(lines):
+        cv2.putText(band, s, (4, 16 + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    return np.concatenate([band, img], 0)
+
+
+def sample(res: dict[str, Any], k: int, per: int, seed: int) -> list[dict]:
+    """Up to `per` successes and `per` failures of scene k, spread over the methods, chosen by seed."""
+    rng = np.random.default_rng([seed, k])
+    rs = [r for r in res["results"] if r["scene"] == k]
+    out = []
+    for ok in (True, False):
+        pool = [r for r in rs if bool(r["success"]) == ok]
+        for i in rng.permutation(len(pool))[:per]:
+            out.append(pool[int(i)])
+    return out
+
+
+def strip(report: Path, k: int, recs: list[dict]) -> Path | None:
+    """One PNG per scene: a row per sampled task (before | affordance overlay | after), captioned."""
+    import cv2
+
+    rows = []
+    for r in recs:
+        d = report / "frames" / r["method"] / f"scene{k}"
+        imgs = [cv2.imread(str(d / f"{r['task_id']}_{n}.jpg")) for n in ("before", "overlay", "after")]
+        if any(i is None for i in imgs):
+            continue
+        sep = np.full((imgs[0].shape[0], 4, 3), 255, np.uint8)
+        row = np.concatenate([imgs[0], sep, imgs[1], sep, imgs[2]], 1)
+        verdict = "SUCCESS" if r["success"] else "FAILURE"
+        rows.append(_caption(row, [f"{verdict} | {r['method']} | {r['task_id']}: \"{r['instruction']}\" ({r['action']} {r['part']})", f"{r['reason'][:95]}"]))
+    if not rows:
+        return None
+    w = max(x.shape[1] for x in rows)
+    rows = [np.pad(x, ((0, 8), (0, w - x.shape[1]), (0, 0)), constant_values=255) for x in rows]
+    head = _caption(np.full((1, w, 3), 255, np.uint8), [f"scene {k}: before | affordance overlay with the planned action | after"])
+    out = report / "strips" / f"scene{k}.png"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    ok, buf = cv2.imencode(".png", np.concatenate([head, *rows], 0))
+    io.atomic_write_bytes(out, buf.tobytes())
+    return out
+
+
+def write_report(res: dict[str, Any], report: Path, per: int = 2, extra: str = "") -> Path:
+    report = Path(report)
+    io.atomic_write_json(report / "results.json", res)
+    bar_chart(res, report / "success.png")
+    strips = [(k, strip(report, k, sample(res, k, per, res["seed"]))) for k in res["scenes"]]
+    md = [
+        "# Closed-loop evaluation in simulation",
+        "",
+        f"{len(res['results'])} tasks: methods {', '.join(res['methods'])}; scenes {', '.join(map(str, res['scenes']))} "
+        f"(1–3 seen models and phrasings, 4–6 held-out); {res['tasks_per_scene']} tasks per scene; seed {res['seed']}; "
+        f"{res['workers']} worker(s); {res['wall_s']:.0f} s wall, {res['tasks_per_s']} tasks/s, median {res['median_task_s']} s per task.",
+        "",
+        "Each cell: successes/tasks (rate) [Wilson 95% interval]. Criteria (docs/EVAL.md): grasp = lifted "
+        f"≥ {res['criteria']['grasp_lift_m'] * 100:.0f} cm and held {res['criteria']['grasp_hold_s']:.0f} s by both fingers, first contact on "
+        f"the instructed part; push = centre moved ≥ {res['criteria']['push_min_move_m'] * 100:.0f} cm within "
+        f"{res['criteria']['push_max_angle_deg']:.0f}° of the instructed direction, or ≥ {res['criteria']['push_closer_min_m'] * 100:.0f} cm closer "
+        f"to the goal object, without toppling (> {res['criteria']['topple_deg']:.0f}°).",
+        "",
+        table(res),
+        "",
+        "The box-centre rows are analogues of the paper's GPT+ViT and GPT+DINO baselines: the same rules planner "
+        "(not GPT-4) names the target, and the robot acts at the centre of its box.",
+        "",
+        "## By primitive",
+        "",
+        by_action(res),
+        "",
+        "![success per scene and method](success.png)",
+        "",
+        extra,
+        "## Samples (successes and failures per scene)",
+        "",
+    ]
+    for k, p in strips:
+        if p is not None:
+            md += [f"### Scene {k}", "", f"![scene {k}](strips/{p.name})", ""]
+    out = report / "report.md"
+    io.atomic_write_text(out, "\n".join(md) + "\n")
+    return out
