@@ -26,25 +26,68 @@ lint: $(VENV)/.stamp-train-sim
 	$(BIN)/ruff check .
 
 DEMO_DIR    ?= demo_out
-DEMO_CONFIG ?= b32
-DEMO_ARGS   ?= data.synth_train=384 data.synth_val=64 train.steps=150 train.eval_every=50 train.ckpt_every=50
-
-DEMO_SCENES ?= 300
+# DEMO=small (default): minutes on 2 cores. DEMO=full: the larger budget the README's headline numbers use.
+DEMO        ?= small
+ifeq ($(DEMO),full)
+DEMO_SCENES ?= 1500
+DEMO_AUG    ?= --rotations 2 --restyle 1 --paraphrases 2
+DEMO_STEPS  ?= 3000
+DEMO_TASKS  ?= 20
+DEMO_BUDGET ?= about 3-4 hours
+else
+DEMO_SCENES ?= 120
+DEMO_AUG    ?= --rotations 1 --paraphrases 1
+DEMO_STEPS  ?= 300
+DEMO_TASKS  ?= 10
+DEMO_BUDGET ?= about 30-40 minutes
+endif
+DEMO_CONFIG ?= demo
+DEMO_TRAIN  ?= train.steps=$(DEMO_STEPS) train.eval_every=100 train.ckpt_every=100
+DEMO_METHODS ?= iganet,iganet-noaug,box-center-gt
+D := $(DEMO_DIR)
 
 # The default training set (PyBullet scenes, format v1), the six evaluation scenes and contact
 # sheets. Rerunning resumes: finished scenes are skipped.
 demo-data: $(VENV)/.stamp-train-sim
-	$(BIN)/iga data synth --out $(DEMO_DIR)/data --scenes $(DEMO_SCENES) --seed 0
-	$(BIN)/iga data synth --eval-scenes --out $(DEMO_DIR)/eval_scenes
-	$(BIN)/iga data show $(DEMO_DIR)/data --out $(DEMO_DIR)/data_sheets --max-scenes 8
+	$(BIN)/iga data synth --out $(D)/data --scenes $(DEMO_SCENES) --seed 0
+	$(BIN)/iga data synth --eval-scenes --out $(D)/eval_scenes
+	$(BIN)/iga data show $(D)/data --out $(D)/data_sheets --max-scenes 8
 
-# For now the demo runs the stages that exist: scenes; synthetic cache -> training -> evaluation summary.
-demo: demo-data $(VENV)/.stamp-train-sim
-	@echo "iga demo: config $(DEMO_CONFIG), $(DEMO_ARGS); a few minutes on 2 cores. Output in $(DEMO_DIR)/"
-	$(BIN)/iga cache synth --config $(DEMO_CONFIG) --out $(DEMO_DIR)/cache --overwrite $(DEMO_ARGS)
-	$(BIN)/iga train --config $(DEMO_CONFIG) --cache $(DEMO_DIR)/cache --workdir $(DEMO_DIR)/run --overwrite $(DEMO_ARGS)
-	$(BIN)/iga eval --run $(DEMO_DIR)/run --cache $(DEMO_DIR)/cache
-	@echo "iga demo: metrics in $(DEMO_DIR)/run/eval.json, TensorBoard events in $(DEMO_DIR)/run/tb (pip install tensorboard to view)"
+# The whole pipeline on the embedded default: synth -> augment -> cache -> train -> export ->
+# iga control on one scene (overlay) -> iga eval sim -> report.md. Every stage resumes or is
+# skipped when its output is complete (stamps in $(D)/), so a rerun only redoes what is missing.
+# The unaugmented twin (iganet-noaug) gets the same cache builder, training budget and export.
+demo-banner:
+	@echo "iga demo (DEMO=$(DEMO)): $(DEMO_SCENES) scenes, augment '$(DEMO_AUG)', config $(DEMO_CONFIG), $(DEMO_STEPS) steps x2 (with and without augmentation), $(DEMO_TASKS) tasks x 6 scenes in closed loop; budget $(DEMO_BUDGET) on 2 cores. Output in $(D)/"
+
+$(D)/.augment: | demo-data
+	$(BIN)/iga data augment --in $(D)/data --out $(D)/data_aug $(DEMO_AUG) --seed 0
+	touch $@
+
+$(D)/.cache-%: $(D)/.augment
+	$(BIN)/iga cache build --config $(DEMO_CONFIG) --data $(D)/$(if $(filter aug,$*),data_aug,data) --out $(D)/cache_$*
+	touch $@
+
+$(D)/.run-%: $(D)/.cache-%
+	$(BIN)/iga train --config $(DEMO_CONFIG) --cache $(D)/cache_$* --workdir $(D)/run_$* --overwrite $(DEMO_TRAIN)
+	touch $@
+
+$(D)/.bundle-%: $(D)/.run-%
+	$(BIN)/iga export --run $(D)/run_$* --out $(D)/bundle_$* --overwrite
+	touch $@
+
+demo: demo-banner demo-data $(D)/.bundle-aug $(D)/.bundle-noaug
+	$(BIN)/python -m closedloop.frame $(D)/eval_scenes/scenes/eval-1 $(D)/control
+	$(BIN)/iga control --bundle $(D)/bundle_aug --rgb $(D)/eval_scenes/scenes/eval-1/rgb.png --depth $(D)/eval_scenes/scenes/eval-1/depth.png \
+		--camera $(D)/control/cam.json --instruction "$$(cat $(D)/control/instruction.txt)" --out $(D)/control/action.json --overlay $(D)/control/overlay.png \
+		|| echo "iga demo: the controller refused this instruction (see above); continuing"
+	$(BIN)/iga eval sim --bundle $(D)/bundle_aug --bundle-noaug $(D)/bundle_noaug --eval-data $(D)/eval_scenes --scenes 1-6 \
+		--tasks $(DEMO_TASKS) --methods $(DEMO_METHODS) --report $(D)/report --seed 0 --workers 2
+	@echo "iga demo: overlay of one controller call: $(D)/control/overlay.png (action: $(D)/control/action.json)"
+	@echo "iga demo: closed-loop report: $(D)/report/report.md (chart $(D)/report/success.png, results $(D)/report/results.json)"
+
+.PHONY: demo-banner
+.SECONDARY: $(D)/.cache-aug $(D)/.cache-noaug $(D)/.run-aug $(D)/.run-noaug $(D)/.bundle-aug $(D)/.bundle-noaug
 
 bench: $(VENV)/.stamp-train-sim
 	$(BIN)/python benchmarks/train_throughput.py
