@@ -49,40 +49,41 @@ def camera_of(live):
     return Camera(K, np.asarray(c["cam_to_base"], np.float64), None, "sim")
 
 
-def height_at(depth: np.ndarray, camera, xy: np.ndarray) -> float | None:
-    """Height (base z) of the surface the camera sees along the ray through table point (x, y, 0)."""
+def surface_points(depth: np.ndarray, camera, stride: int = 2) -> np.ndarray:
+    """Base-frame points [N, 3] of every valid depth pixel (every `stride`-th row and column)."""
     K, T = camera.intrinsics, camera.T_base_camera
-    pc = np.linalg.inv(T) @ np.r_[xy[0], xy[1], 0.0, 1.0]
-    if pc[2] <= 0:
-        return None
-    u, v = K.fx * pc[0] / pc[2] + K.cx, K.fy * pc[1] / pc[2] + K.cy
-    ui, vi = int(round(u)), int(round(v))
-    if not (0 <= ui < K.width and 0 <= vi < K.height) or depth[vi, ui] <= 0:
-        return None
-    z = float(depth[vi, ui])
-    p = T[:3, :3] @ np.array([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z]) + T[:3, 3]
-    return float(p[2])
+    v, u = np.mgrid[0 : depth.shape[0] : stride, 0 : depth.shape[1] : stride]
+    z = depth[::stride, ::stride]
+    ok = np.isfinite(z) & (z > 0)
+    u, v, z = u[ok].astype(np.float64), v[ok].astype(np.float64), z[ok].astype(np.float64)
+    pc = np.stack([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z], 1)
+    return pc @ T[:3, :3].T + T[:3, 3]
 
 
-def sim_push(action: dict, depth: np.ndarray, camera, crit) -> dict:
+def sim_push(action: dict, depth: np.ndarray, camera, crit, min_height: float = 0.01, gap: float = 0.015) -> dict:
     """The controller's push (a point on the target and a direction) as the sim executes it.
 
     A straight push `crit.push_length_m` long, `crit.push_height_m` above the table, starting
-    behind the object: walking back from the push point against the direction, the first table
-    point whose ray meets the table (height < 1 cm, for 1 cm running) is the object's edge, and
-    the push starts `crit.push_clearance_m` beyond it. Only depth and the camera are used.
+    behind the object. The object's back edge comes from the depth image alone: the surface
+    points higher than `min_height` within 2 cm of the push line form runs along it; the run
+    through the push point, followed backwards until a gap wider than `gap`, ends at the edge,
+    and the push starts `crit.push_clearance_m` beyond it. No simulator state is used.
     """
     d = np.asarray(action["direction"][:2], np.float64)
     d /= max(float(np.linalg.norm(d)), 1e-9)
+    n = np.array([-d[1], d[0]])
     p = np.asarray(action["start"][:2], np.float64)
-    edge, run = 0.25, 0
-    for i in range(0, 51):  # up to 25 cm behind the point
-        s = i * 0.005
-        h = height_at(depth, camera, p - d * s)
-        run = run + 1 if (h is not None and h < 0.01) else 0
-        if run >= 3:
-            edge = s - 0.01
+    pts = surface_points(depth, camera)
+    pts = pts[pts[:, 2] > min_height]
+    rel = pts[:, :2] - p
+    along, perp = rel @ d, np.abs(rel @ n)
+    a = np.sort(along[(perp < 0.02) & (np.abs(along) < 0.25)])
+    back = 0.0
+    for x in a[a <= 0][::-1]:  # from the push point backwards
+        if back - x > gap:
             break
+        back = float(x)
+    edge = -back
     start = np.r_[p - d * (edge + crit.push_clearance_m), crit.push_height_m]
     end = start + np.r_[d, 0.0] * crit.push_length_m
     return {**action, "start": start.tolist(), "end": end.tolist(), "direction": [float(d[0]), float(d[1]), 0.0], "length": crit.push_length_m,
