@@ -59,6 +59,12 @@ class SafetyRefusal(IgaError):
     exit_code = 3
 
 
+class InputError(IgaError):
+    """An input file or array that cannot be used: missing, corrupt, wrong dtype or channels."""
+
+    exit_code = 3
+
+
 class BundleError(IgaError):
     """An export bundle that is missing files, tampered with (sha256) or internally mismatched."""
 
@@ -99,3 +105,9 @@ class PlannerError(IgaError):
     """A planner that cannot produce a decision (the LLM planner falls back to rules instead)."""
 
     exit_code = 14
+
+
+class EncoderError(IgaError):
+    """An unknown encoder spec, or weights that cannot be found or loaded (e.g. offline)."""
+
+    exit_code = 7
