@@ -43,7 +43,7 @@ DEMO_SCENES ?= 120
 DEMO_AUG    ?= --rotations 1 --paraphrases 1
 DEMO_STEPS  ?= 300
 DEMO_TASKS  ?= 10
-DEMO_BUDGET ?= about 30-40 minutes
+DEMO_BUDGET ?= roughly 45-75 minutes (estimate from the stage times in docs/BENCHMARKS.md; not yet timed end to end)
 endif
 DEMO_CONFIG ?= demo
 DEMO_TRAIN  ?= train.steps=$(DEMO_STEPS) train.eval_every=100 train.ckpt_every=100
