@@ -27,7 +27,7 @@ class ConfigError(IgaError):
 class DatasetError(IgaError):
     """A dataset (format v1) that is missing, of another format, or fails validation; bad importer input."""
 
-    exit_code = 3
+    exit_code = 16
 
 
 class CacheError(IgaError):
@@ -48,6 +48,18 @@ class TrainingDiverged(IgaError):
     exit_code = 6
 
 
+class InputError(IgaError):
+    """An input file or array that cannot be used: missing, corrupt, wrong dtype or channels."""
+
+    exit_code = 17
+
+
+class EncoderError(IgaError):
+    """An unknown encoder spec, or weights that cannot be found or loaded (e.g. offline)."""
+
+    exit_code = 7
+
+
 # --- export and robot-side errors (issue 6). Each kind of bad input has its own exit code so a
 # robot supervisor can tell "refused for safety" (3) from "the camera sent garbage" (10/11/13).
 # 7 is left to the encoders (issue 3); 15 is a robot that rejected a motion.
@@ -55,12 +67,6 @@ class TrainingDiverged(IgaError):
 
 class SafetyRefusal(IgaError):
     """An action outside the workspace, or built from too few valid depth pixels: not executed."""
-
-    exit_code = 3
-
-
-class InputError(IgaError):
-    """An input file or array that cannot be used: missing, corrupt, wrong dtype or channels."""
 
     exit_code = 3
 
@@ -105,9 +111,3 @@ class PlannerError(IgaError):
     """A planner that cannot produce a decision (the LLM planner falls back to rules instead)."""
 
     exit_code = 14
-
-
-class EncoderError(IgaError):
-    """An unknown encoder spec, or weights that cannot be found or loaded (e.g. offline)."""
-
-    exit_code = 7
