@@ -35,11 +35,13 @@ from iga_jax.errors import ConfigError, PlannerError
 
 log = logging.getLogger("iga.planner")
 
-PUSH_VERBS = ("push", "slide", "shove", "nudge", "move")
+PUSH_VERBS = ("push", "pushing", "slide", "shove", "nudge", "move", "shift")
 GRASP_VERBS = ("pick", "grab", "grasp", "take", "lift", "hold", "get", "pass", "hand", "fetch", "carry")
 DIRECTIONS: dict[str, tuple[float, float]] = {
     "left": (-1.0, 0.0),
+    "leftwards": (-1.0, 0.0),
     "right": (1.0, 0.0),
+    "rightwards": (1.0, 0.0),
     "up": (0.0, -1.0),
     "forward": (0.0, -1.0),
     "forwards": (0.0, -1.0),
@@ -51,7 +53,9 @@ DIRECTIONS: dict[str, tuple[float, float]] = {
     "backwards": (0.0, 1.0),
     "closer": (0.0, 1.0),
 }
-_TOWARD = re.compile(r"\b(?:toward|towards|to|next to|near|at|into|against)\s+(?:the\s+|a\s+|an\s+)?(.+)$")
+_TOWARD = re.compile(r"\b(?:toward|towards|to|next to|near|at|into|against|by)\s+(?:the\s+|a\s+|an\s+)?(.+)$")
+# "toward me", "closer to me": the speaker stands at the camera, so it is the direction word "closer".
+_TO_ME = re.compile(r"\b(?:closer\s+)?(?:toward|towards|to)\s+me\b")
 
 
 @dataclasses.dataclass
@@ -112,12 +116,15 @@ def rules_plan(instruction: str, scene: SceneSummary, start: tuple[float, float]
         verb = next((w for w in words if w in GRASP_VERBS), None)
         target = _find_category(instruction, scene.categories)
         return Decision("grasp", target=target, reason=f"grasp verb {verb!r}" if verb else "no push verb: grasp by default")
-    low = " ".join(words)
+    low = _TO_ME.sub("closer", " ".join(words))
+    words = low.split()
     m = _TOWARD.search(low)
     verb_pos = next(i for i, w in enumerate(words) if w in PUSH_VERBS)
     subject = " ".join(words[verb_pos + 1 :])
     goal_phrase = m.group(1) if m else ""
     target = _find_category(subject[: len(subject) - len(goal_phrase)] if goal_phrase else subject, scene.categories)
+    if target is None:  # the verb comes last: "bring the mug closer to the bowl by pushing"
+        target = _find_category(low[: m.start()] if m else low, scene.categories)
     if goal_phrase:
         goal = _find_category(goal_phrase, scene.categories)
         if goal is not None and goal != target:

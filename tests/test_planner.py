@@ -171,3 +171,22 @@ def test_llm_http_error_and_unreachable_server_fall_back(llm, tmp_path, monkeypa
     monkeypatch.setenv("OPENAI_BASE_URL", "http://127.0.0.1:9/v1")  # discard port: connection refused
     d = LLMPlanner.from_env("test-vlm", timeout=2, retries=0, cache_dir=str(tmp_path)).plan("grab the bowl", SCENE, RGB, START, 50)
     assert d.fallback and "request failed" in d.fallback_reason
+
+
+@pytest.mark.parametrize(
+    "text, direction",
+    [("shove the mug a bit leftwards", (-1, 0)), ("slide the mug rightwards", (1, 0)), ("nudge the mug toward me", (0, 1)),
+     ("push the mug closer to me", (0, 1)), ("move the mug away from me", (0, -1))],
+)
+def test_rules_reads_the_scene_generators_phrasings(text, direction):
+    """Every push phrasing of data/sim/grammar.py (held-out ones included) is a push the planner can place."""
+    d = rules_plan(text, SCENE, START, 50)
+    assert d.primitive == "push" and d.target == 0
+    delta = np.subtract(d.end_point, START)
+    assert delta / np.linalg.norm(delta) == pytest.approx(direction)
+
+
+@pytest.mark.parametrize("text", ["bring the mug closer to the bowl by pushing", "shift the mug over by the bowl"])
+def test_rules_push_toward_with_late_or_rare_verbs(text):
+    d = rules_plan(text, SCENE, START, 50)
+    assert d.primitive == "push" and d.target == 0 and d.end_point == pytest.approx((230.0, 180.0))
