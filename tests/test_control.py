@@ -58,11 +58,11 @@ def test_card_records_what_the_robot_needs(table_bundle):
 def test_robot_preprocessing_and_features_match_training(table_bundle, tiny_owlvit_dir, frame):
     """The controller's pixels are training's function's, bit for bit; its features match torch."""
     import torch
-    from iga_jax.preprocess import owlvit_pixels
     from transformers import OwlViTForObjectDetection
 
     from deploy.inputs import load_rgb
     from deploy.runtime import Perception
+    from iga_jax.preprocess import owlvit_pixels
 
     p = Perception(table_bundle)
     rgb = load_rgb(frame["rgb"])
