@@ -68,6 +68,15 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"iga {name}: interrupted", file=sys.stderr)
         return 130
+    except OSError as e:
+        # A full disk in code that has no handler of its own is still one line, not a traceback.
+        from iga_jax import io
+
+        if not io.is_disk_full(e):
+            raise
+        err = io.disk_full_error(e.filename or ".", "writing")
+        print(f"iga {name}: error: {err}", file=sys.stderr)
+        return err.exit_code
 
 
 if __name__ == "__main__":

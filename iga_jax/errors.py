@@ -30,6 +30,18 @@ class CacheError(IgaError):
     exit_code = 4
 
 
+class CheckpointError(IgaError):
+    """A checkpoint step whose files do not match the sha256 recorded when it was saved."""
+
+    exit_code = 16
+
+
+class DiskFullError(IgaError):
+    """A write that failed for lack of space (ENOSPC/EDQUOT); what was on disk before is intact."""
+
+    exit_code = 17
+
+
 class RunDirError(IgaError):
     """A run directory that exists without --resume/--overwrite, or cannot be resumed."""
 

@@ -2,11 +2,11 @@
 
     CACHE/
       manifest.json               format/version, encoder fingerprints, shapes, counts, hashes
-      text/embeddings.npy         [T, Dt] float32, one row per unique instruction
-      text/instructions.json      the T instruction strings, row-aligned with embeddings.npy
+      text/embeddings-T.npy       [T, Dt] float32, one row per unique instruction (T: 6 digits)
+      text/instructions-T.json    the T instruction strings, row-aligned with the embeddings
       shards/shard-00000/         one directory per shard of up to `shard_size` samples
         vision.npy                [N, h, w, Dv] float16   dense OWL-ViT patch features
-        text_index.npy            [N] int32               row of text/embeddings.npy
+        text_index.npy            [N] int32               row of the text table
         target.npy                [N, H, W] float16       ground-truth affordance map (any scale)
         region.npy                [N, H, W] uint8         ground-truth region (the instructed part)
         sample_id.npy, image_id.npy, split.npy  [N] unicode   ids and split tags
@@ -15,7 +15,11 @@ Shards are plain .npy files, opened with `mmap_mode="r"`, so reading a sample to
 own pages (measured against ArrayRecord in docs/BENCHMARKS.md). Every file's size and sha256 are in
 the manifest; `verify` re-hashes them. Shards and the manifest are written atomically (temporary
 name, then rename), and the manifest is rewritten after every shard, so an interrupted build
-leaves a valid cache of the completed shards that a rerun can extend.
+leaves a valid cache of the completed shards that a rerun can extend. The manifest is the commit
+point, so every file it lists is immutable: the text table, which grows, is written under a new
+name per size (a kill between writing it and the manifest leaves the old, listed one intact;
+tests/reliability/test_cache_preemption.py kills at every write). Caches whose manifest lists
+the older fixed names (embeddings.npy, instructions.json) read the same way.
 
 This module needs only numpy: `iga cache info/verify` run without the training stack.
 """
@@ -202,53 +206,78 @@ class CacheWriter:
             n += 1
         name = f"shard-{n:05d}"
         shards_dir = self.root / "shards"
-        shards_dir.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{name}-", dir=shards_dir))
-        try:
-            files = {}
-            for field in SHARD_FIELDS:
-                arr = np.stack([np.asarray(s[field]) for s in samples]) if field in ("vision", "target", "region") else np.asarray([s[field] for s in samples])
-                if field == "text_index":
-                    arr = arr.astype(np.int32)
-                path = tmp / f"{field}.npy"
-                io.atomic_save_npy(path, arr)
-                files[f"{field}.npy"] = {"sha256": io.sha256_file(path), "bytes": path.stat().st_size}
-            self._write_text_table()
-            io.atomic_replace_dir(tmp, shards_dir / name)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
+        text_before = self.manifest["text"]
+        with io.no_space_as_error(shards_dir / name, "writing cache shard"):
+            shards_dir.mkdir(parents=True, exist_ok=True)
+            tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{name}-", dir=shards_dir))
+            try:
+                files = {}
+                for field in SHARD_FIELDS:
+                    arr = np.stack([np.asarray(s[field]) for s in samples]) if field in ("vision", "target", "region") else np.asarray([s[field] for s in samples])
+                    if field == "text_index":
+                        arr = arr.astype(np.int32)
+                    path = tmp / f"{field}.npy"
+                    io.atomic_save_npy(path, arr)
+                    files[f"{field}.npy"] = {"sha256": io.sha256_file(path), "bytes": path.stat().st_size}
+                self._write_text_table()
+                io.atomic_replace_dir(tmp, shards_dir / name)
+            except BaseException:
+                shutil.rmtree(tmp, ignore_errors=True)
+                # The manifest on disk still lists the old text table; keep the in-memory copy equal.
+                self.manifest["text"] = text_before
+                self._pending = samples + self._pending
+                raise
         splits = {}
         for s in samples:
             splits[s["split"]] = splits.get(s["split"], 0) + 1
-        self.manifest["shards"].append({"name": name, "count": len(samples), "splits": splits, "files": files})
+        before = {k: self.manifest[k] for k in ("shards", "count", "splits")}
+        self.manifest["shards"] = [*self.manifest["shards"], {"name": name, "count": len(samples), "splits": splits, "files": files}]
         self.manifest["count"] = sum(s["count"] for s in self.manifest["shards"])
         totals: dict[str, int] = {}
         for sh in self.manifest["shards"]:
             for k, v in sh["splits"].items():
                 totals[k] = totals.get(k, 0) + v
         self.manifest["splits"] = totals
+        try:
+            self._commit_manifest()
+        except BaseException:
+            # Not committed: the shard directory on disk is unlisted, and the next flush reuses its name.
+            self.manifest.update(before, text=text_before)
+            self._pending = samples + self._pending
+            raise
+
+    def _commit_manifest(self) -> None:
         io.atomic_write_json(self.root / "manifest.json", self.manifest)
+        # Text tables of other sizes are no longer listed: drop them (only after the commit).
+        text_dir = self.root / "text"
+        listed = set(self.manifest["text"].get("files", {}))
+        for p in text_dir.glob("*") if text_dir.is_dir() else ():
+            if p.name not in listed and (p.name.startswith(("embeddings", "instructions")) or p.name.startswith(".")):
+                p.unlink(missing_ok=True)
 
     def _write_text_table(self) -> None:
         text_dir = self.root / "text"
         emb = np.stack(self._embeddings).astype(np.float32) if self._embeddings else np.zeros((0, self.shapes.text_dim), np.float32)
-        # The table only grows, so rows referenced by earlier shards stay valid.
-        io.atomic_save_npy(text_dir / "embeddings.npy", emb)
-        io.atomic_write_json(text_dir / "instructions.json", self._instructions)
+        # The table only grows, so rows referenced by earlier shards stay valid. One name per
+        # size: the file the committed manifest lists is never overwritten (see the module doc).
+        n = len(self._instructions)
+        names = {"embeddings": f"embeddings-{n:06d}.npy", "instructions": f"instructions-{n:06d}.json"}
+        io.atomic_save_npy(text_dir / names["embeddings"], emb)
+        io.atomic_write_json(text_dir / names["instructions"], self._instructions)
         self.manifest["text"] = {
-            "count": len(self._instructions),
+            "count": n,
             "files": {
                 name: {"sha256": io.sha256_file(text_dir / name), "bytes": (text_dir / name).stat().st_size}
-                for name in ("embeddings.npy", "instructions.json")
+                for name in names.values()
             },
         }
 
     def close(self) -> None:
         self.flush()
         if not self.manifest["shards"]:
-            self._write_text_table()
-            io.atomic_write_json(self.root / "manifest.json", self.manifest)
+            with io.no_space_as_error(self.root, "writing cache"):
+                self._write_text_table()
+                self._commit_manifest()
 
     def __enter__(self) -> CacheWriter:
         return self
@@ -382,15 +411,21 @@ class FeatureCache:
     def encoders(self) -> dict[str, Any]:
         return self.manifest["encoders"]
 
+    def _text_path(self, kind: str) -> Path:
+        """The text-table file of `kind` ("embeddings" or "instructions") that the manifest lists."""
+        legacy = {"embeddings": "embeddings.npy", "instructions": "instructions.json"}[kind]
+        listed = [n for n in self.manifest["text"].get("files", {}) if n.startswith(kind)]
+        return self.root / "text" / (listed[0] if listed else legacy)
+
     @property
     def instructions(self) -> list[str]:
-        p = self.root / "text" / "instructions.json"
+        p = self._text_path("instructions")
         return json.loads(p.read_text()) if p.exists() else []
 
     @property
     def text_table(self) -> np.ndarray:
         if self._text_table is None:
-            p = self.root / "text" / "embeddings.npy"
+            p = self._text_path("embeddings")
             self._text_table = np.load(p, allow_pickle=False) if p.exists() else np.zeros((0, self.shapes.text_dim), np.float32)
         return self._text_table
 

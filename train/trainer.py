@@ -135,7 +135,13 @@ def train(
     overwrite: bool = False,
 ) -> dict[str, Any]:
     """Train `cfg` on the cache at `cache_dir`; returns the final val metrics (or {})."""
-    workdir = Path(workdir)
+    # A full disk anywhere in the run directory (metrics, TensorBoard, checkpoints) is one clear
+    # DiskFullError; checkpoints already sealed stay intact (tests/reliability/test_disk_full.py).
+    with io.no_space_as_error(workdir, "writing the run directory"):
+        return _train(cfg, Path(workdir), cache_dir, resume=resume, overwrite=overwrite)
+
+
+def _train(cfg: config_lib.Config, workdir: Path, cache_dir: str | Path, *, resume: bool, overwrite: bool) -> dict[str, Any]:
     tc = cfg.train
     cache = _open_cache(cfg, cache_dir)  # before touching the run directory: a bad cache changes nothing
     primary = jax.process_index() == 0
