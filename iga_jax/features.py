@@ -13,7 +13,8 @@
 
 Shards are plain .npy files, opened with `mmap_mode="r"`, so reading a sample touches only its
 own pages (measured against ArrayRecord in docs/BENCHMARKS.md). Every file's size and sha256 are in
-the manifest; `verify` re-hashes them. Shards and the manifest are written atomically (temporary
+the manifest, which carries the sha256 of its own canonical JSON (`manifest_sha256`, checked on
+every open); `verify` re-hashes the files. Shards and the manifest are written atomically (temporary
 name, then rename), and the manifest is rewritten after every shard, so an interrupted build
 leaves a valid cache of the completed shards that a rerun can extend. The manifest is the commit
 point, so every file it lists is immutable: the text table, which grows, is written under a new
@@ -27,6 +28,7 @@ This module needs only numpy: `iga cache info/verify` run without the training s
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import shutil
@@ -73,6 +75,16 @@ class Shapes:
     vision: tuple[int, int, int]  # (h, w, Dv)
     text_dim: int
     map: tuple[int, int]  # (H, W)
+
+
+def manifest_digest(manifest: dict[str, Any]) -> str:
+    """sha256 of a manifest's canonical JSON without its own `manifest_sha256` field.
+
+    The file hashes protect the shards; this protects the manifest (counts, shapes, fingerprints),
+    so a flipped byte anywhere in a cache is detected, not only in its arrays.
+    """
+    body = {k: v for k, v in manifest.items() if k != "manifest_sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
 def _fingerprint_diff(a: dict, b: dict) -> str:
@@ -247,6 +259,7 @@ class CacheWriter:
             raise
 
     def _commit_manifest(self) -> None:
+        self.manifest["manifest_sha256"] = manifest_digest(self.manifest)
         io.atomic_write_json(self.root / "manifest.json", self.manifest)
         # Text tables of other sizes are no longer listed: drop them (only after the commit).
         text_dir = self.root / "text"
@@ -313,6 +326,14 @@ class FeatureCache:
             raise CacheError(
                 f"{path}: version: expected {VERSION}, found {m.get('version')!r} "
                 "(rebuild the cache with this version of iga-jax)"
+            )
+        digest = manifest_digest(m)
+        if m.get("manifest_sha256") != digest:
+            found = m.get("manifest_sha256")
+            raise CacheError(
+                f"{path}: manifest_sha256: expected {str(found)[:12]}…, found {digest[:12]}… "
+                + ("(the field is missing: " if found is None else "(")
+                + "the manifest was altered after it was written; rebuild the cache)"
             )
         for key in ("encoders", "shapes", "shards", "text", "count"):
             if key not in m:

@@ -1,0 +1,117 @@
+"""The figures of the reliability suite, collected by the tests and written to docs/RELIABILITY.md.
+
+Every test in tests/reliability/ records one row per fault class it exercised: how many faults it
+injected, how many were detected (corruption, bad input) or survived (pre-emption), and what was
+lost. The full run (`make reliability`, IGA_RELIABILITY=full) merges its rows into
+docs/reliability.json and renders docs/RELIABILITY.md from it; the light run in `make test`
+records nothing, so the document always shows full-run figures.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import os
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+FULL = os.environ.get("IGA_RELIABILITY", "").lower() == "full"
+JSON_PATH = ROOT / "docs" / "reliability.json"
+MD_PATH = ROOT / "docs" / "RELIABILITY.md"
+
+
+def size(light: int, full: int) -> int:
+    """A trial count: `light` in `make test`, `full` under IGA_RELIABILITY=full."""
+    return full if FULL else light
+
+
+@dataclasses.dataclass
+class Row:
+    key: str  # stable id, e.g. "train-preemption"
+    fault_class: str  # what was injected
+    trials: int  # faults injected (or inputs tried)
+    ok: int  # faults detected or survived
+    lost: str  # data lost, in words ("none", "0 samples", ...)
+    test: str  # pytest node id in tests/reliability
+    detail: str = ""  # one line: what "ok" means here, extra figures
+    section: str = ""  # the numbered class of docs/RELIABILITY.md (1-8)
+
+
+class Report:
+    def __init__(self) -> None:
+        self.rows: list[Row] = []
+        self.hashes: dict[str, dict[str, str]] = {}
+
+    def add(self, row: Row) -> None:
+        self.rows.append(row)
+
+    def add_hashes(self, name: str, hashes: dict[str, str]) -> None:
+        self.hashes[name] = dict(hashes)
+
+    def write(self) -> None:
+        if not FULL or not (self.rows or self.hashes):
+            return
+        old = json.loads(JSON_PATH.read_text()) if JSON_PATH.exists() else {"rows": [], "hashes": {}}
+        rows = {r["key"]: r for r in old.get("rows", [])}
+        stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+        for r in self.rows:
+            rows[r.key] = {**dataclasses.asdict(r), "when": stamp}
+        hashes = {**old.get("hashes", {}), **self.hashes}
+        data = {"rows": sorted(rows.values(), key=lambda r: (r["section"], r["key"])), "hashes": hashes}
+        from iga_jax import io
+
+        io.atomic_write_json(JSON_PATH, data)
+        io.atomic_write_text(MD_PATH, render(data))
+
+
+_INTRO = """# Reliability
+
+Figures from the fault-injection suite in `tests/reliability/`, full run (`make reliability`, i.e.
+`IGA_RELIABILITY=full pytest tests/reliability`) on a 2-core Sapphire Rapids Xeon, shared, noisy.
+`make test` runs the same tests with a few trials each. This file and `docs/reliability.json` are
+written by `tests/reliability/report.py` at the end of a full run; do not edit them by hand.
+
+*trials*: faults injected (kills, corrupted files, hostile inputs). *ok*: faults detected (named in
+a one-line error, the job refusing to start) or survived (the job resumed and its result equals an
+uninterrupted run's). *data lost*: what was gone after recovery.
+"""
+
+_NOTES = """
+## What the rows promise
+
+- **Pre-emption** (training, cache building): SIGKILL at random points, including inside a
+  checkpoint save (fault hook `IGA_FAULT_KILL_IN_SAVE=STEP:write|seal` in `train/checkpoint.py`)
+  and before or after each file write of a cache shard. After the rerun, the final params and the
+  loss log equal an uninterrupted run bit for bit; the cache verifies, with the exact sample count
+  and no duplicates. A checkpoint step is committed by its seal (`iga_sha256.json`, sha256 of
+  every file, written after orbax commits); a step without a seal is never restored.
+- **Corruption**: a flipped byte, a truncation or a deleted file/shard in a feature cache or a
+  checkpoint is detected by size or sha256 and named in the error, and training refuses to start.
+  The cache manifest carries a hash of itself, so a flipped byte there is caught too.
+- **Disk full**: a tmpfs of a few hundred kB (mounted by the test; skipped without root) fills
+  up; the write fails with one `DiskFullError` line (exit 17) and the previous checkpoint and
+  cache still verify. After space is freed, a resumed run ends equal to an uninterrupted one.
+- **Untrusted files**: no module in the package can load a pickle (AST scan), and an object
+  array planted in a cache shard is refused without running its payload.
+- **Determinism**: the same seeds give byte-identical caches and identical trained params and
+  losses; the hashes are listed below.
+"""
+
+
+def render(data: dict) -> str:
+    lines = [_INTRO, "| # | fault class | trials | detected / survived | data lost | test (command) |", "|---|---|---|---|---|---|"]
+    for r in data["rows"]:
+        cmd = f"`IGA_RELIABILITY=full .venv/bin/python -m pytest -q {r['test']}`"
+        frac = f"{r['ok']}/{r['trials']}" + (f" ({100 * r['ok'] / r['trials']:.0f}%)" if r["trials"] else "")
+        detail = f"<br>{r['detail']}" if r.get("detail") else ""
+        lines.append(f"| {r['section']} | {r['fault_class']}{detail} | {r['trials']} | {frac} | {r['lost']} | {cmd} |")
+    lines.append(_NOTES)
+    if data.get("hashes"):
+        lines.append("## Determinism: artefact hashes (sha256, first 16 hex digits) of two runs with the same seeds\n")
+        lines.append("| artefact | run A | run B |")
+        lines.append("|---|---|---|")
+        for name, h in data["hashes"].items():
+            lines.append(f"| {name} | `{h.get('a', '')}` | `{h.get('b', '')}` |")
+        lines.append("")
+    return "\n".join(lines) + "\n"
