@@ -11,6 +11,7 @@ import errno
 import hashlib
 import json
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Iterator
@@ -24,19 +25,39 @@ from iga_jax.errors import DiskFullError
 _NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
 
 
-def is_disk_full(e: BaseException) -> bool:
+_SHORT_WRITE = re.compile(r"\d+ requested and \d+ written")  # numpy's tofile on a full disk (no errno)
+_NEARLY_FULL = 1 << 20
+
+
+def _free_bytes(path: str | os.PathLike) -> int | None:
+    p = Path(path)
+    probe = next((q for q in (p, *p.parents) if q.exists()), Path("/"))
+    try:
+        return shutil.disk_usage(probe).free
+    except OSError:
+        return None
+
+
+def is_disk_full(e: BaseException, path: str | os.PathLike | None = None) -> bool:
     """Whether `e` (or anything in its cause/context chain) is an out-of-space error.
 
     Libraries that write in their own threads (orbax, tensorstore) re-raise ENOSPC as other
-    exception types, so the message is checked as well as errno.
+    exception types, and numpy reports a short write without an errno, so the message is
+    checked as well as errno; with `path`, a failed write on a filesystem with under 1 MB free
+    counts too.
     """
     seen = set()
     while e is not None and id(e) not in seen:
         seen.add(id(e))
+        msg = str(e)
         if isinstance(e, OSError) and e.errno in _NO_SPACE:
             return True
-        if "No space left on device" in str(e) or "Disk quota exceeded" in str(e):
+        if "No space left on device" in msg or "Disk quota exceeded" in msg or _SHORT_WRITE.search(msg):
             return True
+        if path is not None and (isinstance(e, OSError) or "write" in msg.lower()):
+            free = _free_bytes(path)
+            if free is not None and free < _NEARLY_FULL:
+                return True
         e = e.__cause__ or e.__context__
     return False
 
@@ -44,12 +65,9 @@ def is_disk_full(e: BaseException) -> bool:
 def disk_full_error(path: str | os.PathLike, what: str = "writing") -> DiskFullError:
     """A one-line DiskFullError naming the path and the space left on its filesystem."""
     p = Path(path)
-    probe = next((q for q in (p, *p.parents) if q.exists()), Path("/"))
-    try:
-        free = f"{shutil.disk_usage(probe).free / 1e6:.1f} MB free"
-    except OSError:
-        free = "free space unknown"
-    return DiskFullError(f"disk full {what} {p} ({free} on its filesystem); the previous files there are unchanged")
+    free = _free_bytes(p)
+    room = f"{free / 1e6:.1f} MB free" if free is not None else "free space unknown"
+    return DiskFullError(f"disk full {what} {p} ({room} on its filesystem); the previous files there are unchanged")
 
 
 @contextlib.contextmanager
@@ -60,7 +78,7 @@ def no_space_as_error(path: str | os.PathLike, what: str = "writing") -> Iterato
     except DiskFullError:
         raise
     except Exception as e:
-        if is_disk_full(e):
+        if is_disk_full(e, path):
             raise disk_full_error(path, what) from None
         raise
 

@@ -66,20 +66,24 @@ def check_seal(step_dir: Path) -> bool:
     if not seal.exists():
         return False
     try:
-        files = json.loads(seal.read_text())["files"]
-    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as e:
-        raise CheckpointError(f"{seal}: unreadable seal ({e}); the checkpoint cannot be trusted") from None
-    for rel, info in files.items():
+        sealed = json.loads(seal.read_text())
+        files, step = sealed["files"], sealed["step"]
+        infos = [(str(rel), int(info["bytes"]), str(info["sha256"])) for rel, info in files.items()]
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, AttributeError, ValueError) as e:
+        raise CheckpointError(f"{seal}: unreadable seal ({type(e).__name__}: {e}); the checkpoint cannot be trusted") from None
+    if str(step) != step_dir.name or not infos:
+        raise CheckpointError(f"{seal}: the seal is for step {step!r} with {len(infos)} files, not for this step directory")
+    for rel, nbytes, sha in infos:
         p = step_dir / rel
         if not p.is_file():
             raise CheckpointError(f"checkpoint {step_dir}: file {rel} is missing (deleted or moved); refusing to restore it")
         size = p.stat().st_size
-        if size != info["bytes"]:
-            raise CheckpointError(f"checkpoint {step_dir}: file {rel} has {size} bytes, the seal says {info['bytes']} (truncated or altered)")
+        if size != nbytes:
+            raise CheckpointError(f"checkpoint {step_dir}: file {rel} has {size} bytes, the seal says {nbytes} (truncated or altered)")
         digest = io.sha256_file(p)
-        if digest != info["sha256"]:
+        if digest != sha:
             raise CheckpointError(
-                f"checkpoint {step_dir}: file {rel}: sha256 mismatch (sealed {info['sha256'][:12]}…, found {digest[:12]}…); "
+                f"checkpoint {step_dir}: file {rel}: sha256 mismatch (sealed {sha[:12]}…, found {digest[:12]}…); "
                 "the checkpoint is corrupt: delete this step directory to resume from the previous one"
             )
     return True

@@ -12,11 +12,14 @@ from pathlib import Path
 
 import pytest
 
-from tests.reliability.report import Report
+from tests.reliability.report import FULL, Report
 
 # A smaller cache than the tiny config's default: the faults, not the data, are what is tested.
 CACHE_OVERRIDES = ["data.synth_train=64", "data.synth_val=16", "data.shard_size=16"]
 TRAIN_OVERRIDES = ["train.log_every=1", "train.eval_every=0", "train.progress=false", "train.batch_size=8", "train.warmup_steps=2"]
+# The reference run: long enough in the full run for 12 kills, a few checkpoints otherwise.
+REF_STEPS, REF_CKPT = (48, 2) if FULL else (8, 2)
+REF_OVERRIDES = [f"train.steps={REF_STEPS}", f"train.ckpt_every={REF_CKPT}", "train.keep_ckpts=3"]
 
 
 @pytest.fixture(scope="session")
@@ -37,6 +40,17 @@ def small_cache(tmp_path_factory) -> Path:
     from data.synth_cache import build_synthetic_cache
 
     return build_synthetic_cache(tiny_config(), tmp_path_factory.mktemp("rel-cache") / "cache")
+
+
+@pytest.fixture(scope="session")
+def reference_run(small_cache, tmp_path_factory) -> Path:
+    """An uninterrupted run trained in this process (the code path of `iga train`), shared by the
+    pre-emption (the result to equal), corruption (sealed steps to damage) and determinism tests."""
+    from train.trainer import train
+
+    run = tmp_path_factory.mktemp("ref") / "run"
+    train(tiny_config(*REF_OVERRIDES), run, small_cache)
+    return run
 
 
 def params_digest(run: Path) -> dict[str, str]:

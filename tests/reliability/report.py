@@ -57,7 +57,7 @@ class Report:
         stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
         for r in self.rows:
             rows[r.key] = {**dataclasses.asdict(r), "when": stamp}
-        hashes = {**old.get("hashes", {}), **self.hashes}
+        hashes = self.hashes or old.get("hashes", {})  # the latest run's list replaces the old one
         data = {"rows": sorted(rows.values(), key=lambda r: (r["section"], r["key"])), "hashes": hashes}
         from iga_jax import io
 

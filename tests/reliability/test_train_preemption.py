@@ -23,12 +23,20 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import ROOT
-from tests.reliability.conftest import CACHE_OVERRIDES, TRAIN_OVERRIDES, losses, params_digest, tiny_config
+from tests.reliability.conftest import (
+    CACHE_OVERRIDES,
+    REF_CKPT,
+    REF_OVERRIDES,
+    REF_STEPS,
+    TRAIN_OVERRIDES,
+    losses,
+    params_digest,
+)
 from tests.reliability.report import FULL, Row
 
-STEPS, CKPT = (48, 2) if FULL else (8, 2)
+STEPS, CKPT = REF_STEPS, REF_CKPT
 PLAN = ["write", "seal", "step", "write", "time", "seal", "step", "write", "seal", "step", "time", "write"] if FULL else ["write"]
-OVERRIDES = [*CACHE_OVERRIDES, *TRAIN_OVERRIDES, f"train.steps={STEPS}", f"train.ckpt_every={CKPT}", "train.keep_ckpts=3"]
+OVERRIDES = [*CACHE_OVERRIDES, *TRAIN_OVERRIDES, *REF_OVERRIDES]
 
 
 def _cmd(cache: Path, workdir: Path, resume: bool) -> list[str]:
@@ -110,18 +118,8 @@ def _run_killed(kind: str, cache: Path, run: Path, resume: bool, rng: random.Ran
     return p.returncode, aim
 
 
-@pytest.fixture(scope="module")
-def reference(small_cache, tmp_path_factory) -> Path:
-    """An uninterrupted run, trained in this process (the same code path as `iga train`)."""
-    from train.trainer import train
-
-    run = tmp_path_factory.mktemp("ref") / "run"
-    train(tiny_config(f"train.steps={STEPS}", f"train.ckpt_every={CKPT}", "train.keep_ckpts=3"), run, small_cache)
-    return run
-
-
 @pytest.mark.slow
-def test_sigkill_anywhere_then_resume_equals_uninterrupted(small_cache, reference, tmp_path, report):
+def test_sigkill_anywhere_then_resume_equals_uninterrupted(small_cache, reference_run, tmp_path, report):
     rng = random.Random(1234)
     run = tmp_path / "cut"
     kills, half_written_seen, redone, aims = 0, 0, 0, []
@@ -143,8 +141,8 @@ def test_sigkill_anywhere_then_resume_equals_uninterrupted(small_cache, referenc
     assert r.returncode == 0, r.stderr[-3000:]
     assert kills >= (10 if FULL else 1), aims
 
-    assert losses(run) == losses(reference) and len(losses(run)) == STEPS
-    assert params_digest(run) == params_digest(reference)
+    assert losses(run) == losses(reference_run) and len(losses(run)) == STEPS
+    assert params_digest(run) == params_digest(reference_run)
     report.add(Row(
         key="train-preemption", section="1", fault_class="training pre-emption: SIGKILL of `iga train` (in saves: "
         f"{sum(k in ('write', 'seal') for k in PLAN[:kills])}), then `--resume`",
@@ -155,7 +153,7 @@ def test_sigkill_anywhere_then_resume_equals_uninterrupted(small_cache, referenc
     ))
 
 
-def test_unsealed_newest_step_is_skipped_then_removed(reference, tmp_path):
+def test_unsealed_newest_step_is_skipped_then_removed(reference_run, tmp_path):
     """The state a kill between orbax's commit and the seal leaves: restore takes the older step."""
     import shutil
 
@@ -163,13 +161,13 @@ def test_unsealed_newest_step_is_skipped_then_removed(reference, tmp_path):
     from train.evaluate import load_run
 
     run = tmp_path / "run"
-    shutil.copytree(reference, run)
+    shutil.copytree(reference_run, run)
     ck = Checkpointer(run / "checkpoints", read_only=True)
     newest, older = ck.steps()[-1], ck.steps()[-2]
     (run / "checkpoints" / str(newest) / SEAL).unlink()
     assert load_run(run)[2] == older  # read-only: skipped, left in place
     assert (run / "checkpoints" / str(newest)).is_dir()
-    cfg, model, _ = load_run(reference)
+    cfg, model, _ = load_run(reference_run)
     from flax import nnx
 
     writable = Checkpointer(run / "checkpoints")
