@@ -6,7 +6,7 @@ PIP    := $(BIN)/python -m pip
 # constraints.txt pins the versions CI and the benchmarks were run with.
 INSTALL := $(PIP) install -q --disable-pip-version-check -c constraints.txt
 
-.PHONY: test demo demo-data lint bench venv clean
+.PHONY: test reliability demo demo-data lint bench venv clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -21,6 +21,11 @@ venv: $(VENV)/.stamp-train-sim
 
 test: $(VENV)/.stamp-train-sim
 	$(BIN)/python -m pytest -q
+
+# The fault-injection suite at full size (SIGKILLs, corruption, full disks, ...); `make test` runs
+# the same tests with a few trials each. Writes docs/RELIABILITY.md (tests/reliability/report.py).
+reliability: $(VENV)/.stamp-train-sim
+	IGA_RELIABILITY=full $(BIN)/python -m pytest -q tests/reliability
 
 lint: $(VENV)/.stamp-train-sim
 	$(BIN)/ruff check .
