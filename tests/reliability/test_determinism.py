@@ -3,7 +3,9 @@
 Compared: every file of the two caches (byte for byte, manifest included), every parameter and
 optimizer array of the final checkpoints, and the loss logs. The run directories differ only in
 wall-clock fields (metrics "time", orbax's timestamps), which are left out. The full run does it
-through the CLI, in fresh processes; the light one in this process.
+through the CLI, in fresh processes, from PyBullet scenes (`iga data synth`) through `iga cache
+build` (random OWL-ViT, MiniLM) to `iga train`; the light one synthesises the cache and trains
+in this process.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import numpy as np
 
 from iga_jax import io
 from tests.conftest import ROOT
-from tests.reliability.conftest import CACHE_OVERRIDES, REF_OVERRIDES, TRAIN_OVERRIDES, losses, tiny_config
+from tests.reliability.conftest import REF_OVERRIDES, TRAIN_OVERRIDES, losses, tiny_config
 from tests.reliability.report import FULL, Row
 
 
@@ -67,13 +69,19 @@ def _cli(*args: str) -> None:
 
 
 def test_same_seeds_same_artefacts(small_cache, reference_run, tmp_path, report):
-    runs = {}
+    runs, data = {}, {}
     if FULL:
+        # The real chain: PyBullet scenes -> random OWL-ViT + MiniLM features -> training, twice.
+        os.environ.setdefault("IGA_HOME", str(tmp_path / "iga_home"))
+        tiny384 = ["--config", "tiny", "model.text_dim=384"]
         for k in ("a", "b"):
-            cache, run = tmp_path / f"cache-{k}", tmp_path / f"run-{k}"
-            _cli("cache", "synth", "--config", "tiny", "--out", str(cache), *CACHE_OVERRIDES)
-            _cli("train", "--config", "tiny", "--cache", str(cache), "--workdir", str(run), *CACHE_OVERRIDES, *TRAIN_OVERRIDES, *REF_OVERRIDES)
+            ds, cache, run = tmp_path / f"data-{k}", tmp_path / f"cache-{k}", tmp_path / f"run-{k}"
+            _cli("data", "synth", "--out", str(ds), "--scenes", "4", "--size", "96x72", "--workers", "1", "--seed", "5")
+            _cli("cache", "build", *tiny384, "--data", str(ds), "--out", str(cache), "--vision", "owlvit-random:tiny", "--text", "minilm")
+            _cli("train", *tiny384, "--cache", str(cache), "--workdir", str(run), *TRAIN_OVERRIDES, *REF_OVERRIDES)
             runs[k] = (cache, run)
+            files = {p.relative_to(ds).as_posix(): io.sha256_file(p) for p in sorted(ds.rglob("*")) if p.is_file()}
+            data[k] = {f"dataset: all {len(files)} files": _combine(files)}
     else:
         from data.synth_cache import build_synthetic_cache
         from train.trainer import train
@@ -81,13 +89,13 @@ def test_same_seeds_same_artefacts(small_cache, reference_run, tmp_path, report)
         cache_b = build_synthetic_cache(tiny_config(), tmp_path / "cache-b")
         train(tiny_config(*REF_OVERRIDES), tmp_path / "run-b", cache_b)
         runs = {"a": (small_cache, reference_run), "b": (cache_b, tmp_path / "run-b")}
-    a, b = (artefact_hashes(*runs[k]) for k in ("a", "b"))
+    a, b = ({**data.get(k, {}), **artefact_hashes(*runs[k])} for k in ("a", "b"))
     assert a == b, {k: (a[k], b.get(k)) for k in a if a[k] != b.get(k)}
     for name in a:
         report.add_hashes(name, {"a": a[name][:16], "b": b[name][:16]})
     report.add(Row(
         key="determinism", section="8",
-        fault_class="determinism: `iga cache synth` then `iga train` twice with the same seeds, in fresh processes",
+        fault_class="determinism: `iga data synth` -> `iga cache build` -> `iga train` twice with the same seeds, in fresh processes",
         trials=len(a), ok=sum(a[k] == b[k] for k in a), lost="n/a",
         test="tests/reliability/test_determinism.py::test_same_seeds_same_artefacts",
         detail="ok = artefacts identical (cache files byte-equal; params, Adam state, iterator state, losses); hashes below",
