@@ -68,11 +68,11 @@ def _cli(*args: str) -> None:
     assert r.returncode == 0, r.stderr[-3000:]
 
 
-def test_same_seeds_same_artefacts(small_cache, reference_run, tmp_path, report):
+def test_same_seeds_same_artefacts(small_cache, reference_run, tmp_path, report, monkeypatch):
     runs, data = {}, {}
     if FULL:
         # The real chain: PyBullet scenes -> random OWL-ViT + MiniLM features -> training, twice.
-        os.environ.setdefault("IGA_HOME", str(tmp_path / "iga_home"))
+        monkeypatch.setenv("IGA_HOME", str(tmp_path / "iga_home"))
         tiny384 = ["--config", "tiny", "model.text_dim=384"]
         for k in ("a", "b"):
             ds, cache, run = tmp_path / f"data-{k}", tmp_path / f"cache-{k}", tmp_path / f"run-{k}"
