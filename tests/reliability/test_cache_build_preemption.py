@@ -80,19 +80,23 @@ def test_kill_cache_build_then_rerun(tmp_path, report):
     assert v.returncode == 0, v.stderr
     got = _samples(out)
     assert FeatureCache(out).count == n and set(got) == set(ref)
-    worst = 0.0
+    worst = {"vision": 0.0, "text": 0.0}
     for sid, s in ref.items():
-        for k in ("text", "target", "region"):
+        for k in ("target", "region"):
             np.testing.assert_array_equal(got[sid][k], s[k], err_msg=f"{sid} {k}")
-        worst = max(worst, float(np.abs(got[sid]["vision"].astype(np.float32) - s["vision"].astype(np.float32)).max()))
-    assert worst <= 1e-2, worst  # encoder batches differ after a resume; fp16 storage rounding only
+        for k in worst:
+            worst[k] = max(worst[k], float(np.abs(got[sid][k].astype(np.float32) - s[k].astype(np.float32)).max()))
+    # A resumed build batches the remaining images and new instructions differently, and the
+    # encoders' CPU kernels are not bit-stable across batch compositions: float rounding only.
+    assert worst["vision"] <= 1e-2 and worst["text"] <= 1e-5, worst
     assert kills >= 4, aims
     report.add(Row(
         key="cache-build-preemption", section="2",
         fault_class="cache build pre-emption: SIGKILL of `iga cache build` (random OWL-ViT + MiniLM) mid-shard "
         "(IGA_FAULT_KILL_AFTER_SAMPLES) and at random times, then rerun",
         trials=kills, ok=kills,
-        lost=f"none ({n} samples, verify passes, no duplicates; text, maps, regions bit-equal, vision features within {worst:.1e})",
+        lost=f"none ({n} samples, verify passes, no duplicates; maps and regions bit-equal, features within float rounding: "
+        f"vision {worst['vision']:.1e}, text {worst['text']:.1e})",
         test="tests/reliability/test_cache_build_preemption.py::test_kill_cache_build_then_rerun",
         detail="kills: " + ", ".join(aims[:kills]),
     ))
