@@ -1,3 +1,4 @@
+# ruff: noqa: I001 - import order differs until the controller (issue 6) is in the tree
 """5. Hostile inputs to the controller: hypothesis throws malformed images, depth, intrinsics,
 instructions and scene files at the `iga control` input path and the controller.
 
@@ -11,6 +12,7 @@ loaders of deploy/inputs.py, then deploy.controller.control on the exported tiny
 
 from __future__ import annotations
 
+import importlib
 import json
 import math
 import traceback
@@ -188,8 +190,7 @@ def run_case(perception, files: dict, instruction: str):
     from deploy.controller import control
     from deploy.safety import SafetyConfig
 
-    from deploy import inputs
-
+    inputs = importlib.import_module("deploy.inputs")
     safety = SafetyConfig()
     instruction = inputs.check_instruction(instruction)
     rgb = inputs.load_rgb(files["rgb"])

@@ -1,3 +1,4 @@
+# ruff: noqa: I001 - import order differs until the controller (issue 6) is in the tree
 """6. The LLM endpoint misbehaving: a real OpenAI-compatible server on 127.0.0.1, started here,
 hangs, answers 500 or 429, sends truncated JSON, JSON that fails the schema, or a push end point
 far outside the image/workspace. The controller must end with a safe action or a refusal, within
@@ -6,6 +7,7 @@ its configured timeout, and mark the fallback (in the result, and in action.json
 
 from __future__ import annotations
 
+import importlib
 import json
 import threading
 import time
@@ -85,13 +87,14 @@ def server():
 
 
 def test_controller_survives_a_misbehaving_llm(table_bundle, server, tmp_path, report):
-    from deploy import inputs
     from deploy.controller import control
     from deploy.planner import LLMPlanner
     from deploy.runtime import Perception
     from deploy.safety import SafetyConfig
+
     from tests.bundles import scene_files
 
+    inputs = importlib.import_module("deploy.inputs")
     frame = scene_files(tmp_path / "frame")
     perception = Perception(table_bundle)
     cam = inputs.load_camera(frame["camera"])

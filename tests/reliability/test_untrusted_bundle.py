@@ -1,0 +1,109 @@
+# ruff: noqa: I001 - import order differs until the controller (issue 6) is in the tree
+"""3 and 7 for export bundles: a flipped bit, truncation or deletion of any bundle file is refused
+by its sha256 in model_card.json, a bundle whose hashes do not match is refused, and so is an
+ONNX file with unexpected input/output names or shapes even when its hash was updated to match.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import shutil
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("deploy.runtime", reason="the bundle and the controller (issue 6) are not in this tree yet")
+
+from iga_jax.errors import BundleError  # noqa: E402
+from tests.reliability.report import FULL, Row, size  # noqa: E402
+from tests.reliability.test_corruption import KINDS, damage  # noqa: E402
+
+
+def _load(bundle: Path):
+    from deploy.runtime import Perception
+
+    return Perception(bundle)
+
+
+def test_bundle_corruption_refused_and_named(table_bundle, tmp_path, report):
+    rng = random.Random(9)
+    card = json.loads((table_bundle / "model_card.json").read_text())
+    files = sorted(card["files"])
+    every = [(f, k) for f in files for k in KINDS]
+    trials = every + [(rng.choice(files), "flip") for _ in range(20)] if FULL else rng.sample(every, size(3, 0))
+    named = 0
+    for t, (name, kind) in enumerate(trials):
+        b = tmp_path / f"b{t}"
+        shutil.copytree(table_bundle, b)
+        what = damage(b / name, kind, rng)
+        with pytest.raises(BundleError) as e:
+            _load(b)
+        assert name in str(e.value), (what, str(e.value))
+        named += 1
+        shutil.rmtree(b)
+    report.add(Row(
+        key="corruption-bundle", section="3",
+        fault_class="export bundle corruption: flipped bit / truncation / deletion of every file the card hashes (ONNX files, instruction table)",
+        trials=len(trials), ok=named, lost="none used: the controller refused to load the bundle every time",
+        test="tests/reliability/test_untrusted_bundle.py::test_bundle_corruption_refused_and_named",
+        detail=f"{len(files)} files ({', '.join(files)}); the file named in the error {named}/{len(trials)}. "
+        "model_card.json itself carries no hash of its own (see the gaps below)",
+    ))
+
+
+def _rehash(b: Path, name: str) -> None:
+    from iga_jax import io
+
+    card = json.loads((b / "model_card.json").read_text())
+    card["files"][name] = {"sha256": io.sha256_file(b / name), "bytes": (b / name).stat().st_size}
+    (b / "model_card.json").write_text(json.dumps(card))
+
+
+def test_onnx_with_unexpected_io_is_refused(table_bundle, tmp_path, report):
+    import onnx
+
+    card = json.loads((table_bundle / "model_card.json").read_text())
+    dec = card["decoder"]["file"]
+    cases = 0
+    # 1. An input renamed (hash updated to match, as a careless re-export would leave it).
+    b = tmp_path / "renamed"
+    shutil.copytree(table_bundle, b)
+    m = onnx.load(str(b / dec), load_external_data=False)
+    old = m.graph.input[0].name
+    m.graph.input[0].name = "pixels_in"
+    for node in m.graph.node:
+        node.input[:] = ["pixels_in" if i == old else i for i in node.input]
+    onnx.save(m, str(b / dec))
+    _rehash(b, dec)
+    with pytest.raises(BundleError, match="pixels_in|names input"):
+        _load(b)
+    cases += 1
+    # 2. A fixed dimension changed (e.g. a decoder exported for other features).
+    b = tmp_path / "reshaped"
+    shutil.copytree(table_bundle, b)
+    m = onnx.load(str(b / dec), load_external_data=False)
+    dims = m.graph.input[0].type.tensor_type.shape.dim
+    fixed = next(d for d in dims if d.HasField("dim_value"))
+    fixed.dim_value += 1
+    onnx.save(m, str(b / dec))
+    _rehash(b, dec)
+    with pytest.raises(BundleError, match="mismatched bundle|in the ONNX file"):
+        _load(b)
+    cases += 1
+    # 3. A hash in the card that does not match its file (a tampered card or file).
+    b = tmp_path / "tampered"
+    shutil.copytree(table_bundle, b)
+    c = json.loads((b / "model_card.json").read_text())
+    c["files"][dec]["sha256"] = "0" * 64
+    (b / "model_card.json").write_text(json.dumps(c))
+    with pytest.raises(BundleError, match="sha256 mismatch"):
+        _load(b)
+    cases += 1
+    report.add(Row(
+        key="untrusted-bundle-io", section="7",
+        fault_class="untrusted bundle: decoder.onnx with a renamed input or a changed fixed dimension (hash updated to match), "
+        "a card hash that does not match its file",
+        trials=cases, ok=cases, lost="none: refused at load (BundleError naming the file and the tensor)",
+        test="tests/reliability/test_untrusted_bundle.py::test_onnx_with_unexpected_io_is_refused",
+    ))
