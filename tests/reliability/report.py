@@ -99,6 +99,37 @@ _NOTES = """
 """
 
 
+# Every row the suite can produce; rows without a full-run figure yet are listed under "Gaps".
+EXPECTED = {
+    "train-preemption": "1: SIGKILL of `iga train`, in and out of checkpoint saves",
+    "cache-build-preemption": "2: SIGKILL of `iga cache build`",
+    "cache-preemption-writes": "2: SIGKILL at every write of a cache build",
+    "data-synth-preemption": "2: SIGKILL of `iga data synth`",
+    "corruption-cache": "3: feature cache corruption",
+    "corruption-checkpoint": "3: checkpoint corruption",
+    "corruption-bundle": "3: export bundle corruption (needs the bundle, issue 6)",
+    "disk-full-cache": "4: disk full, cache",
+    "disk-full-checkpoint": "4: disk full, checkpoint save",
+    "disk-full-training": "4: disk full, training then resume",
+    "controller-fuzz": "5: hostile controller inputs (needs `iga control`, issue 6)",
+    "llm-endpoint": "6: misbehaving LLM endpoint (needs the LLM planner, issue 6)",
+    "untrusted-pickle-scan": "7: no pickle in the package",
+    "untrusted-pickle-cache": "7: pickle planted in a cache",
+    "untrusted-bundle-io": "7: tampered bundle, ONNX with unexpected I/O (needs the bundle, issue 6)",
+    "determinism": "8: same seeds, same artefacts",
+}
+
+_GAPS = """
+## Known gaps
+
+- `model_card.json` of a bundle is the root of its hashes but carries no hash of its own: a
+  flipped byte in a field that no check reads (e.g. a recorded metric) goes unnoticed. The
+  cache manifest has `manifest_sha256` for this; the bundle card should get the same.
+- On a full disk the CLI's verdict is one `DiskFullError` line, but orbax's and tensorboardX's
+  writer threads also log their own tracebacks to stderr (absl logging, an atexit handler).
+"""
+
+
 def render(data: dict) -> str:
     lines = [_INTRO, "| # | fault class | trials | detected / survived | data lost | test (command) |", "|---|---|---|---|---|---|"]
     for r in data["rows"]:
@@ -107,6 +138,9 @@ def render(data: dict) -> str:
         detail = f"<br>{r['detail']}" if r.get("detail") else ""
         lines.append(f"| {r['section']} | {r['fault_class']}{detail} | {r['trials']} | {frac} | {r['lost']} | {cmd} |")
     lines.append(_NOTES)
+    missing = [desc for key, desc in EXPECTED.items() if key not in {r["key"] for r in data["rows"]}]
+    gaps = _GAPS + "".join(f"- No full-run figure yet for {d}: its stage was not in the tree when the suite last ran.\n" for d in missing)
+    lines.append(gaps)
     if data.get("hashes"):
         lines.append("## Determinism: artefact hashes (sha256, first 16 hex digits) of two runs with the same seeds\n")
         lines.append("| artefact | run A | run B |")
