@@ -16,7 +16,13 @@ import pytest
 
 from iga_jax.errors import CacheError, CheckpointError
 from tests.conftest import iga
-from tests.reliability.conftest import CACHE_OVERRIDES, REF_OVERRIDES, TRAIN_OVERRIDES, tiny_config
+from tests.reliability.conftest import (
+    CACHE_OVERRIDES,
+    REF_OVERRIDES,
+    TRAIN_OVERRIDES,
+    params_digest,
+    tiny_config,
+)
 from tests.reliability.report import FULL, Row, size
 
 KINDS = ("flip", "truncate", "delete")
@@ -104,7 +110,7 @@ def test_checkpoint_corruption_detected_named_and_refused(small_cache, reference
     items = sorted(p.name for p in (reference_run / step_dir).iterdir() if p.is_dir())
     trials = _trials(rels, rng, size(6, 0)) + [(step_dir / i, "rmtree") for i in (items if FULL else items[:1])]
     cfg = tiny_config(*REF_OVERRIDES)
-    detected = named = 0
+    detected = named = rolled_back = 0
     for t, (rel, kind) in enumerate(trials):
         run = tmp_path / f"r{t}"
         shutil.copytree(reference_run, run)
@@ -114,6 +120,15 @@ def test_checkpoint_corruption_detected_named_and_refused(small_cache, reference
         else:
             what = damage(run / rel, kind, rng)
         before = (run / "metrics.jsonl").read_text()
+        if rel.name == SEAL and kind == "delete":
+            # Without its seal a step is what a kill between orbax's commit and the seal leaves:
+            # an interrupted save. The resume goes back to the previous sealed step and redoes
+            # the rest, ending equal to the uninterrupted run (nothing unverified is restored).
+            train(cfg, run, small_cache, resume=True)
+            assert params_digest(run) == params_digest(reference_run), what
+            rolled_back += 1
+            shutil.rmtree(run)
+            continue
         with pytest.raises(CheckpointError) as e:
             train(cfg, run, small_cache, resume=True)
         detected += 1
@@ -128,9 +143,11 @@ def test_checkpoint_corruption_detected_named_and_refused(small_cache, reference
         key="corruption-checkpoint", section="3",
         fault_class="checkpoint corruption: flipped bit / truncation / deletion of every file of the newest step "
         "(orbax params, opt, data, meta, metadata, the seal), deleted item directories; then `--resume`",
-        trials=len(trials), ok=detected, lost="none used: the resume refused to start every time",
+        trials=len(trials), ok=detected + rolled_back,
+        lost="none used: the resume refused to start (or, seal deleted, went back to the previous sealed step)",
         test="tests/reliability/test_corruption.py::test_checkpoint_corruption_detected_named_and_refused",
-        detail=f"{len(rels)} files in the step; the damaged file named in the error {named}/{len(trials)} (sha256 seal, train/checkpoint.py)",
+        detail=f"{len(rels)} files in the step; refused with the damaged file named {named}/{len(trials) - rolled_back}; "
+        f"seal deleted = an interrupted save: resumed from the previous step, final params equal {rolled_back}/{rolled_back}",
     ))
 
 

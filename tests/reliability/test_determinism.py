@@ -74,14 +74,17 @@ def test_same_seeds_same_artefacts(small_cache, reference_run, tmp_path, report,
         # The real chain: PyBullet scenes -> random OWL-ViT + MiniLM features -> training, twice.
         monkeypatch.setenv("IGA_HOME", str(tmp_path / "iga_home"))
         tiny384 = ["--config", "tiny", "model.text_dim=384"]
+        # Both runs use the same paths (the manifest records the dataset's path), one after the other.
+        ds, cache, run = tmp_path / "data", tmp_path / "cache", tmp_path / "run"
         for k in ("a", "b"):
-            ds, cache, run = tmp_path / f"data-{k}", tmp_path / f"cache-{k}", tmp_path / f"run-{k}"
             _cli("data", "synth", "--out", str(ds), "--scenes", "4", "--size", "96x72", "--workers", "1", "--seed", "5")
             _cli("cache", "build", *tiny384, "--data", str(ds), "--out", str(cache), "--vision", "owlvit-random:tiny", "--text", "minilm")
             _cli("train", *tiny384, "--cache", str(cache), "--workdir", str(run), *TRAIN_OVERRIDES, *REF_OVERRIDES)
-            runs[k] = (cache, run)
             files = {p.relative_to(ds).as_posix(): io.sha256_file(p) for p in sorted(ds.rglob("*")) if p.is_file()}
             data[k] = {f"dataset: all {len(files)} files": _combine(files)}
+            for p in (ds, cache, run):
+                p.rename(p.with_name(f"{p.name}-{k}"))
+            runs[k] = (tmp_path / f"cache-{k}", tmp_path / f"run-{k}")
     else:
         from data.synth_cache import build_synthetic_cache
         from train.trainer import train
