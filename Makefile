@@ -14,9 +14,9 @@ $(BIN)/python:
 
 # One stamp per set of extras: editing pyproject.toml or constraints.txt reinstalls.
 # EXTRAS are what the test suite and the demo need: [encoders] brings torch (CPU), transformers,
-# tensorflow + tensorflow-hub and MiniLM; [sim] brings pybullet. setuptools is pinned again
+# tensorflow + tensorflow-hub and MiniLM; [sim] brings pybullet; [augment] diffusers and openai. setuptools is pinned again
 # because torch would upgrade it past the version tensorflow-hub can import with.
-EXTRAS := train,export,encoders,sim,dev
+EXTRAS := train,export,encoders,sim,augment,dev
 $(VENV)/.stamp-deps: pyproject.toml constraints.txt | $(BIN)/python
 	$(INSTALL) -e ".[$(EXTRAS)]" "setuptools>=77.0.3,<81"
 	touch $@

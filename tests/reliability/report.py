@@ -90,7 +90,7 @@ _NOTES = """
   checkpoint is detected by size or sha256 and named in the error, and training refuses to start.
   The cache manifest carries a hash of itself, so a flipped byte there is caught too.
 - **Disk full**: a tmpfs of a few hundred kB (mounted by the test; skipped without root) fills
-  up; the write fails with one `DiskFullError` line (exit 17) and the previous checkpoint and
+  up; the write fails with one `DiskFullError` line (exit 19) and the previous checkpoint and
   cache still verify. After space is freed, a resumed run ends equal to an uninterrupted one.
 - **Untrusted files**: no module in the package can load a pickle (AST scan), and an object
   array planted in a cache shard is refused without running its payload.

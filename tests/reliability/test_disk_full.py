@@ -69,7 +69,7 @@ def test_cache_append_on_a_full_disk(small_cache, tmpfs, tmp_path, report):
         assert {k: v for k, v in _tree_hashes(root).items() if not k.startswith("shards/.tmp")} == before
         ok += 1
         w._pending.clear()  # leave the with-block without retrying the failed shard
-    # The CLI: a new cache on a full disk is one line and exit code 17.
+    # The CLI: a new cache on a full disk is one line and exit code 19.
     fs2 = tmpfs(256 << 10)
     r = iga("cache", "synth", "--config", "tiny", "--out", str(fs2 / "c"), *CACHE_OVERRIDES)
     trials += 1
@@ -81,7 +81,7 @@ def test_cache_append_on_a_full_disk(small_cache, tmpfs, tmp_path, report):
         fault_class="disk full during a cache build: appending a shard to a cache on a full tmpfs; `iga cache synth` onto a 256 kB tmpfs",
         trials=trials, ok=ok, lost="none (the cache verifies with its old count, every file byte-identical)",
         test="tests/reliability/test_disk_full.py::test_cache_append_on_a_full_disk",
-        detail="ok = one-line DiskFullError (exit 17) and the previous cache intact",
+        detail="ok = one-line DiskFullError (exit 19) and the previous cache intact",
     ))
 
 
