@@ -139,7 +139,7 @@ def render(data: dict) -> str:
         lines.append(f"| {r['section']} | {r['fault_class']}{detail} | {r['trials']} | {frac} | {r['lost']} | {cmd} |")
     lines.append(_NOTES)
     missing = [desc for key, desc in EXPECTED.items() if key not in {r["key"] for r in data["rows"]}]
-    gaps = _GAPS + "".join(f"- No full-run figure yet for {d}: its stage was not in the tree when the suite last ran.\n" for d in missing)
+    gaps = _GAPS + "".join(f"- No full-run figure yet for {d} (not in the tree, or not passing, when the suite last ran).\n" for d in missing)
     lines.append(gaps)
     if data.get("hashes"):
         lines.append("## Determinism: artefact hashes (sha256, first 16 hex digits) of two runs with the same seeds\n")
