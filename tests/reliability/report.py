@@ -86,14 +86,24 @@ _NOTES = """
   loss log equal an uninterrupted run bit for bit; the cache verifies, with the exact sample count
   and no duplicates. A checkpoint step is committed by its seal (`iga_sha256.json`, sha256 of
   every file, written after orbax commits); a step without a seal is never restored.
-- **Corruption**: a flipped byte, a truncation or a deleted file/shard in a feature cache or a
-  checkpoint is detected by size or sha256 and named in the error, and training refuses to start.
+- **Corruption**: a flipped byte, a truncation or a deleted file/shard in a feature cache, a
+  checkpoint or a bundle is detected by size or sha256 and named in the error, and the job
+  refuses to start. Deleting a checkpoint's seal is the one exception by design: the step then
+  looks like an interrupted save, and the resume goes back to the previous sealed step.
   The cache manifest carries a hash of itself, so a flipped byte there is caught too.
 - **Disk full**: a tmpfs of a few hundred kB (mounted by the test; skipped without root) fills
   up; the write fails with one `DiskFullError` line (exit 19) and the previous checkpoint and
   cache still verify. After space is freed, a resumed run ends equal to an uninterrupted one.
 - **Untrusted files**: no module in the package can load a pickle (AST scan), and an object
-  array planted in a cache shard is refused without running its payload.
+  array planted in a cache shard is refused without running its payload. A bundle file that
+  differs from its hash in `model_card.json` is refused, and so is an ONNX file whose input
+  names or fixed shapes differ from the card even when its hash was updated to match.
+- **Hostile controller inputs**: each hypothesis case combines several inputs (image, depth,
+  camera file, instruction, scene file), most of them hostile, so most cases end in a refusal;
+  every emitted action is re-checked here (finite, inside the workspace or image), apart from
+  deploy/safety.py.
+- **LLM endpoint**: the planner gives up within its configured timeout and retries, falls back
+  to the rules planner and marks `fallback` (and its reason) in the result and in action.json.
 - **Determinism**: the same seeds give byte-identical caches and identical trained params and
   losses; the hashes are listed below.
 """
