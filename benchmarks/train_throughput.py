@@ -109,7 +109,10 @@ def bench_torch(cfg: config_lib.Config, batch: int, steps: int, compiled: bool, 
         opt.step()
         return float(loss)
 
-    fn = torch.compile(step) if compiled else step
+    if compiled:
+        torch._dynamo.reset()  # a fresh graph per (config, batch): no dynamic-shape recompiles
+    # dynamic=False: with automatic dynamic shapes inductor 2.13 crashed on the second batch size.
+    fn = torch.compile(step, dynamic=False) if compiled else step
     t0 = time.perf_counter()
     fn()  # the first call compiles (torch.compile) or warms up (eager)
     compile_s = time.perf_counter() - t0
@@ -154,7 +157,10 @@ def main() -> None:
             if args.torch != "none":
                 rows.append(bench_torch(cfg, b, args.steps, compiled=False))
             if args.torch == "both":
-                rows.append(bench_torch(cfg, b, args.steps, compiled=True))
+                try:
+                    rows.append(bench_torch(cfg, b, args.steps, compiled=True))
+                except Exception as e:  # noqa: BLE001 - report a compiler failure as a row, keep the others
+                    print(f"torch.compile failed for {c} batch {b}: {type(e).__name__}: {str(e).splitlines()[0]}", file=sys.stderr)
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, jax {jax.__version__}, "
           f"matmul peak {peak:.0f} GFLOP/s (f32), peak RSS {rss_mb:.0f} MB")
