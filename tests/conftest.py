@@ -1,4 +1,4 @@
-"""Shared fixtures: tiny synthetic caches built in tmp dirs (never ../shared, never the network)."""
+"""Shared fixtures: tiny synthetic caches built in tmp dirs (no files from outside the repo, no network)."""
 
 from __future__ import annotations
 
