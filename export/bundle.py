@@ -133,7 +133,8 @@ def build_bundle(
     run, out = Path(run), Path(out)
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise BundleError(f"{out} exists; pass --overwrite to replace it")
-    cfg, model, step = load_run(run)
+    # float32 whatever the training compute dtype: ONNX Runtime on CPU has no fast bfloat16 convs.
+    cfg, model, step = load_run(run, compute_dtype="float32")
     cache_info_path = run / "cache.json"
     if not cache_info_path.exists():
         raise RunDirError(f"{run}: no cache.json (which encoders was this run trained on?)")

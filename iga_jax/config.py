@@ -40,12 +40,15 @@ class ModelConfig:
     fuse_blocks: tuple[int, ...] = (0, 1, 2)  # blocks whose output is fused with the instruction
     fusion: str = "mult"  # language fusion: mult (Hadamard, the paper) | film | add | none
     upsample_impl: str = "subpixel"  # x2 upsample+conv as folded 2x2 convs (subpixel, same function) | repeat
+    dtype: str = "float32"  # compute dtype of convs and dense layers: float32 | bfloat16 (params and logits stay float32)
 
     def __post_init__(self):
         if self.fusion not in FUSIONS:
             raise ConfigError(f"model.fusion: expected one of {'|'.join(FUSIONS)}, found {self.fusion!r}")
         if self.upsample_impl not in ("subpixel", "repeat"):
             raise ConfigError(f"model.upsample_impl: expected subpixel|repeat, found {self.upsample_impl!r}")
+        if self.dtype not in ("float32", "bfloat16"):
+            raise ConfigError(f"model.dtype: expected float32|bfloat16, found {self.dtype!r}")
         if len(self.widths) != len(self.upsample):
             raise ConfigError(
                 f"model.widths and model.upsample: expected the same length, found "

@@ -9,8 +9,11 @@ block's width), is tiled over space by broadcasting, and is combined elementwise
 block's output. The paper's fusion is the Hadamard product, at three consecutive blocks;
 `fusion` selects the CLIPort-style alternatives for ablation.
 
-Upsampling is `jnp.repeat` (nearest): it exports to ONNX with a symbolic batch, and its
-backward pass is cheap on CPU, unlike conv-transpose (see docs/DESIGN.md).
+Upsampling is nearest-neighbour: by default each "x2 upsample, 3x3 conv" pair is computed as
+four folded 2x2 convs on the low-resolution grid (`upsample2_conv3x3`, the same function with
+2.25x fewer FLOPs); `upsample_impl=repeat` materialises the upsampled input with `jnp.repeat`.
+Both export to ONNX with a symbolic batch and have a cheap backward pass on CPU, unlike
+conv-transpose (see docs/DESIGN.md).
 """
 
 from __future__ import annotations
@@ -25,19 +28,19 @@ from iga_jax.config import FUSIONS, ModelConfig
 class Fusion(nnx.Module):
     """Combines decoder features x [B, H, W, C] with an instruction embedding g [B, Dt]."""
 
-    def __init__(self, text_dim: int, width: int, kind: str, *, rngs: nnx.Rngs):
+    def __init__(self, text_dim: int, width: int, kind: str, *, rngs: nnx.Rngs, dtype=jnp.float32):
         if kind not in FUSIONS or kind == "none":
             raise ValueError(f"Fusion kind must be one of mult|film|add, got {kind!r}")
         self.kind = kind
         if kind == "mult":
             # Bias 1: the gate starts near identity. With a zero bias the product of three
             # small random gates shrinks the signal ~Dt^-1.5 and training stalls at init.
-            self.gate = nnx.Linear(text_dim, width, bias_init=nnx.initializers.ones, rngs=rngs)
+            self.gate = nnx.Linear(text_dim, width, bias_init=nnx.initializers.ones, dtype=dtype, rngs=rngs)
         elif kind == "film":
-            self.gamma = nnx.Linear(text_dim, width, bias_init=nnx.initializers.ones, rngs=rngs)
-            self.beta = nnx.Linear(text_dim, width, rngs=rngs)
+            self.gamma = nnx.Linear(text_dim, width, bias_init=nnx.initializers.ones, dtype=dtype, rngs=rngs)
+            self.beta = nnx.Linear(text_dim, width, dtype=dtype, rngs=rngs)
         else:  # add
-            self.shift = nnx.Linear(text_dim, width, rngs=rngs)
+            self.shift = nnx.Linear(text_dim, width, dtype=dtype, rngs=rngs)
 
     def __call__(self, x: jax.Array, g: jax.Array) -> jax.Array:
         # [B, C] -> [B, 1, 1, C]: broadcasting is the "tile to the spatial size" of the paper.
@@ -62,12 +65,13 @@ def upsample2_conv3x3(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.A
     """
     b, h, w, c = x.shape
     o = kernel.shape[-1]
-    folded = jnp.einsum("ati,bsj,ijco->tscabo", _PHASE_TAPS, _PHASE_TAPS, kernel).reshape(2, 2, c, 4 * o)
+    # Fold in float32 (the params' dtype), then compute in x's dtype (bfloat16 with model.dtype).
+    folded = jnp.einsum("ati,bsj,ijco->tscabo", _PHASE_TAPS, _PHASE_TAPS, kernel).reshape(2, 2, c, 4 * o).astype(x.dtype)
     xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
     y = jax.lax.conv_general_dilated(xp, folded, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
     y = y.reshape(b, h + 1, w + 1, 2, 2, o)
     rows = [jnp.stack([y[:, a : a + h, bb : bb + w, a, bb] for bb in range(2)], axis=3) for a in range(2)]
-    return jnp.stack(rows, axis=2).reshape(b, 2 * h, 2 * w, o) + bias
+    return jnp.stack(rows, axis=2).reshape(b, 2 * h, 2 * w, o) + bias.astype(x.dtype)
 
 
 def upsample_nearest(x: jax.Array, factor: int) -> jax.Array:
@@ -92,18 +96,23 @@ class IGANet(nnx.Module):
         fusion: str,
         rngs: nnx.Rngs,
         upsample_impl: str = "subpixel",
+        dtype: str = "float32",
     ):
         self.upsample = tuple(upsample)
         self.upsample_impl = upsample_impl
-        self.stem = nnx.Conv(feat_dim, stem_width, kernel_size=(1, 1), rngs=rngs)
+        # Params stay float32 (the optimiser state and checkpoints do not change); `dtype` is the
+        # compute dtype of every conv and dense layer (bfloat16: see docs/BENCHMARKS.md, issue 8).
+        self.dtype = jnp.dtype(dtype)
+        dt = self.dtype
+        self.stem = nnx.Conv(feat_dim, stem_width, kernel_size=(1, 1), dtype=dt, rngs=rngs)
         chans = (stem_width, *widths)
         self.blocks = nnx.List(
-            [nnx.Conv(chans[i], chans[i + 1], kernel_size=(3, 3), padding="SAME", rngs=rngs) for i in range(len(widths))]
+            [nnx.Conv(chans[i], chans[i + 1], kernel_size=(3, 3), padding="SAME", dtype=dt, rngs=rngs) for i in range(len(widths))]
         )
         # Only fused blocks own a Dense layer; `fused` maps block index -> position in `fusers`.
         self.fused = tuple(sorted(set(fuse_blocks))) if fusion != "none" else ()
-        self.fusers = nnx.List([Fusion(text_dim, widths[i], fusion, rngs=rngs) for i in self.fused])
-        self.head = nnx.Conv(widths[-1], 1, kernel_size=(1, 1), rngs=rngs)
+        self.fusers = nnx.List([Fusion(text_dim, widths[i], fusion, dtype=dt, rngs=rngs) for i in self.fused])
+        self.head = nnx.Conv(widths[-1], 1, kernel_size=(1, 1), dtype=dt, rngs=rngs)
 
     @classmethod
     def from_config(cls, cfg: ModelConfig, seed: int = 0) -> IGANet:
@@ -117,11 +126,12 @@ class IGANet(nnx.Module):
             fusion=cfg.fusion,
             rngs=nnx.Rngs(seed),
             upsample_impl=cfg.upsample_impl,
+            dtype=cfg.dtype,
         )
 
     def __call__(self, vision: jax.Array, text: jax.Array) -> jax.Array:
         """vision [B, h, w, Dv], text [B, Dt] -> logits [B, H, W] (H = h * prod(upsample))."""
-        x = jax.nn.relu(self.stem(vision))
+        x = jax.nn.relu(self.stem(vision.astype(self.dtype)))
         for i, (conv, factor) in enumerate(zip(self.blocks, self.upsample, strict=True)):
             if factor == 2 and self.upsample_impl == "subpixel":
                 x = jax.nn.relu(upsample2_conv3x3(x, conv.kernel[...], conv.bias[...]))
@@ -129,7 +139,9 @@ class IGANet(nnx.Module):
                 x = jax.nn.relu(conv(upsample_nearest(x, factor)))
             if i in self.fused:
                 x = self.fusers[self.fused.index(i)](x, text)
-        return self.head(x)[..., 0]
+        # Logits in float32 whatever the compute dtype: the softmax cross-entropy over ~9k pixels
+        # needs float32's range and precision.
+        return self.head(x)[..., 0].astype(jnp.float32)
 
 
 def affordance(logits: jax.Array) -> jax.Array:

@@ -88,3 +88,27 @@ def test_upsample_impls_give_the_same_model():
     for (ka, va), (kb, vb) in zip(nnx.to_flat_state(ga), nnx.to_flat_state(gb), strict=True):
         assert ka == kb
         np.testing.assert_allclose(va[...], vb[...], rtol=1e-4, atol=1e-5)
+
+
+def test_bfloat16_compute_keeps_float32_params_and_logits():
+    f32 = config.get_config("tiny").model.create(0)
+    bf16 = config.get_config("tiny", ["model.dtype=bfloat16"]).model.create(0)
+    # Same seed, same float32 params: only the arithmetic differs.
+    for (ka, va), (kb, vb) in zip(nnx.to_flat_state(nnx.state(f32, nnx.Param)), nnx.to_flat_state(nnx.state(bf16, nnx.Param)), strict=True):
+        assert ka == kb and vb[...].dtype == jnp.float32
+        np.testing.assert_array_equal(va[...], vb[...])
+    x = config.get_config("tiny").model.fake_inputs(4)
+    a, b = f32(x["vision"], x["text"]), bf16(x["vision"], x["text"])
+    assert b.dtype == jnp.float32
+    # bfloat16 keeps 8 mantissa bits: close to float32, but not equal (else no bf16 ran at all).
+    rel = float(jnp.abs(a - b).max() / jnp.abs(a).max())
+    assert 1e-5 < rel < 5e-2, rel
+    g = nnx.grad(lambda m: m(x["vision"], x["text"]).sum())(bf16)
+    assert all(v[...].dtype == jnp.float32 and bool(jnp.isfinite(v[...]).all()) for _, v in nnx.to_flat_state(g))
+
+
+def test_unknown_dtype_is_a_config_error():
+    from iga_jax.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="model.dtype"):
+        config.get_config("tiny", ["model.dtype=float16"])

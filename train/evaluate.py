@@ -47,8 +47,12 @@ def evaluate(model: nnx.Module, cache: FeatureCache, split: str, batch_size: int
     return metrics.summarize(pred, out["target"], out["region"], image_ids), out
 
 
-def load_run(run: str | Path) -> tuple[config_lib.Config, nnx.Module, int]:
-    """The config and the newest readable inference params of a run directory."""
+def load_run(run: str | Path, compute_dtype: str | None = None) -> tuple[config_lib.Config, nnx.Module, int]:
+    """The config and the newest readable inference params of a run directory.
+
+    `compute_dtype` overrides `model.dtype` (params are float32 either way): the exporter asks
+    for float32 so that a model trained with bfloat16 compute ships as a float32 ONNX graph.
+    """
     from train.checkpoint import Checkpointer
 
     run = Path(run)
@@ -56,6 +60,8 @@ def load_run(run: str | Path) -> tuple[config_lib.Config, nnx.Module, int]:
     if not cfg_path.exists():
         raise RunDirError(f"{run}: not a run directory (no config.json)")
     cfg = config_lib.from_dict(json.loads(cfg_path.read_text()))
+    if compute_dtype is not None:
+        cfg = config_lib.apply_overrides(cfg, [f"model.dtype={compute_dtype}"])
     model = cfg.model.create(cfg.train.seed)
     params = nnx.to_pure_dict(nnx.state(model, nnx.Param))
     ckpt = Checkpointer(run / "checkpoints", read_only=True)
