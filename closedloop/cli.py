@@ -21,7 +21,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--bundle", default=None, help="bundle directory (from 'iga export') for the method iganet")
     p.add_argument("--bundle-noaug", default=None, help="bundle trained with the same budget on the unaugmented set, for iganet-noaug")
-    p.add_argument("--owl", default=None, help="OWL-ViT detector (transformers directory or hub id, with its processor) for box-center-owl")
+    p.add_argument("--owl", default=None,
+                   help="OWL-ViT detector for box-center-owl: a transformers save_pretrained directory or Hub id with its processor "
+                        "(default: the bundle's own vision encoder from its model_card.json, else config demo's owlvit-random:demo; "
+                        "offline these are random weights, labelled so in the report)")
+    p.add_argument("--owl-threshold", type=float, default=0.1,
+                   help="box-center-owl score threshold; the best box is used even below it, and each task records whether it passed")
     p.add_argument("--scenes", default="1-6", help="evaluation scenes: a range '1-6' or a list '1,4'")
     p.add_argument("--tasks", type=int, default=20, help="tasks per scene (the first N of the scene's task list)")
     p.add_argument("--methods", default=DEFAULT_METHODS, help=f"comma-separated methods (default: {DEFAULT_METHODS})")
@@ -69,6 +74,19 @@ def criteria_from(overrides: list[str]) -> dict:
     return dataclasses.asdict(Criteria(**vals))
 
 
+def owl_options(args: argparse.Namespace) -> dict:
+    """box-center-owl's detector, resolved and loaded once here so a bad one fails before any work
+    (the workers then load the same checkpoint); what results.json records about it."""
+    from closedloop import owl
+
+    if not 0.0 <= args.owl_threshold <= 1.0:
+        raise ConfigError(f"--owl-threshold: expected a score in [0, 1], found {args.owl_threshold}")
+    src = owl.resolve_source(args.owl, args.bundle, args.bundle_noaug)
+    owl.ensure_processor(src)
+    owl.OwlDetector.load(src.model, threshold=args.owl_threshold)
+    return {"owl": src.model, "owl_threshold": args.owl_threshold, "owl_origin": src.origin, "owl_random_weights": src.random_weights}
+
+
 def run(args: argparse.Namespace) -> int:
     import shutil
 
@@ -91,11 +109,11 @@ def run(args: argparse.Namespace) -> int:
     for m in methods:
         if m in ("iganet", "iganet-noaug") and not kw["bundle" if m == "iganet" else "bundle_noaug"]:
             raise ConfigError(f"method {m} needs {'--bundle' if m == 'iganet' else '--bundle-noaug'}")
-        if m == "box-center-owl" and not args.owl:
-            raise ConfigError("method box-center-owl needs --owl (an OWL-ViT detector with its processor); leave it out of --methods otherwise")
     for b in (args.bundle, args.bundle_noaug):
         if b and not Path(b, "model_card.json").is_file():
             raise ConfigError(f"bundle {b}: no model_card.json (write a bundle with 'iga export')")
+    if "box-center-owl" in methods:
+        kw.update(owl_options(args))
     report = Path(args.report)
     if args.overwrite and (report / "jobs").exists():
         shutil.rmtree(report / "jobs")

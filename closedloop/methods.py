@@ -7,7 +7,9 @@ geometry, safety check); only the affordance map differs:
 
     iganet, iganet-noaug   the bundle's affordance map (onnxruntime), acted on where it peaks
     box-center-gt          a map peaked at the centre of the target's ground-truth box
-    box-center-owl         the same at the centre of an OWL-ViT detection of the target's category
+    box-center-owl         the same at the centre of OWL-ViT's best box for the target's category
+                           (closedloop/owl.py: --owl, else the bundle's own vision encoder; offline
+                           that is a random-weight checkpoint, whose boxes are noise)
 
 The box-centre methods are the paper's GPT+ViT / GPT+DINO analogues: the instruction's target
 is found by the same planner (the rules planner here, not GPT-4), then the robot acts at the
@@ -30,7 +32,7 @@ METHODS = ("iganet", "iganet-noaug", "box-center-owl", "box-center-gt")
 LABELS = {
     "iganet": "IGANet (bundle)",
     "iganet-noaug": "IGANet w/o augmentation",
-    "box-center-owl": "Box centre, OWL-ViT boxes (GPT+ViT/DINO analogue, rules planner)",
+    "box-center-owl": "Box centre, OWL-ViT boxes for the target's category (GPT+ViT/DINO analogue, rules planner)",
     "box-center-gt": "Box centre, ground-truth boxes (upper bound of box-centre methods, rules planner)",
 }
 
@@ -134,6 +136,19 @@ def _control(perception, obs: Observation) -> dict[str, Any]:
     return control(perception, obs.rgb, obs.instruction, depth=obs.depth, camera=obs.camera, scene=(), planner=ScenePlanner(obs.detections, (w, h)))
 
 
+def _control_recording(perception, obs: Observation, info: dict[str, Any]) -> dict[str, Any]:
+    """`_control`, with what the method saw (`info`: its box) kept for the task's record, refused or not."""
+    from iga_jax.errors import IgaError
+
+    try:
+        result = _control(perception, obs)
+    except IgaError as e:
+        e.method_info = info  # closedloop.run records it with the refusal
+        raise
+    result["_method"] = info
+    return result
+
+
 class BundleMethod(Method):
     def __init__(self, name: str, bundle: str, threads: int | None = 1):
         from deploy.runtime import Perception
@@ -150,58 +165,55 @@ class BoxCenterGT(Method):
 
     def act(self, obs: Observation) -> dict[str, Any]:
         h, w = obs.rgb.shape[:2]
+        info: dict[str, Any] = {}
 
         def boxes_for(instruction):
             i = planner_target(instruction, obs.detections, (w, h))
-            return None if i is None else obs.detections[i].box
+            if i is None:
+                return None
+            info["box"] = {"source": "ground truth", "category": obs.detections[i].category, "box": [round(float(v), 2) for v in obs.detections[i].box]}
+            return obs.detections[i].box
 
-        return _control(BoxCenterPerception(boxes_for), obs)
+        return _control_recording(BoxCenterPerception(boxes_for), obs, info)
 
 
 class BoxCenterOwl(Method):
-    """OWL-ViT's detection head (transformers, from_pretrained) queried with the target's category."""
+    """The centre of OWL-ViT's best box for the target's category (closedloop/owl.py).
+
+    The planner reads the instruction's target among the scene's objects, as for box-center-gt;
+    the method is then told that object's category name (the paper's GPT+ViT gets the object's
+    name from GPT) and queries the detector with it. The highest-scoring box is used even below
+    the threshold; the task's result records the box, its score and whether it passed.
+    """
 
     name = "box-center-owl"
 
-    def __init__(self, model: str, threshold: float = 0.0):
-        try:
-            import torch  # noqa: F401
-            from transformers import OwlViTForObjectDetection, OwlViTProcessor
-        except ImportError:
-            raise ConfigError("box-center-owl needs torch and transformers: pip install 'iga-jax[encoders]'") from None
-        try:
-            self.processor = OwlViTProcessor.from_pretrained(model)
-            self.model = OwlViTForObjectDetection.from_pretrained(model).eval()
-        except OSError as e:
-            raise ConfigError(f"--owl {model}: cannot load an OWL-ViT detector with its processor ({str(e).splitlines()[0]})") from None
-        self.threshold = threshold
+    def __init__(self, model: str, threshold: float | None = None, threads: int | None = 1, detector: Any = None):
+        from closedloop import owl
 
-    def detect(self, rgb: np.ndarray, query: str) -> tuple[float, float, float, float] | None:
-        """The highest-scoring box for `query` ("a photo of a <category>"), in pixels."""
-        import torch
-
-        h, w = rgb.shape[:2]
-        inputs = self.processor(text=[[f"a photo of a {query}"]], images=rgb, return_tensors="pt")
-        with torch.no_grad():
-            out = self.model(**inputs)
-        res = self.processor.post_process_object_detection(out, threshold=self.threshold, target_sizes=torch.tensor([[h, w]]))[0]
-        if len(res["scores"]) == 0:
-            return None
-        x0, y0, x1, y1 = (float(v) for v in res["boxes"][int(torch.argmax(res["scores"]))])
-        x0, y0, x1, y1 = max(0.0, x0), max(0.0, y0), min(float(w), x1), min(float(h), y1)
-        return None if x1 - x0 < 1 or y1 - y0 < 1 else (x0, y0, x1, y1)
+        self.detector = detector or owl.OwlDetector.load(model, threshold=owl.DEFAULT_THRESHOLD if threshold is None else threshold, threads=threads)
 
     def act(self, obs: Observation) -> dict[str, Any]:
         h, w = obs.rgb.shape[:2]
+        info: dict[str, Any] = {}
 
         def boxes_for(instruction):
             i = planner_target(instruction, obs.detections, (w, h))
-            return None if i is None else self.detect(obs.rgb, obs.detections[i].category)
+            if i is None:
+                return None
+            found = self.detector.detect(obs.rgb, obs.detections[i].category)
+            if found is None:
+                info["box"] = {"source": "owl-vit", "category": obs.detections[i].category, "box": None}
+                return None
+            info["box"] = {"source": "owl-vit", "category": obs.detections[i].category, **found.to_dict()}
+            return found.box
 
-        return _control(BoxCenterPerception(boxes_for), obs)
+        return _control_recording(BoxCenterPerception(boxes_for), obs, info)
 
 
-def make_method(name: str, *, bundle: str | None, bundle_noaug: str | None, owl: str | None, threads: int | None = 1) -> Method:
+def make_method(name: str, *, bundle: str | None, bundle_noaug: str | None, owl: str | None, threads: int | None = 1,
+                owl_threshold: float | None = None, **_info: Any) -> Method:
+    """The method `name` (its inputs as `iga eval sim` passes them; `_info` is what the report records only)."""
     if name == "iganet":
         if not bundle:
             raise ConfigError("method iganet needs --bundle (a directory written by 'iga export')")
@@ -214,6 +226,11 @@ def make_method(name: str, *, bundle: str | None, bundle_noaug: str | None, owl:
         return BoxCenterGT()
     if name == "box-center-owl":
         if not owl:
-            raise ConfigError("method box-center-owl needs --owl (an OWL-ViT detector directory or hub id, with its processor)")
-        return BoxCenterOwl(owl)
+            # Workers are normally handed the resolved checkpoint; resolve here too for direct callers.
+            from closedloop import owl as owl_lib
+
+            src = owl_lib.resolve_source(None, bundle, bundle_noaug)
+            owl_lib.ensure_processor(src)
+            owl = src.model
+        return BoxCenterOwl(owl, owl_threshold, threads)
     raise ConfigError(f"--methods: unknown method {name!r} (expected some of {', '.join(METHODS)})")

@@ -43,15 +43,39 @@ def tally(results: list[dict]) -> dict[tuple[str, int], tuple[int, int]]:
     return {k: (v[0], v[1]) for k, v in out.items()}
 
 
-def table(res: dict[str, Any]) -> str:
+def label(m: str, res: dict[str, Any]) -> str:
+    """The method's row label; a random-weight OWL-ViT says so where the number is read."""
     from closedloop.methods import LABELS
 
+    out = LABELS.get(m, m)
+    if m == "box-center-owl" and res.get("method_options", {}).get("owl_random_weights"):
+        out += " — RANDOM-WEIGHT detector, boxes are noise"
+    return out
+
+
+def owl_note(res: dict[str, Any]) -> str:
+    """Where box-center-owl's boxes came from and how often the best box was below the threshold."""
+    if "box-center-owl" not in res["methods"]:
+        return ""
+    o = res.get("method_options", {})
+    rs = [r for r in res["results"] if r["method"] == "box-center-owl"]
+    boxes = [r["method_info"]["box"] for r in rs if r.get("method_info", {}).get("box", {}).get("score") is not None]
+    below = sum(1 for b in boxes if not b["above_threshold"])
+    w = ("**random weights** (no pretrained OWL-ViT exists offline): its boxes say nothing about OWL-ViT, and neither does this row"
+         if o.get("owl_random_weights") else "the weights given")
+    return (f"box-center-owl: boxes from the OWL-ViT detection head of `{o.get('owl')}` ({o.get('owl_origin')}), {w}. "
+            f"Query \"a photo of a <category>\" with the target's category; the best box is taken. "
+            f"{len(boxes)} tasks queried the detector; in {below} of them no box scored ≥ {o.get('owl_threshold')} "
+            "and the best box was taken anyway (results.json: method_info.box).\n")
+
+
+def table(res: dict[str, Any]) -> str:
     t = tally(res["results"])
     scenes = res["scenes"]
     head = ["method"] + [f"scene {k}{' (seen)' if k in SEEN else ' (unseen)'}" for k in scenes] + ["seen mean", "unseen mean"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for m in res["methods"]:
-        row = [f"{m}: {LABELS.get(m, m)}"]
+        row = [f"{m}: {label(m, res)}"]
         for k in scenes:
             row.append(cell(*t.get((m, k), (0, 0))))
         for group in (SEEN, UNSEEN):
@@ -192,6 +216,7 @@ def write_report(res: dict[str, Any], report: Path, per: int = 2, extra: str = "
         "The box-centre rows are analogues of the paper's GPT+ViT and GPT+DINO baselines: the same rules planner "
         "(not GPT-4) names the target, and the robot acts at the centre of its box.",
         "",
+        owl_note(res),
         "## By primitive",
         "",
         by_action(res),

@@ -122,11 +122,16 @@ def run_task(method, scene_json: dict, spec: dict, task: dict, crit, frames_dir:
         except IgaError as e:
             result = None
             rec.update(success=False, reason=f"refused: {e}", metrics={}, executed=None)
+            if getattr(e, "method_info", None):
+                rec["method_info"] = e.method_info
         t2 = time.perf_counter()
         overlay = None
         if result is not None:
             from deploy.overlay import render as draw
 
+            if result.get("_method"):
+                rec["method_info"] = result.pop("_method")  # e.g. the box a box-centre method acted on
+            result.pop("_method", None)
             overlay = draw(rgb, result.pop("_affordance"), result)
             act = result["action"]
             rec["primitive"] = act["primitive"]

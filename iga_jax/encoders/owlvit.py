@@ -179,8 +179,8 @@ def build_random(out: Path, variant: str, seed: int = 0) -> Path:
     return out
 
 
-def load_random(target: str, *, spec: str, image_size: int = 0, threads: int = 2) -> OwlViTEncoder:
-    """`owlvit-random:<variant>[@seed]`: generated on first use, then loaded like any checkpoint."""
+def random_checkpoint(target: str, *, spec: str, threads: int = 2) -> Path:
+    """`<variant>[@seed]` -> its save_pretrained directory under $IGA_HOME/encoders/, generated on first use."""
     variant, _, seed_text = target.partition("@")
     if variant not in RANDOM_VARIANTS:
         raise EncoderError(f"vision encoder {spec!r}: unknown random variant {variant!r} (known: {', '.join(RANDOM_VARIANTS)})")
@@ -188,11 +188,16 @@ def load_random(target: str, *, spec: str, image_size: int = 0, threads: int = 2
         seed = int(seed_text or 0)
     except ValueError:
         raise EncoderError(f"vision encoder {spec!r}: seed after '@' must be an integer, found {seed_text!r}") from None
-    name = f"owlvit-random-{variant}-seed{seed}"
-    path = weights.home() / "encoders" / name
+    path = weights.home() / "encoders" / f"owlvit-random-{variant}-seed{seed}"
     if not (path / "config.json").exists():
         import torch
 
         torch.set_num_threads(int(threads))
         build_random(path, variant, seed)
-    return OwlViTEncoder.load(str(path), spec=spec, image_size=image_size, threads=threads, weights_id=name)
+    return path
+
+
+def load_random(target: str, *, spec: str, image_size: int = 0, threads: int = 2) -> OwlViTEncoder:
+    """`owlvit-random:<variant>[@seed]`: generated on first use, then loaded like any checkpoint."""
+    path = random_checkpoint(target, spec=spec, threads=threads)
+    return OwlViTEncoder.load(str(path), spec=spec, image_size=image_size, threads=threads, weights_id=path.name)
