@@ -65,8 +65,8 @@ def owl_note(res: dict[str, Any]) -> str:
          if o.get("owl_random_weights") else "the weights given")
     return (f"box-center-owl: boxes from the OWL-ViT detection head of `{o.get('owl')}` ({o.get('owl_origin')}), {w}. "
             f"Query \"a photo of a <category>\" with the target's category; the best box is taken. "
-            f"{len(boxes)} tasks queried the detector; in {below} of them no box scored ≥ {o.get('owl_threshold')} "
-            "and the best box was taken anyway (results.json: method_info.box).\n")
+            f"{len(boxes)} tasks queried the detector; in {below} of them even the best box scored below {o.get('owl_threshold')} "
+            "and was taken anyway (results.json: method_info.box).\n")
 
 
 def table(res: dict[str, Any]) -> str:
