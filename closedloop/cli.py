@@ -83,7 +83,7 @@ def owl_options(args: argparse.Namespace) -> dict:
         raise ConfigError(f"--owl-threshold: expected a score in [0, 1], found {args.owl_threshold}")
     src = owl.resolve_source(args.owl, args.bundle, args.bundle_noaug)
     owl.ensure_processor(src)
-    owl.OwlDetector.load(src.model, threshold=args.owl_threshold)
+    owl.OwlDetector.load(src.model, threshold=args.owl_threshold).check()
     return {"owl": src.model, "owl_threshold": args.owl_threshold, "owl_origin": src.origin, "owl_random_weights": src.random_weights}
 
 

@@ -283,11 +283,23 @@ class OwlDetector:
                 processor = OwlViTProcessor.from_pretrained(model)
                 detector = OwlViTForObjectDetection.from_pretrained(model, dtype=torch.float32).eval()
         except (OSError, ValueError, TypeError, KeyError, RuntimeError) as e:
-            msg = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
-            raise ConfigError(f"box-center-owl: cannot load an OWL-ViT detector with its processor from {model} ({msg})") from None
+            from iga_jax.encoders.weights import looks_like_path
+
+            msg = str(e).strip().splitlines()[0][:160] if str(e).strip() else type(e).__name__
+            hub = "" if looks_like_path(model) else ("; a Hub id needs the network or a Hub cache that holds it "
+                                                      "(HF_HOME); offline, pass --owl DIR of a save_pretrained copy")
+            raise ConfigError(f"box-center-owl: cannot load an OWL-ViT detector with its processor from {model} ({msg}){hub}") from None
         if getattr(detector.config, "model_type", None) != "owlvit":
             raise ConfigError(f"box-center-owl: {model} is a {detector.config.model_type!r} model, not OWL-ViT")
         return cls(processor, detector, name=model, threshold=threshold)
+
+    def check(self) -> None:
+        """One detection on a blank frame, so a checkpoint whose heads cannot run fails before any task does."""
+        try:
+            self.detect(np.full((32, 32, 3), 128, np.uint8), "mug")
+        except (RuntimeError, ValueError, TypeError, IndexError) as e:
+            msg = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+            raise ConfigError(f"box-center-owl: the OWL-ViT detector {self.name} fails on a test frame ({type(e).__name__}: {msg})") from None
 
     def raw(self, rgb: np.ndarray, query: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(logits [N], scores [N], boxes [N, 4] x0 y0 x1 y1 in pixels of `rgb`) of every predicted box for one query."""

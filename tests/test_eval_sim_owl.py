@@ -179,12 +179,19 @@ def test_default_without_bundle_is_config_demo(tmp_path, monkeypatch):
     assert 0 <= b.box[0] < b.box[2] <= 640 and 0 <= b.box[1] < b.box[3] <= 480
 
 
-@pytest.mark.parametrize("bad", ["missing", "no-config", "no-processor"])
-def test_bad_owl_is_one_line(tmp_path, bad):
+@pytest.mark.parametrize("bad", ["missing", "no-config", "no-processor", "broken-head"])
+def test_bad_owl_is_one_line(tmp_path, tiny_owlvit_dir, owl_dir, bad):
     if bad == "no-processor":
         tiny_detector(tmp_path / "noproc")
-    owl = {"missing": str(tmp_path / "nope"), "no-config": str(tmp_path), "no-processor": str(tmp_path / "noproc")}[bad]
-    needle = {"missing": "not a directory", "no-config": "no config.json", "no-processor": "no tokenizer"}[bad]
+    if bad == "broken-head":
+        # tests/bundles' OWL-ViT (projection_dim 16 != text width 32) loads, but its class head cannot run.
+        shutil.copytree(tiny_owlvit_dir, tmp_path / "broken")
+        shutil.copy(owl_dir / "tokenizer.json", tmp_path / "broken")
+        shutil.copy(owl_dir / "tokenizer_config.json", tmp_path / "broken")
+        shutil.copy(owl_dir / "processor_config.json", tmp_path / "broken")
+    owl = {"missing": str(tmp_path / "nope"), "no-config": str(tmp_path), "no-processor": str(tmp_path / "noproc"),
+           "broken-head": str(tmp_path / "broken")}[bad]
+    needle = {"missing": "not a directory", "no-config": "no config.json", "no-processor": "no tokenizer", "broken-head": "fails on a test frame"}[bad]
     r = iga("eval", "sim", "--methods", "box-center-owl", "--owl", owl, "--scenes", "1", "--tasks", "1", "--report", str(tmp_path / "r"))
     assert r.returncode != 0
     assert needle in r.stderr and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
