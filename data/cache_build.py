@@ -11,6 +11,8 @@ is a directory holding `records.jsonl`, or the path of such a file. One JSON obj
      "affordance": "maps/0001_a.npy",       # [H, W] map, any scale (.npy float, or 8/16-bit grey PNG)
      "region": "maps/0001_r.png",           # optional mask of the instructed part; default: affordance >= half its max
      "split": "train",                      # optional: train | val | test (default train)
+     "object_split": "seen",                # optional: seen | unseen | unknown (default unknown):
+     "instruction_split": "unseen",         #   were the object and the phrasing seen in training?
      "image_id": "0001", "sample_id": "0001-a"}   # optional; default image path and image_id#k
 
 Paths are relative to the JSONL file. Maps are resized to the config's map size (model.map_hw);
@@ -41,7 +43,7 @@ import cv2
 import numpy as np
 
 from iga_jax.errors import CacheError, InputError
-from iga_jax.features import SPLITS, CacheWriter, FeatureCache, Shapes
+from iga_jax.features import SPLITS, TAGS, UNKNOWN, CacheWriter, FeatureCache, Shapes
 from iga_jax.preprocess import check_rgb
 
 RECORDS_FILE = "records.jsonl"
@@ -64,6 +66,8 @@ class SampleRecord:
     image_id: str
     sample_id: str
     where: str  # "FILE:LINE", for error messages
+    object_split: str = UNKNOWN  # seen | unseen | unknown: the object model was in training
+    instruction_split: str = UNKNOWN  # seen | unseen | unknown: the phrasing was in training
 
 
 # --- input -----------------------------------------------------------------------------------
@@ -91,6 +95,8 @@ def read_dataset_v1(data: Path) -> Iterator[SampleRecord]:
                 image_id=sc.id,
                 sample_id=f"{sc.id}/{t.id}",
                 where=f"{sc.dir / 'scene.json'}: task {t.id}",
+                object_split=t.object_split,
+                instruction_split=t.instruction_split,
             )
 
 
@@ -124,6 +130,10 @@ def read_records(data: str | os.PathLike) -> Iterator[SampleRecord]:
             split = rec.get("split", "train")
             if split not in SPLITS:
                 raise InputError(f"{where}: field 'split': expected one of {SPLITS}, found {split!r}")
+            tags = {k: rec.get(k, UNKNOWN) for k in ("object_split", "instruction_split")}
+            for k, v in tags.items():
+                if v not in TAGS:
+                    raise InputError(f"{where}: field {k!r}: expected one of {TAGS}, found {v!r}")
             image_id = str(rec.get("image_id") or rec["image"])
             k = per_image.get(image_id, 0)
             per_image[image_id] = k + 1
@@ -140,6 +150,7 @@ def read_records(data: str | os.PathLike) -> Iterator[SampleRecord]:
                 image_id=image_id,
                 sample_id=sample_id,
                 where=where,
+                **tags,
             )
 
 
@@ -296,6 +307,7 @@ def build_cache(
                         writer.add(
                             vision=f, instruction=r.instruction, text_embedding=embeddings.get(r.instruction),
                             target=target, region=region, sample_id=r.sample_id, image_id=r.image_id, split=r.split,
+                            object_split=r.object_split, instruction_split=r.instruction_split,
                         )
                         added += 1
                         if kill_after and added == kill_after:
@@ -350,12 +362,14 @@ def merge_caches(parts: Sequence[str | os.PathLike], out: str | os.PathLike, *, 
             for c in caches:
                 texts, table = c.instructions, c.text_table
                 sids, iids, splits = c.meta("sample_id"), c.meta("image_id"), c.meta("split")
+                objs, instrs = c.meta("object_split"), c.meta("instruction_split")
                 for g in range(c.count):
                     shard, row = c._index[g]
                     s = c[g]
                     ti = int(c._array(shard, "text_index")[row])
                     w.add(vision=s["vision"], instruction=texts[ti], text_embedding=table[ti], target=s["target"],
-                          region=s["region"], sample_id=str(sids[g]), image_id=str(iids[g]), split=str(splits[g]))
+                          region=s["region"], sample_id=str(sids[g]), image_id=str(iids[g]), split=str(splits[g]),
+                          object_split=str(objs[g]), instruction_split=str(instrs[g]))
                     if bar is not None:
                         bar.update(1)
         if out.exists():

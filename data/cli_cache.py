@@ -118,6 +118,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     print(f"{info['path']}  ({info['format']})")
     print(f"  samples: {info['samples']}  splits: {info['splits']}  shards: {info['shards']}  instructions: {info['instructions']}")
+    print(f"  seen/unseen groups: {info['groups']}")
     print(f"  shapes: vision {info['shapes']['vision']}  text {info['shapes']['text']}  map {info['shapes']['map']}")
     print(f"  bytes: {info['bytes'] / 1e6:.1f} MB  ({info['bytes_per_sample'] / 1e3:.1f} kB per sample)")
     for role, fp in info["encoders"].items():

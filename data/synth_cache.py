@@ -121,6 +121,9 @@ def build_synthetic_cache(cfg: Config, out: str | Path, *, seed: int | None = No
                         sample_id=f"{image_id}-t{int(t)}",
                         image_id=image_id,
                         split=split,
+                        # Every category is in train; the extra paraphrase variant of val is not.
+                        object_split="seen",
+                        instruction_split="unseen" if v >= VARIANTS_TRAIN else "seen",
                     )
                     made += 1
                     if bar is not None:

@@ -9,7 +9,15 @@
         text_index.npy            [N] int32               row of the text table
         target.npy                [N, H, W] float16       ground-truth affordance map (any scale)
         region.npy                [N, H, W] uint8         ground-truth region (the instructed part)
-        sample_id.npy, image_id.npy, split.npy  [N] unicode   ids and split tags
+        sample_id.npy, image_id.npy, split.npy  [N] unicode   ids and split tags (train | val | test)
+        object_split.npy, instruction_split.npy [N] unicode   seen | unseen | unknown (optional)
+
+`object_split` / `instruction_split` say whether the sample's object model and its phrasing were
+seen in training (dataset format v1 tags every task with them; records.jsonl may carry them);
+`iga eval --report` reports metrics per (object, instruction) group. They were added to v1
+without a version bump: a shard that lacks the two files (written before them) reads as
+"unknown" for every sample. The manifest counts the groups per shard and in total (`groups`:
+{"<object>-object/<instruction>-instruction": n}), counting such a shard as unknown/unknown.
 
 Shards are plain .npy files, opened with `mmap_mode="r"`, so reading a sample touches only its
 own pages (measured against ArrayRecord in docs/BENCHMARKS.md). Every file's size and sha256 are in
@@ -44,8 +52,18 @@ from iga_jax.errors import CacheError
 
 FORMAT = "iga-feature-cache"
 VERSION = 1
-SHARD_FIELDS = ("vision", "text_index", "target", "region", "sample_id", "image_id", "split")
+SHARD_FIELDS = ("vision", "text_index", "target", "region", "sample_id", "image_id", "split", "object_split", "instruction_split")
 SPLITS = ("train", "val", "test")
+# Seen/unseen tags per sample (optional shard files: older shards read as "unknown").
+TAG_FIELDS = ("object_split", "instruction_split")
+TAGS = ("seen", "unseen", "unknown")
+UNKNOWN = "unknown"
+META_FIELDS = ("sample_id", "image_id", "split", *TAG_FIELDS)
+
+
+def group_name(object_split: str, instruction_split: str) -> str:
+    """The name of an (object, instruction) seen/unseen group, as dataset summaries spell it."""
+    return f"{object_split}-object/{instruction_split}-instruction"
 
 
 def fingerprint(
@@ -182,6 +200,8 @@ class CacheWriter:
         sample_id: str,
         image_id: str,
         split: str,
+        object_split: str = UNKNOWN,
+        instruction_split: str = UNKNOWN,
     ) -> None:
         if sample_id in self.sample_ids:
             raise CacheError(f"sample {sample_id!r} is already in {self.root}")
@@ -193,6 +213,9 @@ class CacheWriter:
                 raise CacheError(f"sample {sample_id}: {name}: expected shape {self.shapes.map}, found {np.shape(arr)}")
         if split not in SPLITS:
             raise CacheError(f"sample {sample_id}: split: expected one of {SPLITS}, found {split!r}")
+        for name, tag in (("object_split", object_split), ("instruction_split", instruction_split)):
+            if tag not in TAGS:
+                raise CacheError(f"sample {sample_id}: {name}: expected one of {TAGS}, found {tag!r}")
         if not np.isfinite(np.asarray(target, np.float32)).all():
             raise CacheError(f"sample {sample_id}: target map has non-finite values")
         self._pending.append(
@@ -204,6 +227,8 @@ class CacheWriter:
                 "sample_id": str(sample_id),
                 "image_id": str(image_id),
                 "split": split,
+                "object_split": object_split,
+                "instruction_split": instruction_split,
             }
         )
         self.sample_ids.add(sample_id)
@@ -242,22 +267,33 @@ class CacheWriter:
                 self.manifest["text"] = text_before
                 self._pending = samples + self._pending
                 raise
-        splits = {}
+        splits: dict[str, int] = {}
+        groups: dict[str, int] = {}
         for s in samples:
             splits[s["split"]] = splits.get(s["split"], 0) + 1
-        before = {k: self.manifest[k] for k in ("shards", "count", "splits")}
-        self.manifest["shards"] = [*self.manifest["shards"], {"name": name, "count": len(samples), "splits": splits, "files": files}]
+            g = group_name(s["object_split"], s["instruction_split"])
+            groups[g] = groups.get(g, 0) + 1
+        before = {k: self.manifest.get(k) for k in ("shards", "count", "splits", "groups")}
+        entry = {"name": name, "count": len(samples), "splits": splits, "groups": dict(sorted(groups.items())), "files": files}
+        self.manifest["shards"] = [*self.manifest["shards"], entry]
         self.manifest["count"] = sum(s["count"] for s in self.manifest["shards"])
         totals: dict[str, int] = {}
+        group_totals: dict[str, int] = {}
         for sh in self.manifest["shards"]:
             for k, v in sh["splits"].items():
                 totals[k] = totals.get(k, 0) + v
+            # A shard written before the tags existed counts as unknown/unknown.
+            for k, v in sh.get("groups", {group_name(UNKNOWN, UNKNOWN): sh["count"]}).items():
+                group_totals[k] = group_totals.get(k, 0) + v
         self.manifest["splits"] = totals
+        self.manifest["groups"] = dict(sorted(group_totals.items()))
         try:
             self._commit_manifest()
         except BaseException:
             # Not committed: the shard directory on disk is unlisted, and the next flush reuses its name.
             self.manifest.update(before, text=text_before)
+            if before["groups"] is None:
+                del self.manifest["groups"]
             self._pending = samples + self._pending
             raise
 
@@ -409,6 +445,18 @@ class FeatureCache:
                         f"{self.root}: shard {sh['name']}: {field}.npy: expected {shape} {np.dtype(dtype)}, "
                         f"found {arr.shape} {arr.dtype}"
                     )
+            for field in ("sample_id", "image_id", "split", *TAG_FIELDS):
+                if field in TAG_FIELDS and f"{field}.npy" not in sh["files"]:
+                    continue  # written before the tags existed: reads as unknown
+                arr = self._array(k, field)
+                if arr.shape != (n,) or arr.dtype.kind != "U":
+                    raise CacheError(
+                        f"{self.root}: shard {sh['name']}: {field}.npy: expected ({n},) unicode, found {arr.shape} {arr.dtype}"
+                    )
+                allowed = SPLITS if field == "split" else TAGS if field in TAG_FIELDS else None
+                bad = sorted(set(np.asarray(arr).tolist()) - set(allowed)) if allowed else []
+                if bad:
+                    raise CacheError(f"{self.root}: shard {sh['name']}: {field}.npy: expected values in {allowed}, found {bad[0]!r}")
             ti = self._array(k, "text_index")
             if n and (ti.min() < 0 or ti.max() >= self.manifest["text"]["count"]):
                 raise CacheError(f"{self.root}: shard {sh['name']}: text_index out of range of the text table")
@@ -466,13 +514,19 @@ class FeatureCache:
     def _build_index(self) -> None:
         rows = [np.stack([np.full(sh["count"], k), np.arange(sh["count"])], 1) for k, sh in enumerate(self.manifest["shards"])]
         self._index = np.concatenate(rows).astype(np.int64) if rows else np.zeros((0, 2), np.int64)
-        meta = {f: [] for f in ("sample_id", "image_id", "split")}
-        for k in range(len(self.manifest["shards"])):
+        meta: dict[str, list[np.ndarray]] = {f: [] for f in META_FIELDS}
+        for k, sh in enumerate(self.manifest["shards"]):
             for f in meta:
-                meta[f].append(np.asarray(self._array(k, f)))
+                if f in TAG_FIELDS and f"{f}.npy" not in sh["files"]:
+                    meta[f].append(np.full(sh["count"], UNKNOWN))  # a shard from before the tags
+                else:
+                    meta[f].append(np.asarray(self._array(k, f)))
         self._meta = {f: np.concatenate(v) if v else np.zeros(0, str) for f, v in meta.items()}
 
     def meta(self, field: str) -> np.ndarray:
+        """Per-sample [count] unicode array of one of META_FIELDS, in cache order."""
+        if field not in META_FIELDS:
+            raise KeyError(f"unknown per-sample field {field!r} (expected one of {META_FIELDS})")
         if self._meta is None:
             self._build_index()
         return self._meta[field]
@@ -507,6 +561,7 @@ class FeatureCache:
             "format": f"{m['format']} v{m['version']}",
             "samples": self.count,
             "splits": m.get("splits", {}),
+            "groups": m.get("groups", {group_name(UNKNOWN, UNKNOWN): self.count} if self.count else {}),
             "shards": len(m["shards"]),
             "instructions": m["text"].get("count", 0),
             "shapes": m["shapes"],

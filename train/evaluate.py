@@ -1,6 +1,12 @@
 """Evaluation of a model on a cache split: predictions and the metrics of iga_jax.metrics.
 
     iga eval --run RUN --cache CACHE          # writes RUN/eval.json: {"val": {"top1_hit": ...}}
+    iga eval --run RUN --cache CACHE --report DIR [--name NAME]   # DIR/offline.json, per group
+
+`offline_eval` computes the metrics of every evaluated split, of all of them together, and of
+each (object seen/unseen, instruction seen/unseen) group present in the cache's per-sample tags
+(iga_jax/features.py). Each row is `metrics.summarize` of exactly its samples, so instruction
+sensitivity only pairs samples of one image that fall in the same group (None: no such pair).
 """
 
 from __future__ import annotations
@@ -17,7 +23,10 @@ from data.loader import eval_batches
 from iga_jax import config as config_lib
 from iga_jax import io, metrics
 from iga_jax.errors import CacheError, RunDirError
-from iga_jax.features import FeatureCache
+from iga_jax.features import TAGS, UNKNOWN, FeatureCache, group_name
+
+# Group rows in reading order: the 2x2 seen/unseen table first, partial tags after.
+GROUPS = [group_name(o, i) for o in TAGS for i in TAGS if (o, i) != (UNKNOWN, UNKNOWN)]
 
 
 @nnx.jit
@@ -68,15 +77,76 @@ def load_run(run: str | Path) -> tuple[config_lib.Config, nnx.Module, int]:
     return cfg, model, step
 
 
-def eval_run(run: str | Path, cache_dir: str | Path, splits: list[str] | None = None) -> dict[str, Any]:
-    """Evaluate a run's latest checkpoint on every split of a cache; writes RUN/eval.json."""
+def _open(run: str | Path, cache_dir: str | Path, splits: list[str] | None) -> tuple[config_lib.Config, nnx.Module, int, FeatureCache, list[str]]:
+    """The run's config, model and step, the cache (checked against the model) and the splits to evaluate."""
     cfg, model, step = load_run(run)
     cache = FeatureCache(cache_dir)
     m = cfg.model
     cache.check_model(m.feat_hw, m.feat_dim, m.text_dim, m.map_hw, where=f"run {run}")
-    splits = splits or [s for s in ("train", "val", "test") if cache.manifest.get("splits", {}).get(s)]
+    present = cache.manifest.get("splits", {})
+    splits = splits or [s for s in ("train", "val", "test") if present.get(s)]
     if not splits:
         raise CacheError(f"{cache_dir}: no samples in any split")
+    empty = [s for s in splits if not present.get(s)]
+    if empty:
+        raise CacheError(f"{cache_dir}: split {empty[0]!r} is empty (splits: {present})")
+    return cfg, model, step, cache, splits
+
+
+def _json_number(x: Any) -> Any:
+    """NaN (a metric with nothing to average, e.g. sensitivity without pairs) -> None: strict JSON."""
+    return None if isinstance(x, float) and not np.isfinite(x) else x
+
+
+def group_metrics(pred: np.ndarray, target: np.ndarray, region: np.ndarray, image_ids: np.ndarray,
+                  splits: np.ndarray, object_split: np.ndarray, instruction_split: np.ndarray) -> dict[str, dict[str, Any]]:
+    """Rows "all", each split and each seen/unseen group present, each `metrics.summarize` of its samples.
+
+    pred/target/region are [N, H, W]; the rest are [N] per-sample tags. Samples whose tags are
+    both unknown are in "all" and their split's row only.
+    """
+    rows: dict[str, np.ndarray] = {"all": np.ones(len(pred), bool)}
+    for s in dict.fromkeys(splits.tolist()):
+        rows[str(s)] = splits == s
+    groups = np.array([group_name(o, i) for o, i in zip(object_split.tolist(), instruction_split.tolist(), strict=True)])
+    for g in GROUPS:
+        if (groups == g).any():
+            rows[g] = groups == g
+    out = {}
+    for name, mask in rows.items():
+        summary = metrics.summarize(pred[mask], target[mask], region[mask], image_ids[mask])
+        out[name] = {k: _json_number(v) for k, v in summary.items()}
+    return out
+
+
+def offline_eval(run: str | Path, cache_dir: str | Path, splits: list[str] | None = None) -> dict[str, Any]:
+    """Metrics of a run's latest checkpoint per split and per seen/unseen group (an offline.json entry)."""
+    cfg, model, step, cache, splits = _open(run, cache_dir, splits)
+    preds, targets, regions, index = [], [], [], []
+    for split in splits:
+        out = predict(model, cache, split, cfg.train.eval_batch)
+        preds.append(metrics.softmax_map(out["logits"]))
+        targets.append(out["target"])
+        regions.append(out["region"])
+        index.append(cache.indices(split))  # predict reads a split in cache order, as indices() lists it
+    idx = np.concatenate(index)
+    tags = {f: cache.meta(f)[idx] for f in ("image_id", "split", "object_split", "instruction_split")}
+    groups = group_metrics(np.concatenate(preds), np.concatenate(targets), np.concatenate(regions), tags["image_id"],
+                           tags["split"], tags["object_split"], tags["instruction_split"])
+    return {
+        "run": str(Path(run).resolve()),
+        "step": int(step),
+        "config": cfg.name,
+        "cache": str(Path(cache_dir).resolve()),
+        "cache_manifest_sha256": cache.manifest.get("manifest_sha256"),
+        "splits": list(splits),
+        "groups": groups,
+    }
+
+
+def eval_run(run: str | Path, cache_dir: str | Path, splits: list[str] | None = None) -> dict[str, Any]:
+    """Evaluate a run's latest checkpoint on every split of a cache; writes RUN/eval.json."""
+    cfg, model, step, cache, splits = _open(run, cache_dir, splits)
     result: dict[str, Any] = {"step": step}
     for split in splits:
         result[split], _ = evaluate(model, cache, split, cfg.train.eval_batch)
