@@ -258,6 +258,42 @@ def test_bad_records_and_specs(dataset, encs, env, tmp_path):
     assert "owlvit:DIR" in msg and "HF_HUB_OFFLINE" in msg
 
 
+def test_seen_unseen_tags_carried_through_build_and_merge(dataset, encs, tmp_path):
+    from data.cache_build import merge_caches, read_records
+    from iga_jax.errors import InputError
+
+    ds = tmp_path / "ds"
+    shutil.copytree(dataset, ds)
+    lines = (ds / "records.jsonl").read_text().splitlines()
+    cycle = [("seen", "seen"), ("seen", "unseen"), ("unseen", "seen"), ("unseen", "unseen"), None]  # None: no tags
+    recs = []
+    for k, line in enumerate(lines):
+        rec = json.loads(line)
+        if cycle[k % 5]:
+            rec["object_split"], rec["instruction_split"] = cycle[k % 5]
+        recs.append(rec)
+    (ds / "records.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    want = {r.sample_id: (r.object_split, r.instruction_split) for r in read_records(ds)}
+    assert sorted(set(want.values())) == sorted([("seen", "seen"), ("seen", "unseen"), ("unseen", "seen"), ("unseen", "unseen"), ("unknown", "unknown")])
+
+    def tags(path):
+        c = FeatureCache(path)
+        assert c.verify()["samples"] == len(want)
+        return dict(zip(c.sample_ids(), zip(c.meta("object_split").tolist(), c.meta("instruction_split").tolist(), strict=True), strict=True))
+
+    _build(ds, tmp_path / "full", encs)
+    assert tags(tmp_path / "full") == want
+    assert FeatureCache(tmp_path / "full").manifest["groups"]["unseen-object/seen-instruction"] == sum(v == ("unseen", "seen") for v in want.values())
+    for i in range(2):
+        _build(ds, tmp_path / f"part{i}", encs, shard=(i, 2))
+    merge_caches([tmp_path / "part0", tmp_path / "part1"], tmp_path / "merged", progress=False)
+    assert tags(tmp_path / "merged") == want
+    recs[2]["instruction_split"] = "held-out"
+    (ds / "records.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    with pytest.raises(InputError, match="records.jsonl:3: field 'instruction_split': expected one of .*found 'held-out'"):
+        list(read_records(ds))
+
+
 @pytest.mark.parametrize(
     "image, why",
     [
@@ -301,4 +337,8 @@ def test_build_from_dataset_v1(tmp_path, env, encs):
     assert target.argmax() in np.flatnonzero(resize_map(sc.load_affordance(t), 16, mask=False) > 0)
     info = _build(ds_dir, tmp_path / "cache", encs)
     assert info["added"] == len(tasks)
-    assert FeatureCache(tmp_path / "cache").count == len(tasks)
+    c = FeatureCache(tmp_path / "cache")
+    assert c.count == len(tasks)
+    # Every task's seen/unseen tags are in the cache, per sample.
+    cached = dict(zip(c.sample_ids(), zip(c.meta("object_split").tolist(), c.meta("instruction_split").tolist(), strict=True), strict=True))
+    assert cached == {f"{sc.id}/{t.id}": (t.object_split, t.instruction_split) for sc, t in tasks}

@@ -108,3 +108,57 @@ def test_interrupted_writer_keeps_complete_shards(tmp_path):
             raise RuntimeError("killed")
     c = FeatureCache(tmp_path / "c")
     assert c.count == 2 and c.verify()["samples"] == 2
+
+
+def _make_old_style(root):
+    """Rewrite a cache as one written before the seen/unseen tags: no tag files, no group counts."""
+    from iga_jax.features import manifest_digest
+
+    m = json.loads((root / "manifest.json").read_text())
+    for sh in m["shards"]:
+        for f in ("object_split.npy", "instruction_split.npy"):
+            (root / "shards" / sh["name"] / f).unlink()
+            del sh["files"][f]
+        del sh["groups"]
+    del m["groups"]
+    m["manifest_sha256"] = manifest_digest(m)
+    (root / "manifest.json").write_text(json.dumps(m))
+
+
+def test_tags_old_shards_read_as_unknown_and_resume_adds_tagged_ones(tmp_path):
+    root = _write(tmp_path / "c", n=3)
+    _make_old_style(root)
+    c = FeatureCache(root)
+    assert c.verify()["samples"] == 3
+    assert c.meta("object_split").tolist() == ["unknown"] * 3 and c.meta("instruction_split").tolist() == ["unknown"] * 3
+    assert c.info()["groups"] == {"unknown-object/unknown-instruction": 3}
+    shapes = Shapes(vision=(2, 2, 3), text_dim=4, map=(4, 4))
+    with CacheWriter(root, encoders={"vision": _fp(), "text": _fp("t", (4,))}, shapes=shapes, shard_size=2) as w:
+        for i, tags in enumerate([("seen", "unseen"), ("unseen", "unseen")]):
+            w.add(vision=np.zeros((2, 2, 3)), instruction="new", text_embedding=np.zeros(4), target=np.ones((4, 4)),
+                  region=np.ones((4, 4)), sample_id=f"t{i}", image_id="y", split="test", object_split=tags[0], instruction_split=tags[1])
+        with pytest.raises(CacheError, match="sample bad: object_split: expected one of .*found 'maybe'"):
+            w.add(vision=np.zeros((2, 2, 3)), instruction="new", text_embedding=np.zeros(4), target=np.ones((4, 4)),
+                  region=np.ones((4, 4)), sample_id="bad", image_id="y", split="test", object_split="maybe")
+    c = FeatureCache(root)
+    assert c.verify()["samples"] == 5
+    assert c.meta("object_split").tolist() == ["unknown"] * 3 + ["seen", "unseen"]
+    assert c.meta("instruction_split").tolist() == ["unknown"] * 3 + ["unseen", "unseen"]
+    assert c.manifest["groups"] == {"seen-object/unseen-instruction": 1, "unknown-object/unknown-instruction": 3,
+                                    "unseen-object/unseen-instruction": 1}
+
+
+def test_verify_refuses_a_bad_tag_value(tmp_path):
+    from iga_jax import io
+    from iga_jax.features import manifest_digest
+
+    root = _write(tmp_path / "c", n=3)
+    m = json.loads((root / "manifest.json").read_text())
+    sh = m["shards"][1]
+    path = root / "shards" / sh["name"] / "instruction_split.npy"
+    np.save(path, np.array(["maybe"] * sh["count"]))
+    sh["files"]["instruction_split.npy"] = {"sha256": io.sha256_file(path), "bytes": path.stat().st_size}
+    m["manifest_sha256"] = manifest_digest(m)
+    (root / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(CacheError, match="shard shard-00001: instruction_split.npy: expected values in .*found 'maybe'"):
+        FeatureCache(root).verify()
