@@ -90,18 +90,26 @@ $(D)/.bundle-%: $(D)/.run-%
 	HF_HUB_OFFLINE=1 $(BIN)/iga export --run $(D)/run_$* --out $(D)/bundle_$* --overwrite $(DEMO_EXPORT)
 	touch $@
 
-demo: demo-banner demo-data $(D)/.bundle-aug $(D)/.bundle-noaug
+# The six evaluation scenes as a feature cache: the offline metrics per seen/unseen split (an
+# explicit rule, so the .cache-% pattern above, which waits for augmentation, does not apply).
+$(D)/.cache-eval: | demo-data
+	$(BIN)/iga cache build --config $(DEMO_CONFIG) --data $(D)/eval_scenes --out $(D)/cache_eval
+	touch $@
+
+demo: demo-banner demo-data $(D)/.bundle-aug $(D)/.bundle-noaug $(D)/.cache-eval
 	$(BIN)/python -m closedloop.frame $(D)/eval_scenes/scenes/eval-1 $(D)/control
 	$(BIN)/iga control --bundle $(D)/bundle_aug --rgb $(D)/eval_scenes/scenes/eval-1/rgb.png --depth $(D)/eval_scenes/scenes/eval-1/depth.png \
 		--camera $(D)/control/cam.json --instruction "$$(cat $(D)/control/instruction.txt)" --out $(D)/control/action.json --overlay $(D)/control/overlay.png \
 		|| echo "iga demo: the controller refused this instruction (see above); continuing"
+	$(BIN)/iga eval --run $(D)/run_aug --cache $(D)/cache_eval --report $(D)/report --name iganet
+	$(BIN)/iga eval --run $(D)/run_noaug --cache $(D)/cache_eval --report $(D)/report --name iganet-noaug
 	$(BIN)/iga eval sim --bundle $(D)/bundle_aug --bundle-noaug $(D)/bundle_noaug --eval-data $(D)/eval_scenes --scenes 1-6 \
 		--tasks $(DEMO_TASKS) --methods $(DEMO_METHODS) --report $(D)/report --seed 0 --workers 2
 	@echo "iga demo: overlay of one controller call: $(D)/control/overlay.png (action: $(D)/control/action.json)"
 	@echo "iga demo: closed-loop report: $(D)/report/report.md (chart $(D)/report/success.png, results $(D)/report/results.json)"
 
 .PHONY: demo-banner
-.SECONDARY: $(D)/.cache-aug $(D)/.cache-noaug $(D)/.run-aug $(D)/.run-noaug $(D)/.bundle-aug $(D)/.bundle-noaug
+.SECONDARY: $(D)/.cache-aug $(D)/.cache-noaug $(D)/.cache-eval $(D)/.run-aug $(D)/.run-noaug $(D)/.bundle-aug $(D)/.bundle-noaug
 
 bench: $(VENV)/.stamp-deps
 	$(BIN)/python benchmarks/train_throughput.py
