@@ -82,7 +82,13 @@ def test_tags_round_trip(tagged_cache):
     g = c.manifest["groups"]
     assert g == {"seen-object/seen-instruction": 32, "unseen-object/unseen-instruction": 32, "seen-object/unseen-instruction": 16,
                  "unseen-object/seen-instruction": 16, "unknown-object/unknown-instruction": 32}
-    assert sum(sh["groups"]["seen-object/seen-instruction"] for sh in c.manifest["shards"] if "seen-object/seen-instruction" in sh["groups"]) == 32
+    # The manifest's counts are the shards' counts, and those are what the per-sample tags say.
+    per_shard: dict[str, int] = {}
+    for sh in c.manifest["shards"]:
+        for k, v in sh["groups"].items():
+            per_shard[k] = per_shard.get(k, 0) + v
+    tags = [f"{o}-object/{i}-instruction" for o, i in zip(c.meta("object_split").tolist(), c.meta("instruction_split").tolist(), strict=True)]
+    assert per_shard == g == {k: tags.count(k) for k in set(tags)}
 
 
 def test_groups_equal_summarize_on_the_subset(run, tagged_cache):
