@@ -128,5 +128,7 @@ def run(args: argparse.Namespace) -> int:
         k = sum(t[(m, s)][0] for s in spec.scenes)
         n = sum(t[(m, s)][1] for s in spec.scenes)
         print(f"{m:<16} {k}/{n} ({100 * k / max(n, 1):.0f}%)")
-    print(f"iga eval sim: {len(res['results'])} tasks in {res['wall_s']:.0f} s ({res['tasks_per_s']} tasks/s); report: {out}")
+    resumed = res.get("resumed_tasks", 0)
+    ran = f"{len(res['results']) - resumed} tasks run in {res['wall_s']:.0f} s ({res['tasks_per_s']} tasks/s)" if res["tasks_per_s"] else "no task run"
+    print(f"iga eval sim: {ran}, {resumed} resumed from {out / 'jobs'}; report: {out}")
     return 0

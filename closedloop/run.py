@@ -171,7 +171,10 @@ def _job(args: tuple) -> dict[str, Any]:
 
     path = Path(report) / "jobs" / f"{method_name}-scene{k}.json"
     if path.is_file():
-        return json.loads(path.read_text())
+        done = json.loads(path.read_text())
+        # Resume only a job of the same tasks (a rerun with another --tasks or --seed redoes it).
+        if [t.get("task_id") for t in done.get("tasks", [])] == list(task_ids) and all(t.get("seed") == seed for t in done["tasks"]):
+            return {**done, "resumed": True}
     if method_name not in _METHOD_CACHE:
         _METHOD_CACHE[method_name] = make_method(method_name, **method_kw)
     method = _METHOD_CACHE[method_name]
@@ -262,10 +265,13 @@ def evaluate(spec: EvalSpec, progress: bool = True) -> dict[str, Any]:
     done.sort(key=lambda r: order[(r["method"], r["scene"])])
     tasks = [t for j in done for t in j["tasks"]]
     task_s = [t["timings_s"]["total"] for t in tasks]
+    # Throughput counts only the tasks run by this invocation, not those resumed from jobs/.
+    fresh = sum(len(j["tasks"]) for j in done if not j.get("resumed"))
     return {
         "format": "iga-sim-eval", "version": 1, "seed": spec.seed, "methods": spec.methods, "scenes": spec.scenes, "tasks_per_scene": spec.tasks,
         "workers": spec.workers, "criteria": spec.criteria, "method_options": {k: v for k, v in spec.method_kw.items() if k != "threads"},
-        "wall_s": round(wall, 3), "tasks_per_s": round(len(tasks) / wall, 4) if wall > 0 else None,
+        "wall_s": round(wall, 3), "tasks_per_s": round(fresh / wall, 4) if wall > 0 and fresh else None,
+        "resumed_tasks": len(tasks) - fresh,
         "median_task_s": round(float(np.median(task_s)), 4) if task_s else None, "results": tasks,
         "note": "box-center-* act at a box centre chosen by the rules planner: analogues of the paper's GPT+ViT / GPT+DINO, not GPT-4",
     }

@@ -40,7 +40,16 @@ def test_closed_loop_box_center_gt(tmp_path):
     r2 = _sim(rep, "--methods", "box-center-gt")
     assert r2.returncode == 0, r2.stderr
     assert job.read_text() == before
-    assert [t["success"] for t in json.loads((rep / "results.json").read_text())["results"]] == [t["success"] for t in res["results"]]
+    res2 = json.loads((rep / "results.json").read_text())
+    assert [t["success"] for t in res2["results"]] == [t["success"] for t in res["results"]]
+    # A resumed task is not counted as run: no made-up throughput for a rerun that ran nothing.
+    assert res2["resumed_tasks"] == 2 and res2["tasks_per_s"] is None and "2 resumed" in r2.stdout
+    assert "resumed from an earlier run" in (rep / "report.md").read_text()
+    # Another task list is another job: it is run, not resumed.
+    r3 = _sim(rep, "--methods", "box-center-gt", "--tasks", "1")
+    assert r3.returncode == 0, r3.stderr
+    res3 = json.loads((rep / "results.json").read_text())
+    assert len(res3["results"]) == 1 and res3["resumed_tasks"] == 0 and res3["tasks_per_s"] > 0
 
 
 @pytest.mark.slow
