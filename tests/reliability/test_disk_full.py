@@ -26,11 +26,11 @@ from tests.reliability.report import FULL, Row
 def fill(fs: Path, leave: int) -> Path:
     """Fill `fs` with a ballast file until ENOSPC, then give back `leave` bytes."""
     ballast = fs / "ballast"
-    with open(ballast, "wb") as f:
+    # Unbuffered: a buffered file would retry its unwritten tail at close() and raise ENOSPC there.
+    with open(ballast, "wb", buffering=0) as f:
         try:
             while True:
                 f.write(b"\0" * 65536)
-                f.flush()
         except OSError:
             pass
     size = ballast.stat().st_size
