@@ -1,7 +1,7 @@
 """ONNX Runtime session options and graph slimming, side by side at batch 1 (issue 8).
 
     .venv/bin/python benchmarks/onnx_options.py [--config b32] [--runs 20]
-    .venv/bin/python benchmarks/onnx_options.py --vision --vision-size 384 --vision-runs 8
+    .venv/bin/python benchmarks/onnx_options.py --vision --vision-size 768 --vision-runs 8
 
 The decoder of `--config` (random weights, exported with export/decoder.py as `iga export` does)
 is timed under one session per row: graph optimisation level disable/basic/extended/all; 1 and 2
@@ -9,7 +9,8 @@ intra-op threads; sequential execution with 1 inter-op thread against parallel e
 spinning on and off; and the file slimmed by onnxslim and simplified by onnxsim (whichever is
 installed) against the original. `--vision` adds the OWL-ViT B/32 dense-map tower (random weights,
 `owlvit-random:b32`, exported with export/vision.py) at `--vision-size`: default options, opt
-BASIC, spinning off, and slimmed. Each row is its own session; calls are interleaved, in a fresh
+BASIC, 1 thread, spinning off, and slimmed; then the controller's per-frame path, the tower and
+the decoder back to back, with the default options, 1 thread, and spinning off. Each row is its own session; calls are interleaved, in a fresh
 shuffled order each round with a 20 ms gap before each call, so that load on this shared machine
 hits every row alike; the first row is repeated as a second session at the end, and the spread
 between the two is the noise floor. Medians of wall and of process CPU time (all threads), and the
@@ -105,20 +106,35 @@ def slim_variants(src: Path, out: Path) -> dict[str, Path]:
     return found
 
 
-def time_rows(title: str, rows: dict[str, tuple[Path, Callable]], feeds: dict[str, np.ndarray], runs: int) -> None:
-    """rows: label -> (file, session factory). Checks, warms, interleaves, prints a markdown table."""
-    sessions = {}
-    for label, (path, make) in rows.items():
-        t = time.perf_counter()
-        sessions[label] = (path, make(), (time.perf_counter() - t) * 1e3)
+def time_rows(title: str, rows: dict[str, tuple[Path, Callable]], feeds: list[dict[str, np.ndarray]], runs: int,
+              creates: int) -> None:
+    """rows: label -> (file, factory). Checks, warms, interleaves, prints a markdown table.
+
+    A factory returns one session, or a tuple of sessions that a call runs back to back with
+    the matching `feeds` (the controller's vision -> decoder path); the last output is checked.
+    """
+    sessions, create_ms = {}, {label: [] for label in rows}
+    for _ in range(creates):  # session creation (graph load + optimisation), interleaved as well
+        for label, (_path, make) in rows.items():
+            t = time.perf_counter()
+            made = make()
+            sessions[label] = made if isinstance(made, tuple) else (made,)
+            create_ms[label].append((time.perf_counter() - t) * 1e3)
+
+    def call(label):
+        out = None
+        for sess, f in zip(sessions[label], feeds, strict=True):
+            out = sess.run(None, f)[0]
+        return out
+
     ref_label = next(iter(sessions))
-    ref = sessions[ref_label][1].run(None, feeds)[0]
+    ref = call(ref_label).astype(np.float64)
     errs = {}
-    for label, (_, sess, _) in sessions.items():
-        out = sess.run(None, feeds)[0]
+    for label in sessions:
+        out = call(label)
         errs[label] = float(np.abs(out.astype(np.float64) - ref).max() / max(float(np.abs(ref).max()), 1e-12))
         assert errs[label] < 1e-4, (label, errs[label])
-        sess.run(None, feeds)
+        call(label)
     times = {label: [] for label in sessions}
     cpu = {label: [] for label in sessions}
     rng = random.Random(0)
@@ -129,22 +145,21 @@ def time_rows(title: str, rows: dict[str, tuple[Path, Callable]], feeds: dict[st
         # threads may still be spinning), and the gap lets them go idle before the next call.
         rng.shuffle(order)
         for label in order:
-            sess = sessions[label][1]
             time.sleep(GAP_S)
             c, t = time.process_time(), time.perf_counter()
-            sess.run(None, feeds)
+            call(label)
             times[label].append(time.perf_counter() - t)
             cpu[label].append(time.process_time() - c)
     after = load()
     base = statistics.median(times[ref_label])
     print(f"\n{title}: {runs} runs per row, interleaved in a shuffled order; load average before {before}, after {after}")
-    print("| session | file nodes | session create (ms) | median wall (ms) | first row / this | median CPU, all threads (ms) | max rel. err vs first row |")
+    print(f"| session | file nodes | session create (ms, median of {creates}) | median wall (ms) | first row / this | "
+          "median CPU, all threads (ms) | max rel. err vs first row |")
     print("|---|---|---|---|---|---|---|")
     for label, ts in times.items():
-        path, _, create_ms = sessions[label]
         med = statistics.median(ts)
-        print(f"| {label} | {nodes(path)} | {create_ms:.0f} | {med * 1e3:.1f} | {base / med:.2f}x | "
-              f"{statistics.median(cpu[label]) * 1e3:.0f} | {errs[label]:.1e} |")
+        print(f"| {label} | {nodes(rows[label][0])} | {statistics.median(create_ms[label]):.0f} | {med * 1e3:.1f} | "
+              f"{base / med:.2f}x | {statistics.median(cpu[label]) * 1e3:.0f} | {errs[label]:.1e} |")
 
 
 def decoder_rows(path: Path, slims: dict[str, Path]) -> dict[str, tuple[Path, Callable]]:
@@ -172,8 +187,9 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="b32", help="registry config of the decoder")
     p.add_argument("--runs", type=int, default=20, help="timed decoder calls per row (medians reported)")
+    p.add_argument("--creates", type=int, default=5, help="session creations per decoder row (median reported)")
     p.add_argument("--vision", action="store_true", help="also time the OWL-ViT B/32 tower (random weights; slow)")
-    p.add_argument("--vision-size", type=int, default=384, help="input side of the vision tower in pixels")
+    p.add_argument("--vision-size", type=int, default=768, help="input side of the vision tower in pixels")
     p.add_argument("--vision-runs", type=int, default=8, help="timed vision calls per row")
     args = p.parse_args()
 
@@ -193,8 +209,9 @@ def main() -> None:
         for label, sp in slims.items():
             print(f"  decoder ops, {label}: {op_counts(sp)}")
         feeds = {k: np.asarray(v) for k, v in cfg.fake_inputs(1, seed=3).items()}
+        dec_feeds = feeds
         time_rows(f"{args.config} decoder, batch 1 ({cfg.feat_hw}x{cfg.feat_hw}x{cfg.feat_dim} + {cfg.text_dim} -> "
-                  f"{cfg.map_hw}x{cfg.map_hw})", decoder_rows(dec, slims), feeds, args.runs)
+                  f"{cfg.map_hw}x{cfg.map_hw})", decoder_rows(dec, slims), [feeds], args.runs, args.creates)
 
         if args.vision:
             from export.vision import export_vision
@@ -219,7 +236,16 @@ def main() -> None:
             rows["default again (noise check)"] = (vis, lambda: session(vis, intra=n))
             rng = np.random.default_rng(0)
             px = {"pixel_values": rng.normal(0, 1, (1, 3, args.vision_size, args.vision_size)).astype(np.float32)}
-            time_rows(f"OWL-ViT B/32 dense-map tower, batch 1, {args.vision_size} px", rows, px, args.vision_runs)
+            time_rows(f"OWL-ViT B/32 dense-map tower, batch 1, {args.vision_size} px", rows, [px], args.vision_runs, 2)
+            # What the controller runs per frame: the tower, then the decoder, back to back, so
+            # that the tower's intra-op threads may still spin while the decoder runs.
+            pipe = {
+                f"default: opt ALL, {n} threads, spinning on": (vis, lambda: (session(vis, intra=n), session(dec, intra=n))),
+                "opt ALL, intra 1": (vis, lambda: (session(vis, intra=1), session(dec, intra=1))),
+                "opt ALL, spinning off": (vis, lambda: (session(vis, intra=n, spinning=False), session(dec, intra=n, spinning=False))),
+                "default again (noise check)": (vis, lambda: (session(vis, intra=n), session(dec, intra=n))),
+            }
+            time_rows(f"vision ({args.vision_size} px) then decoder, back to back", pipe, [px, dec_feeds], args.vision_runs, 1)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """`iga export`: a trained run -> a self-contained bundle directory (iga_jax/bundle.py format).
 
-    iga export --run RUN --out BUNDLE [--vision-size PX]
+    iga export --run RUN --out BUNDLE [--vision-size PX] [--slim]
 
 Which encoders go into the bundle follows the run's `cache.json` fingerprints (the encoders the
 decoder was trained on). A run trained on the synthetic cache has no image encoder to export,
@@ -126,8 +126,13 @@ def build_bundle(
     instructions: Sequence[str] | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    slim: bool = False,
 ) -> dict[str, Any]:
-    """Export `run` into the bundle directory `out`; returns the model card."""
+    """Export `run` into the bundle directory `out`; returns the model card.
+
+    `slim`: run decoder.onnx through onnxslim after its parity check and check the slimmed file
+    again (export/decoder.py); the card's decoder entry then holds "slimmed".
+    """
     from train.evaluate import load_run
 
     run, out = Path(run), Path(out)
@@ -217,7 +222,7 @@ def build_bundle(
         from export.decoder import export_decoder
 
         grid = vision["output_shape"][1]
-        decoder = export_decoder(model, cfg.model, tmp / "decoder.onnx", feat_hw=grid)
+        decoder = export_decoder(model, cfg.model, tmp / "decoder.onnx", feat_hw=grid, slim=slim)
         advance("decoder")
 
         # --- card ---------------------------------------------------------------------------------

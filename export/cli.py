@@ -1,4 +1,4 @@
-"""iga export --run RUN --out BUNDLE [--vision-size PX]"""
+"""iga export --run RUN --out BUNDLE [--vision-size PX] [--slim]"""
 
 from __future__ import annotations
 
@@ -34,6 +34,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="table bundles (USE): the instructions the robot may receive, one per line or a JSON list; embedded now "
         "with the run's text encoder into instructions.npz (default: the training cache's instruction table)",
     )
+    p.add_argument(
+        "--slim", action="store_true",
+        help="run decoder.onnx through onnxslim (fewer nodes, faster session start; run time unchanged, "
+        "docs/BENCHMARKS.md) and check the slimmed file against JAX again; recorded as decoder.slimmed in model_card.json",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing bundle directory")
 
 
@@ -42,11 +47,11 @@ def run(args: argparse.Namespace) -> int:
 
     card = build_bundle(
         args.run, args.out, vision_size=args.vision_size, vision_encoder=args.vision_encoder,
-        text_encoder=args.text_encoder, overwrite=args.overwrite,
+        text_encoder=args.text_encoder, overwrite=args.overwrite, slim=args.slim,
         instructions=read_instructions(args.instructions) if args.instructions else None,
     )
     sizes = {k: v["bytes"] for k, v in card["files"].items()}
     print(json.dumps({"bundle": str(args.out), "files": sizes, "parity": {
         "decoder": card["decoder"]["parity"], "vision": card["vision"]["parity"], "text": card["text"].get("parity"),
-    }}, indent=2))
+    }, **({"slimmed": card["decoder"]["slimmed"]} if "slimmed" in card["decoder"] else {})}, indent=2))
     return 0

@@ -26,13 +26,17 @@ def export_decoder(
     feat_hw: int | None = None,
     opset: int = OPSET,
     tolerance: float = TOLERANCE,
+    slim: bool = False,
 ) -> dict[str, Any]:
     """Write `model` (an nnx IGANet) to `path` as one self-contained ONNX file; returns its card entry.
 
     `feat_hw` is the feature grid the bundle's vision tower produces (it differs from the
     training grid in the fast mode, e.g. 12x12 at 384 px); the decoder is convolutional, so the
     same weights run on either. The export fails (ExportError, nothing written) unless ONNX
-    matches JAX at batch 1 and 4.
+    matches JAX at batch 1 and 4. With `slim`, the checked file is then run through onnxslim
+    (export/slim.py) and the same parity gate runs again on the slimmed file, which is what ships:
+    the entry's "parity" is the slimmed file's, "slimmed" records the tool and the node counts,
+    with the original file's parity as "parity_before".
     """
     import jax
     import jax2onnx
@@ -65,15 +69,23 @@ def export_decoder(
         x = spec.fake_inputs(batch, seed=seed + 1)
         return {k: np.asarray(jax.device_get(v)) for k, v in x.items()}
 
+    def reference(f):
+        return forward(model, f["vision"], f["text"])
+
+    slimmed = None
     try:
-        parity = check_parity(
-            "decoder.onnx", str(tmp), lambda f: forward(model, f["vision"], f["text"]), make_inputs, tolerance=tolerance
-        )
+        parity = check_parity("decoder.onnx", str(tmp), reference, make_inputs, tolerance=tolerance)
+        if slim:
+            from export.slim import slim_onnx
+
+            slimmed = slim_onnx(tmp)
+            slimmed["parity_before"] = parity
+            parity = check_parity("decoder.onnx (slimmed)", str(tmp), reference, make_inputs, tolerance=tolerance)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     os.replace(tmp, path)
-    return {
+    entry = {
         "file": path.name,
         "input_names": list(INPUT_NAMES),
         "output_name": OUTPUT_NAME,
@@ -84,3 +96,6 @@ def export_decoder(
         "parity": parity,
         "activation": "relu",  # affordance = relu(logits), iga_jax.model.affordance
     }
+    if slimmed is not None:
+        entry["slimmed"] = slimmed
+    return entry
