@@ -73,10 +73,11 @@ def bench(cfg: config_lib.Config, batch: int, steps: int, warmup: int = 2) -> di
     times = []
     for _ in range(steps):
         t = time.perf_counter()
-        float(train_step(model, optimizer, data)[0])  # same sync as the trainer
+        loss = float(train_step(model, optimizer, data)[0])  # same sync as the trainer
         times.append(time.perf_counter() - t)
     step_s = statistics.median(times)
     return {
+        "loss": loss,  # after warmup + steps updates: flags that change the numbers show here
         "config": cfg.name,
         "batch": batch,
         "compile_s": compile_s,
