@@ -38,9 +38,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overlay", default=None, help="PNG: affordance heatmap over the RGB with the grasp or push drawn")
     p.add_argument("--timing", action="store_true", help="print per-stage latency (ms) to stderr")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: all cores)")
+    add_session_arguments(p)
     p.add_argument("--robot", default=None, choices=["ur5"], help="execute the action on a robot adapter")
     p.add_argument("--robot-host", default=None, help="robot IP for --robot ur5")
     p.add_argument("--dry-run", action="store_true", help="with --robot: print the waypoints, do not connect")
+
+
+def add_session_arguments(p: argparse.ArgumentParser) -> None:
+    """onnxruntime session options (deploy.runtime.SessionSettings; defaults measured in docs/BENCHMARKS.md)."""
+    p.add_argument("--ort-opt-level", default="all", choices=["disable", "basic", "extended", "all"],
+                   help="onnxruntime graph optimisation level (default all: the fastest measured)")
+    p.add_argument("--ort-spinning", default="off", choices=["on", "off"],
+                   help="let idle onnxruntime threads busy-wait between kernels (default off: as fast or faster on "
+                   "the measured 2 cores, and leaves CPU to the camera and robot processes)")
+
+
+def session_settings(args: argparse.Namespace):
+    from deploy.runtime import SessionSettings
+
+    return SessionSettings(threads=args.threads, opt_level=args.ort_opt_level, spinning=args.ort_spinning == "on")
 
 
 def _write(path: str, obj: dict) -> None:
@@ -79,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
     scene = inputs.load_scene(args.scene, (rgb.shape[1], rgb.shape[0])) if args.scene else []
     t_inputs = (time.perf_counter() - t0) * 1e3
     t0 = time.perf_counter()
-    perception = Perception(args.bundle, threads=args.threads)
+    perception = Perception(args.bundle, settings=session_settings(args))
     t_load = (time.perf_counter() - t0) * 1e3
     bundle_info = {"path": str(args.bundle), "step": perception.card.get("step"), "text": perception.text_kind}
     try:

@@ -18,13 +18,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--safety", default=None, help="safety JSON (workspace, max depth, offsets)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default localhost only)")
     p.add_argument("--port", type=int, default=8765, help="port (0: any free port; the chosen one is printed)")
-    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
+    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: all cores)")
+    from deploy.cli import add_session_arguments
+
+    add_session_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
+    from deploy.cli import session_settings
     from deploy.serve import Controller, make_server
 
-    server = make_server(Controller(args.bundle, args.camera, args.safety, args.threads), args.host, args.port)
+    controller = Controller(args.bundle, args.camera, args.safety, settings=session_settings(args))
+    server = make_server(controller, args.host, args.port)
     host, port = server.server_address[:2]
     # The first stdout line says where it listens: scripts (and the tests) read the port from it.
     print(json.dumps({"listening": f"http://{host}:{port}", "bundle": args.bundle}), flush=True)

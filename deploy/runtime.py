@@ -7,6 +7,7 @@ fit of the parts (iga_jax.bundle.check_bundle). numpy, onnxruntime, OpenCV and t
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import time
 from pathlib import Path
@@ -16,18 +17,60 @@ import cv2
 import numpy as np
 
 from iga_jax import bundle as bundle_fmt
-from iga_jax.errors import BundleError, InstructionError
+from iga_jax.errors import BundleError, ConfigError, InstructionError
+
+OPT_LEVELS = ("disable", "basic", "extended", "all")
+SPINNING_KEY = "session.intra_op.allow_spinning"
 
 
-def _session(path: Path, threads: int | None):
+@dataclasses.dataclass(frozen=True)
+class SessionSettings:
+    """The onnxruntime session options of every ONNX part of a bundle.
+
+    Measured side by side in benchmarks/onnx_options.py (docs/BENCHMARKS.md, "ONNX Runtime options
+    and slimming"): graph optimisation level "all" is the fastest (disable/basic/extended 0.6-0.85x
+    on the decoder), parallel execution mode is slower than sequential, and with spinning off the
+    intra-op threads sleep instead of busy-waiting between kernels: the same or better wall time
+    (1.16x for the vision -> decoder path on the loaded 2 cores) and less CPU taken from the rest of
+    the robot PC (camera driver, robot control). Threads default to all cores.
+    """
+
+    threads: int | None = None  # intra-op threads; None: all cores (onnxruntime's default)
+    opt_level: str = "all"  # graph optimisation level: disable | basic | extended | all
+    spinning: bool = False  # let idle intra-op threads busy-wait between kernels
+
+    def __post_init__(self):
+        if self.opt_level not in OPT_LEVELS:
+            raise ConfigError(f"onnxruntime optimisation level {self.opt_level!r}: expected one of {', '.join(OPT_LEVELS)}")
+        if self.threads is not None and self.threads < 1:
+            raise ConfigError(f"onnxruntime threads: expected a positive count, found {self.threads}")
+
+    def session_options(self):
+        import onnxruntime as ort
+
+        opts = ort.SessionOptions()
+        if self.threads:
+            opts.intra_op_num_threads = int(self.threads)
+        opts.graph_optimization_level = {
+            "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
+            "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+            "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+            "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+        }[self.opt_level]
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL  # parallel: 0.6-0.8x on the decoder
+        opts.add_session_config_entry(SPINNING_KEY, "1" if self.spinning else "0")
+        opts.log_severity_level = 3
+        return opts
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _session(path: Path, settings: SessionSettings):
     import onnxruntime as ort
 
-    opts = ort.SessionOptions()
-    if threads:
-        opts.intra_op_num_threads = threads
-    opts.log_severity_level = 3
     try:
-        return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(str(path), sess_options=settings.session_options(), providers=["CPUExecutionProvider"])
     except Exception as e:  # noqa: BLE001 - onnxruntime raises its own exception types
         raise BundleError(f"{path}: onnxruntime cannot load it ({str(e).splitlines()[0]})") from None
 
@@ -78,13 +121,13 @@ class TextTable:
 class TextOnnx:
     """text.onnx + tokenizer.json, tokenised with the `tokenizers` package (no torch)."""
 
-    def __init__(self, root: Path, entry: dict[str, Any], threads: int | None):
+    def __init__(self, root: Path, entry: dict[str, Any], threads: int | None = None, settings: SessionSettings | None = None):
         from tokenizers import Tokenizer
 
         self.tok = Tokenizer.from_file(str(root / entry["tokenizer"]))
         self.tok.enable_truncation(int(entry["max_length"]))
         self.tok.no_padding()
-        self.sess = _session(root / entry["file"], threads)
+        self.sess = _session(root / entry["file"], settings if settings is not None else SessionSettings(threads=threads))
         self.names = list(entry["input_names"])
         self.output = entry["output_name"]
 
@@ -99,10 +142,15 @@ class TextOnnx:
 
 
 class Perception:
-    """The three ONNX parts of a bundle, ready to run."""
+    """The three ONNX parts of a bundle, ready to run.
 
-    def __init__(self, root: str | Path, threads: int | None = None):
+    `threads` sets the intra-op threads only; `settings` (SessionSettings) every session option,
+    and wins over `threads` when both are given.
+    """
+
+    def __init__(self, root: str | Path, threads: int | None = None, settings: SessionSettings | None = None):
         self.root = Path(root)
+        self.settings = settings if settings is not None else SessionSettings(threads=threads)
         t0 = time.perf_counter()
         self.card = bundle_fmt.check_bundle(self.root)
         self.verify_ms = (time.perf_counter() - t0) * 1e3
@@ -113,13 +161,13 @@ class Perception:
         self.mean = np.asarray(pp["mean"], np.float32)
         self.std = np.asarray(pp["std"], np.float32)
         v, d = c["vision"], c["decoder"]
-        self.vision = _session(self.root / v["file"], threads)
+        self.vision = _session(self.root / v["file"], self.settings)
         _check_io(self.vision, self.root / v["file"], {v["input_name"]: v["input_shape"]}, {v["output_name"]: v["output_shape"]})
-        self.decoder = _session(self.root / d["file"], threads)
+        self.decoder = _session(self.root / d["file"], self.settings)
         _check_io(self.decoder, self.root / d["file"], d["inputs"], d["outputs"])
         text = c["text"]
         self.text_kind = text["kind"]
-        self.text = TextTable(self.root / text["file"]) if text["kind"] == "table" else TextOnnx(self.root, text, threads)
+        self.text = TextTable(self.root / text["file"]) if text["kind"] == "table" else TextOnnx(self.root, text, settings=self.settings)
 
     def pixels(self, rgb: np.ndarray) -> np.ndarray:
         """[1, 3, S, S] float32: training's own preprocessing function (iga_jax.preprocess)."""

@@ -47,12 +47,13 @@ def _decode(b64: str, flags: int, what: str, error: type) -> np.ndarray:
 class Controller:
     """Perception loaded once; `act(request)` runs one control step. One step at a time (ORT uses all cores)."""
 
-    def __init__(self, bundle: str, camera: str | None = None, safety: str | None = None, threads: int | None = None):
+    def __init__(self, bundle: str, camera: str | None = None, safety: str | None = None, threads: int | None = None,
+                 settings=None):
         from deploy import inputs
         from deploy.runtime import Perception
         from deploy.safety import load_safety
 
-        self.perception = Perception(bundle, threads=threads)
+        self.perception = Perception(bundle, threads=threads, settings=settings)  # settings: deploy.runtime.SessionSettings
         self.camera = inputs.load_camera(camera) if camera else None
         self.safety = load_safety(safety)
         self.bundle = bundle

@@ -135,3 +135,56 @@ def test_iga_export_slim_bundle_runs_in_the_controller(table_bundle, tiny_owlvit
     a, b = plain.decoder.run(["logits"], feeds)[0], slim.decoder.run(["logits"], feeds)[0]
     assert rel_error(b, a) <= 1e-5
     np.testing.assert_allclose(slim.affordance(feats, text, (60, 80)), plain.affordance(feats, text, (60, 80)), rtol=0, atol=1e-5)
+
+
+# --- the controller's onnxruntime session options (deploy/runtime.py SessionSettings) -------------
+
+
+def _options(sess):
+    o = sess.get_session_options()
+    return (o.graph_optimization_level, o.intra_op_num_threads, o.execution_mode,
+            o.get_session_config_entry("session.intra_op.allow_spinning"))
+
+
+def test_session_settings_are_applied_to_every_session(table_bundle):
+    from deploy.runtime import Perception, SessionSettings
+
+    L = ort.GraphOptimizationLevel
+    seq = ort.ExecutionMode.ORT_SEQUENTIAL
+    default = Perception(table_bundle)
+    assert default.settings == SessionSettings()
+    for sess in (default.vision, default.decoder):
+        assert _options(sess) == (L.ORT_ENABLE_ALL, 0, seq, "0")  # 0 threads: all cores
+    custom = Perception(table_bundle, settings=SessionSettings(threads=1, opt_level="basic", spinning=True))
+    for sess in (custom.vision, custom.decoder):
+        assert _options(sess) == (L.ORT_ENABLE_BASIC, 1, seq, "1")
+    # The older threads= argument still sets the threads alone.
+    assert _options(Perception(table_bundle, threads=2).decoder) == (L.ORT_ENABLE_ALL, 2, seq, "0")
+
+
+def test_text_onnx_session_gets_the_settings(minilm_bundle):
+    from deploy.runtime import Perception, SessionSettings
+
+    p = Perception(minilm_bundle, settings=SessionSettings(threads=1, opt_level="extended"))
+    assert _options(p.text.sess) == (ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED, 1, ort.ExecutionMode.ORT_SEQUENTIAL, "0")
+
+
+def test_session_flags_of_control_and_serve():
+    from deploy import cli as control_cli
+    from deploy import cli_serve
+    from deploy.runtime import SessionSettings
+    from iga_jax.errors import ConfigError
+
+    for mod, base in ((control_cli, ["--bundle", "B", "--rgb", "x.png", "--instruction", "i", "--out", "a.json"]),
+                      (cli_serve, ["--bundle", "B"])):
+        p = argparse.ArgumentParser()
+        mod.add_arguments(p)
+        assert control_cli.session_settings(p.parse_args(base)) == SessionSettings()
+        args = p.parse_args([*base, "--threads", "1", "--ort-opt-level", "basic", "--ort-spinning", "on"])
+        assert control_cli.session_settings(args) == SessionSettings(threads=1, opt_level="basic", spinning=True)
+        with pytest.raises(SystemExit):
+            p.parse_args([*base, "--ort-opt-level", "fast"])
+    with pytest.raises(ConfigError, match="optimisation level 'fast'"):
+        SessionSettings(opt_level="fast")
+    with pytest.raises(ConfigError, match="positive"):
+        SessionSettings(threads=0)
