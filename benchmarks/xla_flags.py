@@ -1,7 +1,7 @@
 """XLA:CPU flags against the b32 train step, one fresh process per flag set (issue 8).
 
     .venv/bin/python benchmarks/xla_flags.py [--config b32] [--batch 8] [--steps 4]
-    .venv/bin/python benchmarks/xla_flags.py --only baseline onednn fast_math   # a subset
+    .venv/bin/python benchmarks/xla_flags.py --only ynn_conv ynn_all --rounds 2   # a subset, repeated
 
 XLA reads XLA_FLAGS once, when jaxlib initialises, so each flag set runs
 benchmarks/train_throughput.py (JAX only, `--torch none`) in its own subprocess with XLA_FLAGS
@@ -38,7 +38,12 @@ CANDIDATES: dict[str, str] = {
     "onednn": "--xla_cpu_use_onednn=true",  # default false: oneDNN thunks for matmul/conv fusions
     "onednn_fusion_dot": "--xla_cpu_experimental_onednn_fusion_type=dot,eltwise",
     "xnn_graph_greedy": "--xla_cpu_experimental_xnn_graph_fusion_mode=XNN_GRAPH_FUSION_MODE_GREEDY",
+    # YNNPACK library fusions (LibraryFusionType in the jaxlib: dot, eltwise, reduce,
+    # individual_dot, individual_convolution); the default list is empty.
     "ynn_fusion_dot": "--xla_cpu_experimental_ynn_fusion_type=dot",
+    "ynn_conv": "--xla_cpu_experimental_ynn_fusion_type=individual_convolution",
+    "ynn_dot_conv": "--xla_cpu_experimental_ynn_fusion_type=dot,individual_convolution",
+    "ynn_all": "--xla_cpu_experimental_ynn_fusion_type=dot,eltwise,reduce,individual_convolution",
     "single_thread_eigen": "--xla_cpu_multi_thread_eigen=false",  # default true
     "fast_math": ("--xla_cpu_enable_fast_math=true --xla_cpu_fast_math_honor_nans=false "
                   "--xla_cpu_fast_math_honor_infs=false --xla_cpu_fast_math_honor_division=false "
@@ -86,6 +91,8 @@ def main() -> None:
     p.add_argument("--batch", type=int, default=8, help="batch size")
     p.add_argument("--steps", type=int, default=4, help="timed train steps per row (median reported)")
     p.add_argument("--only", nargs="*", default=None, metavar="NAME", help=f"a subset of: {' '.join(CANDIDATES)}")
+    p.add_argument("--rounds", type=int, default=1,
+                   help="repeat the flag rows this many times, a baseline between rounds (baseline first and last always)")
     p.add_argument("--timeout", type=float, default=600, help="seconds allowed per row")
     p.add_argument("--json", action="store_true", help="also print the raw rows as JSON")
     args = p.parse_args()
@@ -101,11 +108,13 @@ def main() -> None:
             print(f"skipped {n}: this jaxlib does not know {', '.join(missing)}", flush=True)
         else:
             runnable.append(n)
-    plan = ["baseline", *runnable, "baseline"]
+    plan = ["baseline"]
+    for _ in range(args.rounds):
+        plan += [*runnable, "baseline"]
     print(f"{len(known)} XLA flags known to this jaxlib; {len(plan)} rows, load average {os.getloadavg()}", flush=True)
     rows = []
     for i, n in enumerate(plan):
-        row = run_row(n if i < len(plan) - 1 or n != "baseline" else "baseline (again)", CANDIDATES[n], args, env)
+        row = run_row(n if i == 0 or n != "baseline" else "baseline (again)", CANDIDATES[n], args, env)
         rows.append(row)
         msg = row.get("error") or f"step {row['step_s']:.3f} s, compile {row['compile_s']:.2f} s"
         print(f"  [{i + 1}/{len(plan)}] {row['name']}: {msg} (load {row['load'][0]:.1f}->{row['load'][1]:.1f})", flush=True)
@@ -113,7 +122,7 @@ def main() -> None:
     base = [r["samples_per_s"] for r in rows if r["name"].startswith("baseline") and "error" not in r]
     ref = sum(base) / len(base)
     print(f"\n{args.config} train step, batch {args.batch}, {args.steps} timed steps per row, one process per row; "
-          f"baseline spread {min(base) / max(base):.2f}x (first vs last)")
+          f"baseline spread {min(base) / max(base):.2f}x (slowest vs fastest of {len(base)} baseline rows)")
     print("| flags | XLA_FLAGS | compile (s) | step (s, median) | samples/s | vs baseline mean | loss | matmul peak (GFLOP/s) | load avg (start→end) |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
