@@ -12,6 +12,8 @@ every flag it knows; an unknown flag aborts the process), and unknown ones are r
 skipped. Per row: compile time, median step time, samples/s, the ratio to the mean of the two
 baseline rows, the in-process matmul peak (the flags also change what `jnp.dot` runs on), the
 loss after the timed steps (fast-math flags may change numbers), and the load average.
+`--grad-check` instead compares the loss and every parameter gradient of one batch, under no flags
+and under each flag set, with the same computed in float64.
 """
 
 from __future__ import annotations
@@ -85,6 +87,72 @@ def run_row(name: str, flags: str, args, env: dict[str, str]) -> dict:
     return out
 
 
+GRADS_CODE = """
+import sys
+import jax
+f64 = sys.argv[4] == "f64"
+if f64:
+    jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp, numpy as np
+from flax import nnx
+from iga_jax import config
+from train.trainer import loss_fn
+m = config.get_config(sys.argv[1]).model
+model = m.create(0)
+dt = np.float64 if f64 else np.float32
+if f64:
+    nnx.update(model, jax.tree.map(lambda v: v.astype(jnp.float64) if jnp.issubdtype(v.dtype, jnp.floating) else v, nnx.state(model)))
+rng = np.random.default_rng(0)
+b = int(sys.argv[2])
+batch = {"vision": rng.normal(size=(b, m.feat_hw, m.feat_hw, m.feat_dim)).astype(np.float32).astype(dt),
+         "text": rng.normal(size=(b, m.text_dim)).astype(np.float32).astype(dt),
+         "target": rng.random((b, m.map_hw, m.map_hw)).astype(np.float32).astype(dt)}
+loss, grads = nnx.jit(nnx.value_and_grad(loss_fn))(model, batch)
+flat = {"/".join(map(str, k)): np.asarray(v) for k, v in nnx.to_flat_state(grads)}
+np.savez(sys.argv[3], loss=np.asarray(loss), **flat)
+"""
+
+
+def grad_check(names: list[str], args, env: dict[str, str]) -> None:
+    """Loss and parameter gradients of one batch under each flag set, against the same in float64.
+
+    The reference is the same model, weights and batch in float64 (jax_enable_x64, no flags), so
+    the table says which flag set is closer to the exact gradient, not only that they differ.
+    Parameters whose exact gradient is ~0 (the head bias: a constant shift of every logit does not
+    change a softmax over pixels) are left out; their float32 gradients are rounding noise.
+    """
+    import tempfile
+
+    import numpy as np
+
+    with tempfile.TemporaryDirectory() as d:
+        out = {}
+        for n in ["float64 reference", "baseline", *names]:
+            flags = "" if n == "float64 reference" else CANDIDATES[n]
+            row_env = {**env, **({"XLA_FLAGS": flags} if flags else {})}
+            path = f"{d}/{len(out)}.npz"
+            mode = "f64" if n == "float64 reference" else "f32"
+            r = subprocess.run([sys.executable, "-c", GRADS_CODE, args.config, str(args.batch), path, mode], env=row_env,
+                               capture_output=True, text=True, cwd=ROOT, timeout=args.timeout)
+            if r.returncode != 0:
+                print(f"{n}: failed: {(r.stderr or r.stdout).strip().splitlines()[-1][:200]}")
+                continue
+            with np.load(path, allow_pickle=False) as z:
+                out[n] = {k: z[k].astype(np.float64) for k in z.files}
+        ref = out.pop("float64 reference")
+        top = max(float(np.abs(v).max()) for k, v in ref.items() if k != "loss")
+        keys = [k for k, v in ref.items() if k != "loss" and float(np.abs(v).max()) > 1e-6 * top]
+        print(f"\n{args.config}, batch {args.batch}: one batch's loss and gradients against float64 "
+              f"({len(keys)} of {len(ref) - 1} parameters; left out: {', '.join(sorted(set(ref) - set(keys) - {'loss'}))})")
+        print("| flags | loss rel. error | gradient rel. error, worst parameter | median over parameters |")
+        print("|---|---|---|---|")
+        for n, g in out.items():
+            errs = {k: float(np.abs(g[k] - ref[k]).max() / np.abs(ref[k]).max()) for k in keys}
+            worst = max(errs, key=errs.get)
+            print(f"| {n} | {abs(float(g['loss'] - ref['loss'])) / abs(float(ref['loss'])):.1e} | "
+                  f"{errs[worst]:.1e} ({worst}) | {float(np.median(list(errs.values()))):.1e} |")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="b32", help="registry config to train")
@@ -95,6 +163,8 @@ def main() -> None:
                    help="repeat the flag rows this many times, a baseline between rounds (baseline first and last always)")
     p.add_argument("--timeout", type=float, default=600, help="seconds allowed per row")
     p.add_argument("--json", action="store_true", help="also print the raw rows as JSON")
+    p.add_argument("--grad-check", action="store_true",
+                   help="instead of timing: compare the loss and gradients of one batch (--batch) under each flag set with no flags")
     args = p.parse_args()
 
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR")}
@@ -108,6 +178,9 @@ def main() -> None:
             print(f"skipped {n}: this jaxlib does not know {', '.join(missing)}", flush=True)
         else:
             runnable.append(n)
+    if args.grad_check:
+        grad_check(runnable, args, env)
+        return
     plan = ["baseline"]
     for _ in range(args.rounds):
         plan += [*runnable, "baseline"]
