@@ -48,9 +48,9 @@ def add_session_arguments(p: argparse.ArgumentParser) -> None:
     """onnxruntime session options (deploy.runtime.SessionSettings; defaults measured in docs/BENCHMARKS.md)."""
     p.add_argument("--ort-opt-level", default="all", choices=["disable", "basic", "extended", "all"],
                    help="onnxruntime graph optimisation level (default all: the fastest measured)")
-    p.add_argument("--ort-spinning", default="off", choices=["on", "off"],
-                   help="let idle onnxruntime threads busy-wait between kernels (default off: as fast or faster on "
-                   "the measured 2 cores, and leaves CPU to the camera and robot processes)")
+    p.add_argument("--ort-spinning", default="on", choices=["on", "off"],
+                   help="let idle onnxruntime threads busy-wait between kernels (default on: fastest on idle cores; "
+                   "off was faster when other processes kept the cores busy, and leaves them more CPU)")
 
 
 def session_settings(args: argparse.Namespace):

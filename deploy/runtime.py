@@ -28,16 +28,18 @@ class SessionSettings:
     """The onnxruntime session options of every ONNX part of a bundle.
 
     Measured side by side in benchmarks/onnx_options.py (docs/BENCHMARKS.md, "ONNX Runtime options
-    and slimming"): graph optimisation level "all" is the fastest (disable/basic/extended 0.6-0.85x
-    on the decoder), parallel execution mode is slower than sequential, and with spinning off the
-    intra-op threads sleep instead of busy-waiting between kernels: the same or better wall time
-    (1.16x for the vision -> decoder path on the loaded 2 cores) and less CPU taken from the rest of
-    the robot PC (camera driver, robot control). Threads default to all cores.
+    and slimming"): graph optimisation level "all" is the fastest (disable/basic/extended
+    0.6-0.9x on the decoder) and sequential execution beats parallel (0.6-0.8x), so both are set
+    explicitly rather than left to onnxruntime's defaults. Threads default to all cores and
+    spinning stays on: on the quiet 2 cores the vision -> decoder path ran 0.89x with spinning
+    off and 0.58x on 1 thread, while on the loaded machine both were faster (1.16x, 1.28x), so
+    `spinning=False` (`--ort-spinning off`) is the choice for a robot PC whose cores are busy
+    with other processes, not the default.
     """
 
     threads: int | None = None  # intra-op threads; None: all cores (onnxruntime's default)
     opt_level: str = "all"  # graph optimisation level: disable | basic | extended | all
-    spinning: bool = False  # let idle intra-op threads busy-wait between kernels
+    spinning: bool = True  # idle intra-op threads busy-wait between kernels (onnxruntime's default)
 
     def __post_init__(self):
         if self.opt_level not in OPT_LEVELS:

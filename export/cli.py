@@ -36,7 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--slim", action="store_true",
-        help="run decoder.onnx through onnxslim (fewer nodes, faster session start; run time unchanged, "
+        help="run decoder.onnx through onnxslim (124 -> 89 nodes for b32, about half the session-creation time; run time unchanged, "
         "docs/BENCHMARKS.md) and check the slimmed file against JAX again; recorded as decoder.slimmed in model_card.json",
     )
     p.add_argument("--overwrite", action="store_true", help="replace an existing bundle directory")

@@ -54,14 +54,15 @@ def test_slimmed_decoder_equals_the_original(exported, tiny_cfg, tmp_path):
         assert np.abs(got - ref).max() <= 1e-5 * max(1.0, float(np.abs(ref).max()))
 
 
-def test_export_with_slim_ships_the_slimmed_file_and_records_it(tiny_model, tiny_cfg, exported, tmp_path):
+def test_export_with_slim_ships_the_slimmed_file_and_records_it(tiny_model, tiny_cfg, tmp_path):
     import onnxslim
 
     path = tmp_path / "decoder.onnx"
     entry = export_decoder(tiny_model, tiny_cfg.model, path, slim=True)
     s = entry["slimmed"]
     assert s["tool"] == "onnxslim" and s["version"] == onnxslim.__version__
-    assert s["nodes_before"] == len(onnx.load(str(exported)).graph.node)
+    # (nodes_before is not compared with another export: jax2onnx's second export in a process
+    # writes a larger graph than its first, 157 against 84 nodes for this model.)
     assert s["nodes_after"] == len(onnx.load(str(path)).graph.node) < s["nodes_before"]
     assert entry["parity"]["batch1"] <= 1e-4 and entry["parity"]["batch4"] <= 1e-4
     assert s["parity_before"]["batch1"] <= 1e-4
@@ -154,19 +155,19 @@ def test_session_settings_are_applied_to_every_session(table_bundle):
     default = Perception(table_bundle)
     assert default.settings == SessionSettings()
     for sess in (default.vision, default.decoder):
-        assert _options(sess) == (L.ORT_ENABLE_ALL, 0, seq, "0")  # 0 threads: all cores
-    custom = Perception(table_bundle, settings=SessionSettings(threads=1, opt_level="basic", spinning=True))
+        assert _options(sess) == (L.ORT_ENABLE_ALL, 0, seq, "1")  # 0 threads: all cores
+    custom = Perception(table_bundle, settings=SessionSettings(threads=1, opt_level="basic", spinning=False))
     for sess in (custom.vision, custom.decoder):
-        assert _options(sess) == (L.ORT_ENABLE_BASIC, 1, seq, "1")
+        assert _options(sess) == (L.ORT_ENABLE_BASIC, 1, seq, "0")
     # The older threads= argument still sets the threads alone.
-    assert _options(Perception(table_bundle, threads=2).decoder) == (L.ORT_ENABLE_ALL, 2, seq, "0")
+    assert _options(Perception(table_bundle, threads=2).decoder) == (L.ORT_ENABLE_ALL, 2, seq, "1")
 
 
 def test_text_onnx_session_gets_the_settings(minilm_bundle):
     from deploy.runtime import Perception, SessionSettings
 
     p = Perception(minilm_bundle, settings=SessionSettings(threads=1, opt_level="extended"))
-    assert _options(p.text.sess) == (ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED, 1, ort.ExecutionMode.ORT_SEQUENTIAL, "0")
+    assert _options(p.text.sess) == (ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED, 1, ort.ExecutionMode.ORT_SEQUENTIAL, "1")
 
 
 def test_session_flags_of_control_and_serve():
@@ -180,8 +181,8 @@ def test_session_flags_of_control_and_serve():
         p = argparse.ArgumentParser()
         mod.add_arguments(p)
         assert control_cli.session_settings(p.parse_args(base)) == SessionSettings()
-        args = p.parse_args([*base, "--threads", "1", "--ort-opt-level", "basic", "--ort-spinning", "on"])
-        assert control_cli.session_settings(args) == SessionSettings(threads=1, opt_level="basic", spinning=True)
+        args = p.parse_args([*base, "--threads", "1", "--ort-opt-level", "basic", "--ort-spinning", "off"])
+        assert control_cli.session_settings(args) == SessionSettings(threads=1, opt_level="basic", spinning=False)
         with pytest.raises(SystemExit):
             p.parse_args([*base, "--ort-opt-level", "fast"])
     with pytest.raises(ConfigError, match="optimisation level 'fast'"):
