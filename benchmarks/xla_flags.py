@@ -5,8 +5,9 @@
 
 XLA reads XLA_FLAGS once, when jaxlib initialises, so each flag set runs
 benchmarks/train_throughput.py (JAX only, `--torch none`) in its own subprocess with XLA_FLAGS
-set in its environment. The baseline (no XLA_FLAGS) runs first and again last: the spread
-between the two is the noise of this shared machine, and a flag is a win only beyond it.
+set in its environment. The baseline (no XLA_FLAGS) runs first, after each round of flag rows
+(`--rounds`) and so also last: the spread between the baseline rows is the noise of this shared
+machine, and a flag is a win only beyond it.
 Before timing, the flags are checked against the installed jaxlib (`XLA_FLAGS=--help` lists
 every flag it knows; an unknown flag aborts the process), and unknown ones are reported and
 skipped. Per row: compile time, median step time, samples/s, the ratio to the mean of the two
