@@ -10,7 +10,7 @@ set in its environment. The baseline (no XLA_FLAGS) runs first, after each round
 machine, and a flag is a win only beyond it.
 Before timing, the flags are checked against the installed jaxlib (`XLA_FLAGS=--help` lists
 every flag it knows; an unknown flag aborts the process), and unknown ones are reported and
-skipped. Per row: compile time, median step time, samples/s, the ratio to the mean of the two
+skipped. Per row: compile time, median step time, samples/s, the ratio to the mean of the
 baseline rows, the in-process matmul peak (the flags also change what `jnp.dot` runs on), the
 loss after the timed steps (fast-math flags may change numbers), and the load average.
 `--grad-check` instead compares the loss and every parameter gradient of one batch, under no flags
