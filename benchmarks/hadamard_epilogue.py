@@ -14,10 +14,13 @@ by round so that load on this shared machine hits all alike:
          conv(ReLU(z), W * g[:, None]) per sample (zero padding is unchanged by the scaling), so
          the multiply on the [B, H, W, C] activation disappears and becomes a per-sample [3, 3, C, O]
          kernel scale: a grouped conv with B groups (vmap over the batch).
-  ynn    mult, compiled with XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type=...ELTWISE: XLA:CPU
+  ynn    mult, compiled with the YNNPACK fusion types dot,eltwise,individual_convolution: XLA:CPU
          then hands conv -> bias -> ReLU -> gate multiply to YNNPACK as one library fusion, so the
          product runs in the conv's epilogue inside the library (the HLO check shows it).
   none   no fusion at all: the lower bound of what any fusion of the product could save.
+  mult-noflag  mult without iga-jax's default XLA flag (the YNNPACK dot fusion), for reference.
+
+mult, fold and none run with the shipped default flag (iga_jax/__init__.py: ynn_fusion_type=dot).
 
 Each variant runs in its own subprocess (XLA_FLAGS is read once, when jax starts).
 
@@ -96,8 +99,12 @@ def make_step(forward):
     return step
 
 
-YNN_ELTWISE = "--xla_cpu_experimental_ynn_fusion_type=LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION,LIBRARY_FUSION_TYPE_ELTWISE"
-FLAGS = {"mult": "", "fold": "", "none": "", "ynn": YNN_ELTWISE}
+# Every variant runs with explicit XLA_FLAGS (IGA_XLA_DEFAULTS=0): the shipped default is the
+# YNNPACK dot fusion (iga_jax/__init__.py); "ynn" adds its eltwise fusion so that bias, ReLU and
+# the gate multiply join the library fusion; "mult-noflag" is the model without any flag.
+YNN_DOT = "--xla_cpu_experimental_ynn_fusion_type=dot"
+YNN_ELTWISE = "--xla_cpu_experimental_ynn_fusion_type=dot,eltwise,individual_convolution"
+FLAGS = {"mult": YNN_DOT, "fold": YNN_DOT, "none": YNN_DOT, "ynn": YNN_ELTWISE, "mult-noflag": ""}
 
 
 def hlo_gate_placement(hlo: str) -> dict[str, int]:
@@ -136,8 +143,9 @@ def run_one(variant: str, config: str, batch: int, steps: int) -> dict:
         "target": rng.dirichlet(np.ones(m.map_hw * m.map_hw), batch).reshape(batch, m.map_hw, m.map_hw).astype(np.float32),
     }
     model = config_lib.apply_overrides(cfg, ["model.fusion=none"] if variant == "none" else []).model.create(0)
+    out_flags = os.environ.get("XLA_FLAGS", "")
     fwd = forward_fold if variant == "fold" else (lambda mm, v, t: mm(v, t))
-    out: dict = {"variant": variant}
+    out: dict = {"variant": variant, "xla_flags": out_flags}
     if variant != "none":
         # Same function: every variant must reproduce the shipped model's logits.
         got = np.asarray(nnx.jit(fwd)(model, data["vision"], data["text"]))
@@ -181,7 +189,7 @@ def main() -> None:
     runs: dict[str, list[dict]] = {v: [] for v in args.variants}
     for r in range(args.rounds):
         for v in args.variants:
-            env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " " + FLAGS[v]).strip()}
+            env = {**os.environ, "XLA_FLAGS": FLAGS[v], "IGA_XLA_DEFAULTS": "0"}
             cmd = [sys.executable, __file__, "--one", v, "--config", args.config, "--batch", str(args.batch), "--steps", str(args.steps)]
             p = subprocess.run(cmd, env=env, capture_output=True, text=True)
             line = [x for x in p.stdout.splitlines() if x.startswith("RESULT ")]

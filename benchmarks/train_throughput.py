@@ -164,7 +164,7 @@ def main() -> None:
                     print(f"torch.compile failed for {c} batch {b}: {type(e).__name__}: {str(e).splitlines()[0]}", file=sys.stderr)
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, jax {jax.__version__}, "
-          f"matmul peak {peak:.0f} GFLOP/s (f32), peak RSS {rss_mb:.0f} MB")
+          f"matmul peak {peak:.0f} GFLOP/s (f32), peak RSS {rss_mb:.0f} MB, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
     print("| config | batch | impl | compile (s) | step (s, median) | samples/s | vs JAX | GFLOP/step | GFLOP/s | % of matmul peak |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     jax_rate = {}

@@ -168,7 +168,9 @@ def main() -> None:
                    help="instead of timing: compare the loss and gradients of one batch (--batch) under each flag set with no flags")
     args = p.parse_args()
 
+    # IGA_XLA_DEFAULTS=0: `import iga_jax` must not add its default flags to the rows' XLA_FLAGS.
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR")}
+    env["IGA_XLA_DEFAULTS"] = "0"
     env.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
     names = [n for n in CANDIDATES if n != "baseline" and (args.only is None or n in args.only)]
     known = known_flags(env)
