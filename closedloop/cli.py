@@ -130,5 +130,5 @@ def run(args: argparse.Namespace) -> int:
         print(f"{m:<16} {k}/{n} ({100 * k / max(n, 1):.0f}%)")
     resumed = res.get("resumed_tasks", 0)
     ran = f"{len(res['results']) - resumed} tasks run in {res['wall_s']:.0f} s ({res['tasks_per_s']} tasks/s)" if res["tasks_per_s"] else "no task run"
-    print(f"iga eval sim: {ran}, {resumed} resumed from {out / 'jobs'}; report: {out}")
+    print(f"iga eval sim: {ran}, {resumed} resumed from {report / 'jobs'}; report: {out}")
     return 0

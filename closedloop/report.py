@@ -315,8 +315,11 @@ def write_report(res: dict[str, Any], report: Path, per: int = 2, extra: str = "
         "",
         f"{len(res['results'])} tasks: methods {', '.join(res['methods'])}; scenes {', '.join(map(str, res['scenes']))} "
         f"(1–3 seen models and phrasings, 4–6 held-out); {res['tasks_per_scene']} tasks per scene; seed {res['seed']}; "
-        f"{res['workers']} worker(s); {res['wall_s']:.0f} s wall, {res['tasks_per_s']} tasks/s, median {res['median_task_s']} s per task"
-        + (f" ({res['resumed_tasks']} tasks resumed from an earlier run, not counted in tasks/s)." if res.get("resumed_tasks") else "."),
+        f"{res['workers']} worker(s); {res['wall_s']:.0f} s wall, "
+        + (f"{res['tasks_per_s']} tasks/s" if res.get("tasks_per_s") else "no task run in this invocation")
+        + f", median {res['median_task_s']} s per task"
+        + (f" ({res['resumed_tasks']} tasks resumed from an earlier run and not counted in tasks/s; "
+           f"their jobs took {res.get('job_seconds', 0):.0f} s of worker time when they ran)." if res.get("resumed_tasks") else "."),
         "",
         "Each cell: successes/tasks (rate) [Wilson 95% interval]. Criteria (docs/EVAL.md): grasp = lifted "
         f"≥ {res['criteria']['grasp_lift_m'] * 100:.0f} cm and held {res['criteria']['grasp_hold_s']:.0f} s by both fingers, first contact on "

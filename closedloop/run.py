@@ -272,6 +272,8 @@ def evaluate(spec: EvalSpec, progress: bool = True) -> dict[str, Any]:
         "workers": spec.workers, "criteria": spec.criteria, "method_options": {k: v for k, v in spec.method_kw.items() if k != "threads"},
         "wall_s": round(wall, 3), "tasks_per_s": round(fresh / wall, 4) if wall > 0 and fresh else None,
         "resumed_tasks": len(tasks) - fresh,
+        # Seconds each job took when it ran (resumed ones: in the earlier run), summed over jobs.
+        "job_seconds": round(sum(j.get("wall_s", 0.0) for j in done), 3),
         "median_task_s": round(float(np.median(task_s)), 4) if task_s else None, "results": tasks,
         "note": "box-center-* act at a box centre chosen by the rules planner: analogues of the paper's GPT+ViT / GPT+DINO, not GPT-4",
     }
