@@ -42,13 +42,13 @@ DEMO_SCENES ?= 1500
 DEMO_AUG    ?= --rotations 2 --restyle 1 --paraphrases 2
 DEMO_STEPS  ?= 3000
 DEMO_TASKS  ?= 20
-DEMO_BUDGET ?= about 3-4 hours
+DEMO_BUDGET ?= roughly 1.5-2 hours (an estimate scaled from the small budget's stage times; not timed)
 else
 DEMO_SCENES ?= 120
 DEMO_AUG    ?= --rotations 1 --paraphrases 1
 DEMO_STEPS  ?= 300
 DEMO_TASKS  ?= 10
-DEMO_BUDGET ?= roughly 45-75 minutes (estimate from the stage times in docs/BENCHMARKS.md; not yet timed end to end)
+DEMO_BUDGET ?= about 12 minutes from a fresh clone, venv install included (measured on 2 idle cores; a rerun: under a minute)
 endif
 DEMO_CONFIG ?= demo
 DEMO_TRAIN  ?= train.steps=$(DEMO_STEPS) train.eval_every=100 train.ckpt_every=100
@@ -72,7 +72,7 @@ demo-data: $(VENV)/.stamp-deps
 # skipped when its output is complete (stamps in $(D)/), so a rerun only redoes what is missing.
 # The unaugmented twin (iganet-noaug) gets the same cache builder, training budget and export.
 demo-banner:
-	@echo "iga demo (DEMO=$(DEMO)): $(DEMO_SCENES) scenes, augment '$(DEMO_AUG)', config $(DEMO_CONFIG), $(DEMO_STEPS) steps x2 (with and without augmentation), $(DEMO_TASKS) tasks x 6 scenes in closed loop; budget $(DEMO_BUDGET) on 2 cores. Output in $(D)/"
+	@echo "iga demo (DEMO=$(DEMO)): $(DEMO_SCENES) scenes, augment '$(DEMO_AUG)', config $(DEMO_CONFIG), $(DEMO_STEPS) steps x2 (with and without augmentation), $(DEMO_TASKS) tasks x 6 scenes in closed loop; budget $(DEMO_BUDGET). Output in $(D)/"
 
 $(D)/.augment: | demo-data
 	$(BIN)/iga data augment --in $(D)/data --out $(D)/data_aug $(DEMO_AUG) --seed 0
