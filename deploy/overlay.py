@@ -39,7 +39,9 @@ def render(rgb: np.ndarray, aff: np.ndarray, result: dict[str, Any]) -> np.ndarr
     label = f"{result['action']['primitive']} | {result['instruction'][:60]}"
     scale = min(max(min(h, w) / 800.0, 0.3), 1.0)
     org = (4, int(8 + 22 * scale))
-    cv2.putText(out, label, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
+    # White text on a dark band: a thick black outline smears small Hershey glyphs into each other.
+    (tw, th), base = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    cv2.rectangle(out, (0, 0), (min(w - 1, org[0] + tw + 4), min(h - 1, org[1] + base + 2)), (0, 0, 0), -1)
     cv2.putText(out, label, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
     return out
 
