@@ -46,6 +46,7 @@ from flax import nnx  # noqa: E402
 
 from iga_jax import config as config_lib  # noqa: E402
 from iga_jax import model as model_lib  # noqa: E402
+from iga_jax.loss import cross_entropy  # noqa: E402
 from train.trainer import make_optimizer  # noqa: E402
 
 
@@ -84,11 +85,9 @@ def forward_fold(m: model_lib.IGANet, vision: jax.Array, text: jax.Array) -> jax
 
 
 def make_step(forward):
+    # The trainer's loss, through the variant's forward pass.
     def loss_fn(model, batch):
-        logits = forward(model, batch["vision"], batch["text"])
-        b = logits.shape[0]
-        logp = jax.nn.log_softmax(logits.reshape(b, -1), axis=-1)
-        return -(batch["target"].reshape(b, -1) * logp).sum(-1).mean()
+        return cross_entropy(forward(model, batch["vision"], batch["text"]), batch["target"]).mean()
 
     @nnx.jit(donate_argnums=(0, 1))
     def step(model, optimizer, batch):
@@ -111,13 +110,13 @@ def hlo_gate_placement(hlo: str) -> dict[str, int]:
     """Where the gate multiplies (x * broadcast(g [B, C]) over dims {0, 3}) sit in optimised HLO.
 
     Counts them inside a fusion that also holds a convolution (the product is in the conv's
-    epilogue), inside an elementwise loop fusion (one extra pass over the conv output, shared
-    with bias-add and ReLU), or as standalone ops.
+    epilogue) or inside an elementwise loop fusion (one extra pass over the conv output, shared
+    with bias-add and ReLU).
     """
     bodies = {m.group(1): m.group(2) for m in re.finditer(r"^(%[\w.\-]+) [^\n]*\{\n(.*?)\n\}", hlo, re.S | re.M)}
     entry = hlo[hlo.index("ENTRY"):]
     gate = re.compile(r"broadcast\([^)]*\), dimensions=\{0,3\}")
-    out = {"in_conv_fusion": 0, "in_loop_fusion": 0, "standalone": 0}
+    out = {"in_conv_fusion": 0, "in_loop_fusion": 0}
     for line in entry.splitlines():
         called = re.search(r"calls=(%[\w.\-]+)", line)
         if " fusion(" in line and called:
@@ -126,8 +125,6 @@ def hlo_gate_placement(hlo: str) -> dict[str, int]:
                 gate.search(x) and x.split("=")[0].strip() in b for x in body.splitlines()))
             if n:
                 out["in_conv_fusion" if "convolution(" in body else "in_loop_fusion"] += n
-        elif " multiply(" in line:
-            out["standalone"] += 1
     out["convolutions_total"] = len(re.findall(r" convolution\(", hlo))
     return out
 

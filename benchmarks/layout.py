@@ -28,6 +28,7 @@ import numpy as np  # noqa: E402
 
 import iga_jax  # noqa: E402,F401  (sets the default XLA flags before jax starts)
 from iga_jax import config as config_lib  # noqa: E402
+from iga_jax.loss import cross_entropy  # noqa: E402
 
 DN = {"NHWC": ("NHWC", "HWIO", "NHWC"), "NCHW": ("NCHW", "OIHW", "NCHW")}
 
@@ -75,10 +76,7 @@ def forward(params: dict, vision: jax.Array, text: jax.Array, m: config_lib.Mode
 
 
 def loss(params, batch, m, layout):
-    logits = forward(params, batch["vision"], batch["text"], m, layout)
-    b = logits.shape[0]
-    logp = jax.nn.log_softmax(logits.reshape(b, -1), axis=-1)
-    return -(batch["target"].reshape(b, -1) * logp).sum(-1).mean()
+    return cross_entropy(forward(params, batch["vision"], batch["text"], m, layout), batch["target"]).mean()
 
 
 def main() -> None:
