@@ -9,7 +9,9 @@
       "push_z_offset_m": 0.02,       the push runs this far below the surface seen at its start
       "push_length_m": 0.13,         fixed straight push length (the paper's 13 cm)
       "pixels_per_metre": 1000,      scale of 2-D actions (no depth or camera)
-      "image_margin_px": 0           2-D actions must stay this far inside the image
+      "image_margin_px": 0,          2-D actions must stay this far inside the image
+      "gripper": {"stroke_m": 0.085, ...}   the two-finger gripper (iga_jax/gripper.py: one definition
+                                     that the grasp rule, this check and the simulator share)
     }
 
 Every field is optional; missing ones take the defaults below (deploy/default_safety.json is the
@@ -26,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from iga_jax.errors import ConfigError, SafetyRefusal
+from iga_jax.gripper import Gripper
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +44,7 @@ class SafetyConfig:
     push_length_m: float = 0.13
     pixels_per_metre: float = 1000.0
     image_margin_px: int = 0
+    gripper: Gripper = dataclasses.field(default_factory=Gripper)
     source: str = "built-in defaults"
 
     def to_dict(self) -> dict[str, Any]:
@@ -76,7 +80,9 @@ def load_safety(path: str | Path | None) -> SafetyConfig:
                 raise ConfigError(f"safety config {p}: workspace.{axis}: expected [min, max] with min < max, found {b!r}")
             bounds[axis] = (float(b[0]), float(b[1]))
         kw["workspace"] = bounds
-    for name in fields - {"workspace"}:
+    if "gripper" in raw:
+        kw["gripper"] = Gripper.from_dict(raw["gripper"], where=f"safety config {p}: gripper")
+    for name in fields - {"workspace", "gripper"}:
         if name in raw:
             value = raw[name]
             if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value) or value < 0:
