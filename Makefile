@@ -52,7 +52,7 @@ DEMO_BUDGET ?= about 12 minutes from a fresh clone, venv install included (measu
 endif
 DEMO_CONFIG ?= demo
 DEMO_TRAIN  ?= train.steps=$(DEMO_STEPS) train.eval_every=100 train.ckpt_every=100
-DEMO_METHODS ?= iganet,iganet-noaug,box-center-owl,box-center-gt
+DEMO_METHODS ?= iganet,iganet-noaug,box-center-owl,box-center-gt,affordance-gt
 # The demo config's encoders (owlvit-random:demo, minilm) as directories the exporter loads with
 # from_pretrained: the random OWL-ViT that `iga cache build` saved under IGA_HOME, and MiniLM's package dir.
 IGA_HOME    ?= $(HOME)/.cache/iga-jax

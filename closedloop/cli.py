@@ -1,4 +1,5 @@
-"""iga eval sim --bundle B --scenes 1-6 --tasks 20 --methods iganet,iganet-noaug,box-center-owl,box-center-gt --report DIR [--seed S] [--workers W]"""
+"""iga eval sim --bundle B --scenes 1-6 --tasks 20 --methods iganet,iganet-noaug,box-center-owl,box-center-gt,affordance-gt --report DIR
+[--seed S] [--workers W] [--eval-seed S] [--grasp-rule map|paper] [--safety SAFETY.json]"""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from pathlib import Path
 
 from iga_jax.errors import ConfigError
 
-DEFAULT_METHODS = "iganet,iganet-noaug,box-center-owl,box-center-gt"
+DEFAULT_METHODS = "iganet,iganet-noaug,box-center-owl,box-center-gt,affordance-gt"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -31,7 +32,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tasks", type=int, default=20, help="tasks per scene (the first N of the scene's task list)")
     p.add_argument("--methods", default=DEFAULT_METHODS, help=f"comma-separated methods (default: {DEFAULT_METHODS})")
     p.add_argument("--report", required=True, help="output directory: results.json, report.md, success.png, strips/")
-    p.add_argument("--seed", type=int, default=0, help="seed recorded with every task and used to sample the report's strips")
+    p.add_argument("--seed", type=int, default=0,
+                   help="chooses which successes and failures report.md's image strips show, and is recorded with every task; "
+                        "it changes neither the scenes nor the tasks (for other scenes use --eval-seed)")
+    p.add_argument("--eval-seed", type=int, default=None,
+                   help="evaluate on fresh draw S of six evaluation scenes of the same recipe (same targets and clutter, 1-3 seen and "
+                        "4-6 held-out models and phrasings, tasks from the same grammar); default: the six paper scenes. With "
+                        "--eval-data, the dataset must be 'iga data synth --eval-scenes --eval-seed S'")
+    p.add_argument("--grasp-rule", default=None, choices=["map", "paper"],
+                   help="how the controller places a grasp, for every method alike (deploy/controller.py GRASP_RULES): map "
+                        "(default: the map's best point, jaws across the part's local width, opening from that width capped by the "
+                        "stroke, both fingers' landing spots clear, z from the part's local top) or paper (short side of the target's "
+                        "rotated box, z = h - 2 cm, fully open)")
+    p.add_argument("--safety", default=None,
+                   help="safety JSON whose `gripper` section (iga_jax/gripper.py) the controller plans for and the simulated gripper "
+                        "is built from (default: the 85 mm stroke gripper)")
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes (each runs whole (method, scene) jobs)")
     p.add_argument("--eval-data", default=None, help="dataset from 'iga data synth --eval-scenes' to read the scenes from (default: generate them in memory)")
     p.add_argument("--size", default="640x480", help="render size WxH when the scenes are generated in memory")
@@ -104,7 +119,11 @@ def run(args: argparse.Namespace) -> int:
         w, h = (int(x) for x in args.size.lower().split("x"))
     except ValueError:
         raise ConfigError(f"--size: expected WxH like 640x480, found {args.size!r}") from None
-    kw = {"bundle": args.bundle, "bundle_noaug": args.bundle_noaug, "owl": args.owl}
+    from deploy.controller import DEFAULT_GRASP_RULE
+    from deploy.safety import load_safety
+
+    kw = {"bundle": args.bundle, "bundle_noaug": args.bundle_noaug, "owl": args.owl, "grasp_rule": args.grasp_rule or DEFAULT_GRASP_RULE,
+          "gripper": load_safety(args.safety).gripper.to_dict()}
     # Fail before any work when a method lacks its input (the checks are in make_method).
     for m in methods:
         if m in ("iganet", "iganet-noaug") and not kw["bundle" if m == "iganet" else "bundle_noaug"]:
@@ -118,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
     if args.overwrite and (report / "jobs").exists():
         shutil.rmtree(report / "jobs")
     spec = EvalSpec(methods, parse_scenes(args.scenes), args.tasks, args.seed, max(1, args.workers), report, {**kw, "threads": 1},
-                    criteria_from(args.overrides), args.eval_data, (w, h))
+                    criteria_from(args.overrides), args.eval_data, (w, h), args.eval_seed)
     res = evaluate(spec)
     out = write_report(res, report, per=args.strip_samples)
     from closedloop.report import tally

@@ -10,6 +10,9 @@ geometry, safety check); only the affordance map differs:
     box-center-owl         the same at the centre of OWL-ViT's best box for the target's category
                            (closedloop/owl.py: --owl, else the bundle's own vision encoder; offline
                            that is a random-weight checkpoint, whose boxes are noise)
+    affordance-gt          the task's ground-truth affordance map (the instructed part's mask, blurred
+                           as in the dataset): the ceiling of any affordance model through this
+                           controller, planner and executor
 
 The box-centre methods are the paper's GPT+ViT / GPT+DINO analogues: the instruction's target
 is found by the same planner (the rules planner here, not GPT-4), then the robot acts at the
@@ -28,12 +31,13 @@ import numpy as np
 
 from iga_jax.errors import ConfigError
 
-METHODS = ("iganet", "iganet-noaug", "box-center-owl", "box-center-gt")
+METHODS = ("iganet", "iganet-noaug", "box-center-owl", "box-center-gt", "affordance-gt")
 LABELS = {
     "iganet": "IGANet (bundle)",
     "iganet-noaug": "IGANet w/o augmentation",
     "box-center-owl": "Box centre, OWL-ViT boxes for the target's category (GPT+ViT/DINO analogue, rules planner)",
     "box-center-gt": "Box centre, ground-truth boxes (upper bound of box-centre methods, rules planner)",
+    "affordance-gt": "Ground-truth affordance map (ceiling of affordance models, rules planner)",
 }
 
 
@@ -51,6 +55,7 @@ class Observation:
     camera: Any  # deploy.inputs.Camera
     instruction: str
     detections: Sequence[Detection]
+    gt_affordance: np.ndarray | None = None  # [H, W] the task's ground-truth map (affordance-gt only reads it)
 
 
 class ScenePlanner:
@@ -124,24 +129,28 @@ class Method:
     """name, and act(obs) -> the controller's result dict (with "_affordance"); raises IgaError to refuse."""
 
     name: str
+    grasp_rule: str = "map"  # deploy.controller's grasp rule (GRASP_RULES); every method gets the same one
+    gripper: Any = None  # iga_jax.gripper.Gripper: the controller plans for it and the executor builds it
+    safety: Any = None  # deploy.safety.SafetyConfig with that gripper (else the defaults)
 
     def act(self, obs: Observation) -> dict[str, Any]:
         raise NotImplementedError
 
 
-def _control(perception, obs: Observation) -> dict[str, Any]:
+def _control(perception, obs: Observation, method: Method) -> dict[str, Any]:
     from deploy.controller import control
 
     h, w = obs.rgb.shape[:2]
-    return control(perception, obs.rgb, obs.instruction, depth=obs.depth, camera=obs.camera, scene=(), planner=ScenePlanner(obs.detections, (w, h)))
+    return control(perception, obs.rgb, obs.instruction, depth=obs.depth, camera=obs.camera, scene=(), planner=ScenePlanner(obs.detections, (w, h)),
+                   grasp_rule=method.grasp_rule, safety=method.safety)
 
 
-def _control_recording(perception, obs: Observation, info: dict[str, Any]) -> dict[str, Any]:
+def _control_recording(perception, obs: Observation, info: dict[str, Any], method: Method) -> dict[str, Any]:
     """`_control`, with what the method saw (`info`: its box) kept for the task's record, refused or not."""
     from iga_jax.errors import IgaError
 
     try:
-        result = _control(perception, obs)
+        result = _control(perception, obs, method)
     except IgaError as e:
         e.method_info = info  # closedloop.run records it with the refusal
         raise
@@ -157,7 +166,7 @@ class BundleMethod(Method):
         self.perception = Perception(bundle, threads=threads)
 
     def act(self, obs: Observation) -> dict[str, Any]:
-        return _control(self.perception, obs)
+        return _control(self.perception, obs, self)
 
 
 class BoxCenterGT(Method):
@@ -174,7 +183,7 @@ class BoxCenterGT(Method):
             info["box"] = {"source": "ground truth", "category": obs.detections[i].category, "box": [round(float(v), 2) for v in obs.detections[i].box]}
             return obs.detections[i].box
 
-        return _control_recording(BoxCenterPerception(boxes_for), obs, info)
+        return _control_recording(BoxCenterPerception(boxes_for), obs, info, self)
 
 
 class BoxCenterOwl(Method):
@@ -208,12 +217,62 @@ class BoxCenterOwl(Method):
             info["box"] = {"source": "owl-vit", "category": obs.detections[i].category, **found.to_dict()}
             return found.box
 
-        return _control_recording(BoxCenterPerception(boxes_for), obs, info)
+        return _control_recording(BoxCenterPerception(boxes_for), obs, info, self)
+
+
+class MapPerception:
+    """The controller's perception interface answering with a given affordance map."""
+
+    def __init__(self, aff: np.ndarray):
+        self.aff = aff
+
+    def text_embedding(self, instruction: str) -> np.ndarray:
+        return np.zeros((1, 1), np.float32)
+
+    def pixels(self, rgb: np.ndarray) -> np.ndarray:
+        return rgb
+
+    def vision_features(self, pixels: np.ndarray) -> np.ndarray:
+        return pixels
+
+    def affordance(self, features: np.ndarray, text: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
+        return self.aff
+
+
+class AffordanceGT(Method):
+    """The task's ground-truth affordance map through the same controller: what a perfect model gets.
+
+    The map is `data.dataset.mask_to_affordance` of the instructed part's mask, the same function
+    that wrote the dataset's affordance_<task>.png; the evaluator derives the mask from the render's
+    segmentation, which equals the stored one (the render equals the stored rgb.png).
+    """
+
+    name = "affordance-gt"
+
+    def act(self, obs: Observation) -> dict[str, Any]:
+        if obs.gt_affordance is None:
+            raise ConfigError("affordance-gt needs the task's ground-truth map (Observation.gt_affordance)")
+        return _control_recording(MapPerception(obs.gt_affordance), obs, {"map": "ground truth"}, self)
 
 
 def make_method(name: str, *, bundle: str | None, bundle_noaug: str | None, owl: str | None, threads: int | None = 1,
-                owl_threshold: float | None = None, **_info: Any) -> Method:
-    """The method `name` (its inputs as `iga eval sim` passes them; `_info` is what the report records only)."""
+                owl_threshold: float | None = None, grasp_rule: str | None = None, gripper: dict | None = None, **_info: Any) -> Method:
+    """The method `name` (its inputs as `iga eval sim` passes them; `_info` is what the report records only).
+
+    grasp_rule and gripper (iga_jax.gripper.Gripper's fields) are the controller's, the same for every method.
+    """
+    from deploy.safety import SafetyConfig
+    from iga_jax.gripper import Gripper
+
+    m = _make_method(name, bundle=bundle, bundle_noaug=bundle_noaug, owl=owl, threads=threads, owl_threshold=owl_threshold)
+    if grasp_rule is not None:
+        m.grasp_rule = grasp_rule
+    m.gripper = Gripper.from_dict(gripper) if gripper else Gripper()
+    m.safety = SafetyConfig(gripper=m.gripper)
+    return m
+
+
+def _make_method(name: str, *, bundle: str | None, bundle_noaug: str | None, owl: str | None, threads: int | None, owl_threshold: float | None) -> Method:
     if name == "iganet":
         if not bundle:
             raise ConfigError("method iganet needs --bundle (a directory written by 'iga export')")
@@ -224,6 +283,8 @@ def make_method(name: str, *, bundle: str | None, bundle_noaug: str | None, owl:
         return BundleMethod(name, bundle_noaug, threads)
     if name == "box-center-gt":
         return BoxCenterGT()
+    if name == "affordance-gt":
+        return AffordanceGT()
     if name == "box-center-owl":
         if not owl:
             # Workers are normally handed the resolved checkpoint; resolve here too for direct callers.

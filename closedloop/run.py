@@ -40,6 +40,24 @@ def detections_from(scene_json: dict, seg: np.ndarray, live) -> list:
     return out
 
 
+def gt_affordance(task: dict, seg: np.ndarray, live) -> np.ndarray | None:
+    """The task's ground-truth affordance map from the render's segmentation (None if the part is hidden).
+
+    The same function on the same mask as the dataset's affordance_<task>.png (data.sim.scene.generate):
+    the render equals the stored image, so this is that map, for generated and stored scenes alike.
+    """
+    from data.dataset import mask_to_affordance
+    from data.sim.scene import decode_seg
+
+    inst = int(task["target"])
+    obj, link = decode_seg(seg)
+    part = live.links[inst].get(task["part"])
+    if part is None:
+        return None
+    m = (obj == live.bodies[inst]) & (link == part)
+    return mask_to_affordance(m) if m.any() else None
+
+
 def camera_of(live):
     from deploy.geometry import Intrinsics
     from deploy.inputs import Camera
@@ -47,47 +65,6 @@ def camera_of(live):
     c = live.camera()
     K = Intrinsics(c["width"], c["height"], c["fx"], c["fy"], c["cx"], c["cy"])
     return Camera(K, np.asarray(c["cam_to_base"], np.float64), None, "sim")
-
-
-def surface_points(depth: np.ndarray, camera, stride: int = 2) -> np.ndarray:
-    """Base-frame points [N, 3] of every valid depth pixel (every `stride`-th row and column)."""
-    K, T = camera.intrinsics, camera.T_base_camera
-    v, u = np.mgrid[0 : depth.shape[0] : stride, 0 : depth.shape[1] : stride]
-    z = depth[::stride, ::stride]
-    ok = np.isfinite(z) & (z > 0)
-    u, v, z = u[ok].astype(np.float64), v[ok].astype(np.float64), z[ok].astype(np.float64)
-    pc = np.stack([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z], 1)
-    return pc @ T[:3, :3].T + T[:3, 3]
-
-
-def sim_push(action: dict, depth: np.ndarray, camera, crit, min_height: float = 0.01, gap: float = 0.015) -> dict:
-    """The controller's push (a point on the target and a direction) as the sim executes it.
-
-    A straight push `crit.push_length_m` long, `crit.push_height_m` above the table, starting
-    behind the object. The object's back edge comes from the depth image alone: the surface
-    points higher than `min_height` within 2 cm of the push line form runs along it; the run
-    through the push point, followed backwards until a gap wider than `gap`, ends at the edge,
-    and the push starts `crit.push_clearance_m` beyond it. No simulator state is used.
-    """
-    d = np.asarray(action["direction"][:2], np.float64)
-    d /= max(float(np.linalg.norm(d)), 1e-9)
-    n = np.array([-d[1], d[0]])
-    p = np.asarray(action["start"][:2], np.float64)
-    pts = surface_points(depth, camera)
-    pts = pts[pts[:, 2] > min_height]
-    rel = pts[:, :2] - p
-    along, perp = rel @ d, np.abs(rel @ n)
-    a = np.sort(along[(perp < 0.02) & (np.abs(along) < 0.25)])
-    back = 0.0
-    for x in a[a <= 0][::-1]:  # from the push point backwards
-        if back - x > gap:
-            break
-        back = float(x)
-    edge = -back
-    start = np.r_[p - d * (edge + crit.push_clearance_m), crit.push_height_m]
-    end = start + np.r_[d, 0.0] * crit.push_length_m
-    return {**action, "start": start.tolist(), "end": end.tolist(), "direction": [float(d[0]), float(d[1]), 0.0], "length": crit.push_length_m,
-            "sim_push": {"edge_behind_point_m": round(edge, 4), "controller_start": action["start"]}}
 
 
 def _thumb(bgr: np.ndarray) -> bytes:
@@ -113,7 +90,7 @@ def run_task(method, scene_json: dict, spec: dict, task: dict, crit, frames_dir:
     try:
         rgb, depth, seg = live.render()
         camera = camera_of(live)
-        obs = Observation(rgb, depth, camera, task["instruction"], detections_from(scene_json, seg, live))
+        obs = Observation(rgb, depth, camera, task["instruction"], detections_from(scene_json, seg, live), gt_affordance=gt_affordance(task, seg, live))
         t1 = time.perf_counter()
         rec: dict[str, Any] = {"task_id": task["id"], "instruction": task["instruction"], "action": task["action"], "target": task["target"], "part": task["part"],
                                "object_split": task["split"]["object"], "instruction_split": task["split"]["instruction"]}
@@ -138,9 +115,9 @@ def run_task(method, scene_json: dict, spec: dict, task: dict, crit, frames_dir:
             if act["primitive"] != task["action"]:
                 rec.update(success=False, reason=f"planner chose {act['primitive']}, the task is a {task['action']}", metrics={}, executed=act)
             else:
-                if act["primitive"] == "push":
-                    act = sim_push(act, depth, camera, crit)
-                out, _ = ex.execute(live, waypoints(act), task, crit)
+                # The executor replays the controller's action as a robot would: the push's approach
+                # and line, and the grasp's opening, are the controller's (deploy/geometry.py).
+                out, _ = ex.execute(live, waypoints(act), task, crit, gripper=getattr(method, "gripper", None))
                 rec.update(success=out.success, reason=out.reason, metrics=out.metrics, executed=act)
             rec["target_chosen"] = result["target"]
             rec["planner"] = result["planner"]
@@ -165,7 +142,7 @@ _METHOD_CACHE: dict[str, Any] = {}
 
 
 def _job(args: tuple) -> dict[str, Any]:
-    (method_name, k, scene_json, spec, task_ids, crit_dict, method_kw, report, seed) = args
+    (method_name, k, scene_json, spec, task_ids, crit_dict, method_kw, report, seed, eval_seed) = args
     from closedloop.methods import make_method
     from data.sim.execute import Criteria
 
@@ -173,11 +150,13 @@ def _job(args: tuple) -> dict[str, Any]:
     if path.is_file():
         done = json.loads(path.read_text())
         # Resume only a job of the same tasks (a rerun with another --tasks or --seed redoes it).
-        if [t.get("task_id") for t in done.get("tasks", [])] == list(task_ids) and all(t.get("seed") == seed for t in done["tasks"]):
+        same = done.get("grasp_rule") == method_kw.get("grasp_rule") and done.get("eval_seed") == eval_seed and done.get("gripper") == method_kw.get("gripper")
+        if same and [t.get("task_id") for t in done.get("tasks", [])] == list(task_ids) and all(t.get("seed") == seed for t in done["tasks"]):
             return {**done, "resumed": True}
-    if method_name not in _METHOD_CACHE:
-        _METHOD_CACHE[method_name] = make_method(method_name, **method_kw)
-    method = _METHOD_CACHE[method_name]
+    key = json.dumps([method_name, method_kw.get("grasp_rule"), method_kw.get("gripper")], sort_keys=True)
+    if key not in _METHOD_CACHE:
+        _METHOD_CACHE[key] = make_method(method_name, **method_kw)
+    method = _METHOD_CACHE[key]
     crit = Criteria(**crit_dict)
     t0 = time.perf_counter()
     tasks = {t["id"]: t for t in scene_json["tasks"]}
@@ -186,7 +165,8 @@ def _job(args: tuple) -> dict[str, Any]:
         r = run_task(method, scene_json, spec, tasks[tid], crit, Path(report) / "frames" / method_name / f"scene{k}")
         r.update(method=method_name, scene=k, seed=seed)
         recs.append(r)
-    job = {"method": method_name, "scene": k, "tasks": recs, "wall_s": round(time.perf_counter() - t0, 3)}
+    job = {"method": method_name, "scene": k, "tasks": recs, "wall_s": round(time.perf_counter() - t0, 3),
+           "grasp_rule": method_kw.get("grasp_rule"), "eval_seed": eval_seed, "gripper": method_kw.get("gripper")}
     io.atomic_write_json(path, job)
     return job
 
@@ -203,6 +183,7 @@ class EvalSpec:
     criteria: dict
     eval_data: str | None = None
     size: tuple[int, int] = (640, 480)
+    eval_seed: int | None = None  # None: the six paper scenes; S: fresh draw S (data.sim.synth.eval_scene)
 
 
 def load_scenes(spec: EvalSpec) -> dict[int, tuple[dict, dict]]:
@@ -218,17 +199,25 @@ def load_scenes(spec: EvalSpec) -> dict[int, tuple[dict, dict]]:
                 from iga_jax.errors import ConfigError
 
                 raise ConfigError(f"--eval-data {spec.eval_data}: no scene eval-{k} (write it with 'iga data synth --eval-scenes')")
+            found = (sc.raw.get("source") or {}).get("eval_seed")
+            if found != spec.eval_seed:
+                from data.sim import draw_name
+                from iga_jax.errors import ConfigError
+
+                raise ConfigError(f"--eval-data {spec.eval_data}: scene eval-{k} is {draw_name(found)}, but {draw_name(spec.eval_seed)} was asked "
+                                  "(match --eval-seed to the 'iga data synth --eval-scenes' that wrote it)")
             out[k] = (sc.raw, sc.load_sim())
         else:
             from data.sim import eval_scene
 
-            sc, _, sim = eval_scene(k, tasks=max(20, spec.tasks), width=spec.size[0], height=spec.size[1])
+            sc, _, sim = eval_scene(k, tasks=max(20, spec.tasks), width=spec.size[0], height=spec.size[1], eval_seed=spec.eval_seed)
             out[k] = (sc, sim)
     return out
 
 
-def task_order(scene_json: dict, n: int, seed: int) -> list[str]:
-    """The first n tasks of the scene (the scene's own order is already a random draw)."""
+def task_order(scene_json: dict, n: int) -> list[str]:
+    """The first n tasks of the scene (the scene's own order is already a random draw; --seed does
+    not reorder them, so a task's number means the same task in every report of one draw)."""
     ids = [t["id"] for t in scene_json["tasks"]]
     return ids[:n]
 
@@ -245,7 +234,7 @@ def evaluate(spec: EvalSpec, progress: bool = True) -> dict[str, Any]:
     for m in spec.methods:
         for k in spec.scenes:
             sc, sim = scenes[k]
-            jobs.append((m, k, sc, sim, task_order(sc, spec.tasks, spec.seed), spec.criteria, spec.method_kw, str(spec.report), spec.seed))
+            jobs.append((m, k, sc, sim, task_order(sc, spec.tasks), spec.criteria, spec.method_kw, str(spec.report), spec.seed, spec.eval_seed))
     n_tasks = sum(len(j[4]) for j in jobs)
     done = []
     bar = tqdm(total=n_tasks, unit="task", desc="iga eval sim", disable=None if progress else True)
@@ -268,7 +257,8 @@ def evaluate(spec: EvalSpec, progress: bool = True) -> dict[str, Any]:
     # Throughput counts only the tasks run by this invocation, not those resumed from jobs/.
     fresh = sum(len(j["tasks"]) for j in done if not j.get("resumed"))
     return {
-        "format": "iga-sim-eval", "version": 1, "seed": spec.seed, "methods": spec.methods, "scenes": spec.scenes, "tasks_per_scene": spec.tasks,
+        "format": "iga-sim-eval", "version": 1, "seed": spec.seed, "eval_seed": spec.eval_seed,
+        "grasp_rule": spec.method_kw.get("grasp_rule"), "gripper": spec.method_kw.get("gripper"), "methods": spec.methods, "scenes": spec.scenes, "tasks_per_scene": spec.tasks,
         "workers": spec.workers, "criteria": spec.criteria, "method_options": {k: v for k, v in spec.method_kw.items() if k != "threads"},
         "wall_s": round(wall, 3), "tasks_per_s": round(fresh / wall, 4) if wall > 0 and fresh else None,
         "resumed_tasks": len(tasks) - fresh,

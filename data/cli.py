@@ -29,6 +29,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--test", type=float, default=0.1, help="fraction of scenes in the test split (seen and held-out models and phrasings mixed)")
     s.add_argument("--eval-scenes", action="store_true", help="write the six evaluation scenes instead (fixed seeds; 1-3 seen, 4-6 unseen)")
     s.add_argument("--tasks", type=int, default=20, help="tasks per evaluation scene (with --eval-scenes)")
+    s.add_argument("--eval-seed", type=int, default=None,
+                   help="with --eval-scenes: a fresh draw S of six evaluation scenes of the same recipe (same targets and clutter, "
+                        "1-3 seen and 4-6 held-out models and phrasings, tasks from the same grammar); without it, the six paper scenes")
     s.add_argument("--overwrite", action="store_true", help="replace an existing output directory")
     w = sub.add_parser("show", help="write contact sheets: part masks, and each task's instruction over its affordance")
     w.add_argument("dir", help="dataset directory")
@@ -103,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
         w, h = _size(args.size)
         workers = args.workers or os.cpu_count() or 1
         res = synthesize(args.out, scenes=args.scenes, seed=args.seed, workers=workers, width=w, height=h, val_frac=args.val,
-                         test_frac=args.test, eval_scenes=args.eval_scenes, tasks=args.tasks, overwrite=args.overwrite, progress=True)
+                         test_frac=args.test, eval_scenes=args.eval_scenes, tasks=args.tasks, eval_seed=args.eval_seed, overwrite=args.overwrite, progress=True)
         info = dataset.Dataset(args.out).info()
         print(f"wrote {res['written']} scenes ({res['skipped']} already there) to {res['path']}: {info['scenes']}, {info['tasks']} tasks, {res['bytes_written'] / 1e6:.1f} MB written")
         return 0

@@ -26,6 +26,13 @@ from iga_jax.errors import SafetyRefusal
 ACTION_FORMAT = "iga-action"
 ACTION_VERSION = 1
 COMPONENT_THRESHOLD = 0.5  # without detections, the target is the region >= this fraction of the peak
+# How a 3-D grasp is placed (`iga control --grasp-rule`, `iga eval sim --grasp-rule`):
+#   paper  the paper's rule: at the map's peak, jaws across the short side of the target's rotated
+#          box, z = h - grasp_z_offset_m, the gripper opened to its full stroke
+#   map    geometry.grasp_3d_map: the peak's local width on a height map, the opening it needs
+#          (refused above the stroke), both fingers' landing spots clear, z from the part's local top
+GRASP_RULES = ("map", "paper")
+DEFAULT_GRASP_RULE = "map"
 
 
 class Timer:
@@ -85,8 +92,13 @@ def control(
     scene: Sequence[SceneObject] = (),
     planner: Any = None,
     safety: SafetyConfig | None = None,
+    grasp_rule: str = DEFAULT_GRASP_RULE,
 ) -> dict[str, Any]:
     """Run the whole perception-to-action path; see the module docstring."""
+    if grasp_rule not in GRASP_RULES:
+        from iga_jax.errors import ConfigError
+
+        raise ConfigError(f"grasp rule: expected one of {', '.join(GRASP_RULES)}, found {grasp_rule!r}")
     safety = safety or SafetyConfig()
     timer = Timer()
     instruction = check_instruction(instruction)
@@ -145,13 +157,18 @@ def control(
     if three_d:
         K, T = camera.intrinsics, camera.T_base_camera
         common = dict(radius=safety.depth_window_px, max_depth=safety.max_depth_m, min_valid=safety.min_valid_depth_pixels)
-        if decision.primitive == "grasp":
+        if decision.primitive == "grasp" and grasp_rule == "map":
+            action = geometry.grasp_3d_map(aff, mask, (u, v), depth, K, T, safety.gripper, z_offset=safety.grasp_z_offset_m, **common)
+        elif decision.primitive == "grasp":
             action = geometry.grasp_3d(box, (u, v), depth, K, T, z_offset=safety.grasp_z_offset_m, **common)
+            # The paper sets no opening: the gripper opens fully, as it did on the paper's robot.
+            action.update(rule="paper", opening_m=safety.gripper.stroke_m)
         else:
-            action = geometry.push_3d((u, v), end_hint, depth, K, T, z_offset=safety.push_z_offset_m, length_m=safety.push_length_m, **common)
+            action = geometry.push_3d_planned((u, v), end_hint, depth, K, T, safety.gripper, length_m=safety.push_length_m, **common)
     else:
         if decision.primitive == "grasp":
             action = geometry.grasp_2d(box, (u, v), safety.pixels_per_metre)
+            action["rule"] = "paper"  # without depth only the image's rotated box is known
         else:
             action = geometry.push_2d((float(u), float(v)), end_hint, safety.push_length_m, safety.pixels_per_metre)
     timer.lap("action")
@@ -167,6 +184,7 @@ def control(
         "action": action,
         "target": target,
         "planner": decision.to_dict(),
+        "grasp_rule": grasp_rule if three_d else "paper",
         "fallback": bool(decision.fallback),
         "image_size": [w, h],
         "overlay": _overlay_geometry(action, box, (u, v), end_hint, camera if three_d else None),
@@ -182,6 +200,21 @@ def _mask_box(mask: np.ndarray) -> list[float]:
 
 def _overlay_geometry(action, box, peak, end_hint, camera) -> dict[str, Any]:
     """Image-space drawing hints: where the grasp and jaw axis, or the push arrow, are on screen."""
+    if camera is not None and action.get("rule") == "map":
+        K, T = camera.intrinsics, camera.T_base_camera
+        x, y, _ = action["position"]
+        a = np.radians(action["angle_deg"])
+        half = action["opening_m"] / 2
+        top = action["surface_height"]
+        e0 = geometry.project(K, T, [x - np.cos(a) * half, y - np.sin(a) * half, top])
+        e1 = geometry.project(K, T, [x + np.cos(a) * half, y + np.sin(a) * half, top])
+        d = e1 - e0
+        n = max(float(np.linalg.norm(d)), 1e-9)
+        return {"point": ((e0 + e1) / 2).tolist(), "jaw_dir": (d / n).tolist(), "jaw_len_px": n}
+    if camera is not None and action["primitive"] == "push" and "approach" in action:
+        K, T = camera.intrinsics, camera.T_base_camera
+        return {"start": geometry.project(K, T, action["approach"]).tolist(), "end": geometry.project(K, T, action["end"]).tolist(),
+                "contact": geometry.project(K, T, action["contact"]).tolist()}
     if action["primitive"] == "grasp":
         return {"point": list(peak), "jaw_dir": list(box.short_dir), "jaw_len_px": max(box.short_len * 1.4, 12.0)}
     if camera is None:

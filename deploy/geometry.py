@@ -100,6 +100,14 @@ def deproject(K: Intrinsics, u: float, v: float, z: float) -> np.ndarray:
     return np.array([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z], np.float64)
 
 
+def project(K: Intrinsics, T_base_camera: np.ndarray, p_base) -> np.ndarray:
+    """Base-frame point [3] -> pixel (u, v) [2] (the inverse of deproject + to_base)."""
+    R, t = T_base_camera[:3, :3], T_base_camera[:3, 3]
+    pc = R.T @ (np.asarray(p_base, np.float64) - t)
+    z = max(float(pc[2]), 1e-9)
+    return np.array([K.fx * pc[0] / z + K.cx, K.fy * pc[1] / z + K.cy])
+
+
 def to_base(T_base_camera: np.ndarray, p_cam: np.ndarray) -> np.ndarray:
     return np.asarray(T_base_camera[:3, :3] @ p_cam + T_base_camera[:3, 3], np.float64)
 
@@ -234,4 +242,446 @@ def push_3d(
         "pixel_end_hint": [float(end_hint[0]), float(end_hint[1])],
         "depth": d,
         "valid_depth_pixels": n,
+    }
+
+
+# --- a top-down height map: the metric view the map-based grasp rule and the push planner use ---
+
+HEIGHT_MAP_RES_M = 0.0025  # cell size; the camera's pixels are about 1-2 mm on the table at 0.8 m
+HEIGHT_MAP_HALF_M = 0.16  # the map covers +-16 cm around its centre: a push's 13 cm line fits
+
+
+@dataclasses.dataclass(frozen=True)
+class HeightMap:
+    """Surface height (base z, metres) over a square grid of the table around a point.
+
+    Cell (i, j) covers x = x0 + (j + 0.5) * res, y = y0 + (i + 0.5) * res. Cells no depth pixel
+    fell in are filled (height_map): an object's top face is seen from any oblique camera, so what
+    occupies the table is known even where its side hides the table behind it.
+    """
+
+    x0: float
+    y0: float
+    res: float
+    height: np.ndarray  # [n, n] float64
+    known: np.ndarray  # [n, n] bool: some depth pixel fell in the cell
+    ground: float  # the table's height (a low percentile of the known cells)
+
+    def cell(self, xy) -> tuple[float, float]:
+        """(row, col) as floats of a base-frame (x, y)."""
+        return (float(xy[1]) - self.y0) / self.res - 0.5, (float(xy[0]) - self.x0) / self.res - 0.5
+
+    def xy(self, row: float, col: float) -> np.ndarray:
+        return np.array([self.x0 + (col + 0.5) * self.res, self.y0 + (row + 0.5) * self.res])
+
+    def sample(self, xy: np.ndarray) -> np.ndarray:
+        """Heights at base-frame points [N, 2] (nearest cell; outside the map: the ground)."""
+        xy = np.atleast_2d(xy)
+        j = np.floor((xy[:, 0] - self.x0) / self.res).astype(int)
+        i = np.floor((xy[:, 1] - self.y0) / self.res).astype(int)
+        n = self.height.shape[0]
+        ok = (i >= 0) & (i < n) & (j >= 0) & (j < n)
+        out = np.full(len(xy), self.ground)
+        out[ok] = self.height[i[ok], j[ok]]
+        return out
+
+
+def base_points(depth_m: np.ndarray, K: Intrinsics, T_base_camera: np.ndarray, max_depth: float) -> tuple[np.ndarray, np.ndarray]:
+    """Base-frame points [N, 3] of the valid depth pixels, and their flat pixel indices [N]."""
+    z = np.asarray(depth_m, np.float64)
+    flat = np.flatnonzero(np.isfinite(z) & (z > 0) & (z <= max_depth))
+    v, u = np.divmod(flat, z.shape[1])
+    zz = z.reshape(-1)[flat]
+    pc = np.stack([(u - K.cx) * zz / K.fx, (v - K.cy) * zz / K.fy, zz], 1)
+    return pc @ T_base_camera[:3, :3].T + T_base_camera[:3, 3], flat
+
+
+def height_map(points: np.ndarray, centre_xy, *, res: float = HEIGHT_MAP_RES_M, half: float = HEIGHT_MAP_HALF_M) -> HeightMap:
+    """The highest point per cell of `points` [N, 3] in a square of +-`half` around `centre_xy`."""
+    n = int(round(2 * half / res))
+    x0, y0 = float(centre_xy[0]) - half, float(centre_xy[1]) - half
+    j = np.floor((points[:, 0] - x0) / res).astype(np.int64)
+    i = np.floor((points[:, 1] - y0) / res).astype(np.int64)
+    ok = (i >= 0) & (i < n) & (j >= 0) & (j < n)
+    h = np.full(n * n, -np.inf)
+    np.maximum.at(h, i[ok] * n + j[ok], points[ok, 2])
+    h = h.reshape(n, n)
+    known = np.isfinite(h)
+    ground = float(np.percentile(h[known], 10)) if known.any() else 0.0
+    # Unknown cells inside a seen surface (at least 3 of their 8 neighbours seen: sampling holes)
+    # take their highest neighbour; the rest (beside a wall, in a shadow) are the table: an
+    # object's top face is seen from an oblique camera, so filling more would only fatten objects.
+    k = np.ones((3, 3), np.uint8)
+    grown = cv2.dilate(np.where(known, h, -1e3).astype(np.float32), k)
+    seen = cv2.filter2D(known.astype(np.float32), -1, k.astype(np.float32), borderType=cv2.BORDER_CONSTANT)
+    h = np.where(known, h, np.where(seen >= 3, grown, ground))
+    return HeightMap(x0, y0, res, h.astype(np.float64), known, ground)
+
+
+# --- the map-based grasp rule ---------------------------------------------------------------------
+
+GRASP_MARGINS_M = (0.01, 0.007, 0.004)  # opening beyond the part's width, each side: the widest that fits first
+GRASP_CLEARANCE_M = 0.001  # a finger's landing spot must be this much below the fingertips
+GRASP_BITES_M = (0.015, 0.01, 0.007, 0.004, 0.0025)  # shallower bites tried (after z_offset) when a finger has no room
+GRASP_HEIGHT_TOL_M = 0.004  # what rises less than this above the fingertips is not between the jaws
+
+
+@dataclasses.dataclass(frozen=True)
+class RegionCells:
+    """Where the affordance region lies on the height map."""
+
+    any: np.ndarray  # [n, n] bool: some region pixel fell in the cell
+    top: np.ndarray  # [n, n] bool: the cell's highest surface is the region's (within 2 mm)
+    score: np.ndarray  # [n, n] float: the highest affordance of the region's pixels in the cell (0 elsewhere)
+
+
+def region_cells(hm: HeightMap, points: np.ndarray, in_region: np.ndarray, aff_values: np.ndarray) -> RegionCells:
+    n = hm.height.shape[0]
+    rp = points[in_region]
+    j = np.floor((rp[:, 0] - hm.x0) / hm.res).astype(np.int64)
+    i = np.floor((rp[:, 1] - hm.y0) / hm.res).astype(np.int64)
+    ok = (i >= 0) & (i < n) & (j >= 0) & (j < n)
+    idx = i[ok] * n + j[ok]
+    hr = np.full(n * n, -np.inf)
+    np.maximum.at(hr, idx, rp[ok, 2])
+    sc = np.zeros(n * n)
+    np.maximum.at(sc, idx, aff_values[in_region][ok].astype(np.float64))
+    hr, sc = hr.reshape(n, n), sc.reshape(n, n)
+    anyc = np.isfinite(hr)
+    return RegionCells(anyc, anyc & hm.known & (hr >= hm.height - 0.002), sc)
+
+
+def best_point(hm: HeightMap, rc: RegionCells) -> tuple[np.ndarray, float]:
+    """The region's best grasp point and the part's local top there.
+
+    The point is deep inside the region's footprint on the table (distance transform of the cells
+    the region covers), the highest-affordance cell among the deepest: the middle of a handle
+    bar, of a rim's wall, of a cap, rather than an edge. The local top is the median height of the
+    cells around it whose top surface is the region's (1 cm, widened to 3 cm when another part
+    covers it, as a cap covers a bottle's neck).
+    """
+    fp = cv2.morphologyEx(rc.any.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    if not fp.any():
+        raise SafetyRefusal("the affordance region has no depth pixel: nothing to grasp")
+    dt = cv2.distanceTransform(np.pad(fp, 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
+    deep = dt >= 0.8 * float(dt.max())
+    r, c = np.unravel_index(int(np.argmax(np.where(deep, rc.score + 1e-6, -1.0))), dt.shape)
+    rr, cc = np.nonzero(rc.top)
+    if rr.size == 0:
+        return hm.xy(r, c), float(hm.height[r, c])
+    dist = np.hypot(rr - r, cc - c) * hm.res
+    for radius in (0.01, 0.02, 0.03):
+        near = dist <= radius
+        if near.sum() >= 3:
+            return hm.xy(r, c), float(np.median(hm.height[rr[near], cc[near]]))
+    return hm.xy(r, c), float(hm.height[r, c])
+
+
+@dataclasses.dataclass(frozen=True)
+class JawFit:
+    """One jaw direction at one fingertip height, measured on the height map."""
+
+    angle_deg: float  # the jaw axis about base z, in [-90, 90)
+    z_tip: float  # fingertip height
+    width_m: float  # what the jaws must enclose along the axis, at that height
+    centre_xy: np.ndarray  # the middle of what they enclose (the grasp point)
+    opening_m: float
+    finger_top_m: tuple[float, float]  # the highest surface under each finger's landing spot
+    ok: bool
+    why: str
+
+
+def _run_extent(profile: np.ndarray, ts: np.ndarray, occupied_thr: float, max_gap: int = 1) -> tuple[int, int] | None:
+    """Sample indices [a, b] of the occupied run (profile > thr) through t = 0, gaps of <= max_gap samples bridged."""
+    occ = profile > occupied_thr
+    i0 = int(np.argmin(np.abs(ts)))
+    if not occ[i0]:
+        near = np.flatnonzero(occ[max(i0 - 2, 0) : i0 + 3])
+        if near.size == 0:
+            return None
+        i0 = max(i0 - 2, 0) + int(near[0])
+
+    def walk(step: int) -> int:
+        i, last, gap = i0, i0, 0
+        while 0 <= i + step < len(occ):
+            i += step
+            if occ[i]:
+                last, gap = i, 0
+            else:
+                gap += 1
+                if gap > max_gap:
+                    break
+        return last
+
+    return walk(-1), walk(1)
+
+
+def _cells_at(hm: HeightMap, mask: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    n = mask.shape[0]
+    j = np.floor((xy[:, 0] - hm.x0) / hm.res).astype(int)
+    i = np.floor((xy[:, 1] - hm.y0) / hm.res).astype(int)
+    ok = (i >= 0) & (i < n) & (j >= 0) & (j < n)
+    out = np.zeros(len(xy), bool)
+    out[ok] = mask[i[ok], j[ok]]
+    return out
+
+
+def fit_jaws(hm: HeightMap, point_xy, z_tip: float, angle_deg: float, gripper, part_top: float | None = None, region_top: np.ndarray | None = None) -> JawFit:
+    """Measure a top-down grasp at `point_xy` with the jaw axis at `angle_deg`, fingertips at `z_tip`.
+
+    Along the axis, everything taller than the fingertips that touches the point is what the jaws
+    must enclose; its extent is the part's local width there, and with `region_top` both of its
+    ends must be the region's surface (the pads touch the instructed part first, not a cap over a
+    neck). The opening is that width plus the widest margin of GRASP_MARGINS_M that fits the
+    stroke; each finger's landing spot (finger thickness along the axis, finger width across it)
+    must be lower than the fingertips, or the finger would land on it.
+    """
+    a = math.radians(angle_deg)
+    d = np.array([math.cos(a), math.sin(a)])
+    n = np.array([-d[1], d[0]])
+    p = np.asarray(point_xy, np.float64)
+    ang = normalize_angle(angle_deg)
+    step = hm.res / 2
+    reach = gripper.stroke_m / 2 + gripper.finger_thickness_m + 0.01
+    ts = np.arange(-reach, reach + step / 2, step)
+    line = p[None, :] + ts[:, None] * d[None, :]
+    profile = hm.sample(line)
+    # A thin part (a 4 mm blade, fingertips 2 mm above the table) counts above half its height.
+    tol = GRASP_HEIGHT_TOL_M if part_top is None else min(GRASP_HEIGHT_TOL_M, max(0.0005, (part_top - z_tip) / 2))
+    ext = _run_extent(profile, ts, z_tip + tol)
+    if ext is None:
+        return JawFit(ang, z_tip, 0.0, p, 0.0, (math.nan, math.nan), False, "nothing at the point rises above the fingertips")
+    i_lo, i_hi = ext
+    lo, hi = float(ts[i_lo]) - step / 2, float(ts[i_hi]) + step / 2
+    width = hi - lo
+    centre = p + d * (lo + hi) / 2
+    if width + 2 * GRASP_MARGINS_M[-1] > gripper.stroke_m or i_lo == 0 or i_hi == len(ts) - 1:
+        return JawFit(ang, z_tip, width, centre, gripper.stroke_m, (math.nan, math.nan), False,
+                      f"{width * 100:.1f} cm wide at the fingertips' height, more than the {gripper.stroke_m * 100:.1f} cm stroke less margins")
+    if region_top is not None:
+        k = 3  # samples (3.75 mm) in from each end: the pads' first touch, past a filled edge cell
+        on = _cells_at(hm, region_top, line[i_lo : i_hi + 1])
+        if not on[:k].any() or not on[-k:].any():
+            return JawFit(ang, z_tip, width, centre, 0.0, (math.nan, math.nan), False, "the pads would touch another part first")
+    half_w = gripper.finger_width_m / 2
+    best = None
+    for margin in GRASP_MARGINS_M:
+        opening = width + 2 * margin
+        if opening > gripper.stroke_m:
+            continue
+        tops = []
+        for side in (-1.0, 1.0):
+            along = np.arange(opening / 2, opening / 2 + gripper.finger_thickness_m + step / 2, step)
+            across = np.arange(-half_w, half_w + step / 2, step)
+            A, C = np.meshgrid(along, across)
+            pts = centre[None, :] + side * A.reshape(-1, 1) * d[None, :] + C.reshape(-1, 1) * n[None, :]
+            tops.append(float(hm.sample(pts).max()))
+        # The table itself is no obstacle for fingertips held just above it.
+        fit = JawFit(ang, z_tip, width, centre, opening, (tops[0], tops[1]), max(tops) < max(z_tip - GRASP_CLEARANCE_M, hm.ground + 0.001), "")
+        if fit.ok:
+            return dataclasses.replace(fit, why="clear")
+        best = best or fit
+    assert best is not None
+    return dataclasses.replace(best, why=f"a finger would land on a surface {max(best.finger_top_m) * 100:.1f} cm high (fingertips at {z_tip * 100:.1f} cm)")
+
+
+def plan_map_grasp(hm: HeightMap, point_xy, part_top: float, gripper, *, z_offset: float, region_top: np.ndarray | None = None, angles: int = 36) -> JawFit:
+    """The map rule: at the map's best point, the jaw axis across the part's narrowest local width
+    that both fingers can reach, fingertips `z_offset` below the part's local top (shallower bites
+    of GRASP_BITES_M when a finger has no room, never below the table). Refuses with the reason."""
+    floor = hm.ground + 0.002
+    offsets = [z_offset] + [o for o in GRASP_BITES_M if o < z_offset]
+    first_fail = None
+    for off in offsets:
+        z_tip = max(part_top - off, floor)
+        fits = [fit_jaws(hm, point_xy, z_tip, -90.0 + 180.0 * k / angles, gripper, part_top, region_top) for k in range(angles)]
+        good = [f for f in fits if f.ok]
+        if good:
+            # Narrowest first; among near-equal widths the one whose fingers clear most.
+            w_min = min(f.width_m for f in good)
+            close = [f for f in good if f.width_m <= w_min + hm.res]
+            return min(close, key=lambda f: max(f.finger_top_m))
+        measured = [f for f in fits if f.width_m > 0]
+        first_fail = first_fail or (min(measured, key=lambda f: f.width_m) if measured else fits[0])
+        if z_tip <= floor:
+            break
+    assert first_fail is not None
+    raise SafetyRefusal(f"no grasp that can close on the part: at its narrowest it is {first_fail.width_m * 100:.1f} cm wide ({first_fail.why}); "
+                        f"the gripper's stroke is {gripper.stroke_m * 100:.1f} cm")
+
+
+def grasp_3d_map(
+    aff: np.ndarray,
+    region: np.ndarray,
+    peak: tuple[int, int],
+    depth_m: np.ndarray,
+    K: Intrinsics,
+    T_base_camera: np.ndarray,
+    gripper,
+    *,
+    radius: int,
+    max_depth: float,
+    min_valid: int,
+    z_offset: float,
+) -> dict:
+    """A top-down grasp from the affordance map (the `map` rule; see best_point and plan_map_grasp)."""
+    u, v = peak
+    d, nvalid = robust_depth(depth_m, u, v, radius, max_depth)
+    if nvalid < min_valid:
+        raise SafetyRefusal(f"only {nvalid} valid depth pixels around the grasp point ({u}, {v}); at least {min_valid} needed")
+    p = to_base(T_base_camera, deproject(K, u, v, d))
+    pts, flat = base_points(depth_m, K, T_base_camera, max_depth)
+    hm = height_map(pts, p[:2])
+    in_region = np.asarray(region, bool).reshape(-1)[flat]
+    rc = region_cells(hm, pts, in_region, np.asarray(aff, np.float64).reshape(-1)[flat])
+    point, top = best_point(hm, rc)
+    fit = plan_map_grasp(hm, point, top, gripper, z_offset=z_offset, region_top=rc.top)
+    return {
+        "primitive": "grasp",
+        "frame": "base",
+        "units": "m",
+        "rule": "map",
+        "position": [float(fit.centre_xy[0]), float(fit.centre_xy[1]), float(fit.z_tip)],
+        "angle_deg": fit.angle_deg,
+        "surface_height": top,
+        "width_m": float(fit.width_m),
+        "opening_m": float(fit.opening_m),
+        "finger_landing_top_m": [round(float(x), 4) for x in fit.finger_top_m],
+        "best_point": [float(point[0]), float(point[1])],
+        "ground_height_m": round(hm.ground, 4),
+        "pixel": [int(u), int(v)],
+        "depth": d,
+        "valid_depth_pixels": nvalid,
+    }
+
+
+# --- the push the robot executes: approach, contact and the straight line ---------------------------
+
+PUSH_HEIGHT_M = 0.005  # the push runs this far above the table (under most overhangs, over nothing)
+PUSH_CLEARANCE_M = 0.015  # the approach is this far behind the object's edge seen in depth
+PUSH_OBJECT_MIN_M = 0.01  # a surface this far above the table is an object
+
+
+PUSH_OFFSETS_M = (0.0, 0.01, -0.01, 0.02, -0.02)  # the line through the centre first, then parallel lines
+PUSH_APPROACH_SEARCH_M = 0.04  # how far beyond the back edge a clear spot for the fingers is looked for
+
+
+def _blob(hm: HeightMap, xy, min_h: float) -> np.ndarray | None:
+    """The connected occupied cells (height > ground + min_h, seen cells) at `xy`, or the nearest within 1 cm."""
+    occ = (hm.known & (hm.height > hm.ground + min_h)).astype(np.uint8)
+    occ = cv2.morphologyEx(occ, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    r, c = (int(round(x)) for x in hm.cell(xy))
+    n = occ.shape[0]
+    if not (0 <= r < n and 0 <= c < n):
+        return None
+    _, labels = cv2.connectedComponents(occ, connectivity=8)
+    lab = labels[r, c]
+    if lab == 0:  # the point itself is low (a blade): the nearest blob within 1 cm
+        rr, cc = np.nonzero(labels)
+        if rr.size == 0:
+            return None
+        k = int(np.argmin((rr - r) ** 2 + (cc - c) ** 2))
+        if math.hypot(rr[k] - r, cc[k] - c) * hm.res > 0.01:
+            return None
+        lab = labels[rr[k], cc[k]]
+    return labels == lab
+
+
+def _footprint_top(hm: HeightMap, centre: np.ndarray, d: np.ndarray, gripper) -> float:
+    """The highest surface under the closed fingers at `centre`, the jaw axis across the push."""
+    n = np.array([-d[1], d[0]])
+    step = hm.res / 2
+    half_a, half_b = gripper.finger_thickness_m, gripper.finger_width_m / 2
+    A, B = np.meshgrid(np.arange(-half_a, half_a + step / 2, step), np.arange(-half_b, half_b + step / 2, step))
+    foot = centre[None, :] + A.reshape(-1, 1) * n[None, :] + B.reshape(-1, 1) * d[None, :]
+    return float(hm.sample(foot).max())
+
+
+def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float) -> dict:
+    """The straight push through the object's estimated centre, starting behind its back edge.
+
+    The object is the connected region of the height map (higher than the table by
+    PUSH_OBJECT_MIN_M) at the affordance point, its centre that region's centroid; the line runs
+    through it along the instructed direction. Walking back along the line, the last cell of the
+    object is the back edge (the contact); the approach is the first spot at least
+    PUSH_CLEARANCE_M behind it where the closed fingers can descend without landing on anything.
+    When a neighbour is there, parallel lines 1 and 2 cm to either side are tried (the contact
+    still on the object); when none is clear the push is refused.
+    """
+    d = np.asarray(direction_xy, np.float64)
+    d = d / max(float(np.linalg.norm(d)), 1e-12)
+    nrm = np.array([-d[1], d[0]])
+    blob = _blob(hm, point_xy, PUSH_OBJECT_MIN_M)
+    if blob is None:
+        c = np.asarray(point_xy, np.float64)
+        blob = np.zeros(hm.height.shape, bool)
+    else:
+        rr, cc = np.nonzero(blob)
+        c = hm.xy(float(rr.mean()), float(cc.mean()))
+    z = hm.ground + PUSH_HEIGHT_M
+    step = hm.res / 2
+    ts = np.arange(0.0, HEIGHT_MAP_HALF_M - 0.01, step)
+    why = "no contact with the object on any line"
+    for off in PUSH_OFFSETS_M:
+        c_line = c + nrm * off
+        on = _cells_at(hm, blob, c_line[None, :] - ts[:, None] * d[None, :])
+        if not on.any():
+            continue
+        back = float(ts[np.flatnonzero(on).max()]) + step / 2
+        contact = c_line - d * back
+        approach = None
+        for t in np.arange(PUSH_CLEARANCE_M, PUSH_CLEARANCE_M + PUSH_APPROACH_SEARCH_M, step):
+            cand = contact - d * t
+            top = _footprint_top(hm, cand, d, gripper)
+            if top <= z + PUSH_OBJECT_MIN_M:
+                approach = cand
+                break
+        if approach is None:
+            why = f"a surface {100 * (top - hm.ground):.1f} cm above the table behind the object, where the closed fingers would descend"
+            continue
+        end = approach + d * length_m
+        return {
+            "approach": [float(approach[0]), float(approach[1]), float(z)],
+            "contact": [float(contact[0]), float(contact[1]), float(z)],
+            "object_centre": [float(c[0]), float(c[1])],
+            "line_offset_m": off,
+            "end": [float(end[0]), float(end[1]), float(z)],
+            "direction": [float(d[0]), float(d[1]), 0.0],
+            "edge_behind_centre_m": round(back, 4),
+            "ground_height_m": round(hm.ground, 4),
+        }
+    raise SafetyRefusal(f"the push's approach is blocked: {why} (lines through the centre at ({c[0]:.3f}, {c[1]:.3f}) and up to 2 cm beside it)")
+
+
+def push_3d_planned(
+    start: tuple[int, int],
+    end_hint: tuple[float, float],
+    depth_m: np.ndarray,
+    K: Intrinsics,
+    T_base_camera: np.ndarray,
+    gripper,
+    *,
+    radius: int,
+    max_depth: float,
+    min_valid: int,
+    length_m: float,
+) -> dict:
+    """The push as the robot executes it: `push_3d`'s direction from the affordance point, then
+    `plan_push` (approach behind the object, contact, the line through its centre)."""
+    base = push_3d(start, end_hint, depth_m, K, T_base_camera, radius=radius, max_depth=max_depth, min_valid=min_valid, z_offset=0.0, length_m=length_m)
+    p = np.asarray(base["start"], np.float64)
+    pts, _ = base_points(depth_m, K, T_base_camera, max_depth)
+    plan = plan_push(height_map(pts, p[:2]), p[:2], base["direction"][:2], gripper, length_m=length_m)
+    return {
+        **base,
+        "start": plan["approach"],
+        "end": plan["end"],
+        "direction": plan["direction"],
+        "approach": plan["approach"],
+        "contact": plan["contact"],
+        "affordance_point": [float(x) for x in p],
+        "object_centre": plan["object_centre"],
+        "edge_behind_centre_m": plan["edge_behind_centre_m"],
+        "line_offset_m": plan["line_offset_m"],
+        "ground_height_m": plan["ground_height_m"],
     }

@@ -25,10 +25,9 @@ from typing import Any
 import numpy as np
 
 from data.sim.scene import LiveScene
+from iga_jax.gripper import Gripper
 
-PALM_HALF = (0.075, 0.012, 0.01)  # the palm spans the jaw axis (tool x)
-FINGER_HALF = (0.006, 0.010, 0.03)  # 1.2 cm thick, 2 cm wide, 6 cm long
-MAX_HALF_OPENING = 0.06  # inner faces up to 12 cm apart
+PALM_HALF_Y, PALM_HALF_Z = 0.012, 0.01  # the palm's size across the jaw axis and its thickness
 APPEAR_ABOVE_M = 0.08  # the gripper appears this far above its first waypoint (pre-grasp / pre-push, already 10 cm up)
 
 
@@ -43,9 +42,8 @@ class Criteria:
     push_max_angle_deg: float = 30.0  # ... within this angle of the instructed direction
     push_closer_min_m: float = 0.02  # or (goal = an object) ends at least this much closer to it
     topple_deg: float = 30.0  # a pushed object whose up axis tilts more than this has toppled
-    push_height_m: float = 0.005  # the push runs this far above the table (tool bottom)
-    push_length_m: float = 0.13  # straight push length
-    push_clearance_m: float = 0.015  # the push starts this far behind the object's edge seen in depth
+    # The push's own geometry (height above the table, start behind the object, 13 cm line) is the
+    # controller's (deploy/geometry.py plan_push), not the judge's: the executor replays the action.
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,8 +79,15 @@ def _quat_z_axis(q: Sequence[float]) -> np.ndarray:
 class GripperBackend:
     """A floating two-finger gripper in `scene` (see the module docstring)."""
 
-    def __init__(self, scene: LiveScene, motion: Motion | None = None):
+    def __init__(self, scene: LiveScene, motion: Motion | None = None, gripper: Gripper | None = None):
         self.scene, self.p, self.motion = scene, scene.p, motion or Motion()
+        # The fingers and the stroke are the robot's gripper (iga_jax/gripper.py, the safety file's
+        # `gripper` section): what the grasp rule plans for is what closes here.
+        self.gripper = gripper or Gripper()
+        g = self.gripper
+        self.finger_half = (g.finger_thickness_m / 2, g.finger_width_m / 2, g.finger_length_m / 2)
+        self.max_half_opening = g.stroke_m / 2
+        self.palm_half = (g.stroke_m / 2 + g.finger_thickness_m + 0.005, PALM_HALF_Y, PALM_HALF_Z)
         self.dt = float(scene.spec["time_step"])
         self.uid = self._build()
         self.cid = None
@@ -97,6 +102,7 @@ class GripperBackend:
 
     def _build(self) -> int:
         p = self.p
+        PALM_HALF, FINGER_HALF = self.palm_half, self.finger_half
         palm = p.createCollisionShape(p.GEOM_BOX, halfExtents=PALM_HALF)
         finger = p.createCollisionShape(p.GEOM_BOX, halfExtents=FINGER_HALF)
         palm_v = p.createVisualShape(p.GEOM_BOX, halfExtents=PALM_HALF, rgbaColor=[0.3, 0.3, 0.35, 1])
@@ -113,11 +119,11 @@ class GripperBackend:
             # High finger friction holds the object; spinning friction stops handle grasps swinging.
             p.changeDynamics(uid, link, lateralFriction=1.2, spinningFriction=0.02, rollingFriction=0.0)
         for j in (0, 1):
-            p.resetJointState(uid, j, MAX_HALF_OPENING)
+            p.resetJointState(uid, j, self.max_half_opening)
         return uid
 
     def _palm_position(self, tcp: np.ndarray) -> list[float]:
-        return [float(tcp[0]), float(tcp[1]), float(tcp[2] + 2 * FINGER_HALF[2] + PALM_HALF[2])]
+        return [float(tcp[0]), float(tcp[1]), float(tcp[2] + 2 * self.finger_half[2] + self.palm_half[2])]
 
     def _place(self, tcp: np.ndarray, yaw: float) -> None:
         """Put the gripper somewhere before it has touched anything (the only teleport)."""
@@ -175,9 +181,10 @@ class GripperBackend:
             self.step()
         self.settle(self.motion.settle_s)
 
-    def set_gripper(self, closed: bool) -> None:
+    def set_gripper(self, closed: bool, width: float | None = None) -> None:
+        """Close, or open to `width` between the pads (None: the full stroke; capped by it)."""
         self.gripper_closed = closed
-        goal = 0.0 if closed else MAX_HALF_OPENING
+        goal = 0.0 if closed else (self.max_half_opening if width is None else min(self.max_half_opening, max(0.0, width / 2)))
         for j in (0, 1):
             self.p.setJointMotorControl2(self.uid, j, self.p.POSITION_CONTROL, targetPosition=goal, force=self.motion.finger_force_n, maxVelocity=self.motion.finger_speed_mps)
         if self.target is not None:  # before the first move the fingers just take their state
@@ -224,7 +231,7 @@ def execute_grasp(scene: LiveScene, backend: GripperBackend, path: Sequence[Any]
     for w in path:
         backend.phase = w.name
         if w.gripper is not None:
-            backend.set_gripper(w.gripper == "close")
+            backend.set_gripper(w.gripper == "close", getattr(w, "width", None))
         if w.pose is not None:
             backend.move_linear(list(w.pose))
     backend.phase = "hold"
@@ -257,7 +264,7 @@ def execute_push(scene: LiveScene, backend: GripperBackend, path: Sequence[Any],
     for w in path:
         backend.phase = w.name
         if w.gripper is not None:
-            backend.set_gripper(w.gripper == "close")
+            backend.set_gripper(w.gripper == "close", getattr(w, "width", None))
         if w.pose is not None:
             backend.move_linear(list(w.pose))
     backend.phase = "after"
@@ -305,9 +312,10 @@ def judge_push(task: dict, crit: Criteria, p0, q0, p1, q1, goal0, goal1, touched
     return Outcome(False, f"moved {dist * 100:.1f} cm but {ang:.0f} deg off the instructed direction (> {crit.push_max_angle_deg:.0f})", m)
 
 
-def execute(scene: LiveScene, path: Sequence[Any], task: dict, crit: Criteria, motion: Motion | None = None) -> tuple[Outcome, GripperBackend]:
+def execute(scene: LiveScene, path: Sequence[Any], task: dict, crit: Criteria, motion: Motion | None = None,
+            gripper: Gripper | None = None) -> tuple[Outcome, GripperBackend]:
     """Build a gripper in `scene`, run the waypoints of `task` (grasp or push), judge. The scene is consumed."""
-    backend = GripperBackend(scene, motion)
+    backend = GripperBackend(scene, motion, gripper)
     run = execute_grasp if task["action"] == "grasp" else execute_push
     return run(scene, backend, path, task, crit), backend
 

@@ -24,6 +24,16 @@ from data.sim import scene as scene_lib
 # Fixed seeds, independent of --seed, so every user evaluates on the same six scenes.
 EVAL_SEEDS = {1: 910001, 2: 910002, 3: 910003, 4: 910004, 5: 910005, 6: 910006}
 EVAL_TARGETS = (5, 6)
+# Fresh draws (`--eval-seed S`): six new scenes of the same recipe (same targets per scene, same
+# clutter, scenes 1-3 seen models and phrasings, 4-6 held-out ones, tasks from the same grammar),
+# scene k drawn from default_rng([EVAL_DRAW_KEY, S, k]): a stream no paper scene or training
+# scene (default_rng([seed, i])) uses.
+EVAL_DRAW_KEY = 7_310_013
+
+
+def eval_rng(k: int, eval_seed: int | None) -> np.random.Generator:
+    """The generator of evaluation scene k: the paper scene's fixed seed, or draw `eval_seed`'s."""
+    return np.random.default_rng(EVAL_SEEDS[k] if eval_seed is None else [EVAL_DRAW_KEY, int(eval_seed), k])
 
 
 def plan(n: int, val_frac: float, test_frac: float) -> list[str]:
@@ -63,24 +73,33 @@ def _client():
     return _PB
 
 
-def eval_scene(k: int, tasks: int = 20, width: int = 640, height: int = 480, pb=None) -> tuple[dict, dict[str, bytes], dict]:
-    """Evaluation scene k (1-6) in memory: (scene.json dict, {file: PNG bytes}, sim spec)."""
+def eval_scene(k: int, tasks: int = 20, width: int = 640, height: int = 480, pb=None, eval_seed: int | None = None) -> tuple[dict, dict[str, bytes], dict]:
+    """Evaluation scene k (1-6) in memory: (scene.json dict, {file: PNG bytes}, sim spec).
+
+    eval_seed None: the paper's six scenes (fixed seeds). An int: scene k of that fresh draw.
+    """
     if k not in EVAL_SEEDS:
         raise DatasetError(f"evaluation scene: expected 1-6, found {k}")
     cfg = dataclasses.replace(scene_lib.SceneConfig(width=width, height=height), targets=EVAL_TARGETS)
     unseen = k >= 4
-    sc, images, spec = scene_lib.generate(f"eval-{k}", "test", np.random.default_rng(EVAL_SEEDS[k]), cfg, unseen_objects=unseen, unseen_instructions=unseen, n_tasks=tasks, pb=pb)
-    sc["source"] = {"generator": "iga data synth --eval-scenes", "eval_scene": k, "seed": EVAL_SEEDS[k], "seen": not unseen}
+    sc, images, spec = scene_lib.generate(f"eval-{k}", "test", eval_rng(k, eval_seed), cfg, unseen_objects=unseen, unseen_instructions=unseen, n_tasks=tasks, pb=pb)
+    sc["source"] = {"generator": "iga data synth --eval-scenes", "eval_scene": k, "seed": EVAL_SEEDS[k] if eval_seed is None else [EVAL_DRAW_KEY, int(eval_seed), k],
+                    "seen": not unseen, "eval_seed": eval_seed}
     return sc, images, spec
 
 
+def draw_name(eval_seed: int | None) -> str:
+    """How reports name a draw of the evaluation scenes."""
+    return "the six paper scenes (fixed seeds)" if eval_seed is None else f"fresh draw --eval-seed {eval_seed}"
+
+
 def _eval_job(args: tuple) -> tuple[str, str, int]:
-    out, k, n_tasks, cfg_dict = args
+    out, k, n_tasks, cfg_dict, eval_seed = args
     sid = f"eval-{k}"
     scenes_dir = Path(out) / "scenes"
     if scene_complete(scenes_dir, sid):
         return sid, "test", -1
-    sc, images, spec = eval_scene(k, n_tasks, cfg_dict["width"], cfg_dict["height"], pb=_client())
+    sc, images, spec = eval_scene(k, n_tasks, cfg_dict["width"], cfg_dict["height"], pb=_client(), eval_seed=eval_seed)
     write_scene(scenes_dir, sc, images, {"sim.json": spec})
     return sid, "test", sum(len(v) for v in images.values())
 
@@ -104,13 +123,18 @@ def _check_args(out: Path, args: dict, overwrite: bool) -> None:
 
 def synthesize(out: str | os.PathLike, *, scenes: int, seed: int = 0, workers: int = 1, width: int = 640, height: int = 480,
                val_frac: float = 0.1, test_frac: float = 0.1, eval_scenes: bool = False, tasks: int = 20,
-               overwrite: bool = False, progress: bool = False) -> dict:
-    """Write a dataset of `scenes` random scenes (or the six evaluation scenes). Returns a summary."""
+               eval_seed: int | None = None, overwrite: bool = False, progress: bool = False) -> dict:
+    """Write a dataset of `scenes` random scenes (or the six evaluation scenes, or a fresh draw of
+    them with `eval_seed`). Returns a summary."""
     out = Path(out)
     cfg = dataclasses.asdict(scene_lib.SceneConfig(width=width, height=height))
+    if eval_seed is not None and not eval_scenes:
+        raise DatasetError("--eval-seed draws evaluation scenes: give it with --eval-scenes")
     if eval_scenes:
         args = {"eval_scenes": True, "tasks": tasks, "width": width, "height": height}
-        jobs = [(str(out), k, tasks, cfg) for k in range(1, 7)]
+        if eval_seed is not None:  # absent for the paper scenes: their synth.json stays as it was
+            args["eval_seed"] = int(eval_seed)
+        jobs = [(str(out), k, tasks, cfg, eval_seed) for k in range(1, 7)]
         fn = _eval_job
     else:
         if scenes < 1:
@@ -141,7 +165,7 @@ def synthesize(out: str | os.PathLike, *, scenes: int, seed: int = 0, workers: i
     splits: dict[str, list[str]] = {}
     for sid, split, _ in results:
         splits.setdefault(split, []).append(sid)
-    name = "iga-synth-eval" if eval_scenes else f"iga-synth-seed{seed}"
+    name = ("iga-synth-eval" if eval_seed is None else f"iga-synth-eval-draw{eval_seed}") if eval_scenes else f"iga-synth-seed{seed}"
     write_dataset_json(out, splits, name=name, created_by="iga data synth", generator={"name": "iga data synth (pybullet TinyRenderer)", **args})
     written = [b for _, _, b in results if b >= 0]
     return {"path": str(out), "scenes": len(results), "written": len(written), "skipped": len(results) - len(written), "bytes_written": int(sum(written))}

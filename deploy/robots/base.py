@@ -23,9 +23,13 @@ class Waypoint:
     name: str  # pre_grasp | descend | close | lift | pre_push | push_start | push_end | retreat | open
     pose: tuple[float, ...] | None  # [x, y, z, rx, ry, rz], or None for a gripper-only step
     gripper: str | None = None  # "open" | "close" | None (no change)
+    width: float | None = None  # with "open": the opening between the finger pads, metres (None: fully open)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"name": self.name, "pose": None if self.pose is None else [round(x, 6) for x in self.pose], "gripper": self.gripper}
+        d = {"name": self.name, "pose": None if self.pose is None else [round(x, 6) for x in self.pose], "gripper": self.gripper}
+        if self.width is not None:
+            d["width"] = round(self.width, 6)
+        return d
 
 
 def tool_rotvec(yaw_deg: float) -> tuple[float, float, float]:
@@ -38,14 +42,16 @@ def tool_rotvec(yaw_deg: float) -> tuple[float, float, float]:
 
 
 def waypoints(action: dict[str, Any], approach: float = 0.10, lift: float = 0.15) -> list[Waypoint]:
-    """The motion for a 3-D action: pre-grasp, descend, close, lift; or a straight moveL push."""
+    """The motion for a 3-D action: open (to the action's `opening_m`), pre-grasp, descend, close, lift;
+    or a straight moveL push: down at the action's approach point (`start`), along the line to `end`.
+    The push's geometry (approach behind the object, contact, line) is the controller's: this only replays it."""
     if action.get("frame") != "base":
         raise ConfigError("a robot needs a 3-D action in the base frame (give --depth and --camera)")
     if action["primitive"] == "grasp":
         x, y, z = action["position"]
         r = tool_rotvec(action["angle_deg"])
         return [
-            Waypoint("open", None, "open"),
+            Waypoint("open", None, "open", action.get("opening_m")),
             Waypoint("pre_grasp", (x, y, z + approach, *r)),
             Waypoint("descend", (x, y, z, *r)),
             Waypoint("close", None, "close"),

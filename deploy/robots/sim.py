@@ -2,7 +2,7 @@
 
 A backend (the closed-loop PyBullet evaluation provides one) implements:
     move_linear(pose: [x, y, z, rx, ry, rz]) -> None     straight-line tool motion in the base frame
-    set_gripper(closed: bool) -> None
+    set_gripper(closed: bool, width: float | None = None) -> None   width: the opening when opening (None: fully)
 `SimRobot.execute` records what it sent, so an evaluation can log the executed path.
 """
 
@@ -17,7 +17,7 @@ from deploy.robots.base import Waypoint
 class SimBackend(Protocol):
     def move_linear(self, pose: Sequence[float]) -> None: ...
 
-    def set_gripper(self, closed: bool) -> None: ...
+    def set_gripper(self, closed: bool, width: float | None = None) -> None: ...
 
 
 class SimRobot:
@@ -28,7 +28,7 @@ class SimRobot:
     def execute(self, path: Sequence[Waypoint]) -> None:
         for w in path:
             if w.gripper is not None:
-                self.backend.set_gripper(w.gripper == "close")
+                self.backend.set_gripper(w.gripper == "close", w.width)
             if w.pose is not None:
                 self.backend.move_linear(list(w.pose))
             self.log.append(w.to_dict())
