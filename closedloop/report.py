@@ -108,6 +108,44 @@ def by_action(res: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def by_part(res: dict[str, Any]) -> str:
+    """Success per instructed part (handle, cap, rim, blades, body, ...) and method: a box-centre method
+    should fail where the part is not at the box centre, an affordance method should not."""
+    parts = sorted({r["part"] for r in res["results"]}, key=lambda p: (p == "body", p))
+    lines = ["| method | " + " | ".join(parts) + " | all but body |", "|---" * (len(parts) + 2) + "|"]
+    for m in res["methods"]:
+        rs = [r for r in res["results"] if r["method"] == m]
+        row = [m]
+        for part in parts:
+            ps = [r for r in rs if r["part"] == part]
+            row.append(cell(sum(r["success"] for r in ps), len(ps)))
+        nb = [r for r in rs if r["part"] != "body"]
+        row.append(cell(sum(r["success"] for r in nb), len(nb)))
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def ceiling_note(res: dict[str, Any]) -> str:
+    """affordance-gt against the box-centre rows: how much a perfect map is worth through this controller."""
+    if "affordance-gt" not in res["methods"]:
+        return ""
+    rs = res["results"]
+
+    def rate(m, pred):
+        sel = [r for r in rs if r["method"] == m and pred(r)]
+        return (sum(r["success"] for r in sel), len(sel))
+
+    out = ["**Ceiling:** `affordance-gt` acts on each task's ground-truth affordance map through the same planner, controller and "
+           "executor: what a perfect affordance model would reach here."]
+    for m in ("box-center-gt", "box-center-owl"):
+        if m in res["methods"]:
+            a, b = rate("affordance-gt", lambda r: r["part"] != "body"), rate(m, lambda r: r["part"] != "body")
+            if a[1] and b[1]:
+                out.append(f"On tasks whose instructed part is not the body: affordance-gt {cell(*a)}, {m} {cell(*b)} "
+                           f"({100 * (a[0] / a[1] - b[0] / b[1]):+.0f} points).")
+    return " ".join(out) + "\n"
+
+
 COLOURS = [(66, 133, 244), (219, 68, 55), (244, 180, 0), (15, 157, 88), (171, 71, 188), (0, 172, 193)]  # BGR-ish palette
 
 
@@ -304,6 +342,12 @@ def render(report: str | Path) -> Path:
     return out
 
 
+def _draw(res: dict[str, Any]) -> str:
+    from data.sim.synth import draw_name
+
+    return draw_name(res.get("eval_seed"))
+
+
 def write_report(res: dict[str, Any], report: Path, per: int = 2, extra: str = "") -> Path:
     report = Path(report)
     res = {**res, "strip_samples": per}  # so that `render` (after `iga eval --report`) draws the same strips
@@ -314,7 +358,8 @@ def write_report(res: dict[str, Any], report: Path, per: int = 2, extra: str = "
         "# Closed-loop evaluation in simulation",
         "",
         f"{len(res['results'])} tasks: methods {', '.join(res['methods'])}; scenes {', '.join(map(str, res['scenes']))} "
-        f"(1–3 seen models and phrasings, 4–6 held-out); {res['tasks_per_scene']} tasks per scene; seed {res['seed']}; "
+        f"(1–3 seen models and phrasings, 4–6 held-out) of {_draw(res)}; {res['tasks_per_scene']} tasks per scene; seed {res['seed']}; "
+        f"grasp rule `{res.get('grasp_rule') or 'paper'}`; gripper stroke {(res.get('gripper') or {}).get('stroke_m', 0.12) * 100:.1f} cm; "
         f"{res['workers']} worker(s); {res['wall_s']:.0f} s wall, "
         + (f"{res['tasks_per_s']} tasks/s" if res.get("tasks_per_s") else "no task run in this invocation")
         + f", median {res['median_task_s']} s per task"
@@ -333,9 +378,14 @@ def write_report(res: dict[str, Any], report: Path, per: int = 2, extra: str = "
         "(not GPT-4) names the target, and the robot acts at the centre of its box.",
         "",
         owl_note(res),
+        ceiling_note(res),
         "## By primitive",
         "",
         by_action(res),
+        "",
+        "## By instructed part",
+        "",
+        by_part(res),
         "",
         "![success per scene and method](success.png)",
         "",

@@ -1,5 +1,5 @@
 """iga control --bundle B --rgb IMG [--depth IMG --camera CAM.json] --instruction "..." [--scene SCENE.json]
-[--planner rules|llm:<model>] --out action.json [--overlay out.png] [--timing]
+[--planner rules|llm:<model>] [--grasp-rule map|paper] --out action.json [--overlay out.png] [--timing]
 
 Imports only numpy, onnxruntime, OpenCV and tokenizers (and iga_jax's numpy-only modules).
 Exit codes: 0 ok, 3 refused for safety (action.json says why), 8 bad bundle, 10 bad image,
@@ -33,7 +33,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--llm-timeout", type=float, default=30.0, help="seconds per LLM request")
     p.add_argument("--llm-retries", type=int, default=2, help="extra LLM attempts after a failure before falling back")
     p.add_argument("--llm-cache", default=None, help="directory of cached LLM replies (default $IGA_LLM_CACHE or ~/.cache/iga/llm)")
-    p.add_argument("--safety", default=None, help="safety JSON: workspace bounds, max depth, offsets (see deploy/default_safety.json)")
+    p.add_argument("--safety", default=None, help="safety JSON: workspace bounds, max depth, offsets, the gripper (see deploy/default_safety.json)")
+    p.add_argument("--grasp-rule", default="map", choices=["map", "paper"],
+                   help="how a 3-D grasp is placed (recorded in action.json as grasp_rule): map (default: the map's best point, the jaw "
+                        "axis across the part's local width on a height map from the depth, the opening that width needs plus a margin, "
+                        "refused when wider than the safety file's gripper stroke or when a finger would land on a taller neighbour; z from "
+                        "the part's local top) or paper (the paper's rule: the short side of the target's rotated box, z = h - "
+                        "grasp_z_offset_m, the gripper fully open). 2-D actions always use the rotated box")
     p.add_argument("--out", required=True, help="action.json to write (also written, with the reason, when refused)")
     p.add_argument("--overlay", default=None, help="PNG: affordance heatmap over the RGB with the grasp or push drawn")
     p.add_argument("--timing", action="store_true", help="print per-stage latency (ms) to stderr")
@@ -99,10 +105,12 @@ def run(args: argparse.Namespace) -> int:
     t_load = (time.perf_counter() - t0) * 1e3
     bundle_info = {"path": str(args.bundle), "step": perception.card.get("step"), "text": perception.text_kind}
     try:
-        result = control(perception, rgb, instruction, depth=depth, camera=camera, scene=scene, planner=planner, safety=safety)
+        result = control(perception, rgb, instruction, depth=depth, camera=camera, scene=scene, planner=planner, safety=safety,
+                         grasp_rule=args.grasp_rule)
     except SafetyRefusal as e:
         _write(args.out, {"format": "iga-action", "version": 1, "refused": True, "reason": str(e), "exit_code": e.exit_code,
-                          "instruction": instruction, "action": None, "bundle": bundle_info, "safety": safety.to_dict()})
+                          "instruction": instruction, "action": None, "bundle": bundle_info, "safety": safety.to_dict(),
+                          "grasp_rule": args.grasp_rule})
         raise
     aff = result.pop("_affordance")
     result["timings_ms"] = {"inputs": round(t_inputs, 3), "bundle_load": round(t_load, 3), **result["timings_ms"]}

@@ -286,14 +286,38 @@ class HeightMap:
         return out
 
 
-def base_points(depth_m: np.ndarray, K: Intrinsics, T_base_camera: np.ndarray, max_depth: float) -> tuple[np.ndarray, np.ndarray]:
-    """Base-frame points [N, 3] of the valid depth pixels, and their flat pixel indices [N]."""
-    z = np.asarray(depth_m, np.float64)
-    flat = np.flatnonzero(np.isfinite(z) & (z > 0) & (z <= max_depth))
-    v, u = np.divmod(flat, z.shape[1])
-    zz = z.reshape(-1)[flat]
-    pc = np.stack([(u - K.cx) * zz / K.fx, (v - K.cy) * zz / K.fy, zz], 1)
-    return pc @ T_base_camera[:3, :3].T + T_base_camera[:3, 3], flat
+def base_points(depth_m: np.ndarray, K: Intrinsics, T_base_camera: np.ndarray, max_depth: float, around=None) -> tuple[np.ndarray, np.ndarray]:
+    """Base-frame points [N, 3] of the valid depth pixels, and their flat pixel indices [N].
+
+    around = (base point [3], half): only the pixels whose rays can reach the box of +-half (and
+    +-0.5 m in z) around the point, the image crop a height map of that box needs.
+    """
+    z = np.asarray(depth_m)
+    h, w = z.shape
+    u0, u1, v0, v1 = 0, w, 0, h
+    if around is not None:
+        c, half = np.asarray(around[0], np.float64), float(around[1])
+        corners = [c + [sx * half, sy * half, sz * 0.5] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]
+        R, t = T_base_camera[:3, :3], T_base_camera[:3, 3]
+        cam = np.array([R.T @ (q - t) for q in corners])
+        if (cam[:, 2] > 1e-3).all():
+            uv = np.stack([K.fx * cam[:, 0] / cam[:, 2] + K.cx, K.fy * cam[:, 1] / cam[:, 2] + K.cy], 1)
+            u0, v0 = (max(0, int(np.floor(x)) - 1) for x in uv.min(0))
+            u1, v1 = min(w, int(np.ceil(uv[:, 0].max())) + 2), min(h, int(np.ceil(uv[:, 1].max())) + 2)
+    crop = np.asarray(z[v0:v1, u0:u1], np.float32)
+    ok = np.isfinite(crop) & (crop > 0) & (crop <= max_depth)
+    vv, uu = np.nonzero(ok)
+    zz = crop[vv, uu]
+    uu, vv = uu + u0, vv + v0
+    x = (uu.astype(np.float32) - np.float32(K.cx)) * zz / np.float32(K.fx)
+    y = (vv.astype(np.float32) - np.float32(K.cy)) * zz / np.float32(K.fy)
+    # Component-wise rather than an [N,3] @ [3,3] matmul: BLAS threads on a busy machine made that
+    # the slowest step of the controller (measured: 0.2 s against a few ms).
+    R, t = T_base_camera[:3, :3], T_base_camera[:3, 3]
+    out = np.empty((zz.size, 3), np.float64)
+    for i in range(3):
+        out[:, i] = R[i, 0] * x + R[i, 1] * y + R[i, 2] * zz + t[i]
+    return out, vv.astype(np.int64) * w + uu
 
 
 def height_map(points: np.ndarray, centre_xy, *, res: float = HEIGHT_MAP_RES_M, half: float = HEIGHT_MAP_HALF_M) -> HeightMap:
@@ -479,6 +503,13 @@ def fit_jaws(hm: HeightMap, point_xy, z_tip: float, angle_deg: float, gripper, p
         # The table itself is no obstacle for fingertips held just above it.
         fit = JawFit(ang, z_tip, width, centre, opening, (tops[0], tops[1]), max(tops) < max(z_tip - GRASP_CLEARANCE_M, hm.ground + 0.001), "")
         if fit.ok:
+            # The palm sits finger_length above the fingertips and spans the fingers' travel: what
+            # stands taller between or beside the jaws (a bottle's cap over its shoulder) it would hit.
+            span = np.arange(-(gripper.stroke_m / 2 + gripper.finger_thickness_m), gripper.stroke_m / 2 + gripper.finger_thickness_m + step / 2, step)
+            A, C = np.meshgrid(span, np.arange(-half_w, half_w + step / 2, step))
+            palm_top = float(hm.sample(centre[None, :] + A.reshape(-1, 1) * d[None, :] + C.reshape(-1, 1) * n[None, :]).max())
+            if palm_top >= z_tip + gripper.finger_length_m - GRASP_CLEARANCE_M:
+                return dataclasses.replace(fit, ok=False, why=f"the palm would hit a surface {palm_top * 100:.1f} cm high")
             return dataclasses.replace(fit, why="clear")
         best = best or fit
     assert best is not None
@@ -497,10 +528,14 @@ def plan_map_grasp(hm: HeightMap, point_xy, part_top: float, gripper, *, z_offse
         fits = [fit_jaws(hm, point_xy, z_tip, -90.0 + 180.0 * k / angles, gripper, part_top, region_top) for k in range(angles)]
         good = [f for f in fits if f.ok]
         if good:
-            # Narrowest first; among near-equal widths the one whose fingers clear most.
-            w_min = min(f.width_m for f in good)
-            close = [f for f in good if f.width_m <= w_min + hm.res]
-            return min(close, key=lambda f: max(f.finger_top_m))
+            # The narrowest (measured to half a cell). Near the normal of a wall the width changes by
+            # less than that over a range of angles, so take the middle of that range (the mean of the
+            # axes, as doubled angles): the direction straight across the part.
+            q = min(round(f.width_m / (hm.res / 2)) for f in good)
+            narrow = [f for f in good if round(f.width_m / (hm.res / 2)) == q]
+            two = np.radians([2 * f.angle_deg for f in narrow])
+            mid = 0.5 * math.degrees(math.atan2(float(np.sin(two).sum()), float(np.cos(two).sum())))
+            return min(narrow, key=lambda f: (abs(normalize_angle(f.angle_deg - mid)), max(f.finger_top_m)))
         measured = [f for f in fits if f.width_m > 0]
         first_fail = first_fail or (min(measured, key=lambda f: f.width_m) if measured else fits[0])
         if z_tip <= floor:
@@ -530,7 +565,7 @@ def grasp_3d_map(
     if nvalid < min_valid:
         raise SafetyRefusal(f"only {nvalid} valid depth pixels around the grasp point ({u}, {v}); at least {min_valid} needed")
     p = to_base(T_base_camera, deproject(K, u, v, d))
-    pts, flat = base_points(depth_m, K, T_base_camera, max_depth)
+    pts, flat = base_points(depth_m, K, T_base_camera, max_depth, around=(p, HEIGHT_MAP_HALF_M))
     hm = height_map(pts, p[:2])
     in_region = np.asarray(region, bool).reshape(-1)[flat]
     rc = region_cells(hm, pts, in_region, np.asarray(aff, np.float64).reshape(-1)[flat])
@@ -566,25 +601,32 @@ PUSH_OFFSETS_M = (0.0, 0.01, -0.01, 0.02, -0.02)  # the line through the centre 
 PUSH_APPROACH_SEARCH_M = 0.04  # how far beyond the back edge a clear spot for the fingers is looked for
 
 
+PUSH_HEIGHT_STEP_M = 0.015  # neighbouring cells whose heights differ more belong to different objects
+
+
 def _blob(hm: HeightMap, xy, min_h: float) -> np.ndarray | None:
-    """The connected occupied cells (height > ground + min_h, seen cells) at `xy`, or the nearest within 1 cm."""
-    occ = (hm.known & (hm.height > hm.ground + min_h)).astype(np.uint8)
-    occ = cv2.morphologyEx(occ, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    """The object at `xy`: the cells reached from it through seen cells higher than ground + min_h,
+    each step changing height by less than PUSH_HEIGHT_STEP_M (a bottle beside a bowl stays apart,
+    a mug's handle stays with its body). The nearest such cell within 1.5 cm seeds it when the
+    point itself is low (a blade). None when nothing is there."""
+    occ = hm.known & (hm.height > hm.ground + min_h)
     r, c = (int(round(x)) for x in hm.cell(xy))
     n = occ.shape[0]
     if not (0 <= r < n and 0 <= c < n):
         return None
-    _, labels = cv2.connectedComponents(occ, connectivity=8)
-    lab = labels[r, c]
-    if lab == 0:  # the point itself is low (a blade): the nearest blob within 1 cm
-        rr, cc = np.nonzero(labels)
+    if not occ[r, c]:
+        rr, cc = np.nonzero(occ)
         if rr.size == 0:
             return None
         k = int(np.argmin((rr - r) ** 2 + (cc - c) ** 2))
-        if math.hypot(rr[k] - r, cc[k] - c) * hm.res > 0.01:
+        if math.hypot(rr[k] - r, cc[k] - c) * hm.res > 0.015:
             return None
-        lab = labels[rr[k], cc[k]]
-    return labels == lab
+        r, c = int(rr[k]), int(cc[k])
+    img = np.where(occ, hm.height, -10.0).astype(np.float32)
+    mask = np.zeros((n + 2, n + 2), np.uint8)
+    flags = 8 | (255 << 8) | cv2.FLOODFILL_MASK_ONLY
+    cv2.floodFill(img, mask, (c, r), 0, PUSH_HEIGHT_STEP_M, PUSH_HEIGHT_STEP_M, flags)
+    return mask[1:-1, 1:-1] > 0
 
 
 def _footprint_top(hm: HeightMap, centre: np.ndarray, d: np.ndarray, gripper) -> float:
@@ -611,29 +653,37 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
     d = np.asarray(direction_xy, np.float64)
     d = d / max(float(np.linalg.norm(d)), 1e-12)
     nrm = np.array([-d[1], d[0]])
-    blob = _blob(hm, point_xy, PUSH_OBJECT_MIN_M)
+    # A flat object (scissors 6 mm, a blade 3 mm) is an object above half its height.
+    h_pt = float(hm.sample(np.asarray(point_xy, np.float64)[None, :])[0]) - hm.ground
+    min_h = min(PUSH_OBJECT_MIN_M, max(0.0015, 0.5 * h_pt))
+    blob = _blob(hm, point_xy, min_h)
     if blob is None:
         c = np.asarray(point_xy, np.float64)
         blob = np.zeros(hm.height.shape, bool)
     else:
         rr, cc = np.nonzero(blob)
         c = hm.xy(float(rr.mean()), float(cc.mean()))
-    z = hm.ground + PUSH_HEIGHT_M
+    # Below half the object's height, so the closed fingers meet it rather than pass over it.
+    obj_h = float(hm.height[blob].max()) - hm.ground if blob.any() else PUSH_OBJECT_MIN_M
+    z = hm.ground + min(PUSH_HEIGHT_M, max(0.002, 0.5 * obj_h))
     step = hm.res / 2
     ts = np.arange(0.0, HEIGHT_MAP_HALF_M - 0.01, step)
     why = "no contact with the object on any line"
-    for off in PUSH_OFFSETS_M:
+    found = bool(blob.any())
+    for off in PUSH_OFFSETS_M if found else (0.0,):
         c_line = c + nrm * off
         on = _cells_at(hm, blob, c_line[None, :] - ts[:, None] * d[None, :])
-        if not on.any():
+        if found and not on.any():
             continue
-        back = float(ts[np.flatnonzero(on).max()]) + step / 2
+        # Nothing stands out of the table at the point (a flat object, or no depth relief): the
+        # contact is the affordance point itself.
+        back = float(ts[np.flatnonzero(on).max()]) + step / 2 if found else 0.0
         contact = c_line - d * back
         approach = None
         for t in np.arange(PUSH_CLEARANCE_M, PUSH_CLEARANCE_M + PUSH_APPROACH_SEARCH_M, step):
             cand = contact - d * t
             top = _footprint_top(hm, cand, d, gripper)
-            if top <= z + PUSH_OBJECT_MIN_M:
+            if top <= hm.ground + min_h:
                 approach = cand
                 break
         if approach is None:
@@ -645,6 +695,7 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
             "contact": [float(contact[0]), float(contact[1]), float(z)],
             "object_centre": [float(c[0]), float(c[1])],
             "line_offset_m": off,
+            "object_found": found,
             "end": [float(end[0]), float(end[1]), float(z)],
             "direction": [float(d[0]), float(d[1]), 0.0],
             "edge_behind_centre_m": round(back, 4),
@@ -670,7 +721,7 @@ def push_3d_planned(
     `plan_push` (approach behind the object, contact, the line through its centre)."""
     base = push_3d(start, end_hint, depth_m, K, T_base_camera, radius=radius, max_depth=max_depth, min_valid=min_valid, z_offset=0.0, length_m=length_m)
     p = np.asarray(base["start"], np.float64)
-    pts, _ = base_points(depth_m, K, T_base_camera, max_depth)
+    pts, _ = base_points(depth_m, K, T_base_camera, max_depth, around=(p, HEIGHT_MAP_HALF_M))
     plan = plan_push(height_map(pts, p[:2]), p[:2], base["direction"][:2], gripper, length_m=length_m)
     return {
         **base,
@@ -683,5 +734,6 @@ def push_3d_planned(
         "object_centre": plan["object_centre"],
         "edge_behind_centre_m": plan["edge_behind_centre_m"],
         "line_offset_m": plan["line_offset_m"],
+        "object_found": plan["object_found"],
         "ground_height_m": plan["ground_height_m"],
     }

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from deploy import geometry
 from deploy.safety import SafetyConfig, check_action
 from iga_jax.errors import SafetyRefusal
+from iga_jax.gripper import Gripper
 
 
 def rect_mask(theta_short_deg: float, short: float = 40, long: float = 120, size: int = 320) -> np.ndarray:
@@ -191,3 +192,123 @@ def test_fuzz_actions_are_finite_and_in_bounds(theta, short, long_, cu, cv, cam_
                 assert -90 <= a["angle_deg"] < 90
     except SafetyRefusal:
         pass
+
+
+# --- the map rule (geometry.plan_map_grasp) on constructed height maps --------------------------
+
+RES = geometry.HEIGHT_MAP_RES_M
+
+
+def _hm(fill):
+    """A 32 cm square height map centred on the origin; `fill(x, y) -> height` on cell centres."""
+    n = int(round(2 * geometry.HEIGHT_MAP_HALF_M / RES))
+    x0 = y0 = -geometry.HEIGHT_MAP_HALF_M
+    c = (np.arange(n) + 0.5) * RES
+    X, Y = np.meshgrid(x0 + c, y0 + c)
+    h = np.asarray(fill(X, Y), np.float64)
+    return geometry.HeightMap(x0, y0, RES, h, np.ones_like(h, bool), 0.0)
+
+
+def test_map_rule_ring_rim_jaws_radial_across_the_wall():
+    # A hollow ring (a rim): outer radius 6 cm, wall 1.2 cm, 5 cm tall, empty inside.
+    hm = _hm(lambda X, Y: np.where((np.hypot(X, Y) <= 0.06) & (np.hypot(X, Y) >= 0.048), 0.05, 0.0))
+    fit = geometry.plan_map_grasp(hm, (0.054, 0.0), 0.05, Gripper(), z_offset=0.02)
+    # By hand: at (5.4 cm, 0) the wall's local width is radial (the x axis), 1.2 cm; the opening is
+    # 1.2 + 2 x 1 cm margin = 3.2 cm; one finger lands inside the ring, one outside; z = 5 - 2 = 3 cm.
+    assert abs(fit.angle_deg) <= 5.0
+    assert fit.width_m == pytest.approx(0.012, abs=RES)
+    assert fit.opening_m == pytest.approx(fit.width_m + 0.02, abs=1e-9)
+    assert fit.z_tip == pytest.approx(0.03)
+    assert fit.centre_xy == pytest.approx([0.054, 0.0], abs=RES)
+    # The paper's rule would take the whole ring's box: 12 cm, wider than the 8.5 cm stroke.
+    across = geometry.fit_jaws(hm, (0.0, 0.054), 0.03, 90.0, Gripper())
+    assert across.ok  # the same wall reached from another side is the same 1.2 cm
+    assert not geometry.fit_jaws(hm, (0.054, 0.0), 0.03, 90.0, Gripper()).ok  # tangent: a long chord, not the wall
+
+
+def test_map_rule_thin_handle_beside_tall_body():
+    # A 6 x 6 cm body 10 cm tall at the origin; a handle bar 1.2 cm wide, 8 cm high, from x = 3 to 6.5 cm.
+    def fill(X, Y):
+        body = (np.abs(X) <= 0.03) & (np.abs(Y) <= 0.03)
+        handle = (X > 0.03) & (X <= 0.065) & (np.abs(Y) <= 0.006)
+        return np.where(body, 0.10, np.where(handle, 0.08, 0.0))
+
+    hm = _hm(fill)
+    fit = geometry.plan_map_grasp(hm, (0.0475, 0.0), 0.08, Gripper(), z_offset=0.02)
+    # By hand: across the bar (the y axis, -90 deg), 1.2 cm wide, opening 3.2 cm, z = 8 - 2 = 6 cm; the
+    # fingers (y = +-1.6 .. 2.8 cm, x = 3.75 .. 5.75 cm) land on the table, clear of the body (x <= 3 cm).
+    assert fit.angle_deg == pytest.approx(-90.0, abs=5.0)
+    assert fit.width_m == pytest.approx(0.012, abs=RES)
+    assert fit.opening_m == pytest.approx(0.032, abs=RES)
+    assert fit.z_tip == pytest.approx(0.06)
+    assert max(fit.finger_top_m) == 0.0
+    # Along the bar the run reaches through the body (taller than the fingertips): 9.5 cm, more than the
+    # stroke (the measure stops where no gripper could reach, past 8 cm).
+    along = geometry.fit_jaws(hm, (0.0475, 0.0), 0.06, 0.0, Gripper())
+    assert not along.ok and "stroke" in along.why and along.width_m > 0.08
+
+
+def test_map_rule_finger_on_a_taller_neighbour_is_avoided():
+    # A 2 cm wide bar 4 cm high along x, and a 12 cm tall box 1 cm beside it on +y.
+    def fill(X, Y):
+        bar = (np.abs(Y) <= 0.01) & (np.abs(X) <= 0.06)
+        wall = (Y >= 0.02) & (Y <= 0.05) & (np.abs(X) <= 0.1)
+        return np.where(bar, 0.04, np.where(wall, 0.12, 0.0))
+
+    hm = _hm(fill)
+    across = geometry.fit_jaws(hm, (0.0, 0.0), 0.02, 90.0, Gripper())
+    # By hand: opening 2 + 2 x 1 cm = 4 cm puts the +y finger at y = 2 .. 3.2 cm, on the 12 cm box; the
+    # 0.7 and 0.4 cm margins put it at 1.7 / 1.4 cm .. +1.2 cm: still on the box. So across is refused...
+    assert not across.ok and max(across.finger_top_m) == pytest.approx(0.12)
+    # ... and the rule takes the one direction left, along the bar (12 cm > stroke), or refuses.
+    with pytest.raises(SafetyRefusal, match="stroke"):
+        geometry.plan_map_grasp(hm, (0.0, 0.0), 0.04, Gripper(), z_offset=0.02)
+
+
+def test_map_rule_part_wider_than_the_stroke_is_refused_with_the_reason():
+    # A 10 x 10 cm box 5 cm high (a lid): narrowest 10 cm, the stroke 8.5 cm.
+    hm = _hm(lambda X, Y: np.where((np.abs(X) <= 0.05) & (np.abs(Y) <= 0.05), 0.05, 0.0))
+    with pytest.raises(SafetyRefusal, match=r"10\.\d cm wide.*8\.5 cm"):
+        geometry.plan_map_grasp(hm, (0.0, 0.0), 0.05, Gripper(), z_offset=0.02)
+    # A wider gripper closes on it: 10 cm + 2 cm margins <= 14 cm.
+    fit = geometry.plan_map_grasp(hm, (0.0, 0.0), 0.05, Gripper(stroke_m=0.14), z_offset=0.02)
+    assert fit.width_m == pytest.approx(0.10, abs=RES) and fit.opening_m == pytest.approx(0.12, abs=RES)
+
+
+@pytest.mark.parametrize("tilt", [30.0, -50.0])
+def test_map_rule_tilted_bar_jaws_across_its_width(tilt):
+    # A bar 2 cm wide, 12 cm long, 3 cm high, its long axis at `tilt` deg about z.
+    t = math.radians(tilt)
+    along = lambda X, Y: X * math.cos(t) + Y * math.sin(t)  # noqa: E731
+    across = lambda X, Y: -X * math.sin(t) + Y * math.cos(t)  # noqa: E731
+    hm = _hm(lambda X, Y: np.where((np.abs(along(X, Y)) <= 0.06) & (np.abs(across(X, Y)) <= 0.01), 0.03, 0.0))
+    fit = geometry.plan_map_grasp(hm, (0.0, 0.0), 0.03, Gripper(), z_offset=0.02)
+    # By hand: the jaw axis is the bar's normal, tilt + 90 deg (normalised), the width 2 cm (a grid
+    # sampled at 2.5 mm widens a tilted edge by up to a cell), z = 3 - 2 = 1 cm.
+    want = geometry.normalize_angle(tilt + 90.0)
+    assert abs(geometry.normalize_angle(fit.angle_deg - want)) <= 5.0
+    assert fit.width_m == pytest.approx(0.02, abs=1.5 * RES)
+    assert fit.z_tip == pytest.approx(0.01)
+
+
+def test_push_plan_starts_behind_the_object_through_its_centre():
+    # A 6 cm cylinder 8 cm high at (5, 2) cm; push along +x from a point off its centre.
+    hm = _hm(lambda X, Y: np.where(np.hypot(X - 0.05, Y - 0.02) <= 0.03, 0.08, 0.0))
+    plan = geometry.plan_push(hm, (0.06, 0.03), (1.0, 0.0), Gripper(), length_m=0.13)
+    # By hand: the line runs through the centre (y = 2 cm); the back edge is at x = 2 cm; the
+    # approach 1.5 cm behind it, at x = 0.5 cm; the end 13 cm further; 5 mm above the table.
+    assert plan["object_centre"] == pytest.approx([0.05, 0.02], abs=RES)
+    assert plan["contact"][:2] == pytest.approx([0.02, 0.02], abs=RES)
+    assert plan["approach"] == pytest.approx([0.005, 0.02, 0.005], abs=RES)
+    assert np.subtract(plan["end"], plan["approach"]) == pytest.approx([0.13, 0.0, 0.0], abs=1e-9)
+
+
+def test_push_with_a_blocked_approach_is_refused():
+    # The same cylinder with a 10 cm tall box filling the space behind it (x in [-6, 1.9] cm).
+    def fill(X, Y):
+        cyl = np.hypot(X - 0.05, Y - 0.02) <= 0.03
+        wall = (X >= -0.06) & (X <= 0.019) & (np.abs(Y - 0.02) <= 0.08)
+        return np.where(cyl, 0.08, np.where(wall, 0.10, 0.0))
+
+    with pytest.raises(SafetyRefusal, match="blocked"):
+        geometry.plan_push(_hm(fill), (0.05, 0.02), (1.0, 0.0), Gripper(), length_m=0.13)

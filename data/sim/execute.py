@@ -87,7 +87,7 @@ class GripperBackend:
         g = self.gripper
         self.finger_half = (g.finger_thickness_m / 2, g.finger_width_m / 2, g.finger_length_m / 2)
         self.max_half_opening = g.stroke_m / 2
-        self.palm_half = (g.stroke_m / 2 + g.finger_thickness_m + 0.005, PALM_HALF_Y, PALM_HALF_Z)
+        self.palm_half = (g.stroke_m / 2 + g.finger_thickness_m, PALM_HALF_Y, PALM_HALF_Z)
         self.dt = float(scene.spec["time_step"])
         self.uid = self._build()
         self.cid = None
