@@ -34,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--llm-retries", type=int, default=2, help="extra LLM attempts after a failure before falling back")
     p.add_argument("--llm-cache", default=None, help="directory of cached LLM replies (default $IGA_LLM_CACHE or ~/.cache/iga/llm)")
     p.add_argument("--safety", default=None, help="safety JSON: workspace bounds, max depth, offsets, the gripper (see deploy/default_safety.json)")
-    p.add_argument("--grasp-rule", default="map", choices=["map", "paper"],
+    p.add_argument("--grasp-rule", default="map", choices=["map", "paper"],  # deploy.controller.DEFAULT_GRASP_RULE
                    help="how a 3-D grasp is placed (recorded in action.json as grasp_rule): map (default: the map's best point, the jaw "
                         "axis across the part's local width on a height map from the depth, the opening that width needs plus a margin, "
                         "refused when wider than the safety file's gripper stroke or when a finger would land on a taller neighbour; z from "

@@ -32,7 +32,7 @@ COMPONENT_THRESHOLD = 0.5  # without detections, the target is the region >= thi
 #   map    geometry.grasp_3d_map: the peak's local width on a height map, the opening it needs
 #          (refused above the stroke), both fingers' landing spots clear, z from the part's local top
 GRASP_RULES = ("map", "paper")
-DEFAULT_GRASP_RULE = "map"
+DEFAULT_GRASP_RULE = "map"  # what `iga control` and `iga eval sim` use (measured better: docs/BENCHMARKS.md)
 
 
 class Timer:
@@ -92,7 +92,7 @@ def control(
     scene: Sequence[SceneObject] = (),
     planner: Any = None,
     safety: SafetyConfig | None = None,
-    grasp_rule: str = DEFAULT_GRASP_RULE,
+    grasp_rule: str = "paper",  # library callers keep the paper's rule unless they ask; the CLIs pass DEFAULT_GRASP_RULE
 ) -> dict[str, Any]:
     """Run the whole perception-to-action path; see the module docstring."""
     if grasp_rule not in GRASP_RULES:

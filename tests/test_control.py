@@ -95,11 +95,13 @@ def test_2d_grasp_with_overlay_and_timings(table_bundle, frame, tmp_path):
 
 
 def test_3d_grasp_in_base_frame_z_is_h_minus_2cm(table_bundle, frame, tmp_path):
-    r = control(table_bundle, frame, tmp_path / "a.json", "--scene", frame["scene"], three_d=True)
+    r = control(table_bundle, frame, tmp_path / "a.json", "--scene", frame["scene"], "--grasp-rule", "paper", three_d=True)
     assert r.returncode == 0, r.stderr
     a = json.loads((tmp_path / "a.json").read_text())
     act = a["action"]
     assert a["mode"] == "3d" and act["frame"] == "base" and act["units"] == "m"
+    # The paper's rule, recorded as such; it opens the gripper fully (the safety file's 85 mm stroke).
+    assert a["grasp_rule"] == "paper" and act["rule"] == "paper" and act["opening_m"] == pytest.approx(0.085)
     # Flat depth 0.70 m under a camera 0.75 m up: the surface is at h = 0.05 m, so z = 0.03 m.
     assert act["surface_height"] == pytest.approx(0.05, abs=1e-6)
     assert act["position"][2] == pytest.approx(act["surface_height"] - 0.02, abs=1e-12)
@@ -110,6 +112,17 @@ def test_3d_grasp_in_base_frame_z_is_h_minus_2cm(table_bundle, frame, tmp_path):
     # Base x/y by hand from the pixel: x = (u - cx) z / fx, y = -(v - cy) z / fy.
     assert act["position"][0] == pytest.approx((u - W / 2) * 0.70 / 150.0, abs=1e-3)
     assert act["position"][1] == pytest.approx(-(v - H / 2) * 0.70 / 150.0, abs=1e-3)
+
+
+def test_3d_map_rule_refuses_a_flat_frame_and_says_why(table_bundle, frame, tmp_path):
+    # The frame's depth is one flat plane: nothing stands above the table for the fingers to close on.
+    # The default rule (map) measures that from the depth and refuses; the rule is in action.json.
+    r = control(table_bundle, frame, tmp_path / "a.json", "--scene", frame["scene"], three_d=True)
+    assert "rises above the fingertips" in one_line_error(r, 3)
+    a = json.loads((tmp_path / "a.json").read_text())
+    assert a["refused"] and a["grasp_rule"] == "map" and "rises above" in a["reason"]
+    r = control(table_bundle, frame, tmp_path / "b.json", "--grasp-rule", "nope", three_d=True)
+    assert r.returncode == 2 and "--grasp-rule" in r.stderr
 
 
 def test_scene_target_follows_the_instruction(minilm_bundle, frame, tmp_path):
@@ -142,6 +155,10 @@ def test_push_left_in_2d_and_3d(minilm_bundle, frame, tmp_path):
     d = np.asarray(act["direction"])
     assert np.linalg.norm(d) == pytest.approx(1.0) and d == pytest.approx([-1.0, 0.0, 0.0], abs=1e-9)  # image -u = base -x here
     assert np.linalg.norm(np.subtract(act["end"], act["start"])) == pytest.approx(0.13)
+    # The push the robot replays: down at the approach (the flat frame has no object standing out, so
+    # the contact is the affordance point and the approach 1.5 cm behind it), then the 13 cm line.
+    assert act["start"] == act["approach"] and not act["object_found"]
+    assert np.subtract(act["contact"], act["approach"]) == pytest.approx([-0.015, 0.0, 0.0], abs=1e-9)
 
 
 def test_llm_planner_fallback_is_logged_in_the_action(minilm_bundle, frame, tmp_path):
@@ -237,7 +254,8 @@ def test_intrinsics_that_do_not_match_the_image(table_bundle, frame, tmp_path):
 def test_target_outside_the_workspace_is_refused_with_exit_3(table_bundle, frame, tmp_path):
     safety = tmp_path / "safety.json"
     safety.write_text(json.dumps({"workspace": {"x": [0.5, 0.9], "y": [-0.2, 0.2], "z": [0.0, 0.3]}}))
-    r = control(table_bundle, frame, tmp_path / "a.json", "--safety", str(safety), three_d=True)
+    # The paper rule: the flat test frame has nothing the map rule could close on (refused earlier).
+    r = control(table_bundle, frame, tmp_path / "a.json", "--safety", str(safety), "--grasp-rule", "paper", three_d=True)
     assert "outside the workspace" in one_line_error(r, 3)
     a = json.loads((tmp_path / "a.json").read_text())
     assert a["refused"] is True and a["action"] is None and "outside the workspace" in a["reason"]
@@ -259,7 +277,7 @@ try:
 except SystemExit as e:
     assert e.code == 0, e.code
 rc = main(["control", "--bundle", {str(table_bundle)!r}, "--rgb", {frame["rgb"]!r}, "--instruction", {GRASP!r},
-           "--out", {str(tmp_path / "a.json")!r}, "--depth", {frame["depth"]!r}, "--camera", {frame["camera"]!r}])
+           "--out", {str(tmp_path / "a.json")!r}, "--depth", {frame["depth"]!r}, "--camera", {frame["camera"]!r}, "--grasp-rule", "paper"])
 assert rc == 0, rc
 """
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
@@ -269,10 +287,11 @@ assert rc == 0, rc
 
 
 def test_ur5_dry_run_prints_the_waypoints(table_bundle, frame, tmp_path):
-    r = control(table_bundle, frame, tmp_path / "a.json", "--robot", "ur5", "--dry-run", three_d=True)
+    r = control(table_bundle, frame, tmp_path / "a.json", "--robot", "ur5", "--dry-run", "--grasp-rule", "paper", three_d=True)
     assert r.returncode == 0, r.stderr
     lines = [json.loads(x) for x in r.stdout.splitlines() if x.startswith('{"robot"')]
     assert [x["name"] for x in lines] == ["open", "pre_grasp", "descend", "close", "lift"]
+    assert lines[0]["width"] == pytest.approx(0.085)  # the opening the grasp asked for (the paper rule: fully open)
     a = json.loads((tmp_path / "a.json").read_text())
     assert lines[2]["pose"][:3] == pytest.approx(a["action"]["position"], abs=1e-6)
     assert a["waypoints"][1]["pose"][2] == pytest.approx(a["action"]["position"][2] + 0.10, abs=1e-6)

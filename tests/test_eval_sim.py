@@ -26,9 +26,11 @@ def test_closed_loop_box_center_gt(tmp_path):
         assert isinstance(t["success"], bool) and t["reason"]
         assert t["timings_s"]["total"] > 0
         assert t["executed"] is not None and t["primitive"] == t["action"]  # the planner read both instructions right
-        # The executed action is what the judge saw: a push runs 5 mm above the table; a grasp carries the controller's point.
+        # The executed action is the controller's: a push goes down at its approach point behind the object
+        # and runs 5 mm above the table (the table's height is measured from the depth, here z = 0).
         if t["action"] == "push":
-            assert abs(t["executed"]["start"][2] - 0.005) < 1e-9 and t["metrics"]["touched"]
+            ex = t["executed"]
+            assert ex["start"] == ex["approach"] and abs(ex["start"][2] - 0.005) < 1e-4 and t["metrics"]["touched"]
     k = sum(t["success"] for t in res["results"])
     md = (rep / "report.md").read_text()
     assert f"{k}/2 ({50 * k:.0f}%)" in md and "Wilson" in md
@@ -101,3 +103,40 @@ def test_offline_eval_still_parses():
     assert r.returncode == 0 and "--run" in r.stdout and "eval sim" in r.stdout
     r = iga("eval", "sim", "--help")
     assert r.returncode == 0 and "--bundle-noaug" in r.stdout and "--workers" in r.stdout
+
+
+def test_affordance_gt_grasps_the_handle_where_the_box_centre_misses(tmp_path):
+    """Scene 1, task t00: "pour water from the kettle" (the handle). The ground-truth map puts the
+    grasp on the handle (map rule: across the bar, the opening it needs); the box centre is the
+    kettle's middle, where no grasp closes on the handle."""
+    rep = tmp_path / "rep"
+    r = iga("eval", "sim", "--scenes", "1", "--tasks", "1", "--workers", "1", "--methods", "affordance-gt,box-center-gt",
+            "--report", str(rep), timeout=600)
+    assert r.returncode == 0, r.stderr
+    res = json.loads((rep / "results.json").read_text())
+    by = {t["method"]: t for t in res["results"]}
+    gt, box = by["affordance-gt"], by["box-center-gt"]
+    assert gt["task_id"] == box["task_id"] == "t00" and gt["part"] == "handle"
+    assert gt["success"], gt["reason"]
+    assert "handle" in gt["metrics"]["first_contact_parts"]
+    assert not box["success"]
+    # The grasp that ran is the map rule's: its opening, recorded in the executed action, fits the stroke.
+    assert gt["executed"]["rule"] == "map" and gt["executed"]["opening_m"] <= 0.085 and res["grasp_rule"] == "map"
+    md = (rep / "report.md").read_text()
+    assert "Ceiling" in md and "By instructed part" in md and "the six paper scenes" in md
+
+
+def test_eval_data_of_another_draw_is_refused(tmp_path):
+    data = tmp_path / "draw3"
+    r = iga("data", "synth", "--eval-scenes", "--eval-seed", "3", "--out", str(data), "--size", "160x120", "--tasks", "2", "--workers", "1",
+            timeout=600)
+    assert r.returncode == 0, r.stderr
+    scene = json.loads((data / "scenes" / "eval-1" / "scene.json").read_text())
+    assert scene["source"]["eval_seed"] == 3
+    r = _sim(tmp_path / "a", "--methods", "affordance-gt", "--eval-data", str(data))
+    assert r.returncode == 2 and "fresh draw --eval-seed 3" in r.stderr and "Traceback" not in r.stderr
+    r = _sim(tmp_path / "b", "--methods", "affordance-gt", "--eval-data", str(data), "--eval-seed", "3", "--tasks", "1")
+    assert r.returncode == 0, r.stderr
+    res = json.loads((tmp_path / "b" / "results.json").read_text())
+    assert res["eval_seed"] == 3 and len(res["results"]) == 1
+    assert "fresh draw --eval-seed 3" in (tmp_path / "b" / "report.md").read_text()
