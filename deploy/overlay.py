@@ -35,7 +35,9 @@ def render(rgb: np.ndarray, aff: np.ndarray, result: dict[str, Any]) -> np.ndarr
         cv2.circle(out, _pt(p), thick + 2, (0, 0, 255), -1, cv2.LINE_AA)
     else:
         cv2.arrowedLine(out, _pt(g["start"]), _pt(g["end"]), (0, 255, 255), thick + 1, cv2.LINE_AA, tipLength=0.2)
-        cv2.circle(out, _pt(g["start"]), thick + 2, (0, 0, 255), -1, cv2.LINE_AA)
+        cv2.circle(out, _pt(g["start"]), thick + 2, (0, 0, 255), -1, cv2.LINE_AA)  # where the fingers come down
+        if "contact" in g:  # where they are expected to meet the object
+            cv2.circle(out, _pt(g["contact"]), thick + 2, (255, 255, 255), max(1, thick // 2), cv2.LINE_AA)
     label = f"{result['action']['primitive']} | {result['instruction'][:60]}"
     scale = min(max(min(h, w) / 800.0, 0.3), 1.0)
     org = (4, int(8 + 22 * scale))

@@ -78,6 +78,22 @@ def test_sim_robot_drives_its_backend_in_order():
     assert len(robot.log) == 5
 
 
+def test_grasp_opening_reaches_the_backend():
+    calls = []
+
+    class Backend:
+        def move_linear(self, pose):
+            calls.append("move")
+
+        def set_gripper(self, closed, width=None):
+            calls.append(("grip", closed, width))
+
+    path = waypoints({**GRASP, "opening_m": 0.032})
+    assert path[0].name == "open" and path[0].width == 0.032 and path[0].to_dict()["width"] == 0.032
+    SimRobot(Backend()).execute(path)
+    assert calls[0] == ("grip", False, 0.032) and ("grip", True, None) in calls
+
+
 def test_files_camera_replays_frames_in_order(tmp_path):
     cam = {"width": 64, "height": 48, "fx": 50.0, "fy": 50.0, "cx": 32.0, "cy": 24.0, "depth_scale": 0.001,
            "T_base_camera": np.eye(4).tolist()}

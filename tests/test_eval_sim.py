@@ -25,10 +25,13 @@ def test_closed_loop_box_center_gt(tmp_path):
         assert t["method"] == "box-center-gt" and t["scene"] == 1 and t["seed"] == 0
         assert isinstance(t["success"], bool) and t["reason"]
         assert t["timings_s"]["total"] > 0
-        assert t["executed"] is not None and t["primitive"] == t["action"]  # the planner read both instructions right
+        # The planner read both instructions right; the controller acted, or refused with its reason (the
+        # map rule refuses a grasp at the kettle's box centre: no jaw direction closes on the handle there).
+        assert t["executed"] is not None or t["reason"].startswith("refused: no grasp")
+        assert t.get("primitive", t["action"]) == t["action"]
         # The executed action is the controller's: a push goes down at its approach point behind the object
         # and runs 5 mm above the table (the table's height is measured from the depth, here z = 0).
-        if t["action"] == "push":
+        if t["action"] == "push" and t["executed"] is not None:
             ex = t["executed"]
             assert ex["start"] == ex["approach"] and abs(ex["start"][2] - 0.005) < 1e-4 and t["metrics"]["touched"]
     k = sum(t["success"] for t in res["results"])

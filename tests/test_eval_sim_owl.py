@@ -105,6 +105,7 @@ def test_box_center_owl_acts_at_the_detected_box_centre(detector, monkeypatch):
 
     monkeypatch.setattr(detector, "raw", raw)
     m = BoxCenterOwl("unused", detector=detector)
+    m.grasp_rule = "paper"  # the frame's depth is one flat plane: the map rule finds nothing to close on
     res = m.act(_obs("pick up the mug"))
     assert queries == ["a photo of a mug"]  # queried with the planner's target's category
     act = res["action"]
@@ -126,7 +127,9 @@ def test_below_threshold_takes_the_best_box_and_says_so(detector, monkeypatch):
         return logits, 1 / (1 + np.exp(-logits)), boxes
 
     monkeypatch.setattr(detector, "raw", raw)
-    res = BoxCenterOwl("unused", detector=detector).act(_obs("pick up the bowl"))
+    m = BoxCenterOwl("unused", detector=detector)
+    m.grasp_rule = "paper"  # a flat frame (see above)
+    res = m.act(_obs("pick up the bowl"))
     info = res["_method"]["box"]
     assert info["box"] == [0, 0, 41, 31] and not info["above_threshold"] and info["n_above"] == 0
     assert info["score"] < 0.1 and info["threshold"] == 0.1

@@ -11,8 +11,10 @@ from tests.conftest import iga
 
 pytest.importorskip("pybullet")
 
-from data.sim import eval_scene  # noqa: E402
-from data.sim import grammar  # noqa: E402
+from data.sim import (
+    eval_scene,  # noqa: E402
+    grammar,  # noqa: E402
+)
 from data.sim.synth import EVAL_SEEDS, EVAL_TARGETS  # noqa: E402
 
 

@@ -28,7 +28,9 @@ class SimRobot:
     def execute(self, path: Sequence[Waypoint]) -> None:
         for w in path:
             if w.gripper is not None:
-                self.backend.set_gripper(w.gripper == "close", w.width)
+                closed = w.gripper == "close"
+                # A backend without widths (set_gripper(closed)) still works for fully open / closed.
+                self.backend.set_gripper(closed) if w.width is None else self.backend.set_gripper(closed, w.width)
             if w.pose is not None:
                 self.backend.move_linear(list(w.pose))
             self.log.append(w.to_dict())
