@@ -169,17 +169,28 @@ def test_fuzz_actions_are_finite_and_in_bounds(theta, short, long_, cu, cv, cam_
         ys, xs = np.nonzero(mask)
         peak = (int(xs[len(xs) // 2]), int(ys[len(ys) // 2]))
         common = dict(radius=3, max_depth=_ws.max_depth_m, min_valid=_ws.min_valid_depth_pixels)
-        for three_d in (True, False):
-            if push:
-                a = (geometry.push_3d(peak, end, depth, K, T, z_offset=0.02, length_m=0.13, **common) if three_d
-                     else geometry.push_2d(peak, end, 0.13, 400.0))
-            else:
-                a = geometry.grasp_3d(box, peak, depth, K, T, z_offset=0.02, **common) if three_d else geometry.grasp_2d(box, peak, 400.0)
+        aff = mask.astype(np.float32)
+        for three_d in (True, False, "map"):
+            try:
+                if push and three_d == "map":
+                    a = geometry.push_3d_planned(peak, end, depth, K, T, Gripper(), length_m=0.13, **common)
+                elif push:
+                    a = (geometry.push_3d(peak, end, depth, K, T, z_offset=0.02, length_m=0.13, **common) if three_d
+                         else geometry.push_2d(peak, end, 0.13, 400.0))
+                elif three_d == "map":
+                    a = geometry.grasp_3d_map(aff, mask.astype(bool), peak, depth, K, T, Gripper(), z_offset=0.02, **common)
+                else:
+                    a = geometry.grasp_3d(box, peak, depth, K, T, z_offset=0.02, **common) if three_d else geometry.grasp_2d(box, peak, 400.0)
+            except SafetyRefusal:
+                continue
             try:
                 check_action(a, _ws, (w, h))
             except SafetyRefusal:
                 continue
-            values = [v for k in ("position", "start", "end", "direction") if k in a for v in a[k]]
+            values = [v for k in ("position", "start", "end", "direction", "approach", "contact") if k in a for v in a[k]]
+            values += [a[k] for k in ("opening_m", "width_m") if k in a]
+            if "opening_m" in a and a.get("rule") == "map":
+                assert 0 < a["opening_m"] <= Gripper().stroke_m  # never a grasp that cannot close
             values += [a[k] for k in ("angle_deg", "length") if k in a]
             assert all(math.isfinite(v) for v in values)
             pts = [a["position"]] if a["primitive"] == "grasp" else [a["start"], a["end"]]
