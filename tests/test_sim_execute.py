@@ -102,3 +102,24 @@ def test_judge_push_thresholds():
     # 3 cm closer to the goal but only 3 cm of motion, off-axis: the "closer" rule decides.
     assert ex.judge_push(g, c, [0, 0, 0], up, [0.03, 0.0, 0], up, goal, goal).success
     assert not ex.judge_push(g, c, [0, 0, 0], up, [-0.03, 0.0, 0], up, goal, goal).success
+
+
+def test_sim_gripper_is_the_robots_gripper_and_opens_to_the_commanded_width(scene1):
+    """The simulated fingers and stroke come from iga_jax.gripper.Gripper (the safety file's section)."""
+    from iga_jax.gripper import Gripper
+
+    _, spec = scene1
+    live = reload_scene(spec)
+    try:
+        g = Gripper(stroke_m=0.06, finger_thickness_m=0.01, finger_width_m=0.018, finger_length_m=0.05)
+        b = ex.GripperBackend(live, gripper=g)
+        lo, hi = (np.asarray(v) for v in live.p.getAABB(b.uid, 0))
+        assert hi - lo == pytest.approx([0.01, 0.018, 0.05], abs=1e-3)  # the finger pad, unrotated at creation
+        b.set_gripper(False, 0.03)  # before the first move the fingers take their state at once
+        assert [live.p.getJointState(b.uid, j)[0] for j in (0, 1)] == pytest.approx([0.015, 0.015])
+        b.set_gripper(False, 0.5)  # never past the stroke
+        assert [live.p.getJointState(b.uid, j)[0] for j in (0, 1)] == pytest.approx([0.03, 0.03])
+        b.set_gripper(False)  # no width: fully open
+        assert live.p.getJointState(b.uid, 0)[0] == pytest.approx(0.03)
+    finally:
+        live.close()
