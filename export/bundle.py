@@ -253,7 +253,7 @@ def build_bundle(
             p.name: bundle_fmt.file_entry(p) for p in sorted(tmp.iterdir()) if p.is_file() and not p.name.startswith(".")
         }
         bundle_fmt.check_consistency(card, where=f"export of {run}")
-        io.atomic_write_json(tmp / bundle_fmt.CARD, card)
+        io.atomic_write_json(tmp / bundle_fmt.CARD, card := bundle_fmt.seal_card(card))
         advance("card")
         if bar is not None:
             bar.close()

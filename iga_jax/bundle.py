@@ -2,7 +2,8 @@
 
     BUNDLE/
       model_card.json     format/version, encoders, preprocessing, I/O names and shapes, opset,
-                          training config, eval metrics, and the sha256 + size of every file below
+                          training config, eval metrics, and the sha256 + size of every file below;
+                          sealed by `card_sha256`, the sha256 of its own canonical JSON (`seal_card`)
       decoder.onnx        IGANet decoder (jax2onnx), symbolic batch "B"
       vision.onnx         OWL-ViT dense-map tower (torch.onnx.export), pixels -> [B, h, w, Dv]
       text.onnx + tokenizer.json     MiniLM sentence embedding (text kind "onnx"), or
@@ -11,10 +12,16 @@
 The card is the single source of truth on the robot: the controller takes every size,
 constant and tensor name from it, never from defaults of its own, and refuses the bundle when a
 file's hash differs or when the parts do not fit together (`check_bundle`). numpy + json only.
+
+The card hashes every file, and `card_sha256` hashes the card itself (like the feature cache's
+`manifest_sha256`), so a flipped byte anywhere in the bundle, a recorded metric included, is
+refused. The file must also be byte for byte the JSON that `seal_card` + io.atomic_write_json
+write: a byte edit that leaves the parsed content equal (`1e-05` -> `1E-05`) is refused too.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -27,6 +34,49 @@ FORMAT = "iga-bundle"
 VERSION = 1
 CARD = "model_card.json"
 TEXT_KINDS = ("onnx", "table")
+SEAL_FIELD = "card_sha256"
+
+
+def card_digest(card: dict[str, Any]) -> str:
+    """sha256 of a card's canonical JSON (sorted keys, no spaces) without its own `card_sha256`."""
+    body = {k: v for k, v in card.items() if k != SEAL_FIELD}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def seal_card(card: dict[str, Any]) -> dict[str, Any]:
+    """The card with `card_sha256` set (last, so the file reads top-down); write it as it is returned."""
+    body = {k: v for k, v in card.items() if k != SEAL_FIELD}
+    return {**body, SEAL_FIELD: card_digest(body)}
+
+
+def _written_form(card: dict[str, Any]) -> str:
+    # What io.atomic_write_json writes; kept in step with it by tests/test_control.py's card tests.
+    return json.dumps(card, indent=2, sort_keys=False) + "\n"
+
+
+def check_seal(card: dict[str, Any], text: str, path: Path) -> None:
+    """Refuse a card whose content or bytes differ from what was sealed at export."""
+    found = card.get(SEAL_FIELD)
+    if found is None:
+        raise BundleError(f"{path}: {SEAL_FIELD}: missing; the card is unsealed (written by an older iga export): re-export the bundle")
+    digest = card_digest(card)
+    if found != digest:
+        changed = _first_difference(text, _written_form(card))
+        raise BundleError(
+            f"{path}: {SEAL_FIELD}: the card says {str(found)[:12]}…, its content hashes to {digest[:12]}…: "
+            f"model_card.json was altered after export{changed}; re-export the bundle"
+        )
+    if text != _written_form(card):
+        at = _first_difference(text, _written_form(card))
+        raise BundleError(f"{path}: the bytes differ from the sealed card's written form{at} (edited after export); re-export the bundle")
+
+
+def _first_difference(a: str, b: str) -> str:
+    """' (first difference at line L)' or '' (the content changed but the layout did not move)."""
+    for i, (x, y) in enumerate(zip(a, b, strict=False)):
+        if x != y:
+            return f" (first difference at line {a.count(chr(10), 0, i) + 1})"
+    return f" (first difference at line {a.count(chr(10)) + 1})" if len(a) != len(b) else ""
 
 
 def file_entry(path: str | os.PathLike) -> dict[str, Any]:
@@ -43,14 +93,16 @@ def read_card(bundle: str | os.PathLike) -> dict[str, Any]:
     if not path.exists():
         raise BundleError(f"{root} is not an iga bundle: it has no {CARD}")
     try:
-        card = json.loads(path.read_text())
+        text = path.read_bytes().decode()
+        card = json.loads(text)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise BundleError(f"{path}: not valid JSON ({e})") from None
+        raise BundleError(f"{path}: not valid JSON ({e}); the card was altered or truncated, re-export the bundle") from None
     if not isinstance(card, dict) or card.get("format") != FORMAT:
         found = card.get("format") if isinstance(card, dict) else type(card).__name__
         raise BundleError(f"{path}: format: expected {FORMAT!r}, found {found!r}")
     if card.get("version") != VERSION:
         raise BundleError(f"{path}: version: expected {VERSION}, found {card.get('version')!r} (re-export the bundle)")
+    check_seal(card, text, path)
     for key in ("files", "decoder", "vision", "text", "encoders"):
         if key not in card:
             raise BundleError(f"{path}: missing field {key!r}")

@@ -202,6 +202,14 @@ def test_bad_instruction(table_bundle, frame, tmp_path):
     assert "not in this bundle's table" in line and "nearest" in line and "pick up the handle of object 0 (v0)" in line
 
 
+def write_sealed(bundle, card):
+    """Write an edited card with a fresh seal, as a careless hand re-seal would."""
+    from iga_jax import bundle as bundle_fmt
+    from iga_jax import io
+
+    io.atomic_write_json(bundle / "model_card.json", bundle_fmt.seal_card(card))
+
+
 def test_tampered_and_mismatched_bundles(table_bundle, frame, tmp_path):
     b = tmp_path / "b"
     shutil.copytree(table_bundle, b)
@@ -213,7 +221,7 @@ def test_tampered_and_mismatched_bundles(table_bundle, frame, tmp_path):
     shutil.copytree(table_bundle, b)
     card = json.loads((b / "model_card.json").read_text())
     card["text"]["dim"] = 384
-    (b / "model_card.json").write_text(json.dumps(card))
+    write_sealed(b, card)  # a consistently re-sealed card: the deeper checks must still catch it
     assert "mismatched bundle" in one_line_error(control(b, frame, tmp_path / "a.json"), 8)
     (b / "instructions.npz").unlink()
     assert "missing" in one_line_error(control(b, frame, tmp_path / "a.json"), 8)
@@ -222,7 +230,7 @@ def test_tampered_and_mismatched_bundles(table_bundle, frame, tmp_path):
     shutil.copytree(table_bundle, b)
     card = json.loads((b / "model_card.json").read_text())
     card["vision"]["input_size"], card["vision"]["input_shape"] = 256, ["B", 3, 256, 256]
-    (b / "model_card.json").write_text(json.dumps(card))
+    write_sealed(b, card)  # a consistently re-sealed card: the deeper checks must still catch it
     assert "in the ONNX file" in one_line_error(control(b, frame, tmp_path / "a.json"), 8)
 
 

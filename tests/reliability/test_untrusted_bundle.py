@@ -56,8 +56,10 @@ def _rehash(b: Path, name: str) -> None:
     from iga_jax import io
 
     card = json.loads((b / "model_card.json").read_text())
+    from iga_jax.bundle import seal_card
+
     card["files"][name] = {"sha256": io.sha256_file(b / name), "bytes": (b / name).stat().st_size}
-    (b / "model_card.json").write_text(json.dumps(card))
+    io.atomic_write_json(b / "model_card.json", seal_card(card))  # re-sealed: only the ONNX checks can catch it
 
 
 def test_onnx_with_unexpected_io_is_refused(table_bundle, tmp_path, report):
@@ -96,7 +98,10 @@ def test_onnx_with_unexpected_io_is_refused(table_bundle, tmp_path, report):
     shutil.copytree(table_bundle, b)
     c = json.loads((b / "model_card.json").read_text())
     c["files"][dec]["sha256"] = "0" * 64
-    (b / "model_card.json").write_text(json.dumps(c))
+    from iga_jax import io
+    from iga_jax.bundle import seal_card
+
+    io.atomic_write_json(b / "model_card.json", seal_card(c))
     with pytest.raises(BundleError, match="sha256 mismatch"):
         _load(b)
     cases += 1
@@ -106,4 +111,49 @@ def test_onnx_with_unexpected_io_is_refused(table_bundle, tmp_path, report):
         "a card hash that does not match its file",
         trials=cases, ok=cases, lost="none: refused at load (BundleError naming the file and the tensor)",
         test="tests/reliability/test_untrusted_bundle.py::test_onnx_with_unexpected_io_is_refused",
+    ))
+
+
+def test_card_flipped_byte_refused_and_named(table_bundle, tmp_path, report):
+    """model_card.json seals itself (card_sha256): one flipped bit anywhere in it, a recorded metric
+    included, is refused with the card named; an unsealed card asks for a re-export."""
+    from iga_jax import bundle as bundle_fmt
+    from iga_jax import io
+
+    raw = (table_bundle / bundle_fmt.CARD).read_bytes()
+    bundle_fmt.check_bundle(table_bundle)  # the pristine card passes
+    rng = random.Random(16)
+    positions = list(range(len(raw))) if FULL else sorted(rng.sample(range(len(raw)), size(40, 0)))
+    b = tmp_path / "b"
+    shutil.copytree(table_bundle, b)
+    card_path = b / bundle_fmt.CARD
+    refused = named = 0
+    for pos in positions:
+        data = bytearray(raw)
+        data[pos] ^= 1 << rng.randrange(8)
+        card_path.write_bytes(bytes(data))
+        try:
+            bundle_fmt.check_bundle(b)
+        except BundleError as e:
+            refused += 1
+            named += bundle_fmt.CARD in str(e) and "\n" not in str(e)
+    # A recorded metric edited by hand and the file rewritten cleanly: the seal alone catches it.
+    card = json.loads(raw)
+    card["metrics"]["val"]["top1_hit"] = 1.0
+    io.atomic_write_json(card_path, card)
+    with pytest.raises(BundleError, match="card_sha256.*altered after export"):
+        bundle_fmt.check_bundle(b)
+    # An old, unsealed card: a clear re-export message.
+    io.atomic_write_json(card_path, {k: v for k, v in json.loads(raw).items() if k != "card_sha256"})
+    with pytest.raises(BundleError, match="unsealed.*re-export"):
+        bundle_fmt.check_bundle(b)
+    assert refused == named == len(positions), (refused, named, len(positions))
+    report.add(Row(
+        key="corruption-card", section="3",
+        fault_class="model_card.json corruption: one flipped bit at every byte of the card (random bit), a metric edited and "
+        "the file rewritten cleanly, the seal removed (an old card)",
+        trials=len(positions) + 2, ok=named + 2, lost="none used: refused at load, the card named (exit 8)",
+        test="tests/reliability/test_untrusted_bundle.py::test_card_flipped_byte_refused_and_named",
+        detail=f"card of {len(raw)} bytes; flips refused and named {named}/{len(positions)}; the edited metric refused by "
+        "card_sha256; the unsealed card refused with 're-export'",
     ))
