@@ -155,7 +155,7 @@ def control(
         else:
             action = geometry.push_2d((float(u), float(v)), end_hint, safety.push_length_m, safety.pixels_per_metre)
     timer.lap("action")
-    check_action(action, safety, (w, h))
+    check_action(action, safety, (w, h), target=target, intrinsics=camera.intrinsics if three_d else None)
     timer.lap("safety")
     timings = dict(timer.ms)
     timings["total"] = round(sum(timings.values()), 3)

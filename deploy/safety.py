@@ -10,13 +10,26 @@
       "push_length_m": 0.13,         fixed straight push length (the paper's 13 cm)
       "pixels_per_metre": 1000,      scale of 2-D actions (no depth or camera)
       "image_margin_px": 0,          2-D actions must stay this far inside the image
+      "max_target_area_m2": 0.02,    an affordance region (no scene masks) larger than this is refused
       "gripper": {"stroke_m": 0.085, ...}   the two-finger gripper (iga_jax/gripper.py: one definition
                                      that the grasp rule, this check and the simulator share)
     }
 
 Every field is optional; missing ones take the defaults below (deploy/default_safety.json is the
-same table, for copying). A refused action raises SafetyRefusal (exit code 3) with the reason;
-nothing non-finite ever leaves `check_action`.
+same table, for copying, with a note on every limit under "_limits": keys starting with "_" are
+ignored). A refused action raises SafetyRefusal (exit code 3) with the reason,
+and the reason names the limit it hit (the field of this file, and the file). The limits
+`check_action` enforces, in order:
+  finite           every number of the action (point, angle, length, direction, width) is finite
+  workspace        3-D points (grasp point, push start and end) inside the workspace box
+  image_margin_px  2-D points inside the image, this far from its border
+  gripper.stroke_m a grasp no wider than the gripper opens: `width_m` (3-D) or `width_m_estimate`
+                   (2-D, at pixels_per_metre); a wider object cannot be closed on
+  max_target_area_m2  when the target is the affordance map's connected region (no scene masks),
+                   its area (pixels times the metric pixel area at the action's depth, or at
+                   pixels_per_metre in 2-D) must not exceed this: a region that covers several
+                   objects means the map has no clear peak region, and its box is no one object
+Depth support (min_valid_depth_pixels) is enforced earlier, by the geometry (deploy/geometry.py).
 """
 
 from __future__ import annotations
@@ -33,6 +46,17 @@ from iga_jax.gripper import Gripper
 
 @dataclasses.dataclass(frozen=True)
 class SafetyConfig:
+    """The limits of the module docstring, one field each (metres, pixels, square metres).
+
+    workspace: base-frame box {x, y, z: (min, max)} every 3-D point must lie in.
+    max_depth_m / min_valid_depth_pixels / depth_window_px: depth readings farther than
+      max_depth_m are invalid; a point needs min_valid_depth_pixels valid ones in its window.
+    grasp_z_offset_m / push_z_offset_m / push_length_m: how actions are built (not limits).
+    pixels_per_metre: the scale of 2-D actions. image_margin_px: 2-D points stay this far inside.
+    max_target_area_m2: the largest affordance region (no scene masks) an action may target.
+    gripper: the two-finger gripper (iga_jax/gripper.py); a grasp wider than gripper.stroke_m is refused.
+    """
+
     workspace: dict[str, tuple[float, float]] = dataclasses.field(
         default_factory=lambda: {"x": (-1.0, 1.0), "y": (-1.0, 1.0), "z": (-0.05, 0.8)}
     )
@@ -44,6 +68,8 @@ class SafetyConfig:
     push_length_m: float = 0.13
     pixels_per_metre: float = 1000.0
     image_margin_px: int = 0
+    # About three 8 cm objects side by side: a map region that large marks several objects at once.
+    max_target_area_m2: float = 0.02
     gripper: Gripper = dataclasses.field(default_factory=Gripper)
     source: str = "built-in defaults"
 
@@ -66,6 +92,7 @@ def load_safety(path: str | Path | None) -> SafetyConfig:
     if not isinstance(raw, dict):
         raise ConfigError(f"safety config {p}: expected a JSON object")
     fields = {f.name for f in dataclasses.fields(SafetyConfig)} - {"source"}
+    raw = {k: v for k, v in raw.items() if not k.startswith("_")}  # "_doc", "_limits": notes for people
     unknown = set(raw) - fields
     if unknown:
         raise ConfigError(f"safety config {p}: unknown field(s) {sorted(unknown)} (known: {sorted(fields)})")
@@ -96,7 +123,7 @@ def load_safety(path: str | Path | None) -> SafetyConfig:
 
 def _finite(values: list[float], what: str) -> None:
     if not all(math.isfinite(float(x)) for x in values):
-        raise SafetyRefusal(f"the {what} is not finite ({values}); refusing to emit it")
+        raise SafetyRefusal(f"the {what} is not finite ({values}); refusing to emit it (limit: finite numbers only)")
 
 
 def _points(action: dict[str, Any]) -> list[tuple[str, list[float]]]:
@@ -105,11 +132,20 @@ def _points(action: dict[str, Any]) -> list[tuple[str, list[float]]]:
     return [("push start", action["start"]), ("push end", action["end"])]
 
 
-def check_action(action: dict[str, Any], cfg: SafetyConfig, image_size: tuple[int, int] | None = None) -> None:
-    """Refuse (SafetyRefusal, exit 3) a non-finite action or one outside its bounds.
+def check_action(
+    action: dict[str, Any],
+    cfg: SafetyConfig,
+    image_size: tuple[int, int] | None = None,
+    target: dict[str, Any] | None = None,
+    intrinsics: Any = None,
+) -> None:
+    """Refuse (SafetyRefusal, exit 3) an action that breaks a limit of the module docstring.
 
     3-D actions are checked against the workspace box; 2-D ones against the image (`image_size`
-    = (width, height)) less `image_margin_px`.
+    = (width, height)) less `image_margin_px`. Grasps are checked against the gripper's stroke.
+    `target` (the controller's target record: "source", "mask_area_px") and `intrinsics` (fx, fy
+    of the camera, for 3-D) let the target's area be checked; without them that check is skipped.
+    Reads only the action's own fields, never how they were computed.
     """
     for key in ("angle_deg", "length"):
         if key in action:
@@ -124,12 +160,57 @@ def check_action(action: dict[str, Any], cfg: SafetyConfig, image_size: tuple[in
                 if not lo <= x <= hi:
                     raise SafetyRefusal(
                         f"the {what} {[round(c, 4) for c in p]} is outside the workspace: {axis}={x:.4f} not in "
-                        f"[{lo}, {hi}] ({cfg.source})"
+                        f"[{lo}, {hi}] (limit workspace.{axis}, {cfg.source})"
                     )
         else:
             w, h = image_size
             m = cfg.image_margin_px
             if not (m <= p[0] <= w - 1 - m and m <= p[1] <= h - 1 - m):
                 raise SafetyRefusal(
-                    f"the {what} ({p[0]:.1f}, {p[1]:.1f}) px is outside the image {w}x{h} (margin {m} px)"
+                    f"the {what} ({p[0]:.1f}, {p[1]:.1f}) px is outside the image {w}x{h} "
+                    f"(limit image_margin_px = {m}, {cfg.source})"
                 )
+    if action["primitive"] == "grasp":
+        _check_width(action, cfg)
+    if target is not None:
+        _check_target_area(action, cfg, target, intrinsics)
+
+
+def _check_width(action: dict[str, Any], cfg: SafetyConfig) -> None:
+    key = "width_m" if action["frame"] == "base" else "width_m_estimate"
+    if key not in action:
+        raise SafetyRefusal(f"the grasp has no {key}: its opening cannot be checked against gripper.stroke_m; refusing it")
+    width = float(action[key])
+    _finite([width], "grasp width")
+    stroke = cfg.gripper.stroke_m
+    if width > stroke:
+        raise SafetyRefusal(
+            f"the grasp is {width:.4f} m wide ({key}), wider than the gripper opens: limit gripper.stroke_m = "
+            f"{stroke} m ({cfg.source})"
+        )
+
+
+def target_area_m2(action: dict[str, Any], cfg: SafetyConfig, target: dict[str, Any], intrinsics: Any = None) -> float | None:
+    """The target region's area in square metres, or None when the action carries no scale for it."""
+    n = float(target.get("mask_area_px", 0))
+    if action["frame"] == "base":
+        if intrinsics is None or "depth" not in action:
+            return None
+        d = float(action["depth"])
+        return n * (d / intrinsics.fx) * (d / intrinsics.fy)  # a pixel's footprint at depth d (pinhole)
+    return n / cfg.pixels_per_metre**2
+
+
+def _check_target_area(action: dict[str, Any], cfg: SafetyConfig, target: dict[str, Any], intrinsics: Any) -> None:
+    # A scene mask is one object by construction; only the map's own region can span several.
+    if target.get("source") != "affordance":
+        return
+    area = target_area_m2(action, cfg, target, intrinsics)
+    if area is None:
+        return
+    _finite([area], "target area")
+    if area > cfg.max_target_area_m2:
+        raise SafetyRefusal(
+            f"the target region is {area:.4f} m^2 ({int(target.get('mask_area_px', 0))} px), more than one object's worth: "
+            f"the affordance map has no clear peak region (limit max_target_area_m2 = {cfg.max_target_area_m2} m^2, {cfg.source})"
+        )

@@ -22,6 +22,16 @@ def frame(tmp_path_factory):
     return scene_files(tmp_path_factory.mktemp("frame"))
 
 
+@pytest.fixture(scope="module")
+def wide(tmp_path_factory):
+    """A safety file for a wide gripper. At this frame's camera (fx 150 px, 0.7 m) the blocks are 14 cm
+    wide and the untrained model's map is a broad blob, both beyond the default 85 mm stroke and
+    target area; the pipeline tests below use this, the gripper tests the defaults."""
+    p = tmp_path_factory.mktemp("safety") / "wide.json"
+    p.write_text(json.dumps({"gripper": {"stroke_m": 0.3}, "max_target_area_m2": 1.0}))
+    return str(p)
+
+
 def control(bundle, frame, out, *extra, instruction=GRASP, three_d=False, env=None):
     args = ["control", "--bundle", str(bundle), "--rgb", frame["rgb"], "--instruction", instruction, "--out", str(out), *extra]
     if three_d:
@@ -94,8 +104,8 @@ def test_2d_grasp_with_overlay_and_timings(table_bundle, frame, tmp_path):
     assert img.shape == (H, W, 3)
 
 
-def test_3d_grasp_in_base_frame_z_is_h_minus_2cm(table_bundle, frame, tmp_path):
-    r = control(table_bundle, frame, tmp_path / "a.json", "--scene", frame["scene"], three_d=True)
+def test_3d_grasp_in_base_frame_z_is_h_minus_2cm(table_bundle, frame, tmp_path, wide):
+    r = control(table_bundle, frame, tmp_path / "a.json", "--scene", frame["scene"], "--safety", wide, three_d=True)
     assert r.returncode == 0, r.stderr
     a = json.loads((tmp_path / "a.json").read_text())
     act = a["action"]
@@ -251,12 +261,71 @@ def test_target_outside_the_workspace_is_refused_with_exit_3(table_bundle, frame
     assert a["refused"] is True and a["action"] is None and "outside the workspace" in a["reason"]
 
 
+def test_grasp_wider_than_the_stroke_is_refused_naming_the_limit(table_bundle, frame, tmp_path, wide):
+    # The red block is 30 px = 14 cm across at this camera: an 85 mm gripper cannot close on it.
+    r = control(table_bundle, frame, tmp_path / "a.json", "--scene", frame["scene"], three_d=True)
+    line = one_line_error(r, 3)
+    assert "gripper.stroke_m = 0.085" in line and "width_m" in line
+    a = json.loads((tmp_path / "a.json").read_text())
+    assert a["refused"] is True and "gripper.stroke_m" in a["reason"]
+    # The same frame with a wider gripper in the safety file: accepted, its width under the new stroke.
+    r = control(table_bundle, frame, tmp_path / "b.json", "--scene", frame["scene"], "--safety", wide, three_d=True)
+    assert r.returncode == 0, r.stderr
+    assert 0.085 < json.loads((tmp_path / "b.json").read_text())["action"]["width_m"] <= 0.3
+
+
+def test_target_region_over_several_objects_is_refused(table_bundle, frame, tmp_path):
+    # No scene masks: the target is the map's connected region, far larger than one object here.
+    safety = tmp_path / "s.json"
+    safety.write_text(json.dumps({"gripper": {"stroke_m": 0.3}, "max_target_area_m2": 0.001}))
+    line = one_line_error(control(table_bundle, frame, tmp_path / "a.json", "--safety", str(safety), three_d=True), 3)
+    assert "max_target_area_m2 = 0.001" in line and "no clear peak region" in line
+
+
+def test_safety_limits_unit():
+    """check_action alone, on hand-made actions: each refusal names its limit; the area uses the depth."""
+    from deploy.geometry import Intrinsics
+    from deploy.safety import SafetyConfig, check_action, target_area_m2
+    from iga_jax.errors import SafetyRefusal
+
+    cfg = SafetyConfig()
+    grasp3 = {"primitive": "grasp", "frame": "base", "position": [0.0, 0.0, 0.1], "angle_deg": 0.0, "width_m": 0.08, "depth": 0.5}
+    check_action(grasp3, cfg)
+    for bad, needle in [({"width_m": 0.0851}, "gripper.stroke_m"), ({"width_m": float("nan")}, "not finite"),
+                        ({"position": [0.0, 0.0, 0.9]}, "workspace.z")]:
+        with pytest.raises(SafetyRefusal, match=needle):
+            check_action({**grasp3, **bad}, cfg)
+    grasp2 = {"primitive": "grasp", "frame": "image", "position": [10.0, 10.0], "angle_deg": 0.0, "width_px": 90.0, "width_m_estimate": 0.09}
+    with pytest.raises(SafetyRefusal, match="width_m_estimate.*gripper.stroke_m"):
+        check_action(grasp2, cfg, (100, 100))
+    K = Intrinsics(640, 480, 500.0, 500.0, 320.0, 240.0)
+    # 1 px at 0.5 m and f = 500 px is 1 mm square: 19990 px = 0.01999 m^2 is under the 0.02 limit, 20100 over.
+    target = {"source": "affordance", "mask_area_px": 19990}
+    assert target_area_m2(grasp3, cfg, target, K) == pytest.approx(0.01999)
+    check_action(grasp3, cfg, target=target, intrinsics=K)
+    with pytest.raises(SafetyRefusal, match="max_target_area_m2"):
+        check_action(grasp3, cfg, target={**target, "mask_area_px": 20100}, intrinsics=K)
+    check_action(grasp3, cfg, target={"source": "scene", "mask_area_px": 10**6}, intrinsics=K)  # one object's own mask
+
+
+def test_default_safety_file_documents_every_limit():
+    import dataclasses
+
+    from deploy.safety import SafetyConfig, load_safety
+
+    raw = json.loads((ROOT / "deploy" / "default_safety.json").read_text())
+    fields = {f.name for f in dataclasses.fields(SafetyConfig)} - {"source"}
+    assert set(raw["_limits"]) == fields and fields <= set(raw)
+    cfg = load_safety(ROOT / "deploy" / "default_safety.json")
+    assert dataclasses.replace(cfg, source="x") == dataclasses.replace(SafetyConfig(), source="x")
+
+
 # --- the robot side imports no training stack ---------------------------------------------------------
 
 HEAVY = ("jax", "flax", "torch", "tensorflow", "transformers", "optax", "orbax")
 
 
-def test_control_help_and_imports_without_jax(table_bundle, frame, tmp_path):
+def test_control_help_and_imports_without_jax(table_bundle, frame, tmp_path, wide):
     code = f"""
 import sys
 for m in {HEAVY!r}:
@@ -267,7 +336,7 @@ try:
 except SystemExit as e:
     assert e.code == 0, e.code
 rc = main(["control", "--bundle", {str(table_bundle)!r}, "--rgb", {frame["rgb"]!r}, "--instruction", {GRASP!r},
-           "--out", {str(tmp_path / "a.json")!r}, "--depth", {frame["depth"]!r}, "--camera", {frame["camera"]!r}])
+           "--out", {str(tmp_path / "a.json")!r}, "--depth", {frame["depth"]!r}, "--camera", {frame["camera"]!r}, "--safety", {wide!r}])
 assert rc == 0, rc
 """
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
@@ -276,8 +345,8 @@ assert rc == 0, rc
     assert json.loads((tmp_path / "a.json").read_text())["mode"] == "3d"
 
 
-def test_ur5_dry_run_prints_the_waypoints(table_bundle, frame, tmp_path):
-    r = control(table_bundle, frame, tmp_path / "a.json", "--robot", "ur5", "--dry-run", three_d=True)
+def test_ur5_dry_run_prints_the_waypoints(table_bundle, frame, tmp_path, wide):
+    r = control(table_bundle, frame, tmp_path / "a.json", "--robot", "ur5", "--dry-run", "--safety", wide, three_d=True)
     assert r.returncode == 0, r.stderr
     lines = [json.loads(x) for x in r.stdout.splitlines() if x.startswith('{"robot"')]
     assert [x["name"] for x in lines] == ["open", "pre_grasp", "descend", "close", "lift"]
@@ -289,7 +358,7 @@ def test_ur5_dry_run_prints_the_waypoints(table_bundle, frame, tmp_path):
     assert "3-D action" in one_line_error(r, 2)
 
 
-def test_serve_over_http(table_bundle, frame, tmp_path):
+def test_serve_over_http(table_bundle, frame, tmp_path, wide):
     import base64
     import urllib.error
     import urllib.request
@@ -297,7 +366,7 @@ def test_serve_over_http(table_bundle, frame, tmp_path):
     safety = tmp_path / "safety.json"
     safety.write_text(json.dumps({"workspace": {"x": [0.5, 0.9], "y": [-0.2, 0.2], "z": [0.0, 0.3]}}))
     proc = subprocess.Popen([sys.executable, "-m", "iga_jax.cli", "serve", "--bundle", str(table_bundle), "--camera", frame["camera"],
-                             "--port", "0"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             "--safety", wide, "--port", "0"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         url = json.loads(proc.stdout.readline())["listening"]
 
@@ -320,7 +389,13 @@ def test_serve_over_http(table_bundle, frame, tmp_path):
         code, e = post({"rgb_png": "!!", "instruction": GRASP})
         assert code == 422 and e["exit_code"] == 10
         with urllib.request.urlopen(f"{url}/v1/health", timeout=10) as r:
-            assert json.loads(r.read())["step"] == 10
+            h = json.loads(r.read())
+            assert h["step"] == 10 and r.headers["X-Request-Id"] == h["request_id"]
+        # Metrics count what happened: 4 model requests, 2 refused as bad input, latencies recorded.
+        with urllib.request.urlopen(f"{url}/v1/metrics", timeout=10) as r:
+            m = json.loads(r.read())
+        assert m["act_requests"] == 4 and m["refusals"]["bad_input"] == 2 and m["by_status"]["200"] >= 3
+        assert m["latency_ms"]["window"] == 4 and 0 < m["latency_ms"]["p50"] <= m["latency_ms"]["p99"] and m["in_flight"] == 0
     finally:
         proc.terminate()
         proc.wait(timeout=30)

@@ -47,7 +47,7 @@ def test_base_install_runs_the_controller_without_the_training_stack(light_pytho
     assert r.stdout.strip() == "[]", f"the base install pulled in {r.stdout}"
     cases = [
         (minilm_bundle, "push the red block to the left", ["--safety", str(_safety(tmp_path))]),
-        (table_bundle, "pick up the handle of object 0 (v0)", []),
+        (table_bundle, "pick up the handle of object 0 (v0)", ["--safety", str(_safety(tmp_path))]),
     ]
     for i, (bundle, instruction, extra) in enumerate(cases):
         out = tmp_path / f"action{i}.json"
@@ -67,7 +67,8 @@ def test_base_install_runs_the_controller_without_the_training_stack(light_pytho
 
 def _safety(d):
     p = d / "safety.json"
-    p.write_text(json.dumps({"workspace": {"x": [-0.5, 0.5], "y": [-0.5, 0.5], "z": [-0.05, 0.5]}}))
+    # A wide gripper: the frame's blocks are 14 cm across at its camera (tests/test_control.py `wide`).
+    p.write_text(json.dumps({"workspace": {"x": [-0.5, 0.5], "y": [-0.5, 0.5], "z": [-0.05, 0.5]}, "gripper": {"stroke_m": 0.3}}))
     return p
 
 
