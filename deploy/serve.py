@@ -217,6 +217,9 @@ class BoundedHTTPServer(HTTPServer):
     deadline of `read_timeout` seconds for each request to arrive (a reaper thread enforces it)."""
 
     daemon_threads = True
+    # socketserver's default listen backlog is 5: a burst of connections past it is reset by the
+    # kernel before the server sees it. 128 lets the accept loop answer each one (200 or 503).
+    request_queue_size = 128
 
     def __init__(self, addr, handler, *, max_connections: int, max_in_flight: int, read_timeout: float):
         self.max_connections, self.max_in_flight, self.read_timeout = max_connections, max_in_flight, read_timeout
@@ -349,6 +352,9 @@ def make_server(controller: Controller, host: str, port: int, *, token: str | No
 
         def parse_request(self):
             ok = super().parse_request()
+            if ok and self.request_version == "HTTP/0.9":
+                self.send_error(400, "HTTP/0.9 requests are not served")
+                return False
             given = self.headers.get("X-Request-Id", "") if ok else ""
             if _RID.fullmatch(given):
                 self.rid = _local.rid = given
@@ -375,6 +381,8 @@ def make_server(controller: Controller, host: str, port: int, *, token: str | No
         def send_error(self, code, message=None, explain=None):
             # http.server's own errors (a malformed request line, a request that timed out) as JSON too.
             self.close_connection = True
+            if self.request_version == "HTTP/0.9":  # unparsed request line: reply with headers all the same
+                self.request_version = "HTTP/1.0"
             self._send(code, {"error": f"{code} {message or ''}".strip(), "exit_code": 2})
 
         def _send(self, code: int, obj: dict, headers: dict[str, str] | None = None) -> None:
@@ -386,13 +394,14 @@ def make_server(controller: Controller, host: str, port: int, *, token: str | No
             self.send_header("Content-Length", str(len(data)))
             for k, v in (headers or {}).items():
                 self.send_header(k, v)
-            self.end_headers()
-            if self.command != "HEAD":
-                self.wfile.write(data)
+            # Counted and logged before the body goes out: once a client holds its reply, the log has it.
             ms = (time.perf_counter() - self._t0) * 1e3
             route = (self.path or "-").split("?")[0].rstrip("/")
             self.server.metrics.record(code, route, ms, self._refusal)
-            log.info("%s %s %s -> %d %.1f ms", self.address_string(), self.command, route, code, ms)
+            log.info("%s %s %s -> %d %.1f ms", self.address_string(), self.command or "-", route, code, ms)
+            self.end_headers()
+            if self.command != "HEAD":
+                self.wfile.write(data)
 
         def _authorised(self) -> bool:
             if token is None or check_token(self.headers.get("Authorization"), token):
@@ -441,23 +450,26 @@ def make_server(controller: Controller, host: str, port: int, *, token: str | No
                 retry = max(1, math.ceil(self.server.metrics.median_s() * self.server.max_in_flight))
                 return self._send(503, {"error": f"server busy: {self.server.max_in_flight} requests in flight; retry after {retry} s",
                                         "exit_code": 2}, {"Retry-After": str(retry)})
-            try:
-                try:
-                    req = json.loads(body)
-                except (json.JSONDecodeError, UnicodeDecodeError) as e:
-                    self._refusal = "bad_request"
-                    return self._send(400, {"error": f"request is not JSON ({e})", "exit_code": 2})
-                try:
-                    result = controller.act(req)
-                except SafetyRefusal as e:
-                    self._refusal = "safety"
-                    return self._send(409, {"refused": True, "error": str(e), "exit_code": e.exit_code})
-                except IgaError as e:
-                    self._refusal = "bad_input"
-                    return self._send(422, {"error": str(e), "exit_code": e.exit_code})
-                return self._send(200, result)
+            try:  # leave before replying: a client's next request must not find its own last one in flight
+                code, obj = self._act(body)
             finally:
                 self.server.leave()
+            self._send(code, obj)
+
+        def _act(self, body: bytes) -> tuple[int, dict]:
+            try:
+                req = json.loads(body)
+            except (json.JSONDecodeError, UnicodeDecodeError) as e:
+                self._refusal = "bad_request"
+                return 400, {"error": f"request is not JSON ({e})", "exit_code": 2}
+            try:
+                return 200, controller.act(req)
+            except SafetyRefusal as e:
+                self._refusal = "safety"
+                return 409, {"refused": True, "error": str(e), "exit_code": e.exit_code}
+            except IgaError as e:
+                self._refusal = "bad_input"
+                return 422, {"error": str(e), "exit_code": e.exit_code}
 
     return BoundedHTTPServer((host, port), Handler, max_connections=max_connections, max_in_flight=max_in_flight,
                              read_timeout=read_timeout)
