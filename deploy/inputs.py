@@ -225,9 +225,12 @@ def load_scene(path: str | Path, image_size: tuple[int, int]) -> list[SceneObjec
                 raise ImageError(f"{where}: mask {mp} is {m.shape[1]}x{m.shape[0]}, the image is {w}x{h}")
             mask = (m > 0).astype(np.uint8)
         elif "polygon" in o:
-            poly = np.asarray(o["polygon"], np.float64)
-            if poly.ndim != 2 or poly.shape[1] != 2 or len(poly) < 3:
-                raise ImageError(f"{where}: polygon: expected [[u, v], ...] with at least 3 points")
+            try:  # ragged or non-numeric points (found by tests/reliability/test_controller_fuzz.py)
+                poly = np.asarray(o["polygon"], np.float64)
+            except (ValueError, TypeError):
+                poly = np.zeros((0,))
+            if poly.ndim != 2 or poly.shape[1] != 2 or len(poly) < 3 or not np.isfinite(poly).all():
+                raise ImageError(f"{where}: polygon: expected [[u, v], ...] with at least 3 points of finite numbers")
             cv2.fillPoly(mask, [np.round(poly).astype(np.int32)], 1)
         else:
             mask[int(y0) : int(math.ceil(y1)), int(x0) : int(math.ceil(x1))] = 1

@@ -48,6 +48,18 @@ def _top_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _folded(e: IgaError) -> str:
+    """On a full disk, what the writer threads reported too (train/writers.py folds their tracebacks)."""
+    from iga_jax.errors import DiskFullError
+
+    writers = sys.modules.get("train.writers")
+    if writers is None or not isinstance(e, DiskFullError):
+        return ""
+    writers.DISK_FULL.set()  # from here on, a writer thread's failure is this error's echo
+    n = sum(writers.FOLDED.values())
+    return f" ({n} writer-thread reports of it folded: {dict(writers.FOLDED)})" if n else ""
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
@@ -68,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         args = module.parse(parser, rest) if hasattr(module, "parse") else parser.parse_args(rest)
         return int(module.run(args) or 0)
     except IgaError as e:
-        print(f"iga {name}: error: {e}", file=sys.stderr)
+        print(f"iga {name}: error: {e}{_folded(e)}", file=sys.stderr)
         return e.exit_code
     except KeyboardInterrupt:
         print(f"iga {name}: interrupted", file=sys.stderr)
@@ -80,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         if not io.is_disk_full(e):
             raise
         err = io.disk_full_error(e.filename or ".", "writing")
-        print(f"iga {name}: error: {err}", file=sys.stderr)
+        print(f"iga {name}: error: {err}{_folded(err)}", file=sys.stderr)
         return err.exit_code
 
 

@@ -36,6 +36,7 @@ import orbax.checkpoint as ocp
 
 from iga_jax import io
 from iga_jax.errors import CheckpointError, RunDirError
+from train import writers
 
 log = logging.getLogger(__name__)
 
@@ -98,6 +99,7 @@ class Checkpointer:
         self.directory = Path(directory).absolute()
         self.read_only = read_only
         self._unsealed: list[int] = []  # saved by this process, not yet sealed
+        writers.quiet_writer_threads()  # orbax's threads log their own tracebacks on a full disk
         with io.no_space_as_error(self.directory, "creating the checkpoint directory"):
             self.manager = ocp.CheckpointManager(
                 self.directory,

@@ -3,11 +3,22 @@
 On resume, rows logged after the restored checkpoint (by the process that was killed) are
 dropped from metrics.jsonl and purged from TensorBoard, so the log of a resumed run equals
 the log of an uninterrupted one.
+
+On a full disk, the writer threads of orbax (absl ERROR logs with tracebacks) and tensorboardX
+(a thread exception, then an atexit one) would each print their own traceback beside the CLI's
+one-line DiskFullError. `quiet_writer_threads` folds them: they are counted in `FOLDED`, not
+printed, and iga_jax/cli.py appends the count to its one line. Anything else they report is
+printed as before.
 """
 
 from __future__ import annotations
 
 import json
+import logging
+import sys
+import threading
+import traceback
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -15,6 +26,70 @@ import cv2
 import numpy as np
 
 from iga_jax import io
+
+FOLDED: Counter = Counter()  # writer-thread reports of a full disk, silenced: {"orbax": n, "tensorboardX": n}
+DISK_FULL = threading.Event()  # set once a full disk was seen; later writer-thread failures are its echoes
+_RESOURCE_EXHAUSTED = "RESOURCE_EXHAUSTED"  # tensorstore's (orbax's) wording for ENOSPC from its own threads
+_installed = False
+
+
+def _text_says_disk_full(text: str) -> bool:
+    return _RESOURCE_EXHAUSTED in text or io.is_disk_full(OSError(text))
+
+
+def _exc_says_disk_full(e: BaseException | None) -> bool:
+    if e is None:
+        return False
+    return io.is_disk_full(e) or _text_says_disk_full("".join(traceback.format_exception_only(type(e), e)))
+
+
+class _OrbaxDiskFull(logging.Filter):
+    """Drops orbax's error records that report (or follow) a full disk."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if "orbax" not in record.pathname or record.levelno < logging.WARNING:
+            return True
+        exc = record.exc_info[1] if record.exc_info else None
+        if _exc_says_disk_full(exc) or _text_says_disk_full(record.getMessage()):
+            DISK_FULL.set()
+        if not DISK_FULL.is_set():
+            return True
+        FOLDED["orbax"] += 1
+        return False
+
+
+def _from_tensorboardx(obj) -> bool:
+    return type(obj).__module__.startswith("tensorboardX") or getattr(obj, "__module__", "").startswith("tensorboardX")
+
+
+def quiet_writer_threads() -> None:
+    """Fold the writer threads' disk-full tracebacks (idempotent; see the module docstring)."""
+    global _installed
+    if _installed:
+        return
+    _installed = True
+    try:
+        import absl.logging  # noqa: F401 - absl must create its own "absl" logger before the filter goes on it
+    except ImportError:
+        pass
+    logging.getLogger("absl").addFilter(_OrbaxDiskFull())  # orbax logs through absl's logger
+    prev_thread_hook, prev_unraisable = threading.excepthook, sys.unraisablehook
+
+    def thread_hook(args):
+        if _from_tensorboardx(args.thread) and (_exc_says_disk_full(args.exc_value) or DISK_FULL.is_set()):
+            DISK_FULL.set()
+            FOLDED["tensorboardX"] += 1
+            return
+        prev_thread_hook(args)
+
+    def unraisable_hook(u):
+        # tensorboardX's atexit flush of a writer whose thread died on the full disk ("handle is closed").
+        if _from_tensorboardx(u.object) and (_exc_says_disk_full(u.exc_value) or DISK_FULL.is_set()):
+            FOLDED["tensorboardX"] += 1
+            return
+        prev_unraisable(u)
+
+    threading.excepthook, sys.unraisablehook = thread_hook, unraisable_hook
 
 
 def read_metrics(path: str | Path) -> list[dict[str, Any]]:
@@ -54,6 +129,7 @@ class MetricWriter:
         if tensorboard:
             from tensorboardX import SummaryWriter
 
+            quiet_writer_threads()
             kwargs = {"purge_step": resume_step + 1} if resume_step is not None else {}
             self.tb = SummaryWriter(str(Path(workdir) / "tb"), **kwargs)
 

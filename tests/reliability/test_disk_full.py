@@ -141,11 +141,12 @@ def test_training_on_a_full_disk_then_resume(small_cache, reference_run, tmpfs, 
     ballast = fill(fs, leave=16384)
     r = subprocess.run([*cmd, "--resume"], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == DiskFullError.exit_code, r.stderr[-3000:]
-    # orbax's and tensorboardX's writer threads log their own tracebacks too (absl logging, atexit);
-    # the CLI's verdict is the one `iga train: error:` line.
-    ours = [ln for ln in r.stderr.splitlines() if ln.startswith("iga train: error:")]
-    assert len(ours) == 1 and "disk full" in ours[0], r.stderr[-3000:]
-    last = ours[0]
+    # orbax's and tensorboardX's writer threads fail on the full disk too; their tracebacks are folded
+    # into the CLI's verdict (train/writers.py), so stderr is exactly the one `iga train: error:` line.
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("iga train: error: disk full"), r.stderr[-3000:]
+    assert "Traceback" not in r.stderr
+    last = lines[0]
     from train.checkpoint import check_seal
 
     assert check_seal(run / "checkpoints" / "4")
@@ -156,8 +157,9 @@ def test_training_on_a_full_disk_then_resume(small_cache, reference_run, tmpfs, 
     assert params_digest(run) == params_digest(reference_run)
     report.add(Row(
         key="disk-full-training", section="4",
-        fault_class="disk full during training (`iga train --resume` on a full tmpfs), then space freed and `--resume` again",
+        fault_class="disk full during training (`iga train --resume` on a full tmpfs), then space freed and `--resume` again; "
+        "stderr is exactly one line (orbax's and tensorboardX's writer-thread tracebacks folded into it)",
         trials=1, ok=1, lost="none (the final params and loss log equal an uninterrupted run's)",
         test="tests/reliability/test_disk_full.py::test_training_on_a_full_disk_then_resume",
-        detail=f"stderr's last line: {last[:120]}",
+        detail=f"stderr, its one line: {last[:300]}",
     ))
