@@ -90,22 +90,40 @@ _NOTES = """
   checkpoint or a bundle is detected by size or sha256 and named in the error, and the job
   refuses to start. Deleting a checkpoint's seal is the one exception by design: the step then
   looks like an interrupted save, and the resume goes back to the previous sealed step.
-  The cache manifest carries a hash of itself, so a flipped byte there is caught too.
+  The cache manifest carries a hash of itself (`manifest_sha256`), and so does a bundle's
+  `model_card.json` (`card_sha256`, over its canonical JSON, and the file must be byte for byte
+  what the export wrote), so a flipped byte there, a recorded metric included, is caught too;
+  a card from before the seal is refused with "re-export the bundle".
 - **Disk full**: a tmpfs of a few hundred kB (mounted by the test; skipped without root) fills
   up; the write fails with one `DiskFullError` line (exit 19) and the previous checkpoint and
   cache still verify. After space is freed, a resumed run ends equal to an uninterrupted one.
+  stderr is exactly that one line: orbax's and tensorboardX's writer-thread tracebacks about
+  the same full disk are folded into it (`train/writers.py` `quiet_writer_threads`, counted).
 - **Untrusted files**: no module in the package can load a pickle (AST scan), and an object
   array planted in a cache shard is refused without running its payload. A bundle file that
   differs from its hash in `model_card.json` is refused, and so is an ONNX file whose input
   names or fixed shapes differ from the card even when its hash was updated to match.
-- **Hostile controller inputs**: each hypothesis case combines several inputs (image, depth,
-  camera file, instruction, scene file), most of them hostile, so most cases end in a refusal;
-  every emitted action is re-checked here (finite, inside the workspace or image), apart from
-  deploy/safety.py.
+- **Hostile controller inputs**: in the mixed test each hypothesis case combines several inputs
+  (image, depth, camera file, instruction, scene file), most of them hostile, so most cases end
+  in a refusal. In the single-field test each case holds exactly one hostile field and keeps the
+  rest valid, so most cases reach the action geometry (counted by a spy around
+  deploy/geometry.py). Every emitted action is re-checked in the test, apart from
+  deploy/safety.py: finite numbers, inside the workspace (3-D) or image (2-D), grasp width <=
+  the gripper's stroke, grasp angle in [-90, 90), push length exactly the configured one and
+  horizontal.
 - **LLM endpoint**: the planner gives up within its configured timeout and retries, falls back
   to the rules planner and marks `fallback` (and its reason) in the result and in action.json.
 - **Determinism**: the same seeds give byte-identical caches and identical trained params and
   losses; the hashes are listed below.
+- **`iga serve`** (127.0.0.1 only): the stdlib http.server, kept on purpose: one request is
+  one model step under a lock (tens of ms to seconds), so the server's own overhead is noise
+  next to it and the robot PC needs no extra dependency. What it lacked is bounded now: a
+  total read deadline per request (`--read-timeout`, enforced by a reaper thread, so a client
+  trickling bytes is dropped too), one thread per connection up to `--max-connections` (past
+  it an immediate 503 from the accept loop), `--max-in-flight` model requests (past it 503 +
+  Retry-After), a request id in every reply and log line, `GET /v1/metrics`, and a bearer token
+  (`--token-file`, hmac.compare_digest) that a non-loopback `--host` requires. Latencies are
+  measured, never asserted (shared machine); RSS and counts are asserted.
 """
 
 
@@ -118,25 +136,31 @@ EXPECTED = {
     "corruption-cache": "3: feature cache corruption",
     "corruption-checkpoint": "3: checkpoint corruption",
     "corruption-bundle": "3: export bundle corruption (needs the bundle, issue 6)",
+    "corruption-card": "3: model_card.json flipped bytes (card_sha256)",
     "disk-full-cache": "4: disk full, cache",
     "disk-full-checkpoint": "4: disk full, checkpoint save",
     "disk-full-training": "4: disk full, training then resume",
     "controller-fuzz": "5: hostile controller inputs (needs `iga control`, issue 6)",
+    "controller-fuzz-single": "5: one hostile controller field per case",
     "llm-endpoint": "6: misbehaving LLM endpoint (needs the LLM planner, issue 6)",
     "untrusted-pickle-scan": "7: no pickle in the package",
     "untrusted-pickle-cache": "7: pickle planted in a cache",
     "untrusted-bundle-io": "7: tampered bundle, ONNX with unexpected I/O (needs the bundle, issue 6)",
     "determinism": "8: same seeds, same artefacts",
+    "serve-load": "9: iga serve under load",
+    "serve-saturation": "9: iga serve saturation",
+    "serve-starvation": "9: iga serve starvation by stalled clients",
+    "serve-auth": "9: iga serve bearer token",
 }
 
 _GAPS = """
 ## Known gaps
 
-- `model_card.json` of a bundle is the root of its hashes but carries no hash of its own: a
-  flipped byte in a field that no check reads (e.g. a recorded metric) goes unnoticed. The
-  cache manifest has `manifest_sha256` for this; the bundle card should get the same.
-- On a full disk the CLI's verdict is one `DiskFullError` line, but orbax's and tensorboardX's
-  writer threads also log their own tracebacks to stderr (absl logging, an atexit handler).
+- A tensorboardX writer thread that fails on the full disk after the CLI has printed its line
+  is silenced (it is an echo of that error) but no longer counted in the line.
+- `iga serve`: a stalled client holds a connection slot until its read deadline; with every
+  slot held, real clients get an immediate 503 + Retry-After and are served once the deadline
+  frees the slots (row 9, starvation), not at once.
 """
 
 

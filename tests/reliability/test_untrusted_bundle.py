@@ -48,7 +48,7 @@ def test_bundle_corruption_refused_and_named(table_bundle, tmp_path, report):
         trials=len(trials), ok=named, lost="none used: the controller refused to load the bundle every time",
         test="tests/reliability/test_untrusted_bundle.py::test_bundle_corruption_refused_and_named",
         detail=f"{len(files)} files ({', '.join(files)}); the file named in the error {named}/{len(trials)}. "
-        "model_card.json itself carries no hash of its own (see the gaps below)",
+        "model_card.json itself is sealed by card_sha256 (its own row)",
     ))
 
 
