@@ -435,6 +435,9 @@ def hostile_scene(draw):
     return _finite_json({"objects": objs})
 
 
+# The words each safety refusal names its limit by (deploy/safety.py, deploy/geometry.py).
+LIMITS = ("gripper.stroke_m", "max_target_area_m2", "workspace", "image_margin_px", "valid depth pixels", "not finite",
+          "no direction", "zero everywhere", "parallel to the base z")
 FIELDS = {"rgb": hostile_rgb, "depth": hostile_depth, "camera": hostile_camera, "instruction": hostile_instruction, "scene": hostile_scene}
 
 
@@ -483,6 +486,8 @@ def test_single_hostile_field(minilm_bundle, tmp_path, report, monkeypatch):
             stats["refused"] += 1
             stats[f"refused: {type(e).__name__}"] += 1
             stats["reached, refused"] += reached["n"] > before
+            if type(e).__name__ == "SafetyRefusal":
+                stats[f"limit: {next((k for k in LIMITS if k in str(e)), 'other')}"] += 1
             return
         except Exception:  # noqa: BLE001 - this is what the test counts
             stats["crash"] += 1
@@ -506,6 +511,7 @@ def test_single_hostile_field(minilm_bundle, tmp_path, report, monkeypatch):
     fields = ", ".join(f"{k.split(' ')[1]} {v}" for k, v in sorted(stats.items()) if k.startswith("field "))
     kinds = ", ".join(f"{k.split(': ')[1]} {v}" for k, v in sorted(stats.items()) if k.startswith("refused: "))
     acts = ", ".join(f"{k[7:]} {v}" for k, v in sorted(stats.items()) if k.startswith("action "))
+    limits = ", ".join(f"{k[7:]} {v}" for k, v in sorted(stats.items()) if k.startswith("limit: "))
     report.add(Row(
         key="controller-fuzz-single", section="5",
         fault_class="one hostile controller field per case, the rest valid (hypothesis): image (malformed, black, noise, shifted...), "
@@ -515,5 +521,6 @@ def test_single_hostile_field(minilm_bundle, tmp_path, report, monkeypatch):
         f"push length exact, angle in [-90, 90)): {len(violations)}",
         test="tests/reliability/test_controller_fuzz.py::test_single_hostile_field",
         detail=f"reached the action geometry {stats['reached']}/{stats['cases']} (refused after it {stats['reached, refused']}); "
-        f"actions {stats['action']} ({acts}), every one re-checked; refusals {stats['refused']}: {kinds}; cases per field: {fields}",
+        f"actions {stats['action']} ({acts}), every one re-checked; refusals {stats['refused']}: {kinds}; safety refusals by the "
+        f"limit named: {limits}; cases per field: {fields}",
     ))

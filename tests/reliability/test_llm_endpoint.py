@@ -101,7 +101,11 @@ def test_controller_survives_a_misbehaving_llm(table_bundle, server, tmp_path, r
     rgb = inputs.load_rgb(frame["rgb"])
     depth = inputs.load_depth(frame["depth"], cam.depth_scale)
     scene = inputs.load_scene(frame["scene"], (rgb.shape[1], rgb.shape[0]))
-    safety = SafetyConfig()
+    from iga_jax.gripper import Gripper
+
+    # A wide gripper: this frame's blocks are 14 cm across at its camera and the tiny model's map is a
+    # broad blob; the planner's fallback, not the gripper, is under test here (tests/test_control.py `wide`).
+    safety = SafetyConfig(gripper=Gripper(stroke_m=0.3), max_target_area_m2=1.0)
     # The longest a planner may take: every attempt timing out, plus the backoff between them.
     budget = (RETRIES + 1) * TIMEOUT + sum(min(0.2 * 2**a, 2.0) for a in range(RETRIES)) + 1.0
     outcomes: dict[str, list[str]] = {m: [] for m in MODES}
