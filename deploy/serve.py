@@ -323,7 +323,9 @@ def _reject_busy(sock: socket.socket, retry_after: int) -> None:
         sock.sendall(head + body)
     except OSError:
         pass
-    log.info("rid=%s 503 connections full", rid)
+    _local.rid = rid
+    log.info("503 connections full")
+    _local.rid = "-"
 
 
 def make_server(controller: Controller, host: str, port: int, *, token: str | None = None, max_in_flight: int = 4,
@@ -338,7 +340,9 @@ def make_server(controller: Controller, host: str, port: int, *, token: str | No
 
     class Handler(BaseHTTPRequestHandler):
         server: BoundedHTTPServer
-        timeout = read_timeout  # per socket operation; the server's reaper enforces the total
+        # Per socket operation, a backstop: the server's reaper drops a request at its total deadline
+        # (read_timeout after accept) first, and counts it; this also bounds a stalled reply write.
+        timeout = read_timeout + 1.0
         rid = "-"
         path = ""
         command = None

@@ -126,21 +126,26 @@ def test_serve_under_load(table_bundle, payload, tmp_path, report):
                 errors.append(f"{code}: {str(body)[:200]}")
 
     # Every client's request queues for the model here (in flight up to the client count): 0 busy replies.
+    def concurrently(n: int) -> None:
+        """`n` requests from `clients` threads at once (the last ones take the remainder)."""
+        share = [n // clients + (i < n % clients) for i in range(clients)]
+        threads = [threading.Thread(target=lambda k=k: [one() for _ in range(k)]) for k in share]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=600)
+        assert not any(t.is_alive() for t in threads), "a client hung"
+
     with serve(table_bundle, tmp_path, "--max-in-flight", str(clients)) as srv:
-        for _ in range(warm):
-            one()
+        # The first requests come from as many threads as the rest, so the baseline RSS already holds
+        # what concurrency costs once (a malloc arena per thread); growth after it would be a leak.
+        concurrently(warm)
         rss_warm = srv.rss_kb()
         t0 = time.perf_counter()
-        workers = [threading.Thread(target=lambda: [one() for _ in range(per_client)]) for _ in range(clients)]
-        for w in workers:
-            w.start()
-        for w in workers:
-            w.join(timeout=600)
+        concurrently(clients * per_client)
         wall = time.perf_counter() - t0
-        assert not any(w.is_alive() for w in workers), "a client hung"
         concurrent_lat = lat[warm:]
-        while len(lat) + len(errors) < total:
-            one()
+        concurrently(max(total - len(lat) - len(errors), 0))
         rss_end = srv.rss_kb()
         code, _, m = request(srv.port, "GET", "/v1/metrics")
     assert errors == [], errors[:5]
@@ -152,8 +157,8 @@ def test_serve_under_load(table_bundle, payload, tmp_path, report):
     assert sum(f"rid={r} " in "\n".join(logged) for r in list(rids)[:50]) == min(50, len(rids))
     report.add(Row(
         key="serve-load", section="9",
-        fault_class=f"serve under load: {clients} concurrent clients x {per_client} requests of POST /v1/act (tiny bundle, 2-D, "
-        f"--threads 1), then requests up to {total} in all",
+        fault_class=f"serve under load: {warm} requests from {clients} threads (RSS baseline), {clients} concurrent clients x "
+        f"{per_client} requests of POST /v1/act (tiny bundle, 2-D, --threads 1), then up to {total} in all",
         trials=total, ok=total - len(errors), lost=f"errors 0; RSS after {total} requests {rss_end / 1024:.1f} MiB vs "
         f"{rss_warm / 1024:.1f} MiB after {warm} ({100 * (rss_end / rss_warm - 1):+.1f}%)",
         test="tests/reliability/test_serve.py::test_serve_under_load",
@@ -177,15 +182,18 @@ def test_serve_saturation(table_bundle, payload, tmp_path, report):
     stop = threading.Event()
     go = threading.Barrier(clients + 1)
 
+    rounds = size(3, 25)
+
     def client() -> None:
         go.wait(timeout=60)
-        try:
-            code, h, _ = request(srv.port, "POST", "/v1/act", payload, timeout=120)
-            with lock:
-                results.append((code, h))
-        except (OSError, http.client.HTTPException) as e:
-            with lock:
-                failures.append(f"{type(e).__name__}: {e}")
+        for _ in range(rounds):  # back to back, ignoring Retry-After: the pressure lasts
+            try:
+                code, h, _ = request(srv.port, "POST", "/v1/act", payload, timeout=120)
+                with lock:
+                    results.append((code, h))
+            except (OSError, http.client.HTTPException) as e:
+                with lock:
+                    failures.append(f"{type(e).__name__}: {e}")
 
     def poll_health() -> None:
         deadline = time.monotonic() + 300
@@ -220,9 +228,9 @@ def test_serve_saturation(table_bundle, payload, tmp_path, report):
     within = sum(t <= 1.0 for _, t in health)
     report.add(Row(
         key="serve-saturation", section="9",
-        fault_class=f"serve saturation: {clients} clients POST /v1/act at once against --max-in-flight {in_flight}, "
-        "GET /v1/health polled every 50 ms throughout",
-        trials=clients, ok=len(results),
+        fault_class=f"serve saturation: {clients} clients POST /v1/act at once, {rounds} requests each back to back, against "
+        f"--max-in-flight {in_flight}; GET /v1/health polled every 50 ms throughout",
+        trials=clients * rounds, ok=len(results),
         lost=f"hung 0; answered 200: {codes.count(200)}, 503 + Retry-After: {len(busy)}",
         test="tests/reliability/test_serve.py::test_serve_saturation",
         detail=f"health answered {len(health)}/{len(health)} (all 200), within 1 s {within}/{len(health)}, slowest "
