@@ -92,7 +92,7 @@ def control(
     scene: Sequence[SceneObject] = (),
     planner: Any = None,
     safety: SafetyConfig | None = None,
-    grasp_rule: str = "paper",  # library callers keep the paper's rule unless they ask; the CLIs pass DEFAULT_GRASP_RULE
+    grasp_rule: str = DEFAULT_GRASP_RULE,
 ) -> dict[str, Any]:
     """Run the whole perception-to-action path; see the module docstring."""
     if grasp_rule not in GRASP_RULES:
@@ -172,7 +172,7 @@ def control(
         else:
             action = geometry.push_2d((float(u), float(v)), end_hint, safety.push_length_m, safety.pixels_per_metre)
     timer.lap("action")
-    check_action(action, safety, (w, h))
+    check_action(action, safety, (w, h), target=target, intrinsics=camera.intrinsics if three_d else None)
     timer.lap("safety")
     timings = dict(timer.ms)
     timings["total"] = round(sum(timings.values()), 3)
