@@ -119,8 +119,8 @@ class Controller:
 
     def __init__(self, bundle: str, camera: str | None = None, safety: str | None = None, threads: int | None = None,
                  settings=None, grasp_rule: str | None = None):
-        from deploy.controller import DEFAULT_GRASP_RULE
         from deploy import inputs
+        from deploy.controller import DEFAULT_GRASP_RULE
         from deploy.runtime import Perception
         from deploy.safety import load_safety
 
