@@ -10,7 +10,7 @@
       "push_length_m": 0.13,         fixed straight push length (the paper's 13 cm)
       "pixels_per_metre": 1000,      scale of 2-D actions (no depth or camera)
       "image_margin_px": 0,          2-D actions must stay this far inside the image
-      "max_target_area_m2": 0.02,    an affordance region (no scene masks) larger than this is refused
+      "max_target_area_m2": 0.06,    an affordance region (no scene masks) larger than this is refused
       "gripper": {"stroke_m": 0.085, ...}   the two-finger gripper (iga_jax/gripper.py: one definition
                                      that the grasp rule, this check and the simulator share)
     }
@@ -68,8 +68,10 @@ class SafetyConfig:
     push_length_m: float = 0.13
     pixels_per_metre: float = 1000.0
     image_margin_px: int = 0
-    # About three 8 cm objects side by side: a map region that large marks several objects at once.
-    max_target_area_m2: float = 0.02
+    # Above the largest single object the robot is set up for: the evaluation set's frying pan with its
+    # handle covers 0.041 m^2 seen from above, and its ground-truth push region must pass (0.02, the
+    # first value, refused 6 of its 120 tasks). A region past this covers several objects at once.
+    max_target_area_m2: float = 0.06
     gripper: Gripper = dataclasses.field(default_factory=Gripper)
     source: str = "built-in defaults"
 

@@ -320,12 +320,12 @@ def test_safety_limits_unit():
     with pytest.raises(SafetyRefusal, match="width_m_estimate.*gripper.stroke_m"):
         check_action(grasp2, cfg, (100, 100))
     K = Intrinsics(640, 480, 500.0, 500.0, 320.0, 240.0)
-    # 1 px at 0.5 m and f = 500 px is 1 mm square: 19990 px = 0.01999 m^2 is under the 0.02 limit, 20100 over.
-    target = {"source": "affordance", "mask_area_px": 19990}
-    assert target_area_m2(grasp3, cfg, target, K) == pytest.approx(0.01999)
+    # 1 px at 0.5 m and f = 500 px is 1 mm square: 59990 px = 0.05999 m^2 is under the 0.06 limit, 60100 over.
+    target = {"source": "affordance", "mask_area_px": 59990}
+    assert target_area_m2(grasp3, cfg, target, K) == pytest.approx(0.05999)
     check_action(grasp3, cfg, target=target, intrinsics=K)
     with pytest.raises(SafetyRefusal, match="max_target_area_m2"):
-        check_action(grasp3, cfg, target={**target, "mask_area_px": 20100}, intrinsics=K)
+        check_action(grasp3, cfg, target={**target, "mask_area_px": 60100}, intrinsics=K)
     check_action(grasp3, cfg, target={"source": "scene", "mask_area_px": 10**6}, intrinsics=K)  # one object's own mask
 
 
