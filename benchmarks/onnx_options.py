@@ -220,7 +220,7 @@ def main() -> None:
             enc = encoders.load_vision("owlvit-random:b32", image_size=args.vision_size)
             vis = tmp / "vision.onnx"
             t = time.perf_counter()
-            export_vision(enc.model, args.vision_size, vis)
+            export_vision(enc, vis)
             print(f"  vision export {time.perf_counter() - t:.0f} s, {vis.stat().st_size / 1e6:.0f} MB", flush=True)
             del enc
             vslims = slim_variants(vis, tmp)

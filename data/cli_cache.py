@@ -19,7 +19,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     b.add_argument("--data", required=True, help="dataset: a directory with records.jsonl, or the .jsonl file (see data/cache_build.py)")
     b.add_argument("--out", required=True, help="cache directory; an existing one with equal fingerprints is resumed/extended")
     b.add_argument("--config", default="demo", help=f"config giving the map size and the default encoders: {', '.join(config_lib.names())} (default: demo)")
-    b.add_argument("--vision", default=None, help="vision encoder spec, e.g. owlvit:google/owlvit-base-patch32, owlvit:DIR, owlvit-random:demo (default: the config's encoders.vision)")
+    b.add_argument("--vision", default=None, help="vision encoder spec, e.g. effnet-lite0 (offline, ImageNet), effnet-lite0-s32, owlvit:google/owlvit-base-patch32, owlvit:DIR, owlvit-random:demo (default: the config's encoders.vision)")
     b.add_argument("--text", default=None, help="text encoder spec, e.g. use:https://tfhub.dev/google/universal-sentence-encoder/4, use:DIR, minilm (default: the config's encoders.text)")
     b.add_argument("--batch", type=int, default=None, help="images per vision forward pass (default: the config's encoders.batch)")
     b.add_argument("--shard", default=None, metavar="i/n", help="build only part i of n (by image id); join the parts with 'iga cache merge'")
@@ -65,9 +65,10 @@ def _build(args: argparse.Namespace) -> int:
     size = e.image_size if args.image_size is None else args.image_size
     vision = encoders.load_vision(args.vision or e.vision, image_size=size, threads=threads)
     text = encoders.load_text(args.text or e.text, threads=threads)
-    m = cfg.model
-    want = ((m.feat_hw, m.feat_hw, m.feat_dim), m.text_dim)
     have = (tuple(vision.grid), text.dim)
+    # Widths the config leaves to the cache (0) are these encoders'; the map size follows from them.
+    m = cfg.model.with_widths(vision.grid[0], vision.grid[2], text.dim)
+    want = ((m.feat_hw, m.feat_hw, m.feat_dim), m.text_dim)
     if want != have:
         # The cache is valid for any decoder of these widths; say how to train on it.
         print(f"note: config {cfg.name!r} expects features {want[0]} and text {want[1]}, these encoders give {have[0]} and "
@@ -96,6 +97,9 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.action == "synth":
         cfg = config_lib.get_config(args.config, args.overrides)
+        if cfg.model.unresolved:
+            raise CacheError(f"config {cfg.name!r} leaves model.{cfg.model.unresolved[0]} to the cache; a synthetic cache needs "
+                             f"it given, e.g. {' '.join(f'model.{n}=N' for n in cfg.model.unresolved)}")
         out = Path(args.out)
         if out.exists() and any(out.iterdir()):
             if not args.overwrite:

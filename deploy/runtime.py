@@ -159,9 +159,7 @@ class Perception:
         c = self.card
         self.vision_entry, self.decoder_entry = c["vision"], c["decoder"]
         self.size = int(c["vision"]["input_size"])
-        pp = c["vision"]["preprocessing"]
-        self.mean = np.asarray(pp["mean"], np.float32)
-        self.std = np.asarray(pp["std"], np.float32)
+        self.preprocessing = self._preprocessing(c["vision"].get("preprocessing") or {})
         v, d = c["vision"], c["decoder"]
         self.vision = _session(self.root / v["file"], self.settings)
         _check_io(self.vision, self.root / v["file"], {v["input_name"]: v["input_shape"]}, {v["output_name"]: v["output_shape"]})
@@ -171,17 +169,23 @@ class Perception:
         self.text_kind = text["kind"]
         self.text = TextTable(self.root / text["file"]) if text["kind"] == "table" else TextOnnx(self.root, text, settings=self.settings)
 
-    def pixels(self, rgb: np.ndarray) -> np.ndarray:
-        """[1, 3, S, S] float32: training's own preprocessing function (iga_jax.preprocess)."""
+    def _preprocessing(self, pp: dict[str, Any]) -> str:
+        """The iga_jax.preprocess function the card names, refused when its constants differ from this iga-jax's.
+
+        A robot running another iga-jax version whose constants differ would feed the tower the wrong pixels.
+        """
         from iga_jax import preprocess
 
-        # The card records the constants the bundle was exported with; a robot running another
-        # iga-jax version whose constants differ would feed the tower the wrong pixels.
-        for name, have in (("mean", self.mean), ("std", self.std)):
-            want = np.asarray(getattr(preprocess, f"CLIP_{name.upper()}"), np.float32)
-            if have.shape != want.shape or not np.allclose(have, want, rtol=0, atol=1e-7):
-                raise BundleError(f"bundle {self.root}: preprocessing {name} {have.tolist()} differs from this iga-jax's {want.tolist()}")
-        return np.asarray(preprocess.owlvit_pixels(rgb, self.size), np.float32)[None]
+        name, bad = preprocess.card_pixels(pp, self.size)
+        if bad:
+            raise BundleError(f"bundle {self.root}: vision.preprocessing: {bad[0]}")
+        return name
+
+    def pixels(self, rgb: np.ndarray) -> np.ndarray:
+        """[1, 3, S, S] float32: training's own preprocessing function (iga_jax.preprocess), as the card names it."""
+        from iga_jax import preprocess
+
+        return np.asarray(preprocess.pixels(self.preprocessing, rgb, self.size), np.float32)[None]
 
     def vision_features(self, pixels: np.ndarray) -> np.ndarray:
         e = self.vision_entry

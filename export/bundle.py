@@ -3,8 +3,9 @@
     iga export --run RUN --out BUNDLE [--vision-size PX] [--slim]
 
 Which encoders go into the bundle follows the run's `cache.json` fingerprints (the encoders the
-decoder was trained on). A run trained on the synthetic cache has no image encoder to export,
-so it needs `--vision-encoder DIR` (a transformers OWL-ViT directory of matching width); its
+decoder was trained on): any vision encoder of iga_jax.encoders, through its `tower()` and its
+`preprocessing` name (export/vision.py). A run trained on the synthetic cache has no image encoder
+to export, so it needs `--vision-encoder SPEC` (or an OWL-ViT directory) of matching width; its
 text table is the cache's. Every ONNX file is checked against its reference at batch 1 and 4
 before the bundle exists: the bundle is written to a temporary directory and renamed at the
 end, so a failed export leaves nothing behind and an old bundle is replaced only by a complete one.
@@ -59,7 +60,7 @@ def _vision_encoder(train_fp: dict[str, Any], override: str | None, size: int | 
     if spec is None:
         raise ExportError(
             f"the run was trained on {train_fp.get('name')!r} vision features, which have no image encoder to export; "
-            "pass --vision-encoder SPEC (e.g. owlvit:DIR or owlvit-random:tiny) whose width matches model.feat_dim"
+            "pass --vision-encoder SPEC (e.g. effnet-lite0, owlvit:DIR or owlvit-random:tiny) whose width matches model.feat_dim"
         )
     enc = encoders.load_vision(spec, image_size=int(size or 0))
     t_sha = train_fp.get("weights_sha256")
@@ -71,11 +72,11 @@ def _vision_encoder(train_fp: dict[str, Any], override: str | None, size: int | 
     return enc
 
 
-def vision_preprocessing(size: int) -> dict[str, Any]:
-    """The constants the robot needs to reproduce training's pixels (iga_jax.preprocess)."""
+def vision_preprocessing(name: str, size: int) -> dict[str, Any]:
+    """The function and constants the robot needs to reproduce training's pixels (iga_jax.preprocess)."""
     from iga_jax import preprocess
 
-    return {**preprocess.preprocessing_spec(size), "function": "iga_jax.preprocess.owlvit_pixels", "input": "RGB uint8 [H, W, 3]"}
+    return {**preprocess.preprocessing_spec(name, size), "function": preprocess.function_name(name), "input": "RGB uint8 [H, W, 3]"}
 
 
 def _minilm_dir(spec: str) -> Path:
@@ -172,9 +173,8 @@ def build_bundle(
                 f"vision encoder {enc.spec}: width {enc.grid[2]}, but the decoder was trained on "
                 f"{cfg.model.feat_dim}-channel features (model.feat_dim)"
             )
-        size = enc.image_size
-        vision = export_vision(enc.model, size, tmp / "vision.onnx")
-        vision["preprocessing"] = vision_preprocessing(size)
+        vision = export_vision(enc, tmp / "vision.onnx")
+        vision["preprocessing"] = vision_preprocessing(enc.preprocessing, enc.image_size)
         v_fp = enc.fingerprint
         del enc
         advance("vision")

@@ -21,7 +21,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--vision-encoder", default=None, metavar="SPEC",
-        help="vision encoder spec (owlvit:DIR, owlvit-random:tiny, or a save_pretrained DIR) to export instead of the run's; "
+        help="vision encoder spec (effnet-lite0, owlvit:DIR, owlvit-random:tiny, or a save_pretrained DIR) to export instead of the run's; "
         "needed for runs on synthetic features",
     )
     p.add_argument(

@@ -25,15 +25,16 @@ from typing import Any
 from iga_jax.errors import ConfigError
 
 FUSIONS = ("mult", "film", "add", "none")
+WIDTHS = ("feat_hw", "feat_dim", "text_dim")  # model widths a feature cache records (0 in a config: take the cache's)
 
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     """The IGANet decoder: vision patch features + instruction embedding -> affordance logits."""
 
-    feat_hw: int = 24  # side of the square vision feature grid (OWL-ViT B/32 at 768 px: 24)
-    feat_dim: int = 768  # channels of each vision patch feature (OWL-ViT B/32 and B/16: 768)
-    text_dim: int = 512  # size of the instruction embedding (USE: 512, MiniLM: 384)
+    feat_hw: int = 24  # side of the square vision feature grid (OWL-ViT B/32 at 768 px: 24); 0: the cache's
+    feat_dim: int = 768  # channels of each vision patch feature (OWL-ViT B/32 and B/16: 768); 0: the cache's
+    text_dim: int = 512  # size of the instruction embedding (USE: 512, MiniLM: 384); 0: the cache's
     stem_width: int = 256  # channels of the 1x1 projection applied to the vision features first
     widths: tuple[int, ...] = (256, 128, 64, 32)  # output channels of each 3x3 conv block
     upsample: tuple[int, ...] = (1, 2, 2, 1)  # nearest-neighbour upsampling factor before each block
@@ -56,9 +57,11 @@ class ModelConfig:
             )
         if not self.widths:
             raise ConfigError("model.widths: expected at least one block, found none")
-        for name in ("feat_hw", "feat_dim", "text_dim", "stem_width"):
-            if getattr(self, name) <= 0:
-                raise ConfigError(f"model.{name}: expected a positive integer, found {getattr(self, name)}")
+        for name in ("feat_hw", "feat_dim", "text_dim"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"model.{name}: expected a positive integer (or 0: from the cache), found {getattr(self, name)}")
+        if self.stem_width <= 0:
+            raise ConfigError(f"model.stem_width: expected a positive integer, found {self.stem_width}")
         if any(w <= 0 for w in self.widths) or any(u < 1 for u in self.upsample):
             raise ConfigError(
                 f"model.widths/upsample: expected positive values, found {self.widths} / {self.upsample}"
@@ -71,13 +74,28 @@ class ModelConfig:
 
     @property
     def map_hw(self) -> int:
-        """Side of the predicted affordance map."""
+        """Side of the predicted affordance map (0 while feat_hw is still to come from the cache)."""
         return self.feat_hw * math.prod(self.upsample)
+
+    @property
+    def unresolved(self) -> tuple[str, ...]:
+        """The widths left to the cache (0)."""
+        return tuple(n for n in WIDTHS if getattr(self, n) == 0)
+
+    def with_widths(self, feat_hw: int, feat_dim: int, text_dim: int) -> ModelConfig:
+        """The widths left at 0 filled in (a cache manifest's); the given ones are kept (and checked by the caller)."""
+        have = {"feat_hw": feat_hw, "feat_dim": feat_dim, "text_dim": text_dim}
+        return dataclasses.replace(self, **{n: int(have[n]) for n in self.unresolved})
+
+    def _resolved(self) -> None:
+        if self.unresolved:
+            raise ConfigError(f"model.{self.unresolved[0]}=0 (from the cache) is not resolved yet; train on a cache, or give it")
 
     def create(self, seed: int = 0):
         """A freshly initialised `iga_jax.model.IGANet`."""
         from iga_jax import model
 
+        self._resolved()
         return model.IGANet.from_config(self, seed=seed)
 
     def inputs_spec(self, batch: int = 1) -> dict[str, Any]:
@@ -85,6 +103,7 @@ class ModelConfig:
         import jax
         import jax.numpy as jnp
 
+        self._resolved()
         return {
             "vision": jax.ShapeDtypeStruct((batch, self.feat_hw, self.feat_hw, self.feat_dim), jnp.float32),
             "text": jax.ShapeDtypeStruct((batch, self.text_dim), jnp.float32),
@@ -144,7 +163,7 @@ class TrainConfig:
 class EncoderConfig:
     """The frozen encoders `iga cache build` runs (specs: see iga_jax/encoders/__init__.py)."""
 
-    vision: str = "owlvit:google/owlvit-base-patch32"  # vision encoder spec: owlvit:<hub-id-or-dir> | owlvit-random:<variant>
+    vision: str = "owlvit:google/owlvit-base-patch32"  # vision encoder spec: owlvit:<hub-id-or-dir> | owlvit-random:<variant> | effnet-lite0[:<weights>]
     text: str = "use:https://tfhub.dev/google/universal-sentence-encoder/4"  # text encoder spec: use:<handle-or-dir> | minilm
     image_size: int = 0  # square input size in px (0: the checkpoint's own, 768 for B/32; 384 gives a 12x12 grid)
     threads: int = 2  # torch CPU threads for the encoders
@@ -210,16 +229,16 @@ def _b16() -> Config:
 
 
 def _demo() -> Config:
-    # The embedded default: a small random-weight OWL-ViT (24x24x128 at 768 px, generated from
-    # a seed on first use; no pretrained vision weights exist offline) and the real MiniLM (384-d).
-    # `iga cache build --vision owlvit:google/owlvit-base-patch32` with --config b32 switches to
-    # real OWL-ViT weights.
+    # The embedded default: ImageNet-pretrained EfficientNet-Lite0 (the pip package's weights,
+    # offline; 24x24x432 at 768 px) and the real MiniLM (384-d). The widths are the cache's (0), so
+    # `iga cache build --vision owlvit:google/owlvit-base-patch32` (or owlvit-random:demo) trains
+    # with this config unchanged.
     return Config(
         name="demo",
-        model=ModelConfig(feat_hw=24, feat_dim=128, text_dim=384, stem_width=128, widths=(128, 64, 32, 32)),
+        model=ModelConfig(feat_hw=0, feat_dim=0, text_dim=0, stem_width=128, widths=(128, 64, 32, 32)),
         data=DataConfig(shard_size=128),
         train=TrainConfig(batch_size=16, steps=600, lr=2e-3, warmup_steps=50, eval_every=200, ckpt_every=200),
-        encoders=EncoderConfig(vision="owlvit-random:demo", text="minilm", image_size=768, batch=8),
+        encoders=EncoderConfig(vision="effnet-lite0", text="minilm", image_size=768, batch=8),
     )
 
 

@@ -1,9 +1,14 @@
-"""OWL-ViT image preprocessing in numpy alone, so the robot (deploy/) runs exactly what the cache used.
+"""Vision-encoder image preprocessing in numpy/OpenCV alone, so the robot (deploy/) runs exactly what the cache used.
 
     pixels = owlvit_pixels(rgb_uint8_hwc, 768)          # [3, 768, 768] float32
-    batch = owlvit_pixels_batch([rgb_a, rgb_b], 384)     # [2, 3, 384, 384] float32
+    batch = pixels_batch("effnet", [rgb_a, rgb_b], 384)  # [2, 3, 384, 384] float32
+    preprocessing_spec("effnet", 768)                   # the constants, recorded in fingerprints and cards
 
-`OwlViTImageProcessor` (transformers, PIL backend) resizes the uint8 image to a square with
+Each encoder names its preprocessing in `PIXELS` (resize, rescale, mean, std); the exporter records
+the name and the constants in the model card, and deploy/runtime.py dispatches on them
+(`card_pixels`), so a new encoder with new preprocessing adds one entry here and nothing in deploy/.
+
+"owlvit": `OwlViTImageProcessor` (transformers, PIL backend) resizes the uint8 image to a square with
 PIL's bicubic filter, *without* keeping the aspect ratio and without cropping, then scales to
 [0, 1] and normalises with the CLIP mean/std. OpenCV's INTER_CUBIC is a different filter
 (a = -0.75 instead of -0.5, and no antialiasing when shrinking), which is off by several grey
@@ -12,15 +17,22 @@ bit for bit: the separable two-pass filter with support scaled by the shrink fac
 fixed-point coefficients, rounding and clipping to uint8 after the horizontal pass and again
 after the vertical one. tests/test_preprocess.py checks it against the processor.
 
-Imports numpy only (no PIL, torch, jax or tensorflow).
+"effnet": EfficientNet-Lite's own input, (x - 127) / 128 on 0..255 values, after an OpenCV
+resize to the square (INTER_AREA when an axis shrinks, so it averages instead of aliasing;
+INTER_LINEAR when both grow). No PIL processor to match here: the pretrained weights only fix the
+normalisation, and cache and robot run this same function.
+
+Imports numpy and OpenCV only (no PIL, torch, jax or tensorflow).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
+import cv2
 import numpy as np
 
 from iga_jax.errors import InputError
@@ -33,20 +45,6 @@ RESCALE = 1.0 / 255.0
 # Pillow's fixed-point precision for 8-bit images: 32 bits - 8 bits of data - 2 bits of headroom.
 _PRECISION_BITS = 32 - 8 - 2
 _BICUBIC_SUPPORT = 2.0
-
-
-def preprocessing_spec(size: int) -> dict:
-    """The constants that define the pixels: recorded in every vision encoder fingerprint."""
-    return {
-        "resize": "pil-bicubic-antialias",
-        "size": [int(size), int(size)],
-        "keep_aspect": False,
-        "crop": None,
-        "rescale": RESCALE,
-        "mean": list(CLIP_MEAN),
-        "std": list(CLIP_STD),
-        "layout": "CHW",
-    }
 
 
 def _bicubic(x: np.ndarray) -> np.ndarray:
@@ -125,19 +123,120 @@ def check_rgb(rgb: np.ndarray, where: str = "image") -> np.ndarray:
     return rgb
 
 
+def resize_cv2(rgb: np.ndarray, height: int, width: int) -> np.ndarray:
+    """OpenCV resize of a uint8 [H, W, C] image: area-average when an axis shrinks, bilinear otherwise."""
+    if rgb.shape[:2] == (height, width):
+        return rgb
+    shrink = height < rgb.shape[0] or width < rgb.shape[1]
+    return cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
+RESIZES: dict[str, Callable[[np.ndarray, int, int], np.ndarray]] = {
+    "pil-bicubic-antialias": resize_bicubic,
+    "cv2-area-shrink-linear-grow": resize_cv2,
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Pixels:
+    """One encoder's preprocessing: squash-resize to a square, then (x * rescale - mean) / std, CHW."""
+
+    resize: str  # a key of RESIZES
+    rescale: float
+    mean: tuple[float, float, float]
+    std: tuple[float, float, float]
+
+    def spec(self, size: int) -> dict:
+        """The constants that define the pixels: recorded in fingerprints and model cards."""
+        return {
+            "resize": self.resize,
+            "size": [int(size), int(size)],
+            "keep_aspect": False,
+            "crop": None,
+            "rescale": self.rescale,
+            "mean": list(self.mean),
+            "std": list(self.std),
+            "layout": "CHW",
+        }
+
+    def __call__(self, rgb: np.ndarray, size: int) -> np.ndarray:
+        check_rgb(rgb)
+        resized = RESIZES[self.resize](rgb, size, size)
+        mean = np.asarray(self.mean, np.float32)
+        std = np.asarray(self.std, np.float32)
+        x = (resized.astype(np.float32) * np.float32(self.rescale) - mean) / std
+        return np.ascontiguousarray(x.transpose(2, 0, 1))
+
+
+PIXELS: dict[str, Pixels] = {
+    "owlvit": Pixels("pil-bicubic-antialias", RESCALE, CLIP_MEAN, CLIP_STD),
+    "effnet": Pixels("cv2-area-shrink-linear-grow", 1.0, (127.0, 127.0, 127.0), (128.0, 128.0, 128.0)),
+}
+
+
+def _get(name: str) -> Pixels:
+    if name not in PIXELS:
+        raise InputError(f"preprocessing {name!r}: unknown (known: {', '.join(PIXELS)})")
+    return PIXELS[name]
+
+
+def preprocessing_spec(name: str, size: int) -> dict:
+    """The constants of preprocessing `name` at `size` (fingerprints and model cards record them)."""
+    return _get(name).spec(size)
+
+
+def function_name(name: str) -> str:
+    """The dotted name a model card records for preprocessing `name` (deploy dispatches on it)."""
+    _get(name)
+    return f"iga_jax.preprocess.{name}_pixels"
+
+
+def pixels(name: str, rgb: np.ndarray, size: int) -> np.ndarray:
+    """uint8 RGB [H, W, 3] -> [3, size, size] float32 with preprocessing `name`."""
+    return _get(name)(rgb, size)
+
+
+def pixels_batch(name: str, images: Sequence[np.ndarray], size: int) -> np.ndarray:
+    """A list of uint8 RGB images (any sizes) -> [N, 3, size, size] float32."""
+    fn = _get(name)
+    out = np.empty((len(images), 3, size, size), np.float32)
+    for i, im in enumerate(images):
+        out[i] = fn(im, size)
+    return out
+
+
+def card_pixels(pp: dict, size: int) -> tuple[str | None, list[str]]:
+    """(preprocessing name, mismatches) for a model card's vision.preprocessing entry.
+
+    The card records the function and its constants; a robot running an iga-jax whose constants
+    differ would feed the tower the wrong pixels, so every recorded constant is compared.
+    """
+    fn = str(pp.get("function", ""))
+    name = fn.removeprefix("iga_jax.preprocess.").removesuffix("_pixels")
+    if name not in PIXELS or function_name(name) != fn:
+        return None, [f"function {fn!r} is not one of this iga-jax's ({', '.join(function_name(n) for n in PIXELS)})"]
+    want = preprocessing_spec(name, size)
+    bad = []
+    for key, value in want.items():
+        have = pp.get(key)
+        if key in ("mean", "std", "rescale"):
+            ok = have is not None and np.shape(have) == np.shape(value) and np.allclose(have, value, rtol=0, atol=1e-7)
+        else:
+            ok = (list(have) if isinstance(have, list | tuple) else have) == value
+        if not ok:
+            bad.append(f"{key} {have!r} differs from this iga-jax's {value!r}")
+    return name, bad
+
+
 def owlvit_pixels(rgb: np.ndarray, size: int) -> np.ndarray:
     """uint8 RGB [H, W, 3] -> OWL-ViT pixel values [3, size, size] float32 (OwlViTImageProcessor's)."""
-    check_rgb(rgb)
-    resized = resize_bicubic(rgb, size, size)
-    mean = np.asarray(CLIP_MEAN, np.float32)
-    std = np.asarray(CLIP_STD, np.float32)
-    x = (resized.astype(np.float32) * np.float32(RESCALE) - mean) / std
-    return np.ascontiguousarray(x.transpose(2, 0, 1))
+    return PIXELS["owlvit"](rgb, size)
 
 
 def owlvit_pixels_batch(images: Sequence[np.ndarray], size: int) -> np.ndarray:
-    """A list of uint8 RGB images (any sizes) -> [N, 3, size, size] float32."""
-    out = np.empty((len(images), 3, size, size), np.float32)
-    for i, im in enumerate(images):
-        out[i] = owlvit_pixels(im, size)
-    return out
+    return pixels_batch("owlvit", images, size)
+
+
+def effnet_pixels(rgb: np.ndarray, size: int) -> np.ndarray:
+    """uint8 RGB [H, W, 3] -> EfficientNet-Lite input [3, size, size] float32, (x - 127) / 128."""
+    return PIXELS["effnet"](rgb, size)

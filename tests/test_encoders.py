@@ -147,16 +147,24 @@ def test_minilm_equals_sentence_transformers(minilm):
     np.testing.assert_allclose(minilm.encode(texts), st.encode(texts), atol=1e-5)
 
 
-@pytest.mark.parametrize("name", ["demo", "tiny"])
-def test_registry_configs_match_their_random_encoders(name):
+def test_tiny_config_matches_its_random_encoder():
     from iga_jax import config
     from iga_jax.encoders.owlvit import RANDOM_VARIANTS
 
-    cfg = config.get_config(name)
+    cfg = config.get_config("tiny")
     kind, variant = encoders.parse_spec(cfg.encoders.vision, "vision")
     v = RANDOM_VARIANTS[variant]
     side = (cfg.encoders.image_size or v["image_size"]) // v["patch_size"]
     assert kind == "owlvit-random" and (cfg.model.feat_hw, cfg.model.feat_dim) == (side, v["hidden_size"])
     assert cfg.encoders.text == "minilm"
-    if name == "demo":
-        assert cfg.model.text_dim == 384 and cfg.model.map_hw == 96
+
+
+def test_demo_config_is_the_pretrained_effnet_with_widths_from_the_cache():
+    from iga_jax import config
+
+    cfg = config.get_config("demo")
+    assert encoders.parse_spec(cfg.encoders.vision, "vision") == ("effnet-lite0", "")
+    assert cfg.encoders.text == "minilm" and cfg.encoders.image_size == 768
+    assert cfg.model.unresolved == ("feat_hw", "feat_dim", "text_dim")
+    m = cfg.model.with_widths(24, 432, 384)
+    assert (m.feat_hw, m.feat_dim, m.text_dim, m.map_hw) == (24, 432, 384, 96)

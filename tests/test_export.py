@@ -60,19 +60,44 @@ def test_vision_tower_parity_at_native_and_fast_sizes(tiny_owlvit_dir, tmp_path)
     from transformers import OwlViTForObjectDetection
 
     from export.vision import export_vision
+    from iga_jax import encoders
+    from iga_jax.errors import EncoderError
 
     model = OwlViTForObjectDetection.from_pretrained(str(tiny_owlvit_dir)).eval()
     for size, grid in ((128, 8), (64, 4)):  # 64 px interpolates the position embeddings (the fast mode)
-        entry = export_vision(model, size, tmp_path / f"v{size}.onnx")
-        assert entry["output_shape"] == ["B", grid, grid, 32]
+        enc = encoders.load_vision(f"owlvit:{tiny_owlvit_dir}", image_size=size)
+        entry = export_vision(enc, tmp_path / f"v{size}.onnx")
+        assert entry["output_shape"] == ["B", grid, grid, 32] and entry["stride"] == 16
         assert entry["parity"]["batch1"] <= 1e-4 and entry["parity"]["batch4"] <= 1e-4
         sess = ort.InferenceSession(str(tmp_path / f"v{size}.onnx"), providers=["CPUExecutionProvider"])
         x = np.random.default_rng(5).normal(0, 1, (2, 3, size, size)).astype(np.float32)
         with torch.no_grad():
             ref = model.image_embedder(pixel_values=torch.from_numpy(x), interpolate_pos_encoding=size != 128)[0].numpy()
         assert rel_error(sess.run(["features"], {"pixel_values": x})[0], ref) < 1e-4
-    with pytest.raises(ValueError, match="multiple of the patch size"):
-        export_vision(model, 100, tmp_path / "bad.onnx")
+    with pytest.raises(EncoderError, match="multiple of the patch size"):
+        encoders.load_vision(f"owlvit:{tiny_owlvit_dir}", image_size=100)
+
+
+def test_effnet_tower_parity_at_batch_1_and_4(tmp_path, monkeypatch):
+    """vision.onnx of EfficientNet-Lite0 (real weights) against its PyTorch module, at two sizes."""
+    import torch
+
+    from export.vision import export_vision
+    from iga_jax import encoders
+
+    monkeypatch.setenv("IGA_HOME", str(tmp_path / "home"))
+    for size in (96, 64):
+        enc = encoders.load_vision("effnet-lite0", image_size=size)
+        entry = export_vision(enc, tmp_path / f"e{size}.onnx")
+        side = size // 32
+        assert entry["output_shape"] == ["B", side, side, 432] and entry["opset"] == 17
+        assert entry["parity"]["batch1"] <= 1e-4 and entry["parity"]["batch4"] <= 1e-4
+        sess = ort.InferenceSession(str(tmp_path / f"e{size}.onnx"), providers=["CPUExecutionProvider"])
+        rgb = np.random.default_rng(size).integers(0, 256, (3, 50, 70, 3), dtype=np.uint8)
+        x = enc.pixels(list(rgb))  # real preprocessed pixels, not only the gate's random normals
+        with torch.no_grad():
+            ref = enc.tower()(torch.from_numpy(x)).numpy()
+        assert rel_error(sess.run(["features"], {"pixel_values": x})[0], ref) < 1e-4
 
 
 @pytest.mark.slow

@@ -23,7 +23,7 @@ from data.loader import eval_batches
 from iga_jax import config as config_lib
 from iga_jax import io, metrics
 from iga_jax.errors import CacheError, RunDirError
-from iga_jax.features import TAGS, UNKNOWN, FeatureCache, group_name
+from iga_jax.features import TAGS, UNKNOWN, FeatureCache, _fingerprint_diff, group_name
 
 # Group rows in reading order: the 2x2 seen/unseen table first, partial tags after.
 GROUPS = [group_name(o, i) for o in TAGS for i in TAGS if (o, i) != (UNKNOWN, UNKNOWN)]
@@ -83,12 +83,37 @@ def load_run(run: str | Path, compute_dtype: str | None = None) -> tuple[config_
     return cfg, model, step
 
 
+def check_encoders(run: str | Path, cache: FeatureCache) -> None:
+    """Refuse a cache whose vision or text fingerprint differs from the training cache's (RUN/cache.json).
+
+    Equal shapes are not enough: another encoder of the same width gives features the decoder has
+    never seen, and its metrics would be garbage that looks like a result.
+    """
+    saved = Path(run) / "cache.json"
+    if not saved.exists():
+        return  # a run from before cache.json: shapes are all there is to check
+    trained = json.loads(saved.read_text()).get("encoders", {})
+    for role in ("vision", "text"):
+        a, b = trained.get(role) or {}, cache.encoders.get(role) or {}
+        if a != b:
+            raise CacheError(
+                f"{cache.root}: its {role} encoder is {_fp_name(b)}, the run {run} was trained on {_fp_name(a)} "
+                f"(fingerprints differ: {_fingerprint_diff(a, b)[:300]})"
+            )
+
+
+def _fp_name(fp: dict[str, Any]) -> str:
+    sha = str(fp.get("weights_sha256") or "")[:12]
+    return f"{fp.get('name')!r} (weights sha256 {sha or '-'}, output {fp.get('output_shape')})"
+
+
 def _open(run: str | Path, cache_dir: str | Path, splits: list[str] | None) -> tuple[config_lib.Config, nnx.Module, int, FeatureCache, list[str]]:
-    """The run's config, model and step, the cache (checked against the model) and the splits to evaluate."""
+    """The run's config, model and step, the cache (checked against the model and its encoders) and the splits to evaluate."""
     cfg, model, step = load_run(run)
     cache = FeatureCache(cache_dir)
     m = cfg.model
     cache.check_model(m.feat_hw, m.feat_dim, m.text_dim, m.map_hw, where=f"run {run}")
+    check_encoders(run, cache)
     present = cache.manifest.get("splits", {})
     splits = splits or [s for s in ("train", "val", "test") if present.get(s)]
     if not splits:

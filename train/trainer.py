@@ -3,7 +3,7 @@
     iga train --config tiny --cache /tmp/cache --workdir /tmp/run
 
 Run directory:
-  config.json        the full config (resume reads it back and refuses a different one)
+  config.json        the full config, model widths resolved from the cache (resume reads it back and refuses a different one)
   cache.json         the cache's path and encoder fingerprints (export and control check them)
   metrics.jsonl      one JSON row per logged step and per evaluation
   tb/                TensorBoard events (scalars, predicted-vs-ground-truth heatmaps)
@@ -17,6 +17,7 @@ losses and parameters as an uninterrupted one (tests/test_resume.py).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -117,15 +118,27 @@ def _check_same_encoders(workdir: Path, cache: FeatureCache, resume: bool) -> No
             )
 
 
-def _open_cache(cfg: config_lib.Config, cache_dir: str | Path) -> FeatureCache:
+def widths_from_cache(cfg: config_lib.Config, cache: FeatureCache) -> config_lib.Config:
+    """`cfg` with the model widths it leaves at 0 taken from the cache manifest (one home for them).
+
+    Widths the config does give are kept, and `check_model` then refuses any that disagree.
+    """
+    h, w, dv = cache.shapes.vision
+    if cfg.model.unresolved and h != w:
+        raise CacheError(f"{cache.root}: vision features are {h}x{w}, the decoder needs a square grid")
+    return dataclasses.replace(cfg, model=cfg.model.with_widths(h, dv, cache.shapes.text_dim))
+
+
+def _open_cache(cfg: config_lib.Config, cache_dir: str | Path) -> tuple[config_lib.Config, FeatureCache]:
     cache = FeatureCache(cache_dir)
+    cfg = widths_from_cache(cfg, cache)
     m = cfg.model
     cache.check_model(m.feat_hw, m.feat_dim, m.text_dim, m.map_hw, where=f"config {cfg.name!r}")
     if cfg.data.verify_on_start:
         cache.verify()
     if not cache.manifest.get("splits", {}).get("train"):
         raise CacheError(f"{cache_dir}: the cache has no 'train' split (splits: {cache.manifest.get('splits')})")
-    return cache
+    return cfg, cache
 
 
 def _eval_and_log(model, cache, cfg, writer: MetricWriter | None, step: int) -> dict[str, Any] | None:
@@ -158,8 +171,8 @@ def train(
 
 
 def _train(cfg: config_lib.Config, workdir: Path, cache_dir: str | Path, *, resume: bool, overwrite: bool) -> dict[str, Any]:
+    cfg, cache = _open_cache(cfg, cache_dir)  # before touching the run directory: a bad cache changes nothing
     tc = cfg.train
-    cache = _open_cache(cfg, cache_dir)  # before touching the run directory: a bad cache changes nothing
     primary = jax.process_index() == 0
     if primary:
         _prepare_workdir(cfg, workdir, resume, overwrite)

@@ -41,6 +41,7 @@ RANDOM_VARIANTS: dict[str, dict[str, int]] = {
     # the shape and cost of google/owlvit-base-patch32's vision tower, for benchmarks
     "b32": dict(image_size=768, patch_size=32, hidden_size=768, num_hidden_layers=12, num_attention_heads=12, intermediate_size=3072),
 }
+PIXELS = "owlvit"  # iga_jax.preprocess: OwlViTImageProcessor's resize and CLIP mean/std
 _TINY_TEXT = dict(vocab_size=1000, hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
                   max_position_embeddings=16, pad_token_id=0, bos_token_id=1, eos_token_id=2)
 
@@ -85,6 +86,8 @@ def _check_preprocessor(path: Path, spec: str) -> None:
 class OwlViTEncoder:
     """A loaded OWL-ViT: `encode(images)` -> dense patch features. Construct with `load`."""
 
+    preprocessing = PIXELS
+
     def __init__(self, model: Any, *, spec: str, weights_id: str, weights_sha256: str, image_size: int, threads: int):
         vc = model.config.vision_config
         patch = int(vc.patch_size)
@@ -104,7 +107,7 @@ class OwlViTEncoder:
             weights_id=weights_id,
             weights_sha256=weights_sha256,
             input_size=[size, size],
-            preprocessing={**preprocess.preprocessing_spec(size), "features": "OwlViTForObjectDetection.image_embedder"},
+            preprocessing={**preprocess.preprocessing_spec(PIXELS, size), "features": "OwlViTForObjectDetection.image_embedder"},
             output_shape=self.grid,
             output_dtype="float32",
         )
@@ -149,9 +152,28 @@ class OwlViTEncoder:
             feats, _ = self.model.image_embedder(pixel_values=torch.from_numpy(pixels), interpolate_pos_encoding=self.interpolate)
         return feats.numpy()
 
+    def tower(self):
+        """The dense map as a torch module, pixels [N, 3, S, S] -> [N, h, w, D] (export/vision.py exports it).
+
+        `interpolate_pos_encoding` lets one checkpoint run at another input size (384 px -> 12x12 for B/32).
+        """
+        import torch
+
+        det, interpolate = self.model, self.interpolate
+
+        class DenseMap(torch.nn.Module):
+            def __init__(self):
+                super().__init__()
+                self.det = det
+
+            def forward(self, pixel_values):
+                return self.det.image_embedder(pixel_values=pixel_values, interpolate_pos_encoding=interpolate)[0]
+
+        return DenseMap().eval()
+
     def pixels(self, images: list[np.ndarray]) -> np.ndarray:
         """uint8 RGB [H, W, 3] images (any sizes) -> [N, 3, S, S] float32 (numpy; the builder overlaps it)."""
-        return preprocess.owlvit_pixels_batch(images, self.image_size)
+        return preprocess.pixels_batch(PIXELS, images, self.image_size)
 
     def encode(self, images: list[np.ndarray]) -> np.ndarray:
         """uint8 RGB [H, W, 3] images (any sizes) -> [N, h, w, Dv] float32."""
@@ -201,3 +223,11 @@ def load_random(target: str, *, spec: str, image_size: int = 0, threads: int = 2
     """`owlvit-random:<variant>[@seed]`: generated on first use, then loaded like any checkpoint."""
     path = random_checkpoint(target, spec=spec, threads=threads)
     return OwlViTEncoder.load(str(path), spec=spec, image_size=image_size, threads=threads, weights_id=path.name)
+
+
+# Spec kinds this module serves (iga_jax.encoders discovers them): kind -> (loader, usage, needs_target).
+VISION_KINDS = {
+    "owlvit": (lambda target, *, spec, image_size=0, threads=2: OwlViTEncoder.load(target, spec=spec, image_size=image_size, threads=threads),
+               "owlvit:<hub-id-or-dir>  OwlViTForObjectDetection.from_pretrained (a Hub id or a save_pretrained dir)", True),
+    "owlvit-random": (load_random, "owlvit-random:<variant>[@seed]  a random-weight OWL-ViT (tiny | demo | b32), generated on first use", True),
+}
