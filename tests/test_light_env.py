@@ -40,7 +40,7 @@ def light_python(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_base_install_runs_the_controller_without_the_training_stack(light_python, minilm_bundle, table_bundle, tmp_path):
+def test_base_install_runs_the_controller_without_the_training_stack(light_python, minilm_bundle, table_bundle, effnet_built, tmp_path):
     frame = scene_files(tmp_path / "frame")
     r = subprocess.run([str(light_python), "-c", "import sys; import importlib.util as u; "
                         f"print([m for m in {HEAVY!r} if u.find_spec(m)])"], capture_output=True, text=True, cwd=tmp_path)
@@ -48,6 +48,8 @@ def test_base_install_runs_the_controller_without_the_training_stack(light_pytho
     cases = [
         (minilm_bundle, "push the red block to the left", ["--safety", str(_safety(tmp_path))]),
         (table_bundle, "pick up the handle of object 0 (v0)", []),
+        # The demo's encoder: EfficientNet-Lite0's tower and its own preprocessing (iga_jax.preprocess.effnet_pixels).
+        (effnet_built["bundle"], "pick up the red block", []),
     ]
     for i, (bundle, instruction, extra) in enumerate(cases):
         out = tmp_path / f"action{i}.json"

@@ -109,11 +109,11 @@ def _fp_name(fp: dict[str, Any]) -> str:
 
 def _open(run: str | Path, cache_dir: str | Path, splits: list[str] | None) -> tuple[config_lib.Config, nnx.Module, int, FeatureCache, list[str]]:
     """The run's config, model and step, the cache (checked against the model and its encoders) and the splits to evaluate."""
-    cfg, model, step = load_run(run)
     cache = FeatureCache(cache_dir)
+    check_encoders(run, cache)  # before the checkpoint is restored: a wrong cache costs nothing
+    cfg, model, step = load_run(run)
     m = cfg.model
     cache.check_model(m.feat_hw, m.feat_dim, m.text_dim, m.map_hw, where=f"run {run}")
-    check_encoders(run, cache)
     present = cache.manifest.get("splits", {})
     splits = splits or [s for s in ("train", "val", "test") if present.get(s)]
     if not splits:

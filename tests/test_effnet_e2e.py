@@ -1,0 +1,95 @@
+"""The demo's encoder end to end, through the CLI: cache build -> train -> eval -> export -> iga control.
+
+Real EfficientNet-Lite0 weights (the package's), tiny images and a 128 px tower so it stays fast.
+Also: the widths come from the cache, and `iga eval` refuses a cache of another encoder.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from tests.bundles import EFFNET_SIZE, scene_files
+from tests.conftest import iga
+
+pytestmark = pytest.mark.slow
+
+
+def test_cache_run_and_card_follow_the_encoder(effnet_built):
+    from iga_jax.features import FeatureCache
+
+    cache = FeatureCache(effnet_built["cache"])
+    fp = cache.encoders["vision"]
+    assert fp["name"] == "effnet-lite0" and fp["output_shape"] == [4, 4, 432]
+    assert fp["preprocessing"]["runtime"].startswith("onnxruntime")
+    assert cache.shapes.vision == (4, 4, 432) and cache.shapes.text_dim == 384
+    cfg = json.loads((effnet_built["run"] / "config.json").read_text())
+    # No width was typed: all three came from the cache manifest (tiny's own are 8 / 32 / 16).
+    assert (cfg["model"]["feat_hw"], cfg["model"]["feat_dim"], cfg["model"]["text_dim"]) == (4, 432, 384)
+    card = json.loads((effnet_built["bundle"] / "model_card.json").read_text())
+    v = card["vision"]
+    assert v["preprocessing"]["function"] == "iga_jax.preprocess.effnet_pixels"
+    assert v["preprocessing"]["mean"] == [127.0] * 3 and v["input_size"] == EFFNET_SIZE
+    assert v["output_shape"] == ["B", 4, 4, 432] and v["parity"]["batch1"] <= 1e-4 and v["parity"]["batch4"] <= 1e-4
+    assert card["encoders"]["vision"] == fp
+
+
+def test_robot_pixels_and_features_equal_the_caches(effnet_built, monkeypatch):
+    from data.cache_build import load_rgb
+    from deploy.runtime import Perception
+    from iga_jax import encoders
+    from iga_jax.features import FeatureCache
+
+    monkeypatch.setenv("IGA_HOME", str(effnet_built["run"].parent / "home"))
+    p = Perception(effnet_built["bundle"])
+    enc = encoders.load_vision("effnet-lite0", image_size=EFFNET_SIZE)
+    rgb = load_rgb(effnet_built["data"] / "im0.png")
+    px = p.pixels(rgb)
+    np.testing.assert_allclose(px, enc.pixels([rgb]), rtol=0, atol=1e-5)
+    cache = FeatureCache(effnet_built["cache"])
+    row = [i for i, s in enumerate(cache.meta("image_id")) if str(s) == "im0.png"][0]
+    cached = cache[row]["vision"].astype(np.float32)  # stored as float16
+    got = p.vision_features(px)[0]
+    built = enc.encode([rgb])[0]  # what the builder computed before storing
+    assert np.abs(got - built).max() <= 1e-5 * float(np.abs(built).max())
+    assert np.abs(got - cached).max() <= 1e-3 * float(np.abs(cached).max())
+
+
+def test_iga_control_runs_the_effnet_bundle(effnet_built, tmp_path):
+    frame = scene_files(tmp_path / "frame")
+    out = tmp_path / "action.json"
+    r = iga("control", "--bundle", str(effnet_built["bundle"]), "--rgb", frame["rgb"], "--depth", frame["depth"],
+            "--camera", frame["camera"], "--instruction", "pick up the red block", "--out", str(out),
+            "--overlay", str(tmp_path / "overlay.png"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    action = json.loads(out.read_text())
+    assert action["mode"] == "3d" and action["action"]["primitive"] == "grasp"
+    assert (tmp_path / "overlay.png").stat().st_size > 0
+
+
+def test_a_given_width_that_disagrees_with_the_cache_is_refused(effnet_built, tmp_path):
+    r = iga("train", "--config", "tiny", "--cache", str(effnet_built["cache"]), "--workdir", str(tmp_path / "run"),
+            "model.feat_hw=0", "model.text_dim=0", "model.feat_dim=320", "train.steps=1")
+    assert r.returncode != 0 and "Traceback" not in r.stderr
+    assert "expects (4, 4, 320), the cache holds (4, 4, 432)" in r.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_eval_refuses_a_cache_of_another_encoder_with_the_same_shapes(effnet_built, tmp_path):
+    from iga_jax.features import CacheWriter, FeatureCache
+
+    src = FeatureCache(effnet_built["cache"])
+    other_fp = {**src.encoders["vision"], "name": "effnet-lite0-other", "weights_sha256": "ab" * 32}
+    with CacheWriter(tmp_path / "other", encoders={"vision": other_fp, "text": src.encoders["text"]}, shapes=src.shapes) as w:
+        texts, table, idx = src.instructions, src.text_table, src.indices("val")
+        for g in idx:
+            s = src[int(g)]
+            w.add(vision=s["vision"], instruction=texts[0], text_embedding=table[0], target=s["target"], region=s["region"],
+                  sample_id=f"o{g}", image_id=f"o{g}", split="val")
+    r = iga("eval", "--run", str(effnet_built["run"]), "--cache", str(tmp_path / "other"))
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
+    assert r.returncode != 0 and "Traceback" not in r.stderr and len(lines) == 1, r.stderr
+    assert "'effnet-lite0-other' (weights sha256 abababababab" in lines[0]
+    assert "trained on 'effnet-lite0' (weights sha256 579344248a93" in lines[0]
