@@ -159,10 +159,11 @@ class Perception:
         c = self.card
         self.vision_entry, self.decoder_entry = c["vision"], c["decoder"]
         self.size = int(c["vision"]["input_size"])
-        self.preprocessing = self._preprocessing(c["vision"].get("preprocessing") or {})
         v, d = c["vision"], c["decoder"]
         self.vision = _session(self.root / v["file"], self.settings)
         _check_io(self.vision, self.root / v["file"], {v["input_name"]: v["input_shape"]}, {v["output_name"]: v["output_shape"]})
+        # After the file's own shapes: a card edited to another size is named by what the ONNX file says.
+        self.preprocessing = self._preprocessing(v.get("preprocessing") or {})
         self.decoder = _session(self.root / d["file"], self.settings)
         _check_io(self.decoder, self.root / d["file"], d["inputs"], d["outputs"])
         text = c["text"]

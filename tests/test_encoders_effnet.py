@@ -153,3 +153,28 @@ def test_a_third_encoder_is_one_module(tmp_path, monkeypatch):
         assert "grey" in encoders.vision_kinds() and "effnet-lite0" in encoders.vision_kinds()
     finally:
         encoders.vision_kinds.cache_clear()
+
+
+@pytest.mark.slow
+def test_sharded_and_resumed_cache_builds_equal_one_build(home, tmp_path):
+    """`iga cache build --shard i/n` + merge, and a rerun, give the one-shot build's features."""
+    from data.cache_build import build_cache, merge_caches, read_records
+    from iga_jax.features import FeatureCache
+    from tests.bundles import effnet_dataset
+
+    data = effnet_dataset(tmp_path / "data", n_images=6)
+    vision = encoders.load_vision("effnet-lite0", image_size=64)
+    text = encoders.load_text("minilm")
+    records = list(read_records(data))
+    kw = dict(vision=vision, text=text, map_hw=8, batch=2, shard_size=4, progress=False)
+    build_cache(records, tmp_path / "one", **kw)
+    for i in range(2):
+        build_cache(records, tmp_path / f"part{i}", shard=(i, 2), **kw)
+    again = build_cache(records, tmp_path / "one", **kw)
+    assert again["added"] == 0 and again["skipped"] == len(records)
+    merge_caches([tmp_path / "part0", tmp_path / "part1"], tmp_path / "merged", progress=False)
+    one, merged = FeatureCache(tmp_path / "one"), FeatureCache(tmp_path / "merged")
+    assert one.count == merged.count == len(records) and one.encoders == merged.encoders
+    by_id = {str(s): i for i, s in enumerate(merged.meta("sample_id"))}
+    for i, s in enumerate(one.meta("sample_id")):
+        np.testing.assert_array_equal(one[i]["vision"], merged[by_id[str(s)]]["vision"])
