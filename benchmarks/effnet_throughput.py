@@ -8,7 +8,7 @@
 2. build_cache over --images 640x480 PNGs at 768 px with the default runtime (decode, preprocess,
    forward, maps, fp16 shards and hashes): images/s.
 3. RUN (a run trained on effnet-lite0 features) exported at 768 and 384 px, then `control` called
-   --runs times in one warm process on a 640x480 RGB-D frame (benchmarks/controller_latency.py's):
+   --runs times in one warm process on an RGB-D frame (--frame, e.g. an evaluation scene):
    per-stage medians, and the bundle's files and bytes.
 Prints markdown rows for docs/BENCHMARKS.md, with the load average before and after.
 """
@@ -88,7 +88,7 @@ def cache_build_rate(n: int, threads: int) -> dict:
     return {"images": n, "seconds": round(secs, 2), "images_per_s": round(n / secs, 2), "runtime": vision.fingerprint["preprocessing"]["runtime"]}
 
 
-def controller(run: Path, runs: int) -> dict:
+def controller(run: Path, runs: int, frame_dir: str | None, instruction: str) -> dict:
     import deploy.inputs as inputs
     from deploy.controller import control
     from deploy.runtime import Perception
@@ -96,7 +96,8 @@ def controller(run: Path, runs: int) -> dict:
 
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
-        frame = _frame(Path(tmp))
+        frame = _frame(Path(tmp)) if frame_dir is None else {
+            "rgb": f"{frame_dir}/rgb.png", "depth": f"{frame_dir}/depth.png", "camera": f"{frame_dir}/cam.json"}
         for size in (768, 384):
             b = Path(tmp) / f"bundle{size}"
             build_bundle(run, b, vision_size=size, progress=False)
@@ -107,7 +108,7 @@ def controller(run: Path, runs: int) -> dict:
             depth = inputs.load_depth(frame["depth"], cam.depth_scale)
             stages: dict[str, list[float]] = {}
             for i in range(runs + 1):
-                r = control(perception, rgb, "pick up the mug by its handle", depth=depth, camera=cam)
+                r = control(perception, rgb, instruction, depth=depth, camera=cam)
                 if i:
                     for k, v in r["timings_ms"].items():
                         stages.setdefault(k, []).append(v)
@@ -124,6 +125,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3, help="timed repetitions per tower measurement")
     ap.add_argument("--runs", type=int, default=10, help="warm control calls per bundle")
     ap.add_argument("--threads", type=int, default=2, help="torch / onnxruntime intra-op threads")
+    ap.add_argument("--frame", default=None, help="a directory with rgb.png, depth.png, cam.json (e.g. `python -m closedloop.frame "
+                    "EVAL_SCENE OUT`'s); default: controller_latency.py's synthetic frame")
+    ap.add_argument("--instruction", default="pick up the mug by its handle", help="the instruction of the control calls")
     ap.add_argument("--skip", default="", help="comma-separated steps to skip: tower,build,control")
     args = ap.parse_args()
     skip = set(args.skip.split(","))
@@ -136,7 +140,7 @@ def main() -> None:
         print("cache build:", json.dumps(cache_build_rate(args.images, args.threads)), flush=True)
         print(f"load: {_load()}")
     if args.run and "control" not in skip:
-        print("controller:", json.dumps(controller(Path(args.run), args.runs)), flush=True)
+        print("controller:", json.dumps(controller(Path(args.run), args.runs, args.frame, args.instruction)), flush=True)
     print(f"load after: {Path('/proc/loadavg').read_text().strip()}")
 
 
