@@ -192,7 +192,7 @@ def converted(pth: Path, sha: str, spec: str) -> Path:
     # num_batches_tracked is a 0-d int64 counter; safetensors stores it as is.
     tensors = {k: v.contiguous() for k, v in sd.items()}
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")  # two builders may convert at once
     save_file(tensors, str(tmp), metadata={"source_sha256": sha})
     digest = io.sha256_file(tmp)
     tmp.replace(out)
@@ -296,7 +296,7 @@ class EffNetEncoder:
             return self.session().run(None, {INPUT_NAME: pixels})[0]
         import torch
 
-        x = torch.from_numpy(np.ascontiguousarray(pixels, np.float32)).contiguous(memory_format=torch.channels_last)
+        x = torch.from_numpy(pixels).contiguous(memory_format=torch.channels_last)
         with torch.inference_mode():
             return np.ascontiguousarray(self.module(x).numpy())
 
