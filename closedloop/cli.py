@@ -24,7 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bundle-noaug", default=None, help="bundle trained with the same budget on the unaugmented set, for iganet-noaug")
     p.add_argument("--owl", default=None,
                    help="OWL-ViT detector for box-center-owl: a transformers save_pretrained directory or Hub id with its processor "
-                        "(default: the bundle's own vision encoder from its model_card.json, else config demo's owlvit-random:demo; "
+                        "(default: the bundle's own vision encoder from its model_card.json, when it is an OWL-ViT, else the random-weight owlvit-random:demo; "
                         "offline these are random weights, labelled so in the report)")
     p.add_argument("--owl-threshold", type=float, default=0.1,
                    help="box-center-owl score threshold; the best box is used even below it, and each task records whether it passed")

@@ -34,7 +34,9 @@ from iga_jax.errors import ConfigError, IgaError
 
 QUERY = "a photo of a {}"  # OWL-ViT's prompt template (its paper and model card)
 DEFAULT_THRESHOLD = 0.1  # the score threshold of the transformers OWL-ViT examples
-DEFAULT_CONFIG = "demo"  # whose encoders.vision is the detector when there is neither --owl nor a bundle
+# The detector when there is neither --owl nor a bundle exported from an OWL-ViT (the demo's EfficientNet
+# bundle has no detection head): the random-weight demo OWL-ViT, generated under $IGA_HOME.
+FALLBACK_SPEC = "owlvit-random:demo"
 TOKENIZER_FILES = ("tokenizer.json", "vocab.json")  # either one means the directory has a tokenizer
 
 
@@ -84,6 +86,14 @@ def spec_checkpoint(spec: str, where: str) -> str:
     return target
 
 
+def _card_vision_spec(bundle: str) -> str | None:
+    """The bundle card's vision encoder spec, or None when the card cannot be read (then _from_card says why)."""
+    try:
+        return json.loads((Path(bundle) / "model_card.json").read_text())["encoders"]["vision"]["name"]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError):
+        return None
+
+
 def _from_card(bundle: str) -> OwlSource:
     from iga_jax.encoders import owlvit, weights
 
@@ -109,19 +119,18 @@ def _from_card(bundle: str) -> OwlSource:
 
 
 def resolve_source(owl: str | None, bundle: str | None = None, bundle_noaug: str | None = None) -> OwlSource:
-    """--owl if given; else the bundle's vision encoder (its model card); else the demo config's encoder."""
+    """--owl if given; else the bundle's vision encoder (its model card) when that is an OWL-ViT; else FALLBACK_SPEC."""
     if owl:
         path = _local(owl, "--owl")
         return OwlSource(str(path) if path else owl, "--owl", path is not None and _is_random(path))
     for b in (bundle, bundle_noaug):
-        if b:
+        spec = _card_vision_spec(b) if b else None
+        if b and (spec is None or spec.split(":", 1)[0] in ("owlvit", "owlvit-random")):
             return _from_card(b)
-    from iga_jax import config
-
-    spec = config.get_config(DEFAULT_CONFIG).encoders.vision
-    model = spec_checkpoint(spec, f"config {DEFAULT_CONFIG}: encoders.vision {spec!r}")
-    path = _local(model, f"config {DEFAULT_CONFIG}: encoders.vision {spec!r}")
-    return OwlSource(str(path) if path else model, f"config {DEFAULT_CONFIG}'s vision encoder {spec}", path is not None and _is_random(path))
+    model = spec_checkpoint(FALLBACK_SPEC, f"the fallback detector {FALLBACK_SPEC!r}")
+    path = _local(model, f"the fallback detector {FALLBACK_SPEC!r}")
+    return OwlSource(str(path) if path else model, f"the random-weight demo OWL-ViT ({FALLBACK_SPEC}; no --owl, no OWL-ViT bundle)",
+                     path is not None and _is_random(path))
 
 
 # ---------------------------------------------------------------- a tokenizer for random-weight checkpoints

@@ -13,7 +13,11 @@ import shutil
 import numpy as np
 import pytest
 
+from deploy.safety import SafetyConfig
+from iga_jax.gripper import Gripper
 from tests.conftest import iga
+
+WIDE = SafetyConfig(gripper=Gripper(stroke_m=0.3))  # these tests pin box centres, not what a gripper can close on
 
 pytest.importorskip("transformers")
 pytest.importorskip("torch")
@@ -106,6 +110,7 @@ def test_box_center_owl_acts_at_the_detected_box_centre(detector, monkeypatch):
     monkeypatch.setattr(detector, "raw", raw)
     m = BoxCenterOwl("unused", detector=detector)
     m.grasp_rule = "paper"  # the frame's depth is one flat plane: the map rule finds nothing to close on
+    m.safety = WIDE  # the 41 px box is 9.3 cm at this camera, past the default 85 mm stroke
     res = m.act(_obs("pick up the mug"))
     assert queries == ["a photo of a mug"]  # queried with the planner's target's category
     act = res["action"]
@@ -129,6 +134,7 @@ def test_below_threshold_takes_the_best_box_and_says_so(detector, monkeypatch):
     monkeypatch.setattr(detector, "raw", raw)
     m = BoxCenterOwl("unused", detector=detector)
     m.grasp_rule = "paper"  # a flat frame (see above)
+    m.safety = WIDE
     res = m.act(_obs("pick up the bowl"))
     info = res["_method"]["box"]
     assert info["box"] == [0, 0, 41, 31] and not info["above_threshold"] and info["n_above"] == 0
@@ -168,8 +174,8 @@ def test_random_checkpoint_gets_a_processor_and_the_bundle_names_it(tmp_path):
         owl.ensure_processor(owl.resolve_source(str(user)))
 
 
-def test_default_without_bundle_is_config_demo(tmp_path, monkeypatch):
-    """No --owl and no bundle: config demo's owlvit-random:demo, generated under IGA_HOME (768 px)."""
+def test_default_without_owl_bundle_is_the_random_demo_owlvit(tmp_path, monkeypatch):
+    """No --owl and no OWL-ViT bundle: owlvit-random:demo, generated under IGA_HOME (768 px)."""
     from closedloop import owl
 
     monkeypatch.setenv("IGA_HOME", str(tmp_path / "home"))
@@ -222,3 +228,16 @@ def test_closed_loop_box_center_owl(tmp_path, owl_dir):
     md = (rep / "report.md").read_text()
     assert "box-center-owl: Box centre, OWL-ViT" in md and "box-center-gt" in md and "a photo of a <category>" in md
     assert "box-center-owl" in r.stdout
+
+
+def test_bundle_of_another_encoder_falls_back_to_the_random_demo_owlvit(tmp_path, monkeypatch):
+    """An EfficientNet bundle has no detection head: box-center-owl uses the random demo OWL-ViT, not the card."""
+    from closedloop import owl
+
+    monkeypatch.setenv("IGA_HOME", str(tmp_path / "home"))
+    bundle = tmp_path / "bundle"
+    bundle.mkdir()
+    (bundle / "model_card.json").write_text(json.dumps({"encoders": {"vision": {"name": "effnet-lite0"}}}))
+    src = owl.resolve_source(None, str(bundle))
+    assert src.model == str(tmp_path / "home" / "encoders" / "owlvit-random-demo-seed0") and src.random_weights
+    assert "owlvit-random:demo" in src.origin
