@@ -216,8 +216,18 @@ def box(w=0.12, d=0.09, h=0.07, lid_h=0.018, **_) -> Parts:
     return [("body", body), ("lid", lid)]
 
 
+BOWL_FLOOR_TOP_M = 0.014  # a bowl's floor: a 1 cm foot and a 6 mm floor disc
+
+
 def bowl(r=0.07, h=0.05, **_) -> Parts:
-    body = [_cyl(r * 0.65, 0.01, z=0.005), _cyl(r * 0.92, h - 0.012, z=0.01 + (h - 0.012) / 2 - 0.002), _interior(r * 0.8, h - 0.014)]
+    """A hollow bowl: foot, floor, a wall up to the rim, the rim ring on top.
+
+    The inside is empty down to the floor (BOWL_FLOOR_TOP_M), as in a real bowl: a finger can go
+    in beside the wall to grasp across the rim. (It used to be a solid cylinder 4 mm below the rim.)
+    """
+    wall_lo, rim_lo = BOWL_FLOOR_TOP_M, h - 0.016
+    body = [_cyl(r * 0.65, 0.01, z=0.005), _cyl(r * 0.92, 0.006, z=BOWL_FLOOR_TOP_M - 0.003),
+            *_ring(r * 0.96, (wall_lo + rim_lo) / 2, 0.012, rim_lo - wall_lo + 0.002), _interior(r * 0.8, BOWL_FLOOR_TOP_M)]
     rim = _ring(r * 0.96, h - 0.008, 0.012, 0.016)
     return [("body", body), ("rim", rim)]
 
