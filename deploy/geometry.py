@@ -348,6 +348,10 @@ GRASP_MARGINS_M = (0.01, 0.007, 0.004)  # opening beyond the part's width, each 
 GRASP_CLEARANCE_M = 0.001  # a finger's landing spot must be this much below the fingertips
 GRASP_BITES_M = (0.015, 0.01, 0.007, 0.004, 0.0025)  # shallower bites tried (after z_offset) when a finger has no room
 GRASP_HEIGHT_TOL_M = 0.004  # what rises less than this above the fingertips is not between the jaws
+# Both contact normals within this angle of the jaw axis: the squeeze holds for pad friction
+# mu >= tan(25 deg) = 0.47 (rubber-like pads on plastic or ceramic: 0.5-1). A chord off a round
+# part's centre fails it: the pads' squeeze pushes the part out sideways (a bottle slides out).
+GRASP_FRICTION_CONE_DEG = 25.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -471,7 +475,7 @@ def fit_jaws(hm: HeightMap, point_xy, z_tip: float, angle_deg: float, gripper, p
     line = p[None, :] + ts[:, None] * d[None, :]
     profile = hm.sample(line)
     # A thin part (a 4 mm blade, fingertips 2 mm above the table) counts above half its height.
-    tol = GRASP_HEIGHT_TOL_M if part_top is None else min(GRASP_HEIGHT_TOL_M, max(0.0005, (part_top - z_tip) / 2))
+    tol = _height_tol(part_top, z_tip)
     ext = _run_extent(profile, ts, z_tip + tol)
     if ext is None:
         return JawFit(ang, z_tip, 0.0, p, 0.0, (math.nan, math.nan), False, "nothing at the point rises above the fingertips")
@@ -516,10 +520,56 @@ def fit_jaws(hm: HeightMap, point_xy, z_tip: float, angle_deg: float, gripper, p
     return dataclasses.replace(best, why=f"a finger would land on a surface {max(best.finger_top_m) * 100:.1f} cm high (fingertips at {z_tip * 100:.1f} cm)")
 
 
+def occupancy_gradient(hm: HeightMap, z_tip: float, tol: float) -> np.ndarray:
+    """[2, n, n] (d/dx, d/dy) of the smoothed occupancy (height above z_tip + tol) at the fingertips'
+    height: at a part's outline it points into the part, along the outline's inward normal."""
+    occ = (hm.height > z_tip + tol).astype(np.float32)
+    blur = cv2.GaussianBlur(occ, (5, 5), 1.2)
+    return np.stack([cv2.Sobel(blur, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(blur, cv2.CV_32F, 0, 1, ksize=3)])
+
+
+def antipodal(hm: HeightMap, fit: JawFit, grad: np.ndarray, cone_deg: float = GRASP_FRICTION_CONE_DEG) -> bool:
+    """Whether the part's outline at both ends of the jaws' run faces the pads: its inward normal
+    within `cone_deg` of the closing direction (the friction cone of the pads)."""
+    a = math.radians(fit.angle_deg)
+    d = np.array([math.cos(a), math.sin(a)])
+    n = grad.shape[1]
+    for side in (-1.0, 1.0):
+        q = fit.centre_xy + side * d * fit.width_m / 2
+        r, c = (int(round(x)) for x in hm.cell(q))
+        if not (0 <= r < n and 0 <= c < n):
+            return False
+        g = grad[:, r, c].astype(np.float64)
+        norm = float(np.hypot(*g))
+        if norm < 1e-6 or float(g @ (-side * d)) / norm < math.cos(math.radians(cone_deg)):
+            return False
+    return True
+
+
+def _height_tol(part_top: float | None, z_tip: float) -> float:
+    return GRASP_HEIGHT_TOL_M if part_top is None else min(GRASP_HEIGHT_TOL_M, max(0.0005, (part_top - z_tip) / 2))
+
+
+def _narrowest(good: list[JawFit], res: float) -> JawFit:
+    # The narrowest (measured to half a cell). Near the normal of a wall the width changes by less
+    # than that over a range of angles, so take the middle of that range (the mean of the axes, as
+    # doubled angles): the direction straight across the part.
+    q = min(round(f.width_m / (res / 2)) for f in good)
+    narrow = [f for f in good if round(f.width_m / (res / 2)) == q]
+    two = np.radians([2 * f.angle_deg for f in narrow])
+    mid = 0.5 * math.degrees(math.atan2(float(np.sin(two).sum()), float(np.cos(two).sum())))
+    return min(narrow, key=lambda f: (abs(normalize_angle(f.angle_deg - mid)), max(f.finger_top_m)))
+
+
 def plan_map_grasp(hm: HeightMap, point_xy, part_top: float, gripper, *, z_offset: float, region_top: np.ndarray | None = None, angles: int = 36) -> JawFit:
     """The map rule: at the map's best point, the jaw axis across the part's narrowest local width
     that both fingers can reach, fingertips `z_offset` below the part's local top (shallower bites
-    of GRASP_BITES_M when a finger has no room, never below the table). Refuses with the reason."""
+    of GRASP_BITES_M when a finger has no room, never below the table). Refuses with the reason.
+
+    Fits whose contacts are antipodal (`antipodal`) are preferred. When none at the point is, the
+    point moves to the middle of the part across the narrowest fit (its run along the perpendicular):
+    on a round part that is the centre, where every chord is a diameter and both pads face the part.
+    Only when that finds none either is the narrowest fit taken as it is."""
     floor = hm.ground + 0.002
     offsets = [z_offset] + [o for o in GRASP_BITES_M if o < z_offset]
     first_fail = None
@@ -528,14 +578,18 @@ def plan_map_grasp(hm: HeightMap, point_xy, part_top: float, gripper, *, z_offse
         fits = [fit_jaws(hm, point_xy, z_tip, -90.0 + 180.0 * k / angles, gripper, part_top, region_top) for k in range(angles)]
         good = [f for f in fits if f.ok]
         if good:
-            # The narrowest (measured to half a cell). Near the normal of a wall the width changes by
-            # less than that over a range of angles, so take the middle of that range (the mean of the
-            # axes, as doubled angles): the direction straight across the part.
-            q = min(round(f.width_m / (hm.res / 2)) for f in good)
-            narrow = [f for f in good if round(f.width_m / (hm.res / 2)) == q]
-            two = np.radians([2 * f.angle_deg for f in narrow])
-            mid = 0.5 * math.degrees(math.atan2(float(np.sin(two).sum()), float(np.cos(two).sum())))
-            return min(narrow, key=lambda f: (abs(normalize_angle(f.angle_deg - mid)), max(f.finger_top_m)))
+            grad = occupancy_gradient(hm, z_tip, _height_tol(part_top, z_tip))
+            held = [f for f in good if antipodal(hm, f, grad)]
+            if held:
+                return _narrowest(held, hm.res)
+            first = _narrowest(good, hm.res)
+            across = fit_jaws(hm, first.centre_xy, z_tip, first.angle_deg + 90.0, gripper, part_top)
+            if across.width_m > 0 and float(np.linalg.norm(across.centre_xy - first.centre_xy)) > hm.res:
+                moved = [fit_jaws(hm, across.centre_xy, z_tip, -90.0 + 180.0 * k / angles, gripper, part_top, region_top) for k in range(angles)]
+                held = [f for f in moved if f.ok and antipodal(hm, f, grad)]
+                if held:
+                    return _narrowest(held, hm.res)
+            return first
         measured = [f for f in fits if f.width_m > 0]
         first_fail = first_fail or (min(measured, key=lambda f: f.width_m) if measured else fits[0])
         if z_tip <= floor:
@@ -597,7 +651,9 @@ PUSH_CLEARANCE_M = 0.015  # the approach is this far behind the object's edge se
 PUSH_OBJECT_MIN_M = 0.01  # a surface this far above the table is an object
 
 
-PUSH_OFFSETS_M = (0.0, 0.01, -0.01, 0.02, -0.02)  # the line through the centre first, then parallel lines
+PUSH_OFFSETS_M = (0.0, 0.01, -0.01, 0.02, -0.02, 0.03, -0.03, 0.04, -0.04)  # the line through the centre first, then parallel lines
+PUSH_NEAR_OFFSET_M = 0.02  # lines this close to the centre are always tried ...
+PUSH_OFFSET_HALF_WIDTH_FRAC = 0.5  # ... farther ones only within this fraction of the object's half-width across the push
 PUSH_APPROACH_SEARCH_M = 0.04  # how far beyond the back edge a clear spot for the fingers is looked for
 
 
@@ -639,7 +695,10 @@ def _footprint_top(hm: HeightMap, centre: np.ndarray, d: np.ndarray, gripper) ->
     return float(hm.sample(foot).max())
 
 
-def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float) -> dict:
+PUSH_VIEW_MARGIN_PX = 4  # an approach or contact projecting closer than this to the image border is not seen
+
+
+def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float, in_view=None) -> dict:
     """The straight push through the object's estimated centre, starting behind its back edge.
 
     The object is the connected region of the height map (higher than the table by
@@ -648,7 +707,13 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
     object is the back edge (the contact); the approach is the first spot at least
     PUSH_CLEARANCE_M behind it where the closed fingers can descend without landing on anything.
     When a neighbour is there, parallel lines 1 and 2 cm to either side are tried (the contact
-    still on the object); when none is clear the push is refused.
+    still on the object), and on a wide object lines up to 4 cm aside, within half its half-width
+    across the push; when none is clear the push is refused.
+
+    `in_view(xy) -> bool` (push_3d_planned: inside the camera's image): a contact or an approach
+    the camera does not see is not planned on. Beyond the image border the map holds no object and
+    no neighbour, so the fingers could descend onto the object's unseen part (a cup at the edge of
+    the view, pushed toward the camera, was landed on and toppled).
     """
     d = np.asarray(direction_xy, np.float64)
     d = d / max(float(np.linalg.norm(d)), 1e-12)
@@ -670,7 +735,16 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
     ts = np.arange(0.0, HEIGHT_MAP_HALF_M - 0.01, step)
     why = "no contact with the object on any line"
     found = bool(blob.any())
-    for off in PUSH_OFFSETS_M if found else (0.0,):
+    # A line farther from the centre than PUSH_NEAR_OFFSET_M is tried only on a wide object, within
+    # half its half-width: there the contact's normal is within 30 deg of the push on a round object
+    # (sin 30 = 0.5), so the fingers still drive it forward (with some spin) rather than glance off.
+    half_w = 0.0
+    if found:
+        rr, cc = np.nonzero(blob)
+        across = (np.stack(hm.xy(rr, cc), 1) - c) @ nrm
+        half_w = (float(across.max()) - float(across.min()) + hm.res) / 2
+    offsets = [o for o in PUSH_OFFSETS_M if abs(o) <= PUSH_NEAR_OFFSET_M + 1e-9 or abs(o) <= PUSH_OFFSET_HALF_WIDTH_FRAC * half_w + 1e-9]
+    for off in offsets if found else (0.0,):
         c_line = c + nrm * off
         on = _cells_at(hm, blob, c_line[None, :] - ts[:, None] * d[None, :])
         if found and not on.any():
@@ -679,15 +753,22 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
         # contact is the affordance point itself.
         back = float(ts[np.flatnonzero(on).max()]) + step / 2 if found else 0.0
         contact = c_line - d * back
-        approach = None
+        if in_view is not None and not in_view(contact - d * step):
+            why = "the object's back edge is outside the camera's view"
+            continue
+        approach, unseen = None, False
         for t in np.arange(PUSH_CLEARANCE_M, PUSH_CLEARANCE_M + PUSH_APPROACH_SEARCH_M, step):
             cand = contact - d * t
+            if in_view is not None and not in_view(cand):
+                unseen = True
+                break
             top = _footprint_top(hm, cand, d, gripper)
             if top <= hm.ground + min_h:
                 approach = cand
                 break
         if approach is None:
-            why = f"a surface {100 * (top - hm.ground):.1f} cm above the table behind the object, where the closed fingers would descend"
+            why = ("the approach behind the object is outside the camera's view" if unseen else
+                   f"a surface {100 * (top - hm.ground):.1f} cm above the table behind the object, where the closed fingers would descend")
             continue
         end = approach + d * length_m
         return {
@@ -701,7 +782,7 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
             "edge_behind_centre_m": round(back, 4),
             "ground_height_m": round(hm.ground, 4),
         }
-    raise SafetyRefusal(f"the push's approach is blocked: {why} (lines through the centre at ({c[0]:.3f}, {c[1]:.3f}) and up to 2 cm beside it)")
+    raise SafetyRefusal(f"the push's approach is blocked: {why} (lines through the centre at ({c[0]:.3f}, {c[1]:.3f}) and up to {100 * max(abs(o) for o in offsets):.0f} cm beside it)")
 
 
 def push_3d_planned(
@@ -722,7 +803,15 @@ def push_3d_planned(
     base = push_3d(start, end_hint, depth_m, K, T_base_camera, radius=radius, max_depth=max_depth, min_valid=min_valid, z_offset=0.0, length_m=length_m)
     p = np.asarray(base["start"], np.float64)
     pts, _ = base_points(depth_m, K, T_base_camera, max_depth, around=(p, HEIGHT_MAP_HALF_M))
-    plan = plan_push(height_map(pts, p[:2]), p[:2], base["direction"][:2], gripper, length_m=length_m)
+    hm = height_map(pts, p[:2])
+    h, w = np.asarray(depth_m).shape
+
+    def in_view(xy) -> bool:
+        uv = project(K, T_base_camera, [float(xy[0]), float(xy[1]), hm.ground])
+        m = PUSH_VIEW_MARGIN_PX
+        return bool(m <= uv[0] < w - m and m <= uv[1] < h - m)
+
+    plan = plan_push(hm, p[:2], base["direction"][:2], gripper, length_m=length_m, in_view=in_view)
     return {
         **base,
         "start": plan["approach"],
