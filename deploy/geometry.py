@@ -566,10 +566,9 @@ def plan_map_grasp(hm: HeightMap, point_xy, part_top: float, gripper, *, z_offse
     that both fingers can reach, fingertips `z_offset` below the part's local top (shallower bites
     of GRASP_BITES_M when a finger has no room, never below the table). Refuses with the reason.
 
-    Fits whose contacts are antipodal (`antipodal`) are preferred. When none at the point is, the
-    point moves to the middle of the part across the narrowest fit (its run along the perpendicular):
-    on a round part that is the centre, where every chord is a diameter and both pads face the part.
-    Only when that finds none either is the narrowest fit taken as it is."""
+    Among the fits that close, the narrowest whose contacts are antipodal (`antipodal`) is taken:
+    on a round part off its axis that is a chord near the centre (the narrowest chord, across the
+    radius, would squeeze the part out sideways). Only when none is antipodal is the narrowest taken."""
     floor = hm.ground + 0.002
     offsets = [z_offset] + [o for o in GRASP_BITES_M if o < z_offset]
     first_fail = None
@@ -580,16 +579,7 @@ def plan_map_grasp(hm: HeightMap, point_xy, part_top: float, gripper, *, z_offse
         if good:
             grad = occupancy_gradient(hm, z_tip, _height_tol(part_top, z_tip))
             held = [f for f in good if antipodal(hm, f, grad)]
-            if held:
-                return _narrowest(held, hm.res)
-            first = _narrowest(good, hm.res)
-            across = fit_jaws(hm, first.centre_xy, z_tip, first.angle_deg + 90.0, gripper, part_top)
-            if across.width_m > 0 and float(np.linalg.norm(across.centre_xy - first.centre_xy)) > hm.res:
-                moved = [fit_jaws(hm, across.centre_xy, z_tip, -90.0 + 180.0 * k / angles, gripper, part_top, region_top) for k in range(angles)]
-                held = [f for f in moved if f.ok and antipodal(hm, f, grad)]
-                if held:
-                    return _narrowest(held, hm.res)
-            return first
+            return _narrowest(held or good, hm.res)
         measured = [f for f in fits if f.width_m > 0]
         first_fail = first_fail or (min(measured, key=lambda f: f.width_m) if measured else fits[0])
         if z_tip <= floor:

@@ -323,3 +323,77 @@ def test_push_with_a_blocked_approach_is_refused():
 
     with pytest.raises(SafetyRefusal, match="blocked"):
         geometry.plan_push(_hm(fill), (0.05, 0.02), (1.0, 0.0), Gripper(), length_m=0.13)
+
+
+def test_map_rule_round_part_grasped_through_its_centre_not_on_a_chord():
+    # A 7 cm cylinder (a bottle's body) 15 cm tall at the origin; the map's best point 2.375 cm
+    # off its axis (a cell centre). There the narrowest width is the chord across the radius:
+    # 2 sqrt(3.5^2 - 2.375^2) = 5.14 cm, whose ends' normals are asin(2.375 / 3.5) = 43 deg off the
+    # jaw axis, outside the pads' 25 deg friction cone: the squeeze would push the bottle out.
+    # The rule takes the narrowest antipodal chord through the point instead: its normals 25 deg off
+    # at most, so its distance from the axis is at most 3.5 sin 25 = 1.48 cm and its width at least
+    # 2 sqrt(3.5^2 - 1.48^2) = 6.34 cm (the diameter, 7 cm, at most).
+    hm = _hm(lambda X, Y: np.where(np.hypot(X, Y) <= 0.035, 0.15, 0.0))
+    grad = geometry.occupancy_gradient(hm, 0.13, 0.004)
+    chord = geometry.fit_jaws(hm, (0.02375, 0.0), 0.13, 90.0, Gripper())
+    assert chord.ok and chord.width_m == pytest.approx(2 * math.sqrt(0.035**2 - 0.02375**2), abs=1.5 * RES)
+    assert not geometry.antipodal(hm, chord, grad)
+    fit = geometry.plan_map_grasp(hm, (0.02375, 0.0), 0.15, Gripper(), z_offset=0.02)
+    assert geometry.antipodal(hm, fit, grad)
+    assert float(np.hypot(*fit.centre_xy)) <= 0.035 * math.sin(math.radians(25)) + RES
+    assert 2 * math.sqrt(0.035**2 - (0.035 * math.sin(math.radians(25))) ** 2) - 1.5 * RES <= fit.width_m <= 0.07 + 1.5 * RES
+    assert fit.z_tip == pytest.approx(0.13)
+
+
+def test_antipodal_straight_walls_face_the_pads():
+    # A 2 cm wide bar along x: across it (90 deg) the walls face the pads; at 45 deg they are 45 deg off.
+    hm = _hm(lambda X, Y: np.where((np.abs(X) <= 0.06) & (np.abs(Y) <= 0.01), 0.03, 0.0))
+    grad = geometry.occupancy_gradient(hm, 0.01, 0.004)
+    assert geometry.antipodal(hm, geometry.fit_jaws(hm, (0.0, 0.0), 0.01, 90.0, Gripper()), grad)
+    assert not geometry.antipodal(hm, geometry.fit_jaws(hm, (0.0, 0.0), 0.01, 45.0, Gripper()), grad)
+
+
+def _blocked_centre_line(wide: bool):
+    # A cylinder 8 cm high at (5, 2) cm, radius 7 cm (wide) or 3 cm; a 10 cm tall box behind it
+    # (x <= 1.9 cm) covering y in [0.5, 3.5] cm. The closed fingers' footprint reaches 1.2 cm
+    # (finger thickness) either side of the line: every line within 2 cm of the centre is blocked
+    # (2 + 2 - 1.2 = 2.8 < 3.5), the lines 3 cm aside are clear (2 + 3 - 1.2 = 3.8 > 3.5).
+    r = 0.07 if wide else 0.03
+
+    def fill(X, Y):
+        cyl = np.hypot(X - 0.05, Y - 0.02) <= r
+        wall = (X >= -0.10) & (X <= 0.019) & (np.abs(Y - 0.02) <= 0.015)
+        return np.where(wall, 0.10, np.where(cyl, 0.08, 0.0))
+
+    return _hm(fill)
+
+
+def test_push_wide_object_uses_a_line_up_to_half_its_half_width_aside():
+    # By hand: the wide cylinder's half-width across the push is 7 cm, so lines up to 3.5 cm aside
+    # are tried (3 cm; 4 cm is beyond): the first clear one is 3 cm aside, +3 cm tried first.
+    hm = _blocked_centre_line(wide=True)
+    plan = geometry.plan_push(hm, (0.05, 0.02), (1.0, 0.0), Gripper(), length_m=0.13)
+    off = plan["line_offset_m"]
+    assert off == pytest.approx(0.03)
+    assert plan["contact"][1] == pytest.approx(0.02 + off, abs=1e-9)
+    # The contact is the cylinder's back edge on that line: x = 5 - sqrt(7^2 - off^2) cm.
+    assert plan["contact"][0] == pytest.approx(0.05 - math.sqrt(0.07**2 - off**2), abs=RES)
+    assert plan["approach"][0] < plan["contact"][0] - 0.014
+    # The narrow cylinder (half-width 3 cm -> at most 2 cm aside) stays refused.
+    with pytest.raises(SafetyRefusal, match="blocked.*up to 2 cm"):
+        geometry.plan_push(_blocked_centre_line(wide=False), (0.05, 0.02), (1.0, 0.0), Gripper(), length_m=0.13)
+
+
+def test_push_not_planned_where_the_camera_does_not_see():
+    # The 6 cm cylinder of the plan test, its back half beyond the image border (x < 4 cm unseen):
+    # the map shows nothing there, but the object may be; the push is refused, not planned onto it.
+    hm = _hm(lambda X, Y: np.where(np.hypot(X - 0.05, Y - 0.02) <= 0.03, 0.08, 0.0))
+    plan = geometry.plan_push(hm, (0.06, 0.03), (1.0, 0.0), Gripper(), length_m=0.13, in_view=lambda xy: True)
+    assert plan["contact"][:2] == pytest.approx([0.02, 0.02], abs=RES)
+    with pytest.raises(SafetyRefusal, match="outside the camera's view"):
+        geometry.plan_push(hm, (0.06, 0.03), (1.0, 0.0), Gripper(), length_m=0.13, in_view=lambda xy: xy[0] >= 0.04)
+    # Only the approaches unseen (x < 1.3 cm): on the lines 0, 1 and 2 cm aside the back edge is at
+    # x = 2, 2.17 and 2.76 cm (5 - sqrt(3^2 - off^2)), the approach 1.5 cm behind it: 0.5, 0.67 and
+    # 1.26 cm, all unseen: refused too.
+    with pytest.raises(SafetyRefusal, match="approach behind the object is outside"):
+        geometry.plan_push(hm, (0.06, 0.03), (1.0, 0.0), Gripper(), length_m=0.13, in_view=lambda xy: xy[0] >= 0.013)
