@@ -567,8 +567,11 @@ def plan_map_grasp(hm: HeightMap, point_xy, part_top: float, gripper, *, z_offse
     of GRASP_BITES_M when a finger has no room, never below the table). Refuses with the reason.
 
     Among the fits that close, the narrowest whose contacts are antipodal (`antipodal`) is taken:
-    on a round part off its axis that is a chord near the centre (the narrowest chord, across the
-    radius, would squeeze the part out sideways). Only when none is antipodal is the narrowest taken."""
+    on a round part off its axis, a chord near the centre (the narrowest chord, across the radius,
+    would squeeze the part out sideways). When none at the point is, the point moves to the middle
+    of the part across the narrowest fit (the midpoint of its run along the perpendicular; on a
+    round part, the centre, where every chord is a diameter). Only when that finds none either is
+    the narrowest fit taken as it is."""
     floor = hm.ground + 0.002
     offsets = [z_offset] + [o for o in GRASP_BITES_M if o < z_offset]
     first_fail = None
@@ -579,7 +582,16 @@ def plan_map_grasp(hm: HeightMap, point_xy, part_top: float, gripper, *, z_offse
         if good:
             grad = occupancy_gradient(hm, z_tip, _height_tol(part_top, z_tip))
             held = [f for f in good if antipodal(hm, f, grad)]
-            return _narrowest(held or good, hm.res)
+            if held:
+                return _narrowest(held, hm.res)
+            first = _narrowest(good, hm.res)
+            across = fit_jaws(hm, first.centre_xy, z_tip, first.angle_deg + 90.0, gripper, part_top)
+            if across.width_m > 0 and float(np.linalg.norm(across.centre_xy - first.centre_xy)) > hm.res:
+                moved = [fit_jaws(hm, across.centre_xy, z_tip, -90.0 + 180.0 * k / angles, gripper, part_top, region_top) for k in range(angles)]
+                held = [f for f in moved if f.ok and antipodal(hm, f, grad)]
+                if held:
+                    return _narrowest(held, hm.res)
+            return first
         measured = [f for f in fits if f.width_m > 0]
         first_fail = first_fail or (min(measured, key=lambda f: f.width_m) if measured else fits[0])
         if z_tip <= floor:

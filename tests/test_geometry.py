@@ -397,3 +397,20 @@ def test_push_not_planned_where_the_camera_does_not_see():
     # 1.26 cm, all unseen: refused too.
     with pytest.raises(SafetyRefusal, match="approach behind the object is outside"):
         geometry.plan_push(hm, (0.06, 0.03), (1.0, 0.0), Gripper(), length_m=0.13, in_view=lambda xy: xy[0] >= 0.013)
+
+
+def test_map_rule_recentres_on_a_round_part_when_no_chord_through_the_point_holds():
+    # The same 7 cm cylinder, but the instructed part is only its +x half (region_top: x >= -0.5 cm),
+    # and the point is 2.375 cm off the axis on +x. Through the point, every line toward the axis
+    # ends on the -x half (not the part: refused), so what closes are chords whose ends both lie on
+    # x >= -0.5 cm, the narrowest the 5.14 cm one along y, 43 deg off antipodal. The point moves to the
+    # midpoint of that chord's perpendicular run (the x axis, -3.5 .. 3.5 cm): the axis, where
+    # the diameter along y (ends at (0, +-3.5) cm, on the part's edge) is antipodal: 7 cm.
+    hm = _hm(lambda X, Y: np.where(np.hypot(X, Y) <= 0.035, 0.15, 0.0))
+    n = hm.height.shape[0]
+    X = hm.x0 + (np.arange(n) + 0.5) * RES
+    region_top = (hm.height > 0) & (X[None, :] >= -0.005)
+    fit = geometry.plan_map_grasp(hm, (0.02375, 0.0), 0.15, Gripper(), z_offset=0.02, region_top=region_top)
+    assert fit.centre_xy == pytest.approx([0.0, 0.0], abs=1.5 * RES)
+    assert fit.width_m == pytest.approx(0.07, abs=1.5 * RES)
+    assert abs(fit.angle_deg) == pytest.approx(90.0, abs=5.0)
