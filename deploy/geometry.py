@@ -660,6 +660,7 @@ PUSH_APPROACH_SEARCH_M = 0.04  # how far beyond the back edge a clear spot for t
 
 
 PUSH_HEIGHT_STEP_M = 0.015  # neighbouring cells whose heights differ more belong to different objects
+PUSH_CONTACT_DEPTH_M = 0.015  # the push height is set by the object this far ahead of the contact
 
 
 def _blob(hm: HeightMap, xy, min_h: float) -> np.ndarray | None:
@@ -730,9 +731,7 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
     else:
         rr, cc = np.nonzero(blob)
         c = hm.xy(float(rr.mean()), float(cc.mean()))
-    # Below half the object's height, so the closed fingers meet it rather than pass over it.
     obj_h = float(hm.height[blob].max()) - hm.ground if blob.any() else PUSH_OBJECT_MIN_M
-    z = hm.ground + min(PUSH_HEIGHT_M, max(0.002, 0.5 * obj_h))
     step = hm.res / 2
     ts = np.arange(0.0, HEIGHT_MAP_HALF_M - 0.01, step)
     why = "no contact with the object on any line"
@@ -755,6 +754,13 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
         # contact is the affordance point itself.
         back = float(ts[np.flatnonzero(on).max()]) + step / 2 if found else 0.0
         contact = c_line - d * back
+        # Below half the height of what the fingers meet first (the object within
+        # PUSH_CONTACT_DEPTH_M ahead of the contact), so they meet it rather than pass over it: a
+        # knife pushed at its 3 mm blade is pushed 2 mm high, not at half its 1.6 cm handle.
+        ahead = contact[None, :] + np.arange(0.0, PUSH_CONTACT_DEPTH_M + step / 2, step)[:, None] * d[None, :]
+        hit = _cells_at(hm, blob, ahead) if found else np.zeros(len(ahead), bool)
+        local_h = float(hm.sample(ahead[hit]).max()) - hm.ground if hit.any() else obj_h
+        z = hm.ground + min(PUSH_HEIGHT_M, max(0.002, 0.5 * local_h))
         if in_view is not None and not in_view(contact - d * step):
             why = "the object's back edge is outside the camera's view"
             continue

@@ -414,3 +414,22 @@ def test_map_rule_recentres_on_a_round_part_when_no_chord_through_the_point_hold
     assert fit.centre_xy == pytest.approx([0.0, 0.0], abs=1.5 * RES)
     assert fit.width_m == pytest.approx(0.07, abs=1.5 * RES)
     assert abs(fit.angle_deg) == pytest.approx(90.0, abs=5.0)
+
+
+def test_push_height_from_what_the_fingers_meet_first():
+    # A knife: a 3 mm blade (x in [2, 10] cm) joined to a 1.6 cm handle (x in [-8, 2] cm), 2.4 cm
+    # wide; one object (the height step 1.3 cm < 1.5 cm). Pushed along -x, the fingers meet the
+    # blade's tip first: the push runs at half the blade's height, 1.5 mm -> the 2 mm floor, not
+    # at 5 mm (half the handle's 1.6 cm, capped), which passes over the blade.
+    def fill(X, Y):
+        w = np.abs(Y) <= 0.012
+        return np.where(w & (X >= 0.02) & (X <= 0.10), 0.003, np.where(w & (X >= -0.08) & (X < 0.02), 0.016, 0.0))
+
+    hm = _hm(fill)
+    plan = geometry.plan_push(hm, (0.06, 0.0), (-1.0, 0.0), Gripper(), length_m=0.13)
+    assert plan["contact"][0] == pytest.approx(0.10, abs=RES)
+    assert plan["contact"][2] == pytest.approx(0.002)
+    # Pushed along +x the fingers meet the handle's end first: 5 mm.
+    plan = geometry.plan_push(hm, (-0.04, 0.0), (1.0, 0.0), Gripper(), length_m=0.13)
+    assert plan["contact"][0] == pytest.approx(-0.08, abs=RES)
+    assert plan["contact"][2] == pytest.approx(0.005)
