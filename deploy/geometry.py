@@ -715,8 +715,8 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
 
     `in_view(xy) -> bool` (push_3d_planned: inside the camera's image): a contact or an approach
     the camera does not see is not planned on. Beyond the image border the map holds no object and
-    no neighbour, so the fingers could descend onto the object's unseen part (a cup at the edge of
-    the view, pushed toward the camera, was landed on and toppled).
+    no neighbour (unseen cells are filled as the table), so the fingers could descend onto an
+    unseen part of the object or onto a neighbour.
     """
     d = np.asarray(direction_xy, np.float64)
     d = d / max(float(np.linalg.norm(d)), 1e-12)
