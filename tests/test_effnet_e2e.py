@@ -60,9 +60,13 @@ def test_robot_pixels_and_features_equal_the_caches(effnet_built, monkeypatch):
 def test_iga_control_runs_the_effnet_bundle(effnet_built, tmp_path):
     frame = scene_files(tmp_path / "frame")
     out = tmp_path / "action.json"
+    # This frame is one flat plane with 13 cm wide blocks: the paper rule and a wide gripper (the map rule and the
+    # default 85 mm stroke refuse it, rightly; tests/test_control.py covers those refusals).
+    safety = tmp_path / "safety.json"
+    safety.write_text(json.dumps({"gripper": {"stroke_m": 0.3}, "max_target_area_m2": 1.0}))
     r = iga("control", "--bundle", str(effnet_built["bundle"]), "--rgb", frame["rgb"], "--depth", frame["depth"],
             "--camera", frame["camera"], "--instruction", "pick up the red block", "--out", str(out),
-            "--overlay", str(tmp_path / "overlay.png"))
+            "--overlay", str(tmp_path / "overlay.png"), "--grasp-rule", "paper", "--safety", str(safety))
     assert r.returncode == 0, r.stderr[-2000:]
     action = json.loads(out.read_text())
     assert action["mode"] == "3d" and action["action"]["primitive"] == "grasp"

@@ -165,13 +165,11 @@ def package_weights(spec: str) -> Path:
 
 
 def _read_pth(path: Path, spec: str) -> dict[str, Any]:
-    import pickle
-
     import torch
 
     try:
         sd = torch.load(str(path), map_location="cpu", weights_only=True)  # tensors only: no code runs
-    except (pickle.UnpicklingError, RuntimeError, OSError, EOFError, ValueError) as e:
+    except Exception as e:  # noqa: BLE001 - torch raises UnpicklingError, RuntimeError, OSError, EOFError, ValueError here
         raise EncoderError(f"vision encoder {spec!r}: {path}: not a readable tensors-only state dict ({str(e).splitlines()[0][:200]})") from None
     if isinstance(sd, dict) and "state_dict" in sd and isinstance(sd["state_dict"], dict):
         sd = sd["state_dict"]
