@@ -87,12 +87,12 @@ def box_map(box: Sequence[float], hw: tuple[int, int]) -> np.ndarray:
     return np.clip(1.0 - np.maximum(np.abs(u - cx) / hx, np.abs(v - cy) / hy), 0.0, None).astype(np.float32)
 
 
-class BoxCenterPerception:
+class MapPerception:
     """The controller's perception interface (text_embedding, pixels, vision_features, affordance)
-    answering with `box_map` of the target's box; the target is the planner's reading of the instruction."""
+    answering with a given affordance map: no model runs."""
 
-    def __init__(self, boxes_for: Any):
-        self.boxes_for = boxes_for  # (instruction) -> box or None
+    def __init__(self, aff: np.ndarray | None = None):
+        self.aff = aff
         self._instruction = None
 
     def text_embedding(self, instruction: str) -> np.ndarray:
@@ -104,6 +104,17 @@ class BoxCenterPerception:
 
     def vision_features(self, pixels: np.ndarray) -> np.ndarray:
         return pixels
+
+    def affordance(self, features: np.ndarray, text: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
+        return self.aff
+
+
+class BoxCenterPerception(MapPerception):
+    """`box_map` of the target's box; the target is the planner's reading of the instruction."""
+
+    def __init__(self, boxes_for: Any):
+        super().__init__()
+        self.boxes_for = boxes_for  # (instruction) -> box or None
 
     def affordance(self, features: np.ndarray, text: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
         box = self.boxes_for(self._instruction)
@@ -218,25 +229,6 @@ class BoxCenterOwl(Method):
             return found.box
 
         return _control_recording(BoxCenterPerception(boxes_for), obs, info, self)
-
-
-class MapPerception:
-    """The controller's perception interface answering with a given affordance map."""
-
-    def __init__(self, aff: np.ndarray):
-        self.aff = aff
-
-    def text_embedding(self, instruction: str) -> np.ndarray:
-        return np.zeros((1, 1), np.float32)
-
-    def pixels(self, rgb: np.ndarray) -> np.ndarray:
-        return rgb
-
-    def vision_features(self, pixels: np.ndarray) -> np.ndarray:
-        return pixels
-
-    def affordance(self, features: np.ndarray, text: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
-        return self.aff
 
 
 class AffordanceGT(Method):

@@ -131,6 +131,17 @@ def unit(vec: np.ndarray) -> np.ndarray:
     return np.asarray(vec, np.float64) / n
 
 
+def supported_point(depth_m: np.ndarray, K: Intrinsics, T_base_camera: np.ndarray, pixel: tuple[int, int], what: str, *,
+                    radius: int, max_depth: float, min_valid: int) -> tuple[np.ndarray, float, int]:
+    """(base-frame surface point, depth, valid pixels) at `pixel`, refusing a point with too little depth support."""
+    u, v = pixel
+    d, n = robust_depth(depth_m, u, v, radius, max_depth)
+    if n < min_valid:
+        raise SafetyRefusal(f"only {n} valid depth pixels around the {what} ({u}, {v}); at least {min_valid} needed "
+                            f"(limit min_valid_depth_pixels)")
+    return to_base(T_base_camera, deproject(K, u, v, d)), d, n
+
+
 # --- actions -----------------------------------------------------------------------------------
 
 
@@ -161,10 +172,7 @@ def grasp_3d(
 ) -> dict:
     """A top-down grasp in the base frame: z = h - z_offset, h the surface height at the peak."""
     u, v = peak
-    d, n = robust_depth(depth_m, u, v, radius, max_depth)
-    if n < min_valid:
-        raise SafetyRefusal(f"only {n} valid depth pixels around the grasp point ({u}, {v}); at least {min_valid} needed")
-    surface = to_base(T_base_camera, deproject(K, u, v, d))
+    surface, d, n = supported_point(depth_m, K, T_base_camera, peak, "grasp point", radius=radius, max_depth=max_depth, min_valid=min_valid)
     h = float(surface[2])
     return {
         "primitive": "grasp",
@@ -218,10 +226,7 @@ def push_3d(
     keeps the tip at one height (parallel to the table) whatever surface the end pixel shows.
     """
     u, v = start
-    d, n = robust_depth(depth_m, u, v, radius, max_depth)
-    if n < min_valid:
-        raise SafetyRefusal(f"only {n} valid depth pixels around the push start ({u}, {v}); at least {min_valid} needed")
-    s = to_base(T_base_camera, deproject(K, u, v, d))
+    s, d, n = supported_point(depth_m, K, T_base_camera, start, "push start", radius=radius, max_depth=max_depth, min_valid=min_valid)
     e_ray = to_base(T_base_camera, deproject(K, end_hint[0], end_hint[1], d))
     delta = e_ray - s
     delta[2] = 0.0
@@ -617,10 +622,7 @@ def grasp_3d_map(
 ) -> dict:
     """A top-down grasp from the affordance map (the `map` rule; see best_point and plan_map_grasp)."""
     u, v = peak
-    d, nvalid = robust_depth(depth_m, u, v, radius, max_depth)
-    if nvalid < min_valid:
-        raise SafetyRefusal(f"only {nvalid} valid depth pixels around the grasp point ({u}, {v}); at least {min_valid} needed")
-    p = to_base(T_base_camera, deproject(K, u, v, d))
+    p, d, nvalid = supported_point(depth_m, K, T_base_camera, peak, "grasp point", radius=radius, max_depth=max_depth, min_valid=min_valid)
     pts, flat = base_points(depth_m, K, T_base_camera, max_depth, around=(p, HEIGHT_MAP_HALF_M))
     hm = height_map(pts, p[:2])
     in_region = np.asarray(region, bool).reshape(-1)[flat]
