@@ -152,6 +152,8 @@ class CacheWriter:
             self._instructions = list(cache.instructions)
             self._embeddings = [e for e in np.asarray(cache.text_table)]
             self.sample_ids = set(cache.sample_ids())
+            io.sweep_stale(self.root / "shards")  # shards a killed builder was still writing
+            io.sweep_stale(self.root)
         else:
             self.root.mkdir(parents=True, exist_ok=True)
             self.manifest = {

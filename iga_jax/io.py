@@ -102,6 +102,27 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def sweep_stale(directory: str | os.PathLike) -> int:
+    """Remove what a SIGKILLed writer leaves in `directory`: half-written `.tmp-*` folders and
+    `.<name>.<rand>.tmp` files of the atomic writers here. Returns how many were removed.
+
+    A kill between mkstemp and os.replace can't clean up after itself, so every resumable
+    job sweeps its output folders before it starts again."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return 0
+    n = 0
+    for stale in directory.iterdir():
+        name = stale.name
+        if stale.is_dir() and name.startswith(".tmp-"):
+            shutil.rmtree(stale, ignore_errors=True)
+            n += 1
+        elif stale.is_file() and name.startswith(".") and name.endswith(".tmp"):
+            stale.unlink(missing_ok=True)
+            n += 1
+    return n
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     path = Path(path)
     with no_space_as_error(path):

@@ -263,6 +263,9 @@ def test_kill_mid_augment_then_rerun_equals_an_uninterrupted_run(src, tmp_path):
     assert not (out / "dataset.json").exists(), "the run finished before it could be killed"
     done = len(list((out / ".jobs").glob("*.json")))
     assert 1 <= done < 6
+    # what a kill between mkstemp and rename leaves, whether or not this kill happened to land there
+    (out / ".jobs" / ".000005.json.abc123.tmp").write_text("{")
+    (out / "scenes" / ".tmp-000005-s0-999").mkdir(parents=True, exist_ok=True)
     r = iga("data", "augment", "--in", str(src), "--out", str(out), "--workers", "2", *args)
     assert r.returncode == 0, r.stderr
     a, b = _digest(ref), _digest(out)

@@ -454,8 +454,8 @@ def augment(src: str | os.PathLike, out: str | os.PathLike, opts: Options, *, wo
     if out == ds.root or ds.root in out.parents:
         raise DatasetError(f"--out {out}: must not be inside the source dataset {ds.root}")
     _check_args(out, {"source": str(ds.root), **opts.to_json()}, overwrite)
-    for stale in (out / "scenes").glob(".tmp-*"):  # half-written scenes of a killed run
-        shutil.rmtree(stale, ignore_errors=True)
+    for d in (out / "scenes", out / ".jobs"):  # half-written scenes and job records of a killed run
+        io.sweep_stale(d)
     cache_dir = Path(llm_cache) if llm_cache else out / "llm_cache"
     texts, text_stats = plan_texts(ds, opts, cache_dir, timeout=llm_timeout, max_retries=llm_retries, progress=progress)
     opts_d = opts.to_json()

@@ -19,6 +19,7 @@ import numpy as np
 
 from data.dataset import DatasetError, scene_complete, write_dataset_json, write_scene
 from data.sim import scene as scene_lib
+from iga_jax import io
 
 # The six evaluation scenes mirror the paper's: 1-3 seen objects and instructions, 4-6 unseen.
 # Fixed seeds, independent of --seed, so every user evaluates on the same six scenes.
@@ -116,8 +117,6 @@ def _check_args(out: Path, args: dict, overwrite: bool) -> None:
         elif json.loads(f.read_text()) != args:
             raise DatasetError(f"{out / 'synth.json'}: written with other arguments {json.loads(f.read_text())}; pass --overwrite, or the same arguments to resume")
     out.mkdir(parents=True, exist_ok=True)
-    from iga_jax import io
-
     io.atomic_write_json(f, args)
 
 
@@ -143,10 +142,7 @@ def synthesize(out: str | os.PathLike, *, scenes: int, seed: int = 0, workers: i
         jobs = [(str(out), seed, i, split, cfg) for i, split in enumerate(plan(scenes, val_frac, test_frac))]
         fn = _job
     _check_args(out, args, overwrite)
-    for stale in (out / "scenes").glob(".tmp-*"):  # half-written scenes of a killed run
-        import shutil
-
-        shutil.rmtree(stale, ignore_errors=True)
+    io.sweep_stale(out / "scenes")  # half-written scenes of a killed run
     from tqdm import tqdm
 
     results = []
