@@ -158,6 +158,7 @@ class Perception:
         self.verify_ms = (time.perf_counter() - t0) * 1e3
         c = self.card
         self.vision_entry, self.decoder_entry = c["vision"], c["decoder"]
+        self.map_activation = bundle_fmt.map_activation(c)
         self.size = int(c["vision"]["input_size"])
         v, d = c["vision"], c["decoder"]
         self.vision = _session(self.root / v["file"], self.settings)
@@ -201,10 +202,11 @@ class Perception:
         return np.asarray(self.text(instruction), np.float32)
 
     def affordance(self, features: np.ndarray, text: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
-        """relu(decoder logits), resized to the image (the square map covers the whole image)."""
+        """The card's map head on the decoder logits (iga_jax.bundle.affordance_map), resized to the
+        image (the square map covers the whole image)."""
         e = self.decoder_entry
         names = e["input_names"]
         logits = self.decoder.run([e["output_name"]], {names[0]: features, names[1]: text})[0][0]
-        aff = np.maximum(logits, 0.0).astype(np.float32)
+        aff = bundle_fmt.affordance_map(logits, self.map_activation).astype(np.float32)
         h, w = image_hw
         return cv2.resize(aff, (w, h), interpolation=cv2.INTER_LINEAR)

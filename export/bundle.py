@@ -240,7 +240,7 @@ def build_bundle(
             "vision": vision,
             "text": text,
             "decoder": decoder,
-            "map": {"size": decoder["outputs"][decoder["output_name"]][1:], "activation": "relu"},
+            "map": {"size": decoder["outputs"][decoder["output_name"]][1:], "activation": bundle_fmt.DEFAULT_MAP_ACTIVATION},
             "training": {
                 "config": config_lib.to_dict(cfg),
                 "encoders": train_enc,

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from export.parity import TOLERANCE, check_parity
+from iga_jax import bundle as bundle_fmt
 from iga_jax.config import ModelConfig
 
 INPUT_NAMES = ("vision", "text")
@@ -94,7 +95,7 @@ def export_decoder(
         "opset": opset,
         "exporter": f"jax2onnx {jax2onnx.__version__}" if hasattr(jax2onnx, "__version__") else "jax2onnx",
         "parity": parity,
-        "activation": "relu",  # affordance = relu(logits), iga_jax.model.affordance
+        "activation": bundle_fmt.DEFAULT_MAP_ACTIVATION,  # the map head on these logits: iga_jax.bundle.affordance_map
     }
     if slimmed is not None:
         entry["slimmed"] = slimmed

@@ -36,6 +36,16 @@ CARD = "model_card.json"
 TEXT_KINDS = ("onnx", "table")
 SEAL_FIELD = "card_sha256"
 
+# How the robot turns the decoder's logits into the affordance map it acts on (the card's
+# map.activation). Training minimises a spatial softmax cross-entropy, which adding a constant to
+# every logit leaves unchanged, so the logits' zero is arbitrary: relu(logits), the paper's head,
+# can be zero everywhere on a map whose argmax is right, and the controller then refuses (8 of the
+# trained demo model's 31 closed-loop failures). "spatial_softmax" is the distribution training fits
+# and the offline metrics score, scaled to a peak of 1: exp(logits - max). "relu" is what bundles
+# exported before it declared, and is still run as such.
+MAP_ACTIVATIONS = ("spatial_softmax", "relu")
+DEFAULT_MAP_ACTIVATION = "spatial_softmax"
+
 
 def card_digest(card: dict[str, Any]) -> str:
     """sha256 of a card's canonical JSON (sorted keys, no spaces) without its own `card_sha256`."""
@@ -141,6 +151,24 @@ def referenced_files(card: dict[str, Any]) -> list[str]:
     return out
 
 
+def affordance_map(logits, activation: str):
+    """The card's map head on decoder logits [..., H, W] (numpy; the robot has no jax)."""
+    import numpy as np
+
+    logits = np.asarray(logits, np.float32)
+    if activation == "relu":
+        return np.maximum(logits, 0.0)
+    if activation == "spatial_softmax":
+        top = logits.max(axis=(-2, -1), keepdims=True)
+        return np.exp(logits - top)
+    raise BundleError(f"map.activation: expected one of {', '.join(MAP_ACTIVATIONS)}, found {activation!r}")
+
+
+def map_activation(card: dict[str, Any]) -> str:
+    """The card's map.activation (cards that don't name one are relu: they predate the field's use)."""
+    return (card.get("map") or {}).get("activation", "relu")
+
+
 def check_consistency(card: dict[str, Any], where: str = "bundle") -> None:
     """The parts fit together: vision output = decoder vision input, text size = decoder text input."""
     dec_in = card["decoder"]["inputs"]
@@ -154,6 +182,9 @@ def check_consistency(card: dict[str, Any], where: str = "bundle") -> None:
     t_dim = int(card["text"]["dim"])
     if t_dim != int(t_in[1]):
         raise BundleError(f"{where}: the text encoder gives {t_dim}-d embeddings, decoder.onnx expects {t_in[1]} (mismatched bundle)")
+    act = map_activation(card)
+    if act not in MAP_ACTIVATIONS:
+        raise BundleError(f"{where}: map.activation: expected one of {', '.join(MAP_ACTIVATIONS)}, found {act!r}")
     kind = card["text"].get("kind")
     if kind not in TEXT_KINDS:
         raise BundleError(f"{where}: text.kind: expected one of {TEXT_KINDS}, found {kind!r}")

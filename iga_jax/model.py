@@ -144,6 +144,14 @@ class IGANet(nnx.Module):
         return self.head(x)[..., 0].astype(jnp.float32)
 
 
-def affordance(logits: jax.Array) -> jax.Array:
-    """The paper's output head: ReLU of the 1x1-conv logits, a non-negative map [B, H, W]."""
-    return jax.nn.relu(logits)
+def affordance(logits: jax.Array, activation: str = "spatial_softmax") -> jax.Array:
+    """The map head on the logits [B, H, W], as iga_jax.bundle.affordance_map runs it on the robot.
+
+    "relu" is the paper's ReLU of the 1x1-conv logits. The default is the spatial softmax that the
+    cross-entropy trains, scaled to a peak of 1: that loss fixes the logits only up to a constant,
+    so their ReLU may be zero everywhere (see iga_jax.bundle.MAP_ACTIVATIONS)."""
+    if activation == "relu":
+        return jax.nn.relu(logits)
+    if activation == "spatial_softmax":
+        return jnp.exp(logits - logits.max(axis=(-2, -1), keepdims=True))
+    raise ValueError(f"map activation: expected spatial_softmax or relu, found {activation!r}")

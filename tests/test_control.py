@@ -141,7 +141,7 @@ def test_scene_target_follows_the_instruction(minilm_bundle, frame, tmp_path):
     a = json.loads((tmp_path / "a.json").read_text())
     assert a["target"]["category"] == "blue mug" and a["target"]["chosen_by"] == "named in the instruction"
     u, v = a["action"]["position"]
-    assert 100 <= u < 140 and 70 <= v < 100
+    assert 100 <= u <= 140 and 70 <= v <= 100  # the affordance peak inside the polygon (fillPoly keeps its edges)
     # The blue mug's mask is a 40x30 box: the jaws close across its short side (vertical on screen).
     assert abs(abs(a["action"]["angle_deg"]) - 90) < 1.0
 
@@ -235,6 +235,34 @@ def write_sealed(bundle, card):
     from iga_jax import io
 
     io.atomic_write_json(bundle / "model_card.json", bundle_fmt.seal_card(card))
+
+
+def test_the_robot_runs_the_map_head_its_card_names(table_bundle, frame, tmp_path):
+    """New bundles act on exp(logits - max), which is never zero everywhere; a card that says relu
+    (bundles exported before) gets relu; any other head is refused before a session is built."""
+    from deploy.inputs import load_rgb
+    from deploy.runtime import Perception
+
+    card = json.loads((table_bundle / "model_card.json").read_text())
+    assert card["map"]["activation"] == card["decoder"]["activation"] == "spatial_softmax"
+    p = Perception(table_bundle)
+    rgb = load_rgb(frame["rgb"])
+    feats = p.vision_features(p.pixels(rgb))
+    text = p.text_embedding(GRASP)
+    e = p.decoder_entry
+    logits = p.decoder.run([e["output_name"]], {e["input_names"][0]: feats, e["input_names"][1]: text})[0][0]
+    hw = logits.shape
+    soft = p.affordance(feats, text, hw)  # at the decoder's own size the resize is the identity
+    np.testing.assert_allclose(soft, np.exp(logits - logits.max()), rtol=1e-5)
+    assert soft.max() == pytest.approx(1.0) and np.unravel_index(soft.argmax(), hw) == np.unravel_index(logits.argmax(), hw)
+    b = tmp_path / "b"
+    shutil.copytree(table_bundle, b)
+    card["map"]["activation"] = "relu"
+    write_sealed(b, card)
+    np.testing.assert_allclose(Perception(b).affordance(feats, text, hw), np.maximum(logits, 0), rtol=1e-5)
+    card["map"]["activation"] = "sigmoid"
+    write_sealed(b, card)
+    assert "map.activation: expected one of spatial_softmax, relu, found 'sigmoid'" in one_line_error(control(b, frame, tmp_path / "a.json"), 8)
 
 
 def test_tampered_and_mismatched_bundles(table_bundle, frame, tmp_path):
