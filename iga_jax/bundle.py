@@ -39,12 +39,17 @@ SEAL_FIELD = "card_sha256"
 # How the robot turns the decoder's logits into the affordance map it acts on (the card's
 # map.activation). Training minimises a spatial softmax cross-entropy, which adding a constant to
 # every logit leaves unchanged, so the logits' zero is arbitrary: relu(logits), the paper's head,
-# can be zero everywhere on a map whose argmax is right, and the controller then refuses (8 of the
-# trained demo model's 31 closed-loop failures). "spatial_softmax" is the distribution training fits
-# and the offline metrics score, scaled to a peak of 1: exp(logits - max). "relu" is what bundles
-# exported before it declared, and is still run as such.
-MAP_ACTIVATIONS = ("spatial_softmax", "relu")
-DEFAULT_MAP_ACTIVATION = "spatial_softmax"
+# can be zero everywhere on a map whose argmax is right, and the controller then refuses (17 of
+# 120 tasks of the trained demo model, docs/BENCHMARKS.md "The map head").
+# - "relu_softmax_fallback" (new exports): the paper's relu(logits), and where that is zero
+#   everywhere the spatial softmax exp(logits - max) instead (the distribution training fits,
+#   scaled to a peak of 1). Measured side by side it beat both pure heads in closed loop.
+# - "spatial_softmax": always exp(logits - max). Its 0.5-of-peak component is far smaller than
+#   relu's (median 0.78k against 3.6k px, the part 1.8k), and the map grasp rule then takes the
+#   rest of the part for another one.
+# - "relu": exactly relu(logits), what bundles exported before the field was read ran.
+MAP_ACTIVATIONS = ("relu_softmax_fallback", "spatial_softmax", "relu")
+DEFAULT_MAP_ACTIVATION = "relu_softmax_fallback"
 
 
 def card_digest(card: dict[str, Any]) -> str:
@@ -156,11 +161,13 @@ def affordance_map(logits, activation: str):
     import numpy as np
 
     logits = np.asarray(logits, np.float32)
+    top = logits.max(axis=(-2, -1), keepdims=True)
     if activation == "relu":
         return np.maximum(logits, 0.0)
     if activation == "spatial_softmax":
-        top = logits.max(axis=(-2, -1), keepdims=True)
         return np.exp(logits - top)
+    if activation == "relu_softmax_fallback":
+        return np.where(top > 0, np.maximum(logits, 0.0), np.exp(logits - top))
     raise BundleError(f"map.activation: expected one of {', '.join(MAP_ACTIVATIONS)}, found {activation!r}")
 
 

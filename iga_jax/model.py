@@ -144,14 +144,18 @@ class IGANet(nnx.Module):
         return self.head(x)[..., 0].astype(jnp.float32)
 
 
-def affordance(logits: jax.Array, activation: str = "spatial_softmax") -> jax.Array:
+def affordance(logits: jax.Array, activation: str = "relu_softmax_fallback") -> jax.Array:
     """The map head on the logits [B, H, W], as iga_jax.bundle.affordance_map runs it on the robot.
 
-    "relu" is the paper's ReLU of the 1x1-conv logits. The default is the spatial softmax that the
-    cross-entropy trains, scaled to a peak of 1: that loss fixes the logits only up to a constant,
-    so their ReLU may be zero everywhere (see iga_jax.bundle.MAP_ACTIVATIONS)."""
+    "relu" is the paper's ReLU of the 1x1-conv logits; "spatial_softmax" the distribution the
+    cross-entropy trains, scaled to a peak of 1. That loss fixes the logits only up to a constant,
+    so their ReLU may be zero everywhere: the default is the ReLU, with the softmax where the ReLU
+    is all zero (see iga_jax.bundle.MAP_ACTIVATIONS)."""
+    top = logits.max(axis=(-2, -1), keepdims=True)
     if activation == "relu":
         return jax.nn.relu(logits)
     if activation == "spatial_softmax":
-        return jnp.exp(logits - logits.max(axis=(-2, -1), keepdims=True))
-    raise ValueError(f"map activation: expected spatial_softmax or relu, found {activation!r}")
+        return jnp.exp(logits - top)
+    if activation == "relu_softmax_fallback":
+        return jnp.where(top > 0, jax.nn.relu(logits), jnp.exp(logits - top))
+    raise ValueError(f"map activation: expected relu_softmax_fallback, spatial_softmax or relu, found {activation!r}")

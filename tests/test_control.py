@@ -238,14 +238,18 @@ def write_sealed(bundle, card):
 
 
 def test_the_robot_runs_the_map_head_its_card_names(table_bundle, frame, tmp_path):
-    """New bundles act on exp(logits - max), which is never zero everywhere; a card that says relu
-    (bundles exported before) gets relu; any other head is refused before a session is built."""
+    """Each head the card may name is run as named (iga_jax.bundle.affordance_map); any other head
+    is refused before a session is built."""
     from deploy.inputs import load_rgb
     from deploy.runtime import Perception
 
     card = json.loads((table_bundle / "model_card.json").read_text())
-    assert card["map"]["activation"] == card["decoder"]["activation"] == "spatial_softmax"
-    p = Perception(table_bundle)
+    assert card["map"]["activation"] == card["decoder"]["activation"] == "relu_softmax_fallback"
+    b = tmp_path / "b"
+    shutil.copytree(table_bundle, b)
+    card["map"]["activation"] = "spatial_softmax"
+    write_sealed(b, card)
+    p = Perception(b)
     rgb = load_rgb(frame["rgb"])
     feats = p.vision_features(p.pixels(rgb))
     text = p.text_embedding(GRASP)
@@ -255,14 +259,15 @@ def test_the_robot_runs_the_map_head_its_card_names(table_bundle, frame, tmp_pat
     soft = p.affordance(feats, text, hw)  # at the decoder's own size the resize is the identity
     np.testing.assert_allclose(soft, np.exp(logits - logits.max()), rtol=1e-5)
     assert soft.max() == pytest.approx(1.0) and np.unravel_index(soft.argmax(), hw) == np.unravel_index(logits.argmax(), hw)
-    b = tmp_path / "b"
-    shutil.copytree(table_bundle, b)
     card["map"]["activation"] = "relu"
     write_sealed(b, card)
     np.testing.assert_allclose(Perception(b).affordance(feats, text, hw), np.maximum(logits, 0), rtol=1e-5)
+    fallback = Perception(table_bundle).affordance(feats, text, hw)
+    want = np.maximum(logits, 0) if logits.max() > 0 else np.exp(logits - logits.max())
+    np.testing.assert_allclose(fallback, want, rtol=1e-5)
     card["map"]["activation"] = "sigmoid"
     write_sealed(b, card)
-    assert "map.activation: expected one of spatial_softmax, relu, found 'sigmoid'" in one_line_error(control(b, frame, tmp_path / "a.json"), 8)
+    assert "map.activation: expected one of relu_softmax_fallback, spatial_softmax, relu, found 'sigmoid'" in one_line_error(control(b, frame, tmp_path / "a.json"), 8)
 
 
 def test_tampered_and_mismatched_bundles(table_bundle, frame, tmp_path):

@@ -50,16 +50,21 @@ def test_map_heads_agree_with_the_robots_and_the_softmax_never_vanishes():
 
     logits = jnp.array([[[-1.0, 2.0]]])
     np.testing.assert_array_equal(model.affordance(logits, "relu"), [[[0.0, 2.0]]])
-    np.testing.assert_allclose(model.affordance(logits), [[[np.exp(-3.0), 1.0]]], rtol=1e-6)
-    # every logit negative: the paper's ReLU head is zero everywhere, the softmax keeps the argmax
+    np.testing.assert_array_equal(model.affordance(logits), [[[0.0, 2.0]]])  # a positive peak: the paper's ReLU
+    np.testing.assert_allclose(model.affordance(logits, "spatial_softmax"), [[[np.exp(-3.0), 1.0]]], rtol=1e-6)
+    # every logit negative: the paper's ReLU head is zero everywhere, the fallback keeps the argmax
     shifted = np.asarray(logits) - 10.0
     assert float(np.max(bundle.affordance_map(shifted, "relu"))) == 0.0
-    np.testing.assert_allclose(bundle.affordance_map(shifted, "spatial_softmax"), model.affordance(jnp.asarray(shifted)), rtol=1e-6)
+    np.testing.assert_allclose(bundle.affordance_map(shifted, "relu_softmax_fallback"), [[[np.exp(-3.0), 1.0]]], rtol=1e-6)
     rng = np.random.default_rng(0)
     x = rng.normal(size=(2, 5, 7)).astype(np.float32) * 4
+    x[1] -= x[1].max() + 1.0  # one map all negative (falls back), one not (ReLU), in one batch
     for act in bundle.MAP_ACTIVATIONS:
         np.testing.assert_allclose(bundle.affordance_map(x, act), model.affordance(jnp.asarray(x), act), rtol=1e-5, atol=1e-7)
     # shift-invariant like the loss it comes from; its argmax is the offline metrics' argmax
+    both = bundle.affordance_map(x, "relu_softmax_fallback")
+    np.testing.assert_array_equal(both[0], np.maximum(x[0], 0))
+    np.testing.assert_allclose(both[1], np.exp(x[1] - x[1].max()), rtol=1e-6)
     np.testing.assert_allclose(bundle.affordance_map(x + 3.0, "spatial_softmax"), bundle.affordance_map(x, "spatial_softmax"), rtol=1e-5)
     assert (bundle.affordance_map(x, "spatial_softmax").reshape(2, -1).argmax(-1) == x.reshape(2, -1).argmax(-1)).all()
 
