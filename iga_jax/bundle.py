@@ -45,8 +45,8 @@ SEAL_FIELD = "card_sha256"
 #   everywhere the spatial softmax exp(logits - max) instead (the distribution training fits,
 #   scaled to a peak of 1). Measured side by side it beat both pure heads in closed loop.
 # - "spatial_softmax": always exp(logits - max). Its 0.5-of-peak component is far smaller than
-#   relu's (median 0.78k against 3.6k px, the part 1.8k), and the map grasp rule then takes the
-#   rest of the part for another one.
+#   relu's (median 0.78k against 3.6k px, the part 3.4k; benchmarks/map_head_components.py), and
+#   the map grasp rule then takes the rest of the part for another one.
 # - "relu": exactly relu(logits), what bundles exported before the field was read ran.
 MAP_ACTIVATIONS = ("relu_softmax_fallback", "spatial_softmax", "relu")
 DEFAULT_MAP_ACTIVATION = "relu_softmax_fallback"
