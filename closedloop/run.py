@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from iga_jax import io
+from iga_jax.geometry import box_from_mask
 
 THUMB_W = 256  # before / overlay / after frames kept per task for the report's strips
 
@@ -35,8 +36,7 @@ def detections_from(scene_json: dict, seg: np.ndarray, live) -> list:
         m = obj == live.bodies[o["id"]]
         if not m.any():
             continue
-        ys, xs = np.nonzero(m)
-        out.append(Detection(o["category"], (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)), m))
+        out.append(Detection(o["category"], tuple(float(x) for x in box_from_mask(m)), m))
     return out
 
 

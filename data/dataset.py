@@ -31,7 +31,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from iga_jax import io
+from iga_jax import geometry, io
 from iga_jax.errors import DatasetError
 
 FORMAT = "iga-dataset"
@@ -260,33 +260,16 @@ def mask_to_affordance(mask: np.ndarray, sigma_frac: float = 0.35) -> np.ndarray
 
 
 def mask_boxes(mask: np.ndarray) -> tuple[list[int], dict]:
-    """Axis-aligned [x0, y0, x1, y1] (exclusive) and oriented box of a non-empty mask."""
-    ys, xs = np.nonzero(mask)
-    bbox = [int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1]
-    pts = np.stack([xs, ys], 1).astype(np.float32)
-    (cx, cy), _, _ = cv2.minAreaRect(pts)
-    corners = cv2.boxPoints(cv2.minAreaRect(pts))
-    # Derive the long side from the corners, not OpenCV's angle (its convention changed across versions).
-    e1, e2 = corners[1] - corners[0], corners[2] - corners[1]
-    long_e = e1 if np.hypot(*e1) >= np.hypot(*e2) else e2
-    size = [float(max(np.hypot(*e1), np.hypot(*e2))), float(min(np.hypot(*e1), np.hypot(*e2)))]
-    return bbox, {"center": [float(cx), float(cy)], "size": size, "angle_deg": wrap_angle_deg(np.degrees(np.arctan2(long_e[1], long_e[0]))), "corners": corners.astype(float).tolist()}
-
-
-def wrap_angle_deg(a: float) -> float:
-    """An axis angle (direction-free) in [-90, 90)."""
-    a = (float(a) + 90.0) % 180.0 - 90.0
-    return 0.0 if a == -0.0 else a
+    """Axis-aligned [x0, y0, x1, y1] (exclusive) and oriented box of a non-empty mask (iga_jax.geometry)."""
+    box = geometry.rotated_box(mask)
+    return list(geometry.box_from_mask(mask)), {
+        "center": list(box.center), "size": [box.long_len, box.short_len], "angle_deg": box.long_angle_deg, "corners": box.corners.tolist(),
+    }
 
 
 def mask_axis(mask: np.ndarray) -> tuple[list[float], float]:
-    """Centre and major-axis angle (degrees, image axes, [-90, 90)) of a mask, by PCA of its pixels."""
-    ys, xs = np.nonzero(mask)
-    c = np.array([xs.mean(), ys.mean()])
-    d = np.stack([xs - c[0], ys - c[1]])
-    w, v = np.linalg.eigh(d @ d.T / max(1, len(xs)))
-    major = v[:, int(np.argmax(w))]
-    return [float(c[0]), float(c[1])], wrap_angle_deg(np.degrees(np.arctan2(major[1], major[0])))
+    """Centre and major-axis angle of a mask (iga_jax.geometry.principal_axis)."""
+    return geometry.principal_axis(mask)
 
 
 # ---------------------------------------------------------------- reader

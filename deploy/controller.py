@@ -22,6 +22,7 @@ from deploy.inputs import Camera, SceneObject, check_camera_matches, check_instr
 from deploy.planner import Decision, SceneSummary, rules_plan
 from deploy.safety import SafetyConfig, check_action
 from iga_jax.errors import SafetyRefusal
+from iga_jax.geometry import box_from_mask
 
 ACTION_FORMAT = "iga-action"
 ACTION_VERSION = 1
@@ -138,7 +139,7 @@ def control(
         "source": "scene" if scene else "affordance",
         "index": index,
         "category": scene[index].category if index is not None else None,
-        "box": [float(x) for x in scene[index].box] if index is not None else _mask_box(mask),
+        "box": [float(x) for x in scene[index].box] if index is not None else [float(x) for x in box_from_mask(mask)],
         "chosen_by": how,
         "mask_area_px": int(mask.sum()),
         "peak_px": [u, v],
@@ -191,11 +192,6 @@ def control(
         "timings_ms": timings,
         "_affordance": aff,  # for --overlay; removed before writing action.json
     }
-
-
-def _mask_box(mask: np.ndarray) -> list[float]:
-    ys, xs = np.nonzero(mask)
-    return [float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)]
 
 
 def _overlay_geometry(action, box, peak, end_hint, camera) -> dict[str, Any]:

@@ -1,10 +1,8 @@
 """Action geometry: masks, depth and calibration -> grasp (p, theta) and push (p, d). numpy + OpenCV.
 
 Conventions (docs/ARCHITECTURE.md):
-- Pixels (u, v): u is the column, v the row, pixel centres at integer coordinates (OpenCV's).
-- Image angles are counter-clockwise as seen on screen, from the image +u axis, in degrees,
-  normalised to [-90, 90): a gripper's jaw axis has no head or tail, so theta and theta+180 are
-  the same grasp.
+- Pixels and image angles: iga_jax/geometry.py, the one convention for labels and actions
+  (counter-clockwise on screen from +u, an axis wrapped to [-90, 90)); the rotated box is there too.
 - Camera frame: x right, y down, z forward along the optical axis (OpenCV / RealSense).
 - Robot base frame: z up. `T_base_camera` (4x4) maps camera-frame points to the base frame.
   A grasp's theta in 3-D is the rotation of the jaw axis about the base z axis.
@@ -18,56 +16,17 @@ import math
 import cv2
 import numpy as np
 
+from iga_jax import geometry as shared_geometry
 from iga_jax.errors import SafetyRefusal
-
-
-def normalize_angle(deg: float) -> float:
-    """Any angle -> [-90, 90), identifying theta with theta + 180 (a jaw axis, not a heading)."""
-    a = (float(deg) + 90.0) % 180.0 - 90.0
-    return -90.0 if a >= 90.0 else a
-
-
-@dataclasses.dataclass(frozen=True)
-class RotatedBox:
-    center: tuple[float, float]  # (u, v) pixels
-    corners: np.ndarray  # [4, 2] (u, v), in cv2.boxPoints order
-    short_dir: tuple[float, float]  # unit (du, dv) along the short side, image coordinates (v down)
-    short_len: float  # pixels
-    long_len: float  # pixels
-    angle_deg: float  # tilt of the short side, image convention above, in [-90, 90)
+from iga_jax.geometry import RotatedBox, normalize_angle
 
 
 def rotated_box(mask: np.ndarray) -> RotatedBox:
-    """cv2.minAreaRect of the mask's pixels, read through its corners.
-
-    OpenCV's own angle changed convention between 4.5.1 and later versions (and width/height
-    swap with it), so the short side is found by measuring the box's edges instead.
-    """
-    m = np.asarray(mask, np.uint8)
-    # minAreaRect depends only on the convex hull, so the outer contours' points give the same
-    # box as every pixel, at a fraction of the points (a 640x480 mask can hold 100k pixels).
-    contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    if not contours:
+    """The target's rotated box (iga_jax.geometry); an empty mask is a refusal."""
+    box = shared_geometry.rotated_box(mask)
+    if box is None:
         raise SafetyRefusal("the target mask is empty: no pixel to grasp")
-    rect = cv2.minAreaRect(np.concatenate(contours))
-    corners = cv2.boxPoints(rect).astype(np.float64)
-    e0, e1 = corners[1] - corners[0], corners[2] - corners[1]
-    l0, l1 = float(np.hypot(*e0)), float(np.hypot(*e1))
-    short, s_len, l_len = (e0, l0, l1) if l0 <= l1 else (e1, l1, l0)
-    if s_len < 1e-9:
-        # A one-pixel-wide mask: the short side is perpendicular to the long one.
-        long_v = e1 if l0 <= l1 else e0
-        short = np.array([-long_v[1], long_v[0]]) if np.hypot(*long_v) > 0 else np.array([1.0, 0.0])
-    unit = short / max(float(np.hypot(*short)), 1e-12)
-    angle = normalize_angle(math.degrees(math.atan2(-unit[1], unit[0])))
-    return RotatedBox(
-        center=(float(rect[0][0]), float(rect[0][1])),
-        corners=corners,
-        short_dir=(float(unit[0]), float(unit[1])),
-        short_len=s_len,
-        long_len=l_len,
-        angle_deg=angle,
-    )
+    return box
 
 
 def robust_depth(depth_m: np.ndarray, u: int, v: int, radius: int, max_depth: float) -> tuple[float, int]:

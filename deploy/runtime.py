@@ -18,6 +18,7 @@ import numpy as np
 
 from iga_jax import bundle as bundle_fmt
 from iga_jax.errors import BundleError, ConfigError, InstructionError
+from iga_jax.instructions import instruction_key
 
 OPT_LEVELS = ("disable", "basic", "extended", "all")
 SPINNING_KEY = "session.intra_op.allow_spinning"
@@ -93,10 +94,6 @@ def _check_io(sess, path: Path, inputs: dict[str, list], outputs: dict[str, list
                 raise BundleError(f"{path}: {kind} {name!r} is {have} in the ONNX file, {shape} in model_card.json (mismatched bundle)")
 
 
-def _key(s: str) -> str:
-    return " ".join(s.lower().split())
-
-
 class TextTable:
     """instructions.npz: exact (case- and whitespace-insensitive) lookup, nearest names on a miss."""
 
@@ -106,12 +103,14 @@ class TextTable:
             self.embeddings = np.asarray(z["embeddings"], np.float32)
         self._rows: dict[str, int] = {}
         for i, s in enumerate(self.instructions):
-            self._rows.setdefault(_key(s), i)
+            j = self._rows.setdefault(instruction_key(s), i)
+            if j != i:  # export refuses this; a hand-made table must not pick a row silently
+                raise BundleError(f"{path}: rows {j} {self.instructions[j]!r} and {i} {s!r} are the same instruction (key {instruction_key(s)!r})")
 
     def __call__(self, instruction: str) -> np.ndarray:
-        row = self._rows.get(_key(instruction))
+        row = self._rows.get(instruction_key(instruction))
         if row is None:
-            near = difflib.get_close_matches(_key(instruction), list(self._rows), n=3, cutoff=0.0)
+            near = difflib.get_close_matches(instruction_key(instruction), list(self._rows), n=3, cutoff=0.0)
             names = [self.instructions[self._rows[k]] for k in near]
             raise InstructionError(
                 f"instruction {instruction!r} is not in this bundle's table ({len(self.instructions)} known, the text "

@@ -29,6 +29,7 @@ from iga_jax import config as config_lib
 from iga_jax import io
 from iga_jax.errors import BundleError, ExportError, RunDirError
 from iga_jax.features import fingerprint
+from iga_jax.instructions import unique_instructions
 
 
 def _spec(ref: str | None, kind: str) -> str | None:
@@ -103,8 +104,8 @@ def read_instructions(path: str) -> list[str]:
         if not (isinstance(items, list) and all(isinstance(x, str) for x in items)):
             raise ExportError(f"--instructions {p}: expected a JSON list of strings")
     else:
-        items = [ln.strip() for ln in text.splitlines()]
-    items = list(dict.fromkeys(" ".join(x.split()) for x in items if x.strip()))
+        items = text.splitlines()
+    items = unique_instructions([" ".join(x.split()) for x in items], f"--instructions {p}", ExportError)
     if not items:
         raise ExportError(f"--instructions {p}: no instructions in it")
     return items
@@ -114,7 +115,10 @@ def _read_table(cache_path: Path) -> tuple[list[str], np.ndarray]:
     from iga_jax.features import FeatureCache
 
     cache = FeatureCache(cache_path)
-    return list(cache.instructions), np.asarray(cache.text_table, np.float32)
+    names = list(cache.instructions)
+    # Two rows that differ only in case or spacing would be one lookup on the robot: refuse.
+    unique_instructions(names, f"training cache {cache_path} text table", ExportError)
+    return names, np.asarray(cache.text_table, np.float32)
 
 
 def build_bundle(

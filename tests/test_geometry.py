@@ -433,3 +433,21 @@ def test_push_height_from_what_the_fingers_meet_first():
     plan = geometry.plan_push(hm, (-0.04, 0.0), (1.0, 0.0), Gripper(), length_m=0.13)
     assert plan["contact"][0] == pytest.approx(-0.08, abs=RES)
     assert plan["contact"][2] == pytest.approx(0.005)
+
+
+@pytest.mark.parametrize("theta", [-60, -20, 0, 35, 70])
+def test_labels_and_robot_share_one_angle_convention(theta):
+    """A part tilted by theta (counter-clockwise) has the same angles in its dataset labels as in the
+    robot's box: the obb's long side and the PCA axis at theta + 90, the short side at theta."""
+    from data.dataset import mask_axis, mask_boxes
+
+    m = rect_mask(theta)
+    box = geometry.rotated_box(m)
+    bbox, obb = mask_boxes(m)
+    _, axis = mask_axis(m)
+    assert angle_diff(box.angle_deg, theta) <= 0.5
+    assert angle_diff(obb["angle_deg"], theta + 90) <= 0.5 and angle_diff(axis, theta + 90) <= 0.5
+    assert obb["size"] == [box.long_len, box.short_len] and obb["corners"] == box.corners.tolist()
+    ys, xs = np.nonzero(m)
+    assert bbox == [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]
+    assert geometry.normalize_angle(-180.0) == 0.0 and math.copysign(1, geometry.normalize_angle(-180.0)) == 1

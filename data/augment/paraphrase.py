@@ -22,6 +22,7 @@ from collections import Counter
 import numpy as np
 
 from data.sim import grammar
+from iga_jax.instructions import instruction_words
 
 # (pattern, alternatives); patterns match whole words, the first alternative-free match wins a span.
 SYNONYMS: list[tuple[str, tuple[str, ...]]] = [
@@ -63,8 +64,9 @@ PARAPHRASE_SCHEMA = {
 
 
 def normalise(text: str) -> str:
-    """Lower case, words only: the form in which two instructions count as the same."""
-    return " ".join(re.findall(r"[a-z0-9']+", text.lower()))
+    """The instruction's words (iga_jax.instructions), space-joined: the guard's form, looser than
+    `instruction_key` on purpose (punctuation dropped) so a held-out phrasing can't leak by a comma."""
+    return " ".join(instruction_words(text))
 
 
 def _template_regex(tpl: str) -> re.Pattern:

@@ -29,7 +29,8 @@ import dataclasses
 import cv2
 import numpy as np
 
-from data.dataset import mask_axis, mask_boxes, wrap_angle_deg
+from data.dataset import mask_axis, mask_boxes
+from iga_jax.geometry import normalize_angle
 
 
 @dataclasses.dataclass
@@ -91,8 +92,8 @@ def transform_point(A: np.ndarray, p) -> list[float]:
 
 
 def rotate_axis_angle(angle_deg: float, theta_deg: float) -> float:
-    """The image-axis angle of a direction after the image turns by theta (counter-clockwise)."""
-    return wrap_angle_deg(angle_deg - theta_deg)
+    """The axis angle of a direction after the image turns by theta (both counter-clockwise, iga_jax.geometry)."""
+    return normalize_angle(angle_deg + theta_deg)
 
 
 def restrict_map(amap: np.ndarray, region: np.ndarray) -> np.ndarray | None:
