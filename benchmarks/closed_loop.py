@@ -38,7 +38,7 @@ def main() -> None:
     import dataclasses
 
     from closedloop import run as cl
-    from data.sim.execute import Criteria
+    from closedloop.execute import Criteria
 
     scenes = [int(s) for s in a.scenes.split(",")]
     methods = [m.strip() for m in a.method.split(",") if m.strip()]

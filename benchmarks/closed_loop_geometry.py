@@ -50,7 +50,7 @@ def main() -> None:
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
     from closedloop import run as cl
-    from data.sim.execute import Criteria
+    from closedloop.execute import Criteria
     from iga_jax.gripper import Gripper
 
     for draw in a.draws.split(","):

@@ -18,7 +18,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "Closed-loop evaluation: each of the six evaluation scenes is reloaded in PyBullet, rendered, the method "
         "chooses an action through the controller, a floating parallel-jaw gripper executes it and the outcome is "
         "judged (docs/EVAL.md). Writes DIR/results.json, DIR/report.md, DIR/success.png and DIR/strips/. "
-        "Success thresholds are overrides: criteria.grasp_lift_m=0.05 (see data/sim/execute.py Criteria)."
+        "Success thresholds are overrides: criteria.grasp_lift_m=0.05 (see closedloop/execute.py Criteria)."
     )
     p.add_argument("--bundle", default=None, help="bundle directory (from 'iga export') for the method iganet")
     p.add_argument("--bundle-noaug", default=None, help="bundle trained with the same budget on the unaugmented set, for iganet-noaug")
@@ -72,7 +72,7 @@ def parse_scenes(s: str) -> list[int]:
 
 
 def criteria_from(overrides: list[str]) -> dict:
-    from data.sim.execute import Criteria
+    from closedloop.execute import Criteria
 
     fields = {f.name: f for f in dataclasses.fields(Criteria)}
     vals = {}

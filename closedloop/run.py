@@ -79,8 +79,8 @@ def _thumb(bgr: np.ndarray) -> bytes:
 def run_task(method, scene_json: dict, spec: dict, task: dict, crit, frames_dir: Path | None) -> dict[str, Any]:
     import cv2
 
+    from closedloop import execute as ex
     from closedloop.methods import Observation
-    from data.sim import execute as ex
     from data.sim.scene import reload_scene
     from deploy.robots import waypoints
     from iga_jax.errors import IgaError
@@ -143,8 +143,8 @@ _METHOD_CACHE: dict[str, Any] = {}
 
 def _job(args: tuple) -> dict[str, Any]:
     (method_name, k, scene_json, spec, task_ids, crit_dict, method_kw, report, seed, eval_seed) = args
+    from closedloop.execute import Criteria
     from closedloop.methods import make_method
-    from data.sim.execute import Criteria
 
     path = Path(report) / "jobs" / f"{method_name}-scene{k}.json"
     if path.is_file():

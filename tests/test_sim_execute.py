@@ -14,8 +14,9 @@ import pytest
 
 pytest.importorskip("pybullet")
 
+from closedloop import execute as ex  # noqa: E402
 from data.sim import eval_scene, reload_scene  # noqa: E402
-from data.sim import execute as ex  # noqa: E402
+from deploy.robots.base import waypoints  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +40,7 @@ def _scripted_grasp(spec, task, part):
     lo, hi = (np.asarray(v) for v in live.p.getAABB(live.bodies[task["target"]], live.links[task["target"]][part]))
     c, ext = (lo + hi) / 2, hi - lo
     yaw = 0.0 if ext[0] < ext[1] else math.pi / 2
-    out, backend = ex.execute(live, ex.grasp_path((c[0], c[1], max(hi[2] - 0.02, 0.005)), yaw), task, ex.Criteria())
+    out, backend = ex.execute(live, waypoints({"frame": "base", "primitive": "grasp", "position": [c[0], c[1], max(hi[2] - 0.02, 0.005)], "angle_deg": math.degrees(yaw)}), task, ex.Criteria())
     live.close()
     return out, backend
 
@@ -50,7 +51,7 @@ def _scripted_push(sc, spec, task, reverse=False):
     d = np.asarray(task["goal"]["vector"][:2], np.float64) * (-1 if reverse else 1)
     half = abs(d[0]) * (hi[0] - lo[0]) / 2 + abs(d[1]) * (hi[1] - lo[1]) / 2
     start = np.r_[(lo + hi)[:2] / 2 - d * (half + 0.02), 0.005]
-    out, _ = ex.execute(live, ex.push_path(start, d, 0.13), task, ex.Criteria())
+    out, _ = ex.execute(live, waypoints({"frame": "base", "primitive": "push", "start": list(start), "end": list(start + np.r_[d, 0] * 0.13), "direction": list(d)}), task, ex.Criteria())
     live.close()
     return out
 

@@ -318,37 +318,3 @@ def execute(scene: LiveScene, path: Sequence[Any], task: dict, crit: Criteria, m
     backend = GripperBackend(scene, motion, gripper)
     run = execute_grasp if task["action"] == "grasp" else execute_push
     return run(scene, backend, path, task, crit), backend
-
-
-@dataclasses.dataclass(frozen=True)
-class Step:
-    """One waypoint (the same fields as deploy.robots.Waypoint, which the evaluator passes)."""
-
-    name: str
-    pose: tuple[float, ...] | None
-    gripper: str | None = None
-
-
-def down_pose(xyz: Sequence[float], yaw: float) -> tuple[float, ...]:
-    """[x, y, z, rx, ry, rz] of a downward tool whose jaw axis is at `yaw` (radians) about base z."""
-    import cv2
-
-    c, s = math.cos(yaw), math.sin(yaw)
-    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.diag([1.0, -1.0, -1.0])
-    rv, _ = cv2.Rodrigues(R)
-    return (*[float(v) for v in xyz], *[float(v) for v in rv.ravel()])
-
-
-def grasp_path(xyz: Sequence[float], yaw: float, approach: float = 0.10, lift: float = 0.15) -> list[Step]:
-    x, y, z = xyz
-    return [Step("open", None, "open"), Step("pre_grasp", down_pose((x, y, z + approach), yaw)), Step("descend", down_pose((x, y, z), yaw)),
-            Step("close", None, "close"), Step("lift", down_pose((x, y, z + lift), yaw))]
-
-
-def push_path(start: Sequence[float], direction: Sequence[float], length: float, approach: float = 0.10) -> list[Step]:
-    s = np.asarray(start, np.float64)
-    d = np.asarray([direction[0], direction[1], 0.0]) / max(float(np.hypot(direction[0], direction[1])), 1e-9)
-    e = s + d * length
-    yaw = math.atan2(d[1], d[0]) + math.pi / 2  # closed jaws' flat side faces the push
-    return [Step("close", None, "close"), Step("pre_push", down_pose(s + [0, 0, approach], yaw)), Step("push_start", down_pose(s, yaw)),
-            Step("push_end", down_pose(e, yaw)), Step("retreat", down_pose(e + [0, 0, approach], yaw))]
