@@ -10,7 +10,6 @@ report.md from whichever of the two files are there.
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Any
@@ -250,10 +249,7 @@ def read_offline(report: str | Path) -> dict[str, Any] | None:
     path = Path(report) / OFFLINE_FILE
     if not path.exists():
         return None
-    try:
-        doc = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise InputError(f"{path}: not valid JSON ({e}); remove it to start the offline metrics afresh") from None
+    doc = io.read_json(path, InputError, hint="; remove it to start the offline metrics afresh")
     if not isinstance(doc, dict) or doc.get("format") != OFFLINE_FORMAT or not isinstance(doc.get("runs"), dict):
         found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
         raise InputError(f"{path}: format: expected {OFFLINE_FORMAT!r} with a 'runs' object, found {found!r}")
@@ -330,10 +326,7 @@ def render(report: str | Path) -> Path:
     report = Path(report)
     results = report / "results.json"
     if results.exists():
-        try:
-            res = json.loads(results.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise InputError(f"{results}: not valid JSON ({e})") from None
+        res = io.read_json(results, InputError)
         return write_report(res, report, per=int(res.get("strip_samples", 2)))
     section = offline_section(report)
     md = ["# Offline evaluation", "", "No closed-loop results here yet (`iga eval sim --report DIR` adds them).", "", section]

@@ -276,12 +276,7 @@ def mask_axis(mask: np.ndarray) -> tuple[list[float], float]:
 
 
 def _load_json(path: Path) -> Any:
-    if not path.is_file():
-        raise DatasetError(f"{path}: file missing")
-    try:
-        return json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise DatasetError(f"{path}: not valid JSON ({e})") from None
+    return io.read_json(path, DatasetError, missing="file missing")
 
 
 class Dataset:

@@ -37,6 +37,7 @@ from data.dataset import (
     write_scene,
 )
 from data.sim.grammar import DIRECTIONS
+from iga_jax import io
 
 MISSING_EFFECTS = {
     "depth": "`iga control` gives actions in image pixels (2-D) only; closed-loop simulation needs synthetic scenes",
@@ -54,10 +55,7 @@ def _camera(src: Path, h: int, w: int) -> dict:
     cam = {"width": w, "height": h}
     f = src / "camera.json"
     if f.is_file():
-        try:
-            c = json.loads(f.read_text())
-        except json.JSONDecodeError as e:
-            raise DatasetError(f"{f}: not valid JSON ({e})") from None
+        c = io.read_json(f, DatasetError)
         for k in ("fx", "fy", "cx", "cy"):
             if k not in c:
                 raise DatasetError(f"{f}: {k}: missing (need fx, fy, cx, cy)")
@@ -141,10 +139,7 @@ def _rows(src: Path) -> tuple[list[dict], Path]:
             if name.endswith(".csv"):
                 with open(f, newline="") as fh:
                     return [dict(r) for r in csv.DictReader(fh)], f
-            try:
-                rows = json.loads(f.read_text())
-            except json.JSONDecodeError as e:
-                raise DatasetError(f"{f}: not valid JSON ({e})") from None
+            rows = io.read_json(f, DatasetError)
             if not isinstance(rows, list):
                 raise DatasetError(f"{f}: expected a list of rows, found {type(rows).__name__}")
             return rows, f
@@ -298,10 +293,7 @@ def import_labelme(src: str | Path, out: str | Path, *, overwrite: bool = False)
     missing: dict[str, list[str]] = {"depth": [], "intrinsics": [], "extrinsics": []}
     n_tasks = 0
     for f in files_:
-        try:
-            doc = json.loads(f.read_text())
-        except json.JSONDecodeError as e:
-            raise DatasetError(f"{f}: not valid JSON ({e})") from None
+        doc = io.read_json(f, DatasetError, expect=dict)
         if "shapes" not in doc:
             raise DatasetError(f"{f}: shapes: missing (not a LabelMe file)")
         bgr = _labelme_image(f, doc)

@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from deploy.geometry import Intrinsics
+from iga_jax import io
 from iga_jax.errors import CameraError, DepthError, ImageError, InstructionError
 
 MAX_INSTRUCTION_CHARS = 500  # far above any real command; longer text is a pasted log, not an instruction
@@ -128,14 +129,7 @@ def _matrix(value: Any, where: str) -> np.ndarray:
 
 def load_camera(path: str | Path) -> Camera:
     p = Path(path)
-    try:
-        raw = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise CameraError(f"camera file {p}: no such file") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise CameraError(f"camera file {p}: not valid JSON ({e})") from None
-    if not isinstance(raw, dict):
-        raise CameraError(f"camera file {p}: expected a JSON object")
+    raw = io.read_json(p, CameraError, name=f"camera file {p}", expect=dict)
     for key in ("width", "height", "fx", "fy", "cx", "cy"):
         v = raw.get(key)
         if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v) or v <= 0:
@@ -195,12 +189,7 @@ def load_scene(path: str | Path, image_size: tuple[int, int]) -> list[SceneObjec
     """Detections from SCENE.json; a box without mask or polygon becomes a box mask."""
     p = Path(path)
     w, h = image_size
-    try:
-        raw = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise ImageError(f"scene file {p}: no such file") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ImageError(f"scene file {p}: not valid JSON ({e})") from None
+    raw = io.read_json(p, ImageError, name=f"scene file {p}")
     objs = raw.get("objects") if isinstance(raw, dict) else None
     if not isinstance(objs, list):
         raise ImageError(f"scene file {p}: expected {{'objects': [...]}}")

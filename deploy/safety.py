@@ -35,11 +35,11 @@ Depth support (min_valid_depth_pixels) is enforced earlier, by the geometry (dep
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from pathlib import Path
 from typing import Any
 
+from iga_jax import io
 from iga_jax.errors import ConfigError, SafetyRefusal
 from iga_jax.gripper import Gripper
 
@@ -85,14 +85,7 @@ def load_safety(path: str | Path | None) -> SafetyConfig:
     if path is None:
         return SafetyConfig()
     p = Path(path)
-    try:
-        raw = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"safety config {p}: no such file") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ConfigError(f"safety config {p}: not valid JSON ({e})") from None
-    if not isinstance(raw, dict):
-        raise ConfigError(f"safety config {p}: expected a JSON object")
+    raw = io.read_json(p, ConfigError, name=f"safety config {p}", expect=dict)
     fields = {f.name for f in dataclasses.fields(SafetyConfig)} - {"source"}
     raw = {k: v for k, v in raw.items() if not k.startswith("_")}  # "_doc", "_limits": notes for people
     unknown = set(raw) - fields

@@ -97,10 +97,7 @@ def read_instructions(path: str) -> list[str]:
     except FileNotFoundError:
         raise ExportError(f"--instructions {p}: no such file") from None
     if p.suffix == ".json":
-        try:
-            items = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise ExportError(f"--instructions {p}: not valid JSON ({e})") from None
+        items = io.parse_json(text, ExportError, f"--instructions {p}")
         if not (isinstance(items, list) and all(isinstance(x, str) for x in items)):
             raise ExportError(f"--instructions {p}: expected a JSON list of strings")
     else:

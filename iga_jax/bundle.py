@@ -92,11 +92,9 @@ def read_card(bundle: str | os.PathLike) -> dict[str, Any]:
         raise BundleError(f"bundle {root}: no such directory")
     if not path.exists():
         raise BundleError(f"{root} is not an iga bundle: it has no {CARD}")
-    try:
-        text = path.read_bytes().decode()
-        card = json.loads(text)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise BundleError(f"{path}: not valid JSON ({e}); the card was altered or truncated, re-export the bundle") from None
+    raw = path.read_bytes()
+    card = io.parse_json(raw, BundleError, str(path), hint="; the card was altered or truncated, re-export the bundle")
+    text = raw.decode()  # valid UTF-8: parse_json decoded it
     if not isinstance(card, dict) or card.get("format") != FORMAT:
         found = card.get("format") if isinstance(card, dict) else type(card).__name__
         raise BundleError(f"{path}: format: expected {FORMAT!r}, found {found!r}")

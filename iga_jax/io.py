@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from iga_jax.errors import DiskFullError
+from iga_jax.errors import DiskFullError, IgaError
 
 _NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
 
@@ -81,6 +81,32 @@ def no_space_as_error(path: str | os.PathLike, what: str = "writing") -> Iterato
         if is_disk_full(e, path):
             raise disk_full_error(path, what) from None
         raise
+
+
+def read_json(path: str | os.PathLike, error: type[IgaError] = IgaError, *, name: str | None = None, expect: type | None = None,
+              missing: str = "no such file", hint: str = "") -> Any:
+    """The JSON document at `path`, or `error` with one line naming it (`name`, default the path):
+    "<name>: no such file", "<name>: not valid JSON (<why>)<hint>", "<name>: expected a JSON object".
+
+    `expect` (dict or list) refuses another top-level type; `hint` says what to do about a broken file."""
+    p = Path(path)
+    where = name or str(p)
+    try:
+        data = p.read_bytes()
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+        raise error(f"{where}: {missing}") from None
+    return parse_json(data, error, where, expect=expect, hint=hint)
+
+
+def parse_json(data: bytes | str, error: type[IgaError], where: str, *, expect: type | None = None, hint: str = "") -> Any:
+    """`read_json` for bytes already in hand (a request body, a card whose text is also hashed)."""
+    try:
+        doc = json.loads(data.decode("utf-8") if isinstance(data, bytes) else data)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise error(f"{where}: not valid JSON ({e}){hint}") from None
+    if expect is not None and not isinstance(doc, expect):
+        raise error(f"{where}: expected a JSON {'object' if expect is dict else 'list'}, found {type(doc).__name__}")
+    return doc
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 22) -> str:

@@ -14,7 +14,6 @@ Pixels come from `iga_jax.preprocess.owlvit_pixels`, the numpy re-implementation
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Any
@@ -72,10 +71,7 @@ def _check_preprocessor(path: Path, spec: str) -> None:
     p = path / "preprocessor_config.json"
     if not p.exists():
         return
-    try:
-        pc = json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise EncoderError(f"{p}: not valid JSON ({e})") from None
+    pc = io.read_json(p, EncoderError, expect=dict)
     for key, ours in (("image_mean", preprocess.CLIP_MEAN), ("image_std", preprocess.CLIP_STD)):
         if key in pc and not np.allclose(pc[key], ours, atol=1e-7):
             raise EncoderError(f"{p}: {key} is {pc[key]}, but iga_jax.preprocess uses {list(ours)} ({spec})")
