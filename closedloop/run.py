@@ -226,7 +226,7 @@ def evaluate(spec: EvalSpec, progress: bool = True) -> dict[str, Any]:
     """Run every (method, scene) job, in `spec.workers` spawned processes; returns results.json's dict."""
     import multiprocessing as mp
 
-    from tqdm import tqdm
+    from iga_jax.progress import progress_bar
 
     t0 = time.perf_counter()
     scenes = load_scenes(spec)
@@ -237,7 +237,7 @@ def evaluate(spec: EvalSpec, progress: bool = True) -> dict[str, Any]:
             jobs.append((m, k, sc, sim, task_order(sc, spec.tasks), spec.criteria, spec.method_kw, str(spec.report), spec.seed, spec.eval_seed))
     n_tasks = sum(len(j[4]) for j in jobs)
     done = []
-    bar = tqdm(total=n_tasks, unit="task", desc="iga eval sim", disable=None if progress else True)
+    bar = progress_bar(n_tasks, unit="task", desc="iga eval sim", enabled=progress)
     if spec.workers <= 1:
         for j in jobs:
             done.append(_job(j))

@@ -336,7 +336,7 @@ def merge_caches(parts: Sequence[str | os.PathLike], out: str | os.PathLike, *, 
         c.verify()  # a corrupt part must not spread into the merged cache
         for role in ("vision", "text"):
             if c.encoders.get(role) != first.encoders.get(role):
-                from iga_jax.features import _fingerprint_diff
+                from iga_jax.fingerprints import fingerprint_diff as _fingerprint_diff
 
                 raise CacheError(
                     f"merge: {c.root}: the {role} encoder fingerprint differs from {first.root}'s "

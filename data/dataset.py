@@ -22,7 +22,6 @@ import dataclasses
 import json
 import os
 import re
-import shutil
 from collections.abc import Iterator
 from functools import lru_cache
 from pathlib import Path
@@ -378,15 +377,12 @@ def write_scene(scenes_dir: Path, scene: dict, images: dict[str, bytes], extra_j
     """Write one scene folder atomically: files go to a hidden temporary folder that is renamed
     into place, so a killed writer leaves either a complete scene or none (and resume skips it)."""
     final = Path(scenes_dir) / scene["id"]
-    tmp = Path(scenes_dir) / f".tmp-{scene['id']}-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    for name, data in images.items():
-        (tmp / name).write_bytes(data)
-    for name, obj in (extra_json or {}).items():
-        (tmp / name).write_text(json.dumps(obj, separators=(",", ":")) + "\n")
-    (tmp / "scene.json").write_text(json.dumps(scene, indent=1) + "\n")
-    io.atomic_replace_dir(tmp, final)
+    with io.staged_dir(final) as tmp:
+        for name, data in images.items():
+            (tmp / name).write_bytes(data)
+        for name, obj in (extra_json or {}).items():
+            (tmp / name).write_text(json.dumps(obj, separators=(",", ":")) + "\n")
+        (tmp / "scene.json").write_text(json.dumps(scene, indent=1) + "\n")
     return final
 
 

@@ -117,9 +117,8 @@ def show(dataset: str | Path, out: str | Path, *, max_scenes: int = 16, split: s
     """Write one contact sheet per scene (the first `max_scenes`) to `out`; returns the paths.
     A generated scene's sheet starts with its source's RGB (before) next to it (after);
     generated=True: only generated scenes."""
-    from tqdm import tqdm
-
     from data.dataset import encode_png
+    from iga_jax.progress import progress_bar
 
     ds = Dataset(dataset)
     ids = ds.scene_ids(split)
@@ -127,7 +126,7 @@ def show(dataset: str | Path, out: str | Path, *, max_scenes: int = 16, split: s
         ids = [s for s in ids if ds.scene(s).raw.get("source", {}).get("generator") == "iga data augment"]
     ids = ids[:max_scenes]
     written = []
-    for sid in tqdm(ids, desc="sheets", unit="scene", disable=None if progress else True):
+    for sid in progress_bar(len(ids), iterable=ids, desc="sheets", unit="scene", enabled=progress):
         sheet = contact_sheet(ds.scene(sid), ds=ds)
         path = Path(out) / f"{sid}.png"
         io.atomic_write_bytes(path, encode_png(sheet, rgb=True))

@@ -16,8 +16,6 @@ from __future__ import annotations
 import datetime
 import json
 import os
-import shutil
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -29,7 +27,9 @@ from iga_jax import config as config_lib
 from iga_jax import io
 from iga_jax.errors import BundleError, ExportError, RunDirError
 from iga_jax.features import fingerprint
+from iga_jax.fingerprints import same_weights
 from iga_jax.instructions import unique_instructions
+from iga_jax.progress import progress_bar
 
 
 def _spec(ref: str | None, kind: str) -> str | None:
@@ -64,12 +64,7 @@ def _vision_encoder(train_fp: dict[str, Any], override: str | None, size: int | 
             "pass --vision-encoder SPEC (e.g. effnet-lite0, owlvit:DIR or owlvit-random:tiny) whose width matches model.feat_dim"
         )
     enc = encoders.load_vision(spec, image_size=int(size or 0))
-    t_sha = train_fp.get("weights_sha256")
-    if trained_real and t_sha and enc.fingerprint["weights_sha256"] != t_sha:
-        raise ExportError(
-            f"vision encoder {spec!r}: its weights (sha256 {enc.fingerprint['weights_sha256'][:12]}…) are not the ones the "
-            f"run was trained on ({train_fp.get('name')!r}, sha256 {t_sha[:12]}…); the bundle would be mismatched"
-        )
+    _same_weights(enc.fingerprint, train_fp, "vision")
     return enc
 
 
@@ -150,20 +145,14 @@ def build_bundle(
     metrics = json.loads((run / "eval.json").read_text()) if (run / "eval.json").exists() else None
 
     steps = ["vision", "text", "decoder", "card"]
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(steps), desc="export", unit="part", disable=None)
+    bar = progress_bar(len(steps), desc="export", unit="part") if progress else None
 
     def advance(name: str) -> None:
         if bar is not None:
             bar.set_postfix_str(name)
             bar.update(1)
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}-", dir=out.parent))
-    try:
+    with io.staged_dir(out) as tmp:
         # --- vision tower ----------------------------------------------------------------------
         from export.vision import export_vision
 
@@ -251,22 +240,19 @@ def build_bundle(
             "metrics": metrics,
         }
         card["files"] = {
-            p.name: bundle_fmt.file_entry(p) for p in sorted(tmp.iterdir()) if p.is_file() and not p.name.startswith(".")
+            p.name: io.file_entry(p) for p in sorted(tmp.iterdir()) if p.is_file() and not p.name.startswith(".")
         }
         bundle_fmt.check_consistency(card, where=f"export of {run}")
         io.atomic_write_json(tmp / bundle_fmt.CARD, card := bundle_fmt.seal_card(card))
         advance("card")
         if bar is not None:
             bar.close()
-        io.atomic_replace_dir(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return card
 
 
 def _same_weights(fp: dict[str, Any], train_fp: dict[str, Any], role: str) -> None:
-    if _is_spec(train_fp.get("name"), role) and train_fp.get("weights_sha256") and fp["weights_sha256"] != train_fp["weights_sha256"]:
+    """Refuse an encoder whose weights differ from the ones a real (not synthetic) training encoder had."""
+    if _is_spec(train_fp.get("name"), role) and not same_weights(fp, train_fp):
         raise ExportError(
             f"{role} encoder {fp['name']!r}: its weights (sha256 {fp['weights_sha256'][:12]}…) are not the ones the run was "
             f"trained on ({train_fp.get('name')!r}, sha256 {train_fp['weights_sha256'][:12]}…); the bundle would be mismatched"

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from export.parity import TOLERANCE, check_parity
+from export.parity import TOLERANCE, write_checked
 from iga_jax.config import ModelConfig
 
 INPUT_NAMES = ("vision", "text")
@@ -57,9 +57,6 @@ def export_decoder(
         output_names=[OUTPUT_NAME],
     )
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    # One file, no .onnx.data sidecar: the decoder is a few MB, far below protobuf's 2 GB limit.
-    onnx.save_model(proto, str(tmp), save_as_external_data=False)
 
     @nnx.jit
     def forward(m, v, t):
@@ -72,19 +69,11 @@ def export_decoder(
     def reference(f):
         return forward(model, f["vision"], f["text"])
 
-    slimmed = None
-    try:
-        parity = check_parity("decoder.onnx", str(tmp), reference, make_inputs, tolerance=tolerance)
-        if slim:
-            from export.slim import slim_onnx
+    def write(tmp: Path) -> None:
+        # One file, no .onnx.data sidecar: the decoder is a few MB, far below protobuf's 2 GB limit.
+        onnx.save_model(proto, str(tmp), save_as_external_data=False)
 
-            slimmed = slim_onnx(tmp)
-            slimmed["parity_before"] = parity
-            parity = check_parity("decoder.onnx (slimmed)", str(tmp), reference, make_inputs, tolerance=tolerance)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    os.replace(tmp, path)
+    parity, slimmed = write_checked(path, write, reference, make_inputs, tolerance=tolerance, slim=slim)
     entry = {
         "file": path.name,
         "input_names": list(INPUT_NAMES),

@@ -6,7 +6,10 @@ relative error is meaningless where the reference crosses zero (ReLU maps, norma
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -56,3 +59,34 @@ def check_parity(
         result[f"batch{b}"] = err
     result["tolerance"] = tolerance
     return result
+
+
+def write_checked(
+    path: str | os.PathLike,
+    write: Callable[[Path], None],
+    reference: Callable[[dict[str, np.ndarray]], np.ndarray],
+    make_inputs: Callable[[int, int], dict[str, np.ndarray]],
+    *,
+    tolerance: float = TOLERANCE,
+    slim: bool = False,
+) -> tuple[dict[str, float], dict[str, Any] | None]:
+    """The one export step: `write` the ONNX model to a temporary name beside `path`, check its parity
+    (and, with `slim`, slim it and check again), and only then rename it to `path`. A failed check
+    leaves no file. Returns (parity, the slimming record or None)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    slimmed = None
+    try:
+        write(tmp)
+        parity = check_parity(path.name, str(tmp), reference, make_inputs, tolerance=tolerance)
+        if slim:
+            from export.slim import slim_onnx
+
+            slimmed = slim_onnx(tmp)
+            slimmed["parity_before"] = parity
+            parity = check_parity(f"{path.name} (slimmed)", str(tmp), reference, make_inputs, tolerance=tolerance)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, path)
+    return parity, slimmed

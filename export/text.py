@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from export.parity import TOLERANCE, check_parity
+from export.parity import TOLERANCE, write_checked
 from iga_jax.errors import ExportError
 
 INPUT_NAMES = ("input_ids", "attention_mask", "token_type_ids")
@@ -92,20 +92,21 @@ def export_minilm(
     max_len = min(_max_seq_length(model_dir), int(bert.config.max_position_embeddings))
     tokenizer = Tokenizer.from_file(str(tok_src))
     path = out_dir / "text.onnx"
-    tmp = out_dir / ".text.onnx.tmp"
     dummy = tokenize(tokenizer, _PARITY_SENTENCES[:1], max_len)
-    with torch.no_grad():
-        torch.onnx.export(
-            pooled,
-            tuple(torch.from_numpy(dummy[k]) for k in INPUT_NAMES),
-            str(tmp),
-            input_names=list(INPUT_NAMES),
-            output_names=[OUTPUT_NAME],
-            dynamic_axes={**{k: {0: "B", 1: "T"} for k in INPUT_NAMES}, OUTPUT_NAME: {0: "B"}},
-            opset_version=opset,
-            dynamo=False,
-            external_data=False,
-        )
+
+    def write(tmp: Path) -> None:
+        with torch.no_grad():
+            torch.onnx.export(
+                pooled,
+                tuple(torch.from_numpy(dummy[k]) for k in INPUT_NAMES),
+                str(tmp),
+                input_names=list(INPUT_NAMES),
+                output_names=[OUTPUT_NAME],
+                dynamic_axes={**{k: {0: "B", 1: "T"} for k in INPUT_NAMES}, OUTPUT_NAME: {0: "B"}},
+                opset_version=opset,
+                dynamo=False,
+                external_data=False,
+            )
 
     def reference(feeds):
         with torch.no_grad():
@@ -114,12 +115,7 @@ def export_minilm(
     def make_inputs(batch: int, seed: int):
         return tokenize(tokenizer, _PARITY_SENTENCES[:batch] if batch > 1 else _PARITY_SENTENCES[seed : seed + 1], max_len)
 
-    try:
-        parity = check_parity("text.onnx", str(tmp), reference, make_inputs, tolerance=tolerance)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    os.replace(tmp, path)
+    parity, _ = write_checked(path, write, reference, make_inputs, tolerance=tolerance)
     shutil.copyfile(tok_src, out_dir / "tokenizer.json")
     return {
         "kind": "onnx",

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from export.parity import TOLERANCE, check_parity
+from export.parity import TOLERANCE, write_checked
 from iga_jax.encoders.onnx_tower import INPUT_NAME, OPSET, OUTPUT_NAME, write_onnx
 
 
@@ -33,8 +33,6 @@ def export_vision(
     h, w, dim = (int(x) for x in enc.grid)
     tower = enc.tower().eval()
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    write_onnx(tower, size, tmp, opset=opset)
 
     def reference(feeds):
         with torch.no_grad():
@@ -45,12 +43,7 @@ def export_vision(
         rng = np.random.default_rng(seed)
         return {INPUT_NAME: rng.normal(0, 1, (batch, 3, size, size)).astype(np.float32)}
 
-    try:
-        parity = check_parity("vision.onnx", str(tmp), reference, make_inputs, tolerance=tolerance)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    os.replace(tmp, path)
+    parity, _ = write_checked(path, lambda tmp: write_onnx(tower, size, tmp, opset=opset), reference, make_inputs, tolerance=tolerance)
     return {
         "file": path.name,
         "input_name": INPUT_NAME,

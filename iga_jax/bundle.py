@@ -79,11 +79,6 @@ def _first_difference(a: str, b: str) -> str:
     return f" (first difference at line {a.count(chr(10)) + 1})" if len(a) != len(b) else ""
 
 
-def file_entry(path: str | os.PathLike) -> dict[str, Any]:
-    p = Path(path)
-    return {"sha256": io.sha256_file(p), "bytes": p.stat().st_size}
-
-
 def read_card(bundle: str | os.PathLike) -> dict[str, Any]:
     """The parsed model card of a bundle directory (structure checked, files not yet hashed)."""
     root = Path(bundle)
@@ -115,18 +110,7 @@ def verify_files(bundle: str | os.PathLike, card: dict[str, Any]) -> None:
         # Names are plain file names: a card cannot point the controller outside its bundle.
         if Path(name).name != name or name in (".", ".."):
             raise BundleError(f"{root / CARD}: files: {name!r} is not a plain file name")
-        p = root / name
-        if not p.is_file():
-            raise BundleError(f"bundle {root}: file {name} is missing")
-        size = p.stat().st_size
-        if size != info.get("bytes"):
-            raise BundleError(f"bundle {root}: file {name} has {size} bytes, the card says {info.get('bytes')} (tampered or truncated)")
-        digest = io.sha256_file(p)
-        if digest != info.get("sha256"):
-            raise BundleError(
-                f"bundle {root}: file {name}: sha256 mismatch (card {str(info.get('sha256'))[:12]}…, "
-                f"found {digest[:12]}…); the bundle was altered, re-export it"
-            )
+        io.verify_entry(root / name, info, BundleError, f"bundle {root}", name, recorded="the card says", fix="; re-export the bundle")
     for name in referenced_files(card):
         if name not in files:
             raise BundleError(f"{root / CARD}: {name} is used but has no hash in files")

@@ -117,6 +117,27 @@ def sha256_file(path: str | os.PathLike, chunk: int = 1 << 22) -> str:
     return h.hexdigest()
 
 
+def file_entry(path: str | os.PathLike) -> dict[str, Any]:
+    """{sha256, bytes} of a file: how a bundle card, a checkpoint seal and a cache manifest list it."""
+    p = Path(path)
+    return {"sha256": sha256_file(p), "bytes": p.stat().st_size}
+
+
+def verify_entry(path: str | os.PathLike, entry: dict[str, Any], error: type[IgaError], where: str, name: str, *,
+                 recorded: str = "expected", fix: str = "") -> None:
+    """Refuse a file that is missing, or whose size or sha256 differ from its `file_entry`, with one
+    line: "<where>: file <name> is missing", "... has N bytes, <recorded> M", "...: sha256 mismatch"."""
+    p = Path(path)
+    if not p.is_file():
+        raise error(f"{where}: file {name} is missing{fix}")
+    size = p.stat().st_size
+    if size != entry.get("bytes"):
+        raise error(f"{where}: file {name} has {size} bytes, {recorded} {entry.get('bytes')} (truncated or altered){fix}")
+    digest = sha256_file(p)
+    if digest != entry.get("sha256"):
+        raise error(f"{where}: file {name}: sha256 mismatch ({recorded} {str(entry.get('sha256'))[:12]}…, found {digest[:12]}…){fix}")
+
+
 def _fsync_dir(path: Path) -> None:
     try:
         fd = os.open(path, os.O_RDONLY)
@@ -192,6 +213,23 @@ def atomic_save_npy(path: str | os.PathLike, array: np.ndarray) -> None:
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
             raise
+
+
+@contextlib.contextmanager
+def staged_dir(final: str | os.PathLike) -> Iterator[Path]:
+    """A fresh temporary directory beside `final` to write a whole directory into. On a clean exit
+    it replaces `final` atomically (atomic_replace_dir); on an error it is removed. A SIGKILL
+    leaves a `.tmp-<name>-*` folder, which `sweep_stale` removes."""
+    final = Path(final)
+    with no_space_as_error(final):
+        final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{final.name}-", dir=final.parent))
+    try:
+        yield tmp
+        atomic_replace_dir(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 def atomic_replace_dir(tmp_dir: Path, final: Path) -> None:

@@ -94,6 +94,21 @@ def test_eval_writes_eval_json(tmp_path, tiny_cache):
     assert any(p.name.startswith("events") for p in (run / "tb").iterdir())
 
 
+def test_train_off_a_terminal_prints_a_line_per_eval_and_eval_is_quiet(tmp_path, tiny_cache):
+    """Output to a pipe: one progress line per eval interval (step, loss, val metrics, rate, ETA),
+    and `iga eval` does not repeat orbax's read-only notices at the user."""
+    run = tmp_path / "r"
+    r = iga("train", "--config", "tiny", "--cache", str(tiny_cache), "--workdir", str(run), "train.steps=20", "train.eval_every=10")
+    assert r.returncode == 0, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("train tiny: step ")]
+    assert [ln.split()[3] for ln in lines] == ["10/20", "20/20"], r.stderr
+    assert all(" loss " in ln and " val_kld " in ln and " steps/s ETA " in ln for ln in lines), lines
+    assert "\r" not in r.stderr  # no bar redrawn into a log
+    e = iga("eval", "--run", str(run), "--cache", str(tiny_cache))
+    assert e.returncode == 0, e.stderr
+    assert "read only" not in e.stderr and "read_only" not in e.stderr, e.stderr
+
+
 def test_light_commands_work_without_jax(tiny_cache):
     # Block the training stack at import time: `iga --help`, `iga cache info/verify` must still work.
     code = (

@@ -57,7 +57,7 @@ def _hash_tree(root: Path) -> dict[str, dict[str, Any]]:
     out = {}
     for p in sorted(root.rglob("*")):
         if p.is_file() and p.name != SEAL:
-            out[p.relative_to(root).as_posix()] = {"sha256": io.sha256_file(p), "bytes": p.stat().st_size}
+            out[p.relative_to(root).as_posix()] = io.file_entry(p)
     return out
 
 
@@ -69,25 +69,29 @@ def check_seal(step_dir: Path) -> bool:
     try:
         sealed = json.loads(seal.read_text())
         files, step = sealed["files"], sealed["step"]
-        infos = [(str(rel), int(info["bytes"]), str(info["sha256"])) for rel, info in files.items()]
+        infos = [(str(rel), {"bytes": int(info["bytes"]), "sha256": str(info["sha256"])}) for rel, info in files.items()]
     except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, AttributeError, ValueError) as e:
         raise CheckpointError(f"{seal}: unreadable seal ({type(e).__name__}: {e}); the checkpoint cannot be trusted") from None
     if str(step) != step_dir.name or not infos:
         raise CheckpointError(f"{seal}: the seal is for step {step!r} with {len(infos)} files, not for this step directory")
-    for rel, nbytes, sha in infos:
-        p = step_dir / rel
-        if not p.is_file():
-            raise CheckpointError(f"checkpoint {step_dir}: file {rel} is missing (deleted or moved); refusing to restore it")
-        size = p.stat().st_size
-        if size != nbytes:
-            raise CheckpointError(f"checkpoint {step_dir}: file {rel} has {size} bytes, the seal says {nbytes} (truncated or altered)")
-        digest = io.sha256_file(p)
-        if digest != sha:
-            raise CheckpointError(
-                f"checkpoint {step_dir}: file {rel}: sha256 mismatch (sealed {sha[:12]}…, found {digest[:12]}…); "
-                "the checkpoint is corrupt: delete this step directory to resume from the previous one"
-            )
+    for rel, entry in infos:
+        io.verify_entry(step_dir / rel, entry, CheckpointError, f"checkpoint {step_dir}", rel, recorded="the seal says",
+                        fix="; the checkpoint is corrupt: delete this step directory to resume from the previous one")
     return True
+
+
+class _ReadOnlyNotice(logging.Filter):
+    """orbax warns "Given directory is read only" on every read-only open; `iga eval` opens read-only
+    on purpose, and a user reads the warning as a problem."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("Given directory is read only")
+
+
+def _quiet_read_only_notice() -> None:
+    absl_log = logging.getLogger("absl")
+    if not any(isinstance(f, _ReadOnlyNotice) for f in absl_log.filters):
+        absl_log.addFilter(_ReadOnlyNotice())
 
 
 def _abstract(tree: Any) -> Any:
@@ -100,6 +104,8 @@ class Checkpointer:
         self.read_only = read_only
         self._unsealed: list[int] = []  # saved by this process, not yet sealed
         writers.quiet_writer_threads()  # orbax's threads log their own tracebacks on a full disk
+        if read_only:
+            _quiet_read_only_notice()
         with io.no_space_as_error(self.directory, "creating the checkpoint directory"):
             self.manager = ocp.CheckpointManager(
                 self.directory,
@@ -107,6 +113,7 @@ class Checkpointer:
                     preservation_policy=ocp.checkpoint_managers.LatestN(keep),
                     create=not read_only,
                     read_only=read_only,
+                    save_interval_steps=0 if read_only else 1,  # what orbax would set, with a warning, for read_only
                     enable_async_checkpointing=async_save,
                 ),
             )

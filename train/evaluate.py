@@ -23,7 +23,8 @@ from data.loader import eval_batches
 from iga_jax import config as config_lib
 from iga_jax import io, metrics
 from iga_jax.errors import CacheError, RunDirError
-from iga_jax.features import TAGS, UNKNOWN, FeatureCache, _fingerprint_diff, group_name
+from iga_jax.features import TAGS, UNKNOWN, FeatureCache, group_name
+from iga_jax.fingerprints import encoders_differ
 
 # Group rows in reading order: the 2x2 seen/unseen table first, partial tags after.
 GROUPS = [group_name(o, i) for o in TAGS for i in TAGS if (o, i) != (UNKNOWN, UNKNOWN)]
@@ -93,13 +94,12 @@ def check_encoders(run: str | Path, cache: FeatureCache) -> None:
     if not saved.exists():
         return  # a run from before cache.json: shapes are all there is to check
     trained = json.loads(saved.read_text()).get("encoders", {})
-    for role in ("vision", "text"):
-        a, b = trained.get(role) or {}, cache.encoders.get(role) or {}
-        if a != b:
-            raise CacheError(
-                f"{cache.root}: its {role} encoder is {_fp_name(b)}, the run {run} was trained on {_fp_name(a)} "
-                f"(fingerprints differ: {_fingerprint_diff(a, b)[:300]})"
-            )
+    if bad := encoders_differ(trained, cache.encoders, ("vision", "text")):
+        role, diff = bad
+        raise CacheError(
+            f"{cache.root}: its {role} encoder is {_fp_name(cache.encoders.get(role) or {})}, the run {run} was trained on "
+            f"{_fp_name(trained.get(role) or {})} (fingerprints differ: {diff[:300]})"
+        )
 
 
 def _fp_name(fp: dict[str, Any]) -> str:

@@ -22,7 +22,6 @@ import json
 import os
 import shutil
 import signal
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -107,15 +106,11 @@ def _check_same_encoders(workdir: Path, cache: FeatureCache, resume: bool) -> No
     saved = workdir / "cache.json"
     if not (resume and saved.exists()):
         return
-    from iga_jax.features import _fingerprint_diff
+    from iga_jax.fingerprints import encoders_differ
 
     old = json.loads(saved.read_text()).get("encoders", {})
-    for role in sorted(set(old) | set(cache.encoders)):
-        if old.get(role) != cache.encoders.get(role):
-            raise RunDirError(
-                f"{workdir}: cannot resume on {cache.root}: its {role} encoder fingerprint differs from the run's "
-                f"({_fingerprint_diff(old.get(role) or {}, cache.encoders.get(role) or {})})"
-            )
+    if bad := encoders_differ(old, cache.encoders):
+        raise RunDirError(f"{workdir}: cannot resume on {cache.root}: its {bad[0]} encoder fingerprint differs from the run's ({bad[1]})")
 
 
 def widths_from_cache(cfg: config_lib.Config, cache: FeatureCache) -> config_lib.Config:
@@ -209,9 +204,9 @@ def _train(cfg: config_lib.Config, workdir: Path, cache_dir: str | Path, *, resu
 
     bar = None
     if tc.progress and start < tc.steps and primary:
-        from tqdm import tqdm
+        from iga_jax.progress import Reporter
 
-        bar = tqdm(total=tc.steps, initial=start, desc=f"train {cfg.name}", unit="step", dynamic_ncols=True, file=sys.stderr, disable=None)
+        bar = Reporter(tc.steps, start, f"train {cfg.name}")
     last_val: dict[str, Any] = {}
     t0 = time.perf_counter()
     try:
@@ -230,10 +225,13 @@ def _train(cfg: config_lib.Config, workdir: Path, cache_dir: str | Path, *, resu
             if writer is not None and (step % tc.log_every == 0 or step == tc.steps):
                 writer.write({"step": step, "loss": loss, "grad_norm": float(gnorm), "lr": float(schedule(step - 1)), "time": time.perf_counter() - t0})
             if bar is not None:
-                bar.update(1)
-                bar.set_postfix(loss=f"{loss:.4f}")
+                bar.update(step, loss)
             if tc.eval_every and step % tc.eval_every == 0 and step != tc.steps:
                 last_val = _eval_and_log(parallel.local_model(model, mesh), cache, cfg, writer, step) or last_val
+                if bar is not None:  # off a terminal: one line per eval interval
+                    bar.line(last_val)
+            elif bar is not None and not tc.eval_every and step % tc.ckpt_every == 0:
+                bar.line(last_val)  # no evaluations: a line per checkpoint instead
             if step % tc.ckpt_every == 0 or step == tc.steps:
                 ckpt.save(
                     step,
@@ -247,6 +245,8 @@ def _train(cfg: config_lib.Config, workdir: Path, cache_dir: str | Path, *, resu
                     os.kill(os.getpid(), signal.SIGKILL)
         if start < tc.steps:
             last_val = _eval_and_log(parallel.local_model(model, mesh), cache, cfg, writer, tc.steps) or last_val
+            if bar is not None:
+                bar.line(last_val)
     finally:
         if bar is not None:
             bar.close()

@@ -107,7 +107,7 @@ def plan_texts(ds: Dataset, opts: Options, cache_dir: Path, *, timeout: float = 
                progress: bool = False) -> tuple[dict[str, dict], dict]:
     """scene id -> {"prompts": [(prompt, provenance)], "paraphrases": {task id: [(text, provenance)]}} for
     every scene to augment, and counts (drops by reason, LLM requests and cache hits)."""
-    from tqdm import tqdm
+    from iga_jax.progress import progress_bar
 
     guard = para_lib.UnseenGuard.for_dataset(ds)
     prompt_chat = _chat(opts.prompts, "--prompts", ("templates", "llm"), cache_dir, timeout, max_retries) if opts.restyle else None
@@ -135,7 +135,7 @@ def plan_texts(ds: Dataset, opts: Options, cache_dir: Path, *, timeout: float = 
 
     if todo:
         with ThreadPoolExecutor(max_workers=threads) as ex:
-            for (kind, key), res in tqdm(ex.map(ask, todo), total=len(todo), desc="llm", unit="req", disable=None if progress else True):
+            for (kind, key), res in progress_bar(len(todo), iterable=ex.map(ask, todo), desc="llm", unit="req", enabled=progress):
                 (llm_para if kind == "para" else llm_prompt)[key] = res
 
     for sc in scenes:
@@ -446,7 +446,7 @@ def _check_args(out: Path, args: dict, overwrite: bool) -> None:
 def augment(src: str | os.PathLike, out: str | os.PathLike, opts: Options, *, workers: int = 1, llm_cache: str | os.PathLike | None = None,
             llm_timeout: float = 60.0, llm_retries: int = 4, overwrite: bool = False, progress: bool = False) -> dict:
     """Write the augmented dataset of `src` to `out` (resumable). Returns a summary with counts."""
-    from tqdm import tqdm
+    from iga_jax.progress import progress_bar
 
     opts.check()
     ds = Dataset(src)
@@ -462,7 +462,7 @@ def augment(src: str | os.PathLike, out: str | os.PathLike, opts: Options, *, wo
     jobs = [(str(ds.root), i, sid) for i, sid in enumerate(ds.scene_ids())]
     jobs = [(src_root, str(out), i, sid, texts.get(sid), opts_d) for src_root, i, sid in jobs]
     results = []
-    bar = tqdm(total=len(jobs), desc="augment", unit="scene", disable=None if progress else True)
+    bar = progress_bar(len(jobs), desc="augment", unit="scene", enabled=progress)
     if workers <= 1:
         for j in jobs:
             results.append(_job(j))

@@ -143,10 +143,10 @@ def synthesize(out: str | os.PathLike, *, scenes: int, seed: int = 0, workers: i
         fn = _job
     _check_args(out, args, overwrite)
     io.sweep_stale(out / "scenes")  # half-written scenes of a killed run
-    from tqdm import tqdm
+    from iga_jax.progress import progress_bar
 
     results = []
-    bar = tqdm(total=len(jobs), desc="scenes", unit="scene", disable=None if progress else True)
+    bar = progress_bar(len(jobs), desc="scenes", unit="scene", enabled=progress)
     if workers <= 1:
         for j in jobs:
             results.append(fn(j))

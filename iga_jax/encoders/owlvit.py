@@ -178,7 +178,6 @@ class OwlViTEncoder:
 
 def build_random(out: Path, variant: str, seed: int = 0) -> Path:
     """Generate a random-weight OWL-ViT deterministically from `seed` and `save_pretrained` it to `out`."""
-    import tempfile
 
     import torch
     import transformers
@@ -189,11 +188,9 @@ def build_random(out: Path, variant: str, seed: int = 0) -> Path:
     config = OwlViTConfig(text_config=_TINY_TEXT, vision_config=vision, projection_dim=32)
     torch.manual_seed(seed)
     model = OwlViTForObjectDetection(config).eval()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}-", dir=out.parent))
-    model.save_pretrained(tmp)
-    io.atomic_write_json(tmp / "iga_random.json", {"variant": variant, "seed": seed, "note": "random weights, not pretrained"})
-    io.atomic_replace_dir(tmp, out)  # another process may race us: both write identical files
+    with io.staged_dir(out) as tmp:  # another process may race us: both write identical files
+        model.save_pretrained(tmp)
+        io.atomic_write_json(tmp / "iga_random.json", {"variant": variant, "seed": seed, "note": "random weights, not pretrained"})
     return out
 
 
