@@ -73,20 +73,9 @@ def parse_scenes(s: str) -> list[int]:
 
 def criteria_from(overrides: list[str]) -> dict:
     from closedloop.execute import Criteria
+    from iga_jax.config import override_sections
 
-    fields = {f.name: f for f in dataclasses.fields(Criteria)}
-    vals = {}
-    for o in overrides:
-        key, _, v = o.lstrip("-").partition("=")
-        sec, _, name = key.partition(".")
-        if sec != "criteria" or name not in fields:
-            raise ConfigError(f"override {o!r}: expected criteria.<field>=value with a field of {', '.join(fields)}")
-        typ = type(getattr(Criteria(), name))
-        try:
-            vals[name] = (v.lower() in ("1", "true", "yes")) if typ is bool else typ(v)
-        except ValueError:
-            raise ConfigError(f"override {o!r}: expected a {typ.__name__}") from None
-    return dataclasses.asdict(Criteria(**vals))
+    return dataclasses.asdict(override_sections({"criteria": Criteria()}, overrides)["criteria"])
 
 
 def owl_options(args: argparse.Namespace) -> dict:

@@ -300,22 +300,31 @@ def _parse_value(key: str, field_type: Any, text: str) -> Any:
     raise ConfigError(f"{key}: expected {tname}, found {text!r}")
 
 
-def apply_overrides(cfg: Config, overrides: Sequence[str]) -> Config:
-    """Apply `section.field=value` strings (a leading `--` is accepted) to a config."""
-    sections = {s: getattr(cfg, s) for s in _SECTIONS}
+def override_sections(sections: dict[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
+    """Apply `section.field=value` strings (a leading `--` is accepted) to dataclass instances by
+    section name; the one parser of overrides (the training config's, `iga eval sim`'s criteria).
+
+    A value must parse as its field's type (`true`/`false`/`1`/`0`/`yes`/`no`/`on`/`off` for a
+    bool); anything else is a one-line ConfigError naming the field, as is an unknown field."""
+    out = dict(sections)
+    known = [f"{s}.{f.name}" for s, obj in sections.items() for f in dataclasses.fields(obj)]
+    shape = "|".join(sections) + ".<field>=value"
     for raw in overrides:
         item = raw[2:] if raw.startswith("--") else raw
         if "=" not in item:
-            raise ConfigError(f"override {raw!r}: expected section.field=value, e.g. train.steps=100")
+            raise ConfigError(f"override {raw!r}: expected {shape}, e.g. {known[0]}=...")
         key, value = item.split("=", 1)
         section, _, fname = key.partition(".")
-        if section not in _SECTIONS or not fname:
-            raise ConfigError(f"override {key!r}: unknown field{_suggest(key, all_fields())}")
-        hints = typing.get_type_hints(_SECTIONS[section])
+        hints = typing.get_type_hints(type(out[section])) if section in out else {}
         if fname not in hints:
-            raise ConfigError(f"override {key!r}: unknown field{_suggest(key, all_fields())}")
-        sections[section] = dataclasses.replace(sections[section], **{fname: _parse_value(key, hints[fname], value)})
-    return dataclasses.replace(cfg, **sections)
+            raise ConfigError(f"override {key!r}: unknown field{_suggest(key, known)} (expected {shape})")
+        out[section] = dataclasses.replace(out[section], **{fname: _parse_value(key, hints[fname], value)})
+    return out
+
+
+def apply_overrides(cfg: Config, overrides: Sequence[str]) -> Config:
+    """Apply `section.field=value` strings (a leading `--` is accepted) to a config."""
+    return dataclasses.replace(cfg, **override_sections({s: getattr(cfg, s) for s in _SECTIONS}, overrides))
 
 
 # --- serialisation ---------------------------------------------------------------------------

@@ -81,6 +81,8 @@ def test_closed_loop_tiny_bundle(tmp_path, request):
         (["--methods", "iganet"], "needs --bundle"),
         (["--methods", "box-center-gt", "--scenes", "0-7"], "scenes are 1-6"),
         (["--methods", "box-center-gt", "criteria.nope=1"], "criteria.<field>"),
+        # A misspelt bool was read as False (the criterion silently off); it is an error now.
+        (["--methods", "box-center-gt", "criteria.grasp_first_contact_on_part=ture"], "grasp_first_contact_on_part: expected bool, found 'ture'"),
     ],
 )
 def test_bad_input_is_one_line(tmp_path, args, needle):
