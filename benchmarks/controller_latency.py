@@ -131,7 +131,7 @@ def controller_latency(work: Path, runs: int) -> dict:
     for size in (768, 384):
         b = work / f"bundle{size}"
         t = time.perf_counter()
-        _iga("export", "--run", str(work / "run"), "--out", str(b), "--vision-size", str(size),
+        _iga("export", "--run", str(work / "run"), "--out", str(b), "--image-size", str(size),
              "--vision-encoder", str(work / "owlvit-b32"), "--text-encoder", minilm)
         export_s = time.perf_counter() - t
         files = {p.name: p.stat().st_size for p in b.iterdir()}

@@ -100,7 +100,7 @@ def controller(run: Path, runs: int, frame_dir: str | None, instruction: str) ->
             "rgb": f"{frame_dir}/rgb.png", "depth": f"{frame_dir}/depth.png", "camera": f"{frame_dir}/cam.json"}
         for size in (768, 384):
             b = Path(tmp) / f"bundle{size}"
-            build_bundle(run, b, vision_size=size, progress=False)
+            build_bundle(run, b, image_size=size, progress=False)
             files = {p.name: p.stat().st_size for p in b.iterdir()}
             perception = Perception(b)
             rgb = inputs.load_rgb(frame["rgb"])

@@ -23,7 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     b.add_argument("--text", default=None, help="text encoder spec, e.g. use:https://tfhub.dev/google/universal-sentence-encoder/4, use:DIR, minilm (default: the config's encoders.text)")
     b.add_argument("--batch", type=int, default=None, help="images per vision forward pass (default: the config's encoders.batch)")
     b.add_argument("--shard", default=None, metavar="i/n", help="build only part i of n (by image id); join the parts with 'iga cache merge'")
-    b.add_argument("--image-size", type=int, default=None, help="vision input size in px (default: encoders.image_size; 0 = the checkpoint's own)")
+    b.add_argument("--image-size", type=int, default=None, help="vision input size in px, as for `iga export` (default: encoders.image_size; 0 = the checkpoint's own)")
     b.add_argument("--threads", type=int, default=None, help="torch/TF CPU threads (default: encoders.threads)")
     b.epilog = ("Config overrides (section.field=value, e.g. data.shard_size=128) may follow.\n"
                 "Rerunning the same command after an interruption skips every committed sample.")

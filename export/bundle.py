@@ -1,6 +1,6 @@
 """`iga export`: a trained run -> a self-contained bundle directory (iga_jax/bundle.py format).
 
-    iga export --run RUN --out BUNDLE [--vision-size PX] [--slim]
+    iga export --run RUN --out BUNDLE [--image-size PX] [--slim]
 
 Which encoders go into the bundle follows the run's `cache.json` fingerprints (the encoders the
 decoder was trained on): any vision encoder of iga_jax.encoders, through its `tower()` and its
@@ -117,7 +117,7 @@ def build_bundle(
     run: str | os.PathLike,
     out: str | os.PathLike,
     *,
-    vision_size: int | None = None,
+    image_size: int | None = None,
     vision_encoder: str | None = None,
     text_encoder: str | None = None,
     instructions: Sequence[str] | None = None,
@@ -157,7 +157,7 @@ def build_bundle(
         from export.vision import export_vision
 
         v_fp_train = train_enc.get("vision", {})
-        enc = _vision_encoder(v_fp_train, vision_encoder, vision_size or _train_size(v_fp_train))
+        enc = _vision_encoder(v_fp_train, vision_encoder, image_size or _train_size(v_fp_train))
         if enc.grid[2] != cfg.model.feat_dim:
             raise ExportError(
                 f"vision encoder {enc.spec}: width {enc.grid[2]}, but the decoder was trained on "

@@ -1,4 +1,4 @@
-"""iga export --run RUN --out BUNDLE [--vision-size PX] [--slim]"""
+"""iga export --run RUN --out BUNDLE [--image-size PX] [--slim]"""
 
 from __future__ import annotations
 
@@ -16,9 +16,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", required=True, help="run directory written by 'iga train'")
     p.add_argument("--out", required=True, metavar="BUNDLE", help="bundle directory to write (replaced atomically with --overwrite)")
     p.add_argument(
-        "--vision-size", type=int, default=None, metavar="PX",
-        help="input side of vision.onnx in pixels (default: the training encoder's, e.g. 768; 384 is the fast mode)",
+        "--image-size", type=int, default=None, metavar="PX",
+        help="vision input size of vision.onnx in px, as for `iga cache build` and encoders.image_size "
+        "(default: the training encoder's, e.g. 768; 384 is the fast mode)",
     )
+    p.add_argument("--vision-size", type=int, dest="image_size", help=argparse.SUPPRESS)  # the old spelling, kept working
     p.add_argument(
         "--vision-encoder", default=None, metavar="SPEC",
         help="vision encoder spec (effnet-lite0, owlvit:DIR, owlvit-random:tiny, or a save_pretrained DIR) to export instead of the run's; "
@@ -46,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     from export.bundle import build_bundle, read_instructions
 
     card = build_bundle(
-        args.run, args.out, vision_size=args.vision_size, vision_encoder=args.vision_encoder,
+        args.run, args.out, image_size=args.image_size, vision_encoder=args.vision_encoder,
         text_encoder=args.text_encoder, overwrite=args.overwrite, slim=args.slim,
         instructions=read_instructions(args.instructions) if args.instructions else None,
     )

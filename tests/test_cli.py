@@ -122,3 +122,18 @@ def test_light_commands_work_without_jax(tiny_cache):
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, env=os.environ)
     assert r.returncode == 0, r.stderr
+
+
+def test_one_name_for_the_vision_input_size():
+    """`--image-size` for `iga cache build` and `iga export` alike; export's old `--vision-size` still parses."""
+    import argparse
+
+    from export import cli as export_cli
+
+    p = argparse.ArgumentParser()
+    export_cli.add_arguments(p)
+    assert p.parse_args(["--run", "r", "--out", "b", "--image-size", "384"]).image_size == 384
+    assert p.parse_args(["--run", "r", "--out", "b", "--vision-size", "384"]).image_size == 384
+    for cmd in (("export", "--help"), ("cache", "build", "--help")):
+        r = iga(*cmd)
+        assert r.returncode == 0 and "--image-size" in r.stdout and "--vision-size" not in r.stdout, r.stdout
