@@ -91,6 +91,13 @@ def owl_options(args: argparse.Namespace) -> dict:
     return {"owl": src.model, "owl_threshold": args.owl_threshold, "owl_origin": src.origin, "owl_random_weights": src.random_weights}
 
 
+def parse(p: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespace:
+    """Flags, and `criteria.<field>=value` overrides (iga_jax.config.override_sections)."""
+    from iga_jax.cli import parse_with_overrides
+
+    return parse_with_overrides(p, argv)
+
+
 def run(args: argparse.Namespace) -> int:
     import shutil
 

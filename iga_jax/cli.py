@@ -25,6 +25,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("deploy.cli_serve", "serve the controller over HTTP/JSON (POST /v1/act), bundle loaded once"),
     "calibrate": ("deploy.cli_calibrate", "camera calibration: handeye (ChArUco, eye-to-hand) -> camera-to-base extrinsics"),
 }
+# "COMMAND WORD" -> module, for a command whose second word is a stage of its own (`iga eval sim`:
+# the closed loop is closedloop/, not train/). Listed under its command's summary, not apart.
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "eval sim": ("closedloop.cli", "closed-loop evaluation in simulation: success rates of grasp/push methods (docs/EVAL.md)"),
+}
 
 
 def parse_with_overrides(p: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespace:
@@ -73,8 +78,11 @@ def main(argv: list[str] | None = None) -> int:
         hint = f"; did you mean {close[0]!r}?" if close else ""
         print(f"iga: error: unknown command {name!r}{hint} (commands: {', '.join(COMMANDS)})", file=sys.stderr)
         return 2
-    module = importlib.import_module(COMMANDS[name][0])
-    parser = argparse.ArgumentParser(prog=f"iga {name}", description=COMMANDS[name][1], formatter_class=argparse.RawDescriptionHelpFormatter)
+    if rest and f"{name} {rest[0]}" in SUBCOMMANDS:
+        name, rest = f"{name} {rest[0]}", rest[1:]
+    module_name, summary = SUBCOMMANDS.get(name) or COMMANDS[name]
+    module = importlib.import_module(module_name)
+    parser = argparse.ArgumentParser(prog=f"iga {name}", description=summary, formatter_class=argparse.RawDescriptionHelpFormatter)
     module.add_arguments(parser)
     try:
         args = module.parse(parser, rest) if hasattr(module, "parse") else parser.parse_args(rest)

@@ -45,9 +45,10 @@ def tiny_detector(path, image_size=128, patch=16):
 def owl_dir(tmp_path_factory):
     """A tiny OWL-ViT (128 px, patch 16: 64 boxes) with its processor, as a user would save one."""
     from closedloop import owl
+    from iga_jax.encoders import owlvit
 
     d = tiny_detector(tmp_path_factory.mktemp("owl") / "tiny-owl")
-    owl.save_processor(d, owl.query_words(), image_size=128, max_length=16)
+    owlvit.save_processor(d, owl.query_words(), image_size=128, max_length=16)
     return d
 
 
@@ -157,9 +158,9 @@ def test_random_checkpoint_gets_a_processor_and_the_bundle_names_it(tmp_path):
     (bundle / "model_card.json").write_text(json.dumps({"encoders": {"vision": {"name": f"owlvit:{enc}", "weights_sha256": sha}}}))
     src = owl.resolve_source(None, str(bundle))
     assert src.model == str(enc) and src.random_weights and "bundle" in src.origin and "RANDOM" in src.describe()
-    assert not owl.has_processor(enc)
+    assert not owlvit.has_processor(enc)
     owl.ensure_processor(src)
-    assert owl.has_processor(enc) and weights.hash_files(enc, owlvit.WEIGHT_FILES) == sha
+    assert owlvit.has_processor(enc) and weights.hash_files(enc, owlvit.WEIGHT_FILES) == sha
     b = owl.OwlDetector.load(src.model).detect(np.zeros((H, W, 3), np.uint8), "kettle")
     assert 0 <= b.box[0] < b.box[2] <= W and 0 <= b.box[1] < b.box[3] <= H
     # --owl wins over the bundle; a bundle whose encoder directory now holds other weights is refused.

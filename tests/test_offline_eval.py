@@ -128,8 +128,9 @@ def _closed_loop_results() -> dict:
 
 
 def test_cli_report_writes_offline_json_and_renders(run, tagged_cache, tmp_path):
-    from closedloop.report import render, write_offline, write_report
+    from closedloop.report import render, write_report
     from train.evaluate import offline_eval
+    from train.offline import write_offline
 
     rep = tmp_path / "report"
     eval_json = (run / "eval.json").read_text()
@@ -160,8 +161,9 @@ def test_cli_report_writes_offline_json_and_renders(run, tagged_cache, tmp_path)
 
 
 def test_report_without_closed_loop_results(run, tagged_cache, tmp_path):
-    from closedloop.report import render, write_offline
+    from closedloop.report import render
     from train.evaluate import offline_eval
+    from train.offline import write_offline
 
     rep = tmp_path / "only-offline"
     write_offline(rep, "x", offline_eval(run, tagged_cache, ["val"]))

@@ -24,27 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                                  "directory's name); an existing entry of that name is replaced")
 
 
-def parse(p: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespace:
-    """`iga eval sim ...` is the closed loop (closedloop/cli.py); anything else is the offline evaluation."""
-    if argv and argv[0] == "sim":
-        from closedloop import cli as sim_cli
-        from iga_jax.cli import parse_with_overrides
-
-        sp = argparse.ArgumentParser(prog="iga eval sim", formatter_class=argparse.RawDescriptionHelpFormatter)
-        sim_cli.add_arguments(sp)
-        args = parse_with_overrides(sp, argv[1:])
-        args.action = "sim"
-        return args
-    args = p.parse_args(argv)
-    args.action = None
-    return args
-
-
 def run(args: argparse.Namespace) -> int:
-    if args.action == "sim":
-        from closedloop import cli as sim_cli
-
-        return sim_cli.run(args)
     if args.report is None:
         if args.name is not None:
             raise ConfigError("--name only applies with --report DIR")
@@ -78,13 +58,17 @@ def _report(args: argparse.Namespace) -> int:
     name = args.name if args.name is not None else Path(args.run).resolve().name
     if not name.strip() or any(c in name for c in "|\n\r`"):
         raise ConfigError(f"--name: expected a non-empty name without '|', '`' or line breaks, found {name!r}")
-    from closedloop.report import read_offline, render, write_offline
+    from train.offline import read_offline, write_offline
 
     read_offline(report)  # a damaged offline.json is refused before the evaluation, not after
     from train.evaluate import offline_eval  # the training stack (jax) only once the inputs look right
 
     entry = offline_eval(args.run, args.cache, args.split)
     path = write_offline(report, name, entry)
+    # report.md is the closed-loop report's (it may hold `iga eval sim` results too): its renderer
+    # redraws it. The one place a stage names a later one, lazily, in a CLI.
+    from closedloop.report import render
+
     md = render(report)
     print(f"{'group':<36} {'n':>6} {'KLD':>8} {'SIM':>7} {'NSS':>7} {'top-1':>7} {'sens.':>7}")
     fmt = lambda x: "–" if x is None else f"{x:.3f}"  # noqa: E731

@@ -14,7 +14,11 @@ Pixels come from `iga_jax.preprocess.owlvit_pixels`, the numpy re-implementation
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
+import tempfile
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -216,6 +220,98 @@ def load_random(target: str, *, spec: str, image_size: int = 0, threads: int = 2
     """`owlvit-random:<variant>[@seed]`: generated on first use, then loaded like any checkpoint."""
     path = random_checkpoint(target, spec=spec, threads=threads)
     return OwlViTEncoder.load(str(path), spec=spec, image_size=image_size, threads=threads, weights_id=path.name)
+
+# ---------------------------------------------------------------- a processor for random-weight checkpoints
+#
+# A generated checkpoint is saved without a tokenizer (the dense map the decoder reads needs none).
+# A detector on it (closedloop/owl.py) needs OwlViTProcessor.from_pretrained(dir) to work offline:
+# `add_processor` writes one beside the weights (which, and whose hash, are untouched): a byte-level
+# CLIP BPE whose merges spell the given words whole, with OWL-ViT's image processor.
+
+TOKENIZER_FILES = ("tokenizer.json", "vocab.json")  # either one means the directory has a tokenizer
+
+
+def _bytes_to_unicode() -> list[str]:
+    """CLIP's (GPT-2's) byte -> printable character table, in its vocabulary order."""
+    bs = list(range(ord("!"), ord("~") + 1)) + list(range(ord("¡"), ord("¬") + 1)) + list(range(ord("®"), ord("ÿ") + 1))
+    cs = bs[:]
+    n = 0
+    for b in range(256):
+        if b not in bs:
+            bs.append(b)
+            cs.append(256 + n)
+            n += 1
+    return [chr(c) for c in cs]
+
+
+def bpe_files(words: Iterable[str]) -> tuple[dict[str, int], list[tuple[str, str]]]:
+    """A byte-level CLIP BPE (vocab, merges): every byte, with and without the word-end mark `</w>`,
+    plus left-to-right merges that spell each of `words` as one token; the specials last, as in CLIP
+    (OWL-ViT's text tower pools at the highest id, the end-of-text token)."""
+    chars = _bytes_to_unicode()
+    vocab = chars + [c + "</w>" for c in chars]
+    seen, merges = set(vocab), []
+    for w in dict.fromkeys(x for word in words for x in word.lower().split()):
+        syms = [*w[:-1], w[-1] + "</w>"]
+        while len(syms) > 1:
+            merged = syms[0] + syms[1]
+            if (syms[0], syms[1]) not in merges:
+                merges.append((syms[0], syms[1]))
+            if merged not in seen:
+                seen.add(merged)
+                vocab.append(merged)
+            syms = [merged, *syms[2:]]
+    vocab += ["<|startoftext|>", "<|endoftext|>"]
+    return {t: i for i, t in enumerate(vocab)}, merges
+
+
+def save_processor(out: Path, words: Iterable[str], *, image_size: int, max_length: int) -> Path:
+    """OwlViTProcessor (OWL-ViT's image processor at `image_size`, a tiny CLIP tokenizer over `words`) -> `out`."""
+    import transformers
+
+    level = transformers.utils.logging.get_verbosity()
+    transformers.utils.logging.set_verbosity_error()  # without torchvision it warns that OwlViTImageProcessor is its PIL twin
+    try:
+        from transformers import CLIPTokenizer, OwlViTImageProcessor, OwlViTProcessor
+    finally:
+        transformers.utils.logging.set_verbosity(level)
+
+    vocab, merges = bpe_files(words)
+    with tempfile.TemporaryDirectory() as d:
+        Path(d, "vocab.json").write_text(json.dumps(vocab))
+        Path(d, "merges.txt").write_text("#version: 0.2\n" + "".join(f"{a} {b}\n" for a, b in merges))
+        # transformers 5 ignores vocab_file=/merges_file= in the constructor: from_pretrained(dir) reads them.
+        # "!" (id 0) pads, as in OWL-ViT's own tokenizer, so the end-of-text token stays the highest id.
+        tok = CLIPTokenizer.from_pretrained(d, model_max_length=max_length, pad_token="!")
+    size = {"height": image_size, "width": image_size}
+    OwlViTProcessor(image_processor=OwlViTImageProcessor(size=size, crop_size=size), tokenizer=tok).save_pretrained(out)
+    return out
+
+
+def has_processor(path: Path) -> bool:
+    return any((path / f).is_file() for f in TOKENIZER_FILES)
+
+
+def add_processor(path: Path, words: Iterable[str]) -> None:
+    """Save an OwlViTProcessor over `words` into the checkpoint directory `path` (its config's image
+    size and text length), the tokenizer files last: their presence marks the processor complete."""
+    from iga_jax.errors import ConfigError
+
+    cfg = json.loads((path / "config.json").read_text())
+    tc, vc = cfg.get("text_config", {}), cfg.get("vision_config", {})
+    words = list(words)
+    vocab, _ = bpe_files(words)
+    if len(vocab) > int(tc.get("vocab_size", 49408)):
+        raise ConfigError(f"{path}/config.json: text_config.vocab_size {tc.get('vocab_size')} < the {len(vocab)} tokens of the generated tokenizer")
+    tmp = Path(tempfile.mkdtemp(prefix=".tmp-processor-", dir=path))
+    try:
+        save_processor(tmp, words, image_size=int(vc.get("image_size", 768)), max_length=int(tc.get("max_position_embeddings", 16)))
+        # Racing writers write equal files.
+        for f in sorted(tmp.iterdir(), key=lambda p: p.name in TOKENIZER_FILES):
+            os.replace(f, path / f.name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
 
 
 # Spec kinds this module serves (iga_jax.encoders discovers them): kind -> (loader, usage, needs_target).
