@@ -88,8 +88,7 @@ def box_map(box: Sequence[float], hw: tuple[int, int]) -> np.ndarray:
 
 
 class MapPerception:
-    """The controller's perception interface (text_embedding, pixels, vision_features, affordance)
-    answering with a given affordance map: no model runs."""
+    """The controller's `Perception` (deploy.controller) answering with a given affordance map: no model runs."""
 
     def __init__(self, aff: np.ndarray | None = None):
         self.aff = aff
@@ -136,19 +135,28 @@ def planner_target(instruction: str, detections: Sequence[Detection], image_size
         return _find_category(instruction, summary.categories)
 
 
+@dataclasses.dataclass(frozen=True)
+class Acted:
+    """What a method did: the controller's result (its action record and the map acted on) and what
+    the method saw that the record does not hold (`info`: e.g. the box a box-centre method used)."""
+
+    result: Any  # deploy.controller.ControlResult
+    info: dict[str, Any] | None = None
+
+
 class Method:
-    """name, and act(obs) -> the controller's result dict (with "_affordance"); raises IgaError to refuse."""
+    """name, and act(obs) -> Acted; raises IgaError to refuse."""
 
     name: str
     grasp_rule: str = "map"  # deploy.controller's grasp rule (GRASP_RULES); every method gets the same one
     gripper: Any = None  # iga_jax.gripper.Gripper: the controller plans for it and the executor builds it
     safety: Any = None  # deploy.safety.SafetyConfig with that gripper (else the defaults)
 
-    def act(self, obs: Observation) -> dict[str, Any]:
+    def act(self, obs: Observation) -> Acted:
         raise NotImplementedError
 
 
-def _control(perception, obs: Observation, method: Method) -> dict[str, Any]:
+def _control(perception, obs: Observation, method: Method) -> Any:
     from deploy.controller import control
 
     h, w = obs.rgb.shape[:2]
@@ -156,7 +164,7 @@ def _control(perception, obs: Observation, method: Method) -> dict[str, Any]:
                    grasp_rule=method.grasp_rule, safety=method.safety)
 
 
-def _control_recording(perception, obs: Observation, info: dict[str, Any], method: Method) -> dict[str, Any]:
+def _control_recording(perception, obs: Observation, info: dict[str, Any], method: Method) -> Acted:
     """`_control`, with what the method saw (`info`: its box) kept for the task's record, refused or not."""
     from iga_jax.errors import IgaError
 
@@ -165,8 +173,7 @@ def _control_recording(perception, obs: Observation, info: dict[str, Any], metho
     except IgaError as e:
         e.method_info = info  # closedloop.run records it with the refusal
         raise
-    result["_method"] = info
-    return result
+    return Acted(result, info)
 
 
 class BundleMethod(Method):
@@ -176,14 +183,14 @@ class BundleMethod(Method):
         self.name, self.bundle = name, bundle
         self.perception = Perception(bundle, threads=threads)
 
-    def act(self, obs: Observation) -> dict[str, Any]:
-        return _control(self.perception, obs, self)
+    def act(self, obs: Observation) -> Acted:
+        return Acted(_control(self.perception, obs, self))
 
 
 class BoxCenterGT(Method):
     name = "box-center-gt"
 
-    def act(self, obs: Observation) -> dict[str, Any]:
+    def act(self, obs: Observation) -> Acted:
         h, w = obs.rgb.shape[:2]
         info: dict[str, Any] = {}
 
@@ -213,7 +220,7 @@ class BoxCenterOwl(Method):
 
         self.detector = detector or owl.OwlDetector.load(model, threshold=owl.DEFAULT_THRESHOLD if threshold is None else threshold, threads=threads)
 
-    def act(self, obs: Observation) -> dict[str, Any]:
+    def act(self, obs: Observation) -> Acted:
         h, w = obs.rgb.shape[:2]
         info: dict[str, Any] = {}
 
@@ -241,7 +248,7 @@ class AffordanceGT(Method):
 
     name = "affordance-gt"
 
-    def act(self, obs: Observation) -> dict[str, Any]:
+    def act(self, obs: Observation) -> Acted:
         if obs.gt_affordance is None:
             raise ConfigError("affordance-gt needs the task's ground-truth map (Observation.gt_affordance)")
         return _control_recording(MapPerception(obs.gt_affordance), obs, {"map": "ground truth"}, self)

@@ -95,21 +95,21 @@ def run_task(method, scene_json: dict, spec: dict, task: dict, crit, frames_dir:
         rec: dict[str, Any] = {"task_id": task["id"], "instruction": task["instruction"], "action": task["action"], "target": task["target"], "part": task["part"],
                                "object_split": task["split"]["object"], "instruction_split": task["split"]["instruction"]}
         try:
-            result = method.act(obs)
+            acted = method.act(obs)
         except IgaError as e:
-            result = None
+            acted = None
             rec.update(success=False, reason=f"refused: {e}", metrics={}, executed=None)
             if getattr(e, "method_info", None):
                 rec["method_info"] = e.method_info
         t2 = time.perf_counter()
         overlay = None
-        if result is not None:
+        if acted is not None:
             from deploy.overlay import render as draw
 
-            if result.get("_method"):
-                rec["method_info"] = result.pop("_method")  # e.g. the box a box-centre method acted on
-            result.pop("_method", None)
-            overlay = draw(rgb, result.pop("_affordance"), result)
+            result = acted.result.record
+            if acted.info:
+                rec["method_info"] = acted.info  # e.g. the box a box-centre method acted on
+            overlay = draw(rgb, acted.result.affordance, result)
             act = result["action"]
             rec["primitive"] = act["primitive"]
             if act["primitive"] != task["action"]:
@@ -141,8 +141,25 @@ def run_task(method, scene_json: dict, spec: dict, task: dict, crit, frames_dir:
 _METHOD_CACHE: dict[str, Any] = {}
 
 
-def _job(args: tuple) -> dict[str, Any]:
-    (method_name, k, scene_json, spec, task_ids, crit_dict, method_kw, report, seed, eval_seed) = args
+@dataclasses.dataclass(frozen=True)
+class Job:
+    """One (method, scene) job: what a spawned worker needs (picklable), and its file under REPORT/jobs."""
+
+    method: str
+    scene: int
+    scene_json: dict
+    sim_spec: dict
+    task_ids: list[str]
+    criteria: dict
+    method_kw: dict
+    report: str
+    seed: int
+    eval_seed: int | None
+
+
+def _job(job: Job) -> dict[str, Any]:
+    method_name, k, scene_json, spec, task_ids = job.method, job.scene, job.scene_json, job.sim_spec, job.task_ids
+    crit_dict, method_kw, report, seed, eval_seed = job.criteria, job.method_kw, job.report, job.seed, job.eval_seed
     from closedloop.execute import Criteria
     from closedloop.methods import make_method
 
@@ -234,14 +251,14 @@ def evaluate(spec: EvalSpec, progress: bool = True) -> dict[str, Any]:
     for m in spec.methods:
         for k in spec.scenes:
             sc, sim = scenes[k]
-            jobs.append((m, k, sc, sim, task_order(sc, spec.tasks), spec.criteria, spec.method_kw, str(spec.report), spec.seed, spec.eval_seed))
-    n_tasks = sum(len(j[4]) for j in jobs)
+            jobs.append(Job(m, k, sc, sim, task_order(sc, spec.tasks), spec.criteria, spec.method_kw, str(spec.report), spec.seed, spec.eval_seed))
+    n_tasks = sum(len(j.task_ids) for j in jobs)
     done = []
     bar = progress_bar(n_tasks, unit="task", desc="iga eval sim", enabled=progress)
     if spec.workers <= 1:
         for j in jobs:
             done.append(_job(j))
-            bar.update(len(j[4]))
+            bar.update(len(j.task_ids))
     else:
         ctx = mp.get_context("spawn")
         with ctx.Pool(spec.workers, maxtasksperchild=None) as pool:
@@ -250,7 +267,7 @@ def evaluate(spec: EvalSpec, progress: bool = True) -> dict[str, Any]:
                 bar.update(len(res["tasks"]))
     bar.close()
     wall = time.perf_counter() - t0
-    order = {(m, k): i for i, (m, k) in enumerate((j[0], j[1]) for j in jobs)}
+    order = {(j.method, j.scene): i for i, j in enumerate(jobs)}
     done.sort(key=lambda r: order[(r["method"], r["scene"])])
     tasks = [t for j in done for t in j["tasks"]]
     task_s = [t["timings_s"]["total"] for t in tasks]

@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     import cv2
 
     from deploy import inputs
-    from deploy.controller import control
+    from deploy.controller import control, refusal_record
     from deploy.planner import make_planner
     from deploy.runtime import Perception
     from deploy.safety import load_safety
@@ -105,14 +105,12 @@ def run(args: argparse.Namespace) -> int:
     t_load = (time.perf_counter() - t0) * 1e3
     bundle_info = {"path": str(args.bundle), "step": perception.card.get("step"), "text": perception.text_kind}
     try:
-        result = control(perception, rgb, instruction, depth=depth, camera=camera, scene=scene, planner=planner, safety=safety,
-                         grasp_rule=args.grasp_rule)
+        step = control(perception, rgb, instruction, depth=depth, camera=camera, scene=scene, planner=planner, safety=safety,
+                       grasp_rule=args.grasp_rule)
     except SafetyRefusal as e:
-        _write(args.out, {"format": "iga-action", "version": 1, "refused": True, "reason": str(e), "exit_code": e.exit_code,
-                          "instruction": instruction, "action": None, "bundle": bundle_info, "safety": safety.to_dict(),
-                          "grasp_rule": args.grasp_rule})
+        _write(args.out, refusal_record(e, instruction=instruction, bundle=bundle_info, safety=safety.to_dict(), grasp_rule=args.grasp_rule))
         raise
-    aff = result.pop("_affordance")
+    result, aff = step.record, step.affordance
     result["timings_ms"] = {"inputs": round(t_inputs, 3), "bundle_load": round(t_load, 3), **result["timings_ms"]}
     result["timings_ms"]["process"] = round((time.perf_counter() - t_start) * 1e3, 3)
     result["refused"] = False

@@ -1,18 +1,22 @@
 """The controller: RGB (+ depth, camera, scene) + instruction -> a checked grasp or push.
 
-    perception = Perception(bundle)
+    perception = deploy.runtime.Perception(bundle)      # or any `Perception` (closedloop's maps)
     result = control(perception, rgb, "push the mug to the left", depth=d, camera=cam)
+    result.record                                       # action.json's content; result["action"] reads it
+    result.affordance                                   # [H, W] the map it acted on (for --overlay)
 
 Stages (each timed into result["timings_ms"]): preprocess, vision, text, decoder, plan, target,
 action, safety. A refused action raises SafetyRefusal (exit code 3); nothing non-finite is
-ever returned.
+ever returned. `action_record` / `refusal_record` build every action.json (`iga control`,
+`iga serve`, the closed-loop report) with the one format name and version.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Iterator, Mapping, Sequence
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
@@ -34,6 +38,47 @@ COMPONENT_THRESHOLD = 0.5  # without detections, the target is the region >= thi
 #          (refused above the stroke), both fingers' landing spots clear, z from the part's local top
 GRASP_RULES = ("map", "paper")
 DEFAULT_GRASP_RULE = "map"  # what `iga control` and `iga eval sim` use (measured better: docs/BENCHMARKS.md)
+
+
+class Perception(Protocol):
+    """What the controller asks of perception: deploy.runtime.Perception (the bundle's ONNX models)
+    and closedloop.methods' MapPerception (a given map, no model) implement it."""
+
+    def text_embedding(self, instruction: str) -> np.ndarray: ...
+
+    def pixels(self, rgb: np.ndarray) -> np.ndarray: ...
+
+    def vision_features(self, pixels: np.ndarray) -> np.ndarray: ...
+
+    def affordance(self, features: np.ndarray, text: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray: ...
+
+
+@dataclasses.dataclass(frozen=True)
+class ControlResult(Mapping[str, Any]):
+    """One control step: `record` is what action.json holds (and what reading the result by key reads);
+    `affordance` is the [H, W] map acted on, which action.json does not hold."""
+
+    record: dict[str, Any]
+    affordance: np.ndarray
+
+    def __getitem__(self, key: str) -> Any:
+        return self.record[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.record)
+
+    def __len__(self) -> int:
+        return len(self.record)
+
+
+def action_record(**fields: Any) -> dict[str, Any]:
+    """An action.json object: the format name and version, then `fields`."""
+    return {"format": ACTION_FORMAT, "version": ACTION_VERSION, **fields}
+
+
+def refusal_record(error: Exception, **fields: Any) -> dict[str, Any]:
+    """The action.json of a refused step: `refused`, the reason and the exit code, then `fields`."""
+    return action_record(refused=True, reason=str(error), exit_code=getattr(error, "exit_code", 3), action=None, **fields)
 
 
 class Timer:
@@ -84,7 +129,7 @@ def _scene_summary(objects: Sequence[SceneObject], image_size: tuple[int, int]) 
 
 
 def control(
-    perception: Any,
+    perception: Perception,
     rgb: np.ndarray,
     instruction: str,
     *,
@@ -94,7 +139,7 @@ def control(
     planner: Any = None,
     safety: SafetyConfig | None = None,
     grasp_rule: str = DEFAULT_GRASP_RULE,
-) -> dict[str, Any]:
+) -> ControlResult:
     """Run the whole perception-to-action path; see the module docstring."""
     if grasp_rule not in GRASP_RULES:
         from iga_jax.errors import ConfigError
@@ -151,10 +196,8 @@ def control(
     end_hint = None
     if decision.primitive == "push":
         end_hint = decision.end_point
-        if decision.planner == "rules" or decision.fallback:
-            if decision.reason.startswith("direction"):
-                # Direction words are relative: re-anchor at the target's own affordance peak.
-                end_hint = (u + end_hint[0] - gu, v + end_hint[1] - gv)
+        if decision.end_relative:  # a direction word: re-anchor at the target's own affordance peak
+            end_hint = (u + end_hint[0] - gu, v + end_hint[1] - gv)
     if three_d:
         K, T = camera.intrinsics, camera.T_base_camera
         common = dict(radius=safety.depth_window_px, max_depth=safety.max_depth_m, min_valid=safety.min_valid_depth_pixels)
@@ -177,21 +220,19 @@ def control(
     timer.lap("safety")
     timings = dict(timer.ms)
     timings["total"] = round(sum(timings.values()), 3)
-    return {
-        "format": ACTION_FORMAT,
-        "version": ACTION_VERSION,
-        "mode": "3d" if three_d else "2d",
-        "instruction": instruction,
-        "action": action,
-        "target": target,
-        "planner": decision.to_dict(),
-        "grasp_rule": grasp_rule if three_d else "paper",
-        "fallback": bool(decision.fallback),
-        "image_size": [w, h],
-        "overlay": _overlay_geometry(action, box, (u, v), end_hint, camera if three_d else None),
-        "timings_ms": timings,
-        "_affordance": aff,  # for --overlay; removed before writing action.json
-    }
+    record = action_record(
+        mode="3d" if three_d else "2d",
+        instruction=instruction,
+        action=action,
+        target=target,
+        planner=decision.to_dict(),
+        grasp_rule=grasp_rule if three_d else "paper",
+        fallback=bool(decision.fallback),
+        image_size=[w, h],
+        overlay=_overlay_geometry(action, box, (u, v), end_hint, camera if three_d else None),
+        timings_ms=timings,
+    )
+    return ControlResult(record, aff)
 
 
 def _overlay_geometry(action, box, peak, end_hint, camera) -> dict[str, Any]:

@@ -186,16 +186,22 @@ class SceneObject:
 
 
 def load_scene(path: str | Path, image_size: tuple[int, int]) -> list[SceneObject]:
-    """Detections from SCENE.json; a box without mask or polygon becomes a box mask."""
+    """Detections from SCENE.json (`parse_scene`); mask files are relative to its folder."""
     p = Path(path)
+    return parse_scene(io.read_json(p, ImageError, name=f"scene file {p}"), image_size, f"scene file {p}", p.parent)
+
+
+def parse_scene(raw: Any, image_size: tuple[int, int], source: str, mask_dir: Path | None = None) -> list[SceneObject]:
+    """Detections from a parsed scene document {"objects": [...]}; a box without mask or polygon becomes
+    a box mask. Without `mask_dir` (a request over HTTP) a mask file is refused: it would name a file
+    on the server."""
     w, h = image_size
-    raw = io.read_json(p, ImageError, name=f"scene file {p}")
     objs = raw.get("objects") if isinstance(raw, dict) else None
     if not isinstance(objs, list):
-        raise ImageError(f"scene file {p}: expected {{'objects': [...]}}")
+        raise ImageError(f"{source}: expected {{'objects': [...]}}")
     out = []
     for i, o in enumerate(objs):
-        where = f"scene file {p}: objects[{i}]"
+        where = f"{source}: objects[{i}]"
         if not isinstance(o, dict) or not isinstance(o.get("category"), str):
             raise ImageError(f"{where}: expected an object with a 'category' string")
         box = o.get("box")
@@ -206,7 +212,9 @@ def load_scene(path: str | Path, image_size: tuple[int, int]) -> list[SceneObjec
             raise ImageError(f"{where}: box {box} is not inside the {w}x{h} image")
         mask = np.zeros((h, w), np.uint8)
         if "mask" in o:
-            mp = p.parent / str(o["mask"])
+            if mask_dir is None:
+                raise ImageError(f"{where}: mask: a mask file is not accepted here; give a polygon or a box")
+            mp = mask_dir / str(o["mask"])
             m = cv2.imread(str(mp), cv2.IMREAD_GRAYSCALE)
             if m is None:
                 raise ImageError(f"{where}: mask {mp} cannot be read")

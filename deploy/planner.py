@@ -68,6 +68,9 @@ class Decision:
     fallback: bool = False
     fallback_reason: str | None = None
     cached: bool = False
+    # end_point is the start plus a direction word's offset, not a place in the scene: the
+    # controller re-anchors it at the target's own affordance peak.
+    end_relative: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -135,7 +138,8 @@ def rules_plan(instruction: str, scene: SceneSummary, start: tuple[float, float]
     for w in reversed(words):  # the last direction word wins: "push it left, no, right"
         if w in DIRECTIONS:
             du, dv = DIRECTIONS[w]
-            return Decision("push", end_point=(start[0] + du * push_len_px, start[1] + dv * push_len_px), target=target, reason=f"direction {w!r}")
+            return Decision("push", end_point=(start[0] + du * push_len_px, start[1] + dv * push_len_px), target=target, reason=f"direction {w!r}",
+                            end_relative=True)
     raise PlannerError(
         f"push instruction {instruction!r} has no direction: say left/right/forward/back, or 'toward the <object>' "
         f"with an object of the scene ({', '.join(scene.categories) or 'none given'})"

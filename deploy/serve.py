@@ -41,7 +41,6 @@ import math
 import re
 import secrets
 import socket
-import tempfile
 import threading
 import time
 from collections import Counter, deque
@@ -149,18 +148,12 @@ class Controller:
             raw = _decode(req["depth_png"], cv2.IMREAD_UNCHANGED, "depth_png", DepthError)
             depth = inputs.depth_to_metres(raw, self.camera.depth_scale, "depth_png")
             inputs.check_camera_matches(self.camera, rgb, depth)
-        scene = []
-        if req.get("scene"):
-            with tempfile.TemporaryDirectory() as d:
-                p = Path(d) / "scene.json"
-                p.write_text(json.dumps(req["scene"]))
-                scene = inputs.load_scene(p, (rgb.shape[1], rgb.shape[0]))
+        scene = inputs.parse_scene(req["scene"], (rgb.shape[1], rgb.shape[0]), "request: scene") if req.get("scene") else []
         planner = make_planner(str(req.get("planner", "rules")))
         with self._lock:
             result = control(self.perception, rgb, str(req.get("instruction", "")), depth=depth,
                              camera=self.camera if depth is not None else None, scene=scene, planner=planner, safety=self.safety,
-                             grasp_rule=self.grasp_rule)
-        result.pop("_affordance", None)
+                             grasp_rule=self.grasp_rule).record
         result["refused"] = False
         result["bundle"] = {"path": self.bundle, "step": self.perception.card.get("step")}
         return result

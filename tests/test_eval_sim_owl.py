@@ -114,9 +114,9 @@ def test_box_center_owl_acts_at_the_detected_box_centre(detector, monkeypatch):
     m.safety = WIDE  # the 41 px box is 9.3 cm at this camera, past the default 85 mm stroke
     res = m.act(_obs("pick up the mug"))
     assert queries == ["a photo of a mug"]  # queried with the planner's target's category
-    act = res["action"]
+    act = res.result["action"]
     assert act["primitive"] == "grasp" and act["pixel"] == [120, 80]
-    info = res["_method"]["box"]
+    info = res.info["box"]
     assert info["box"] == [100, 60, 141, 101] and info["above_threshold"] and info["n_above"] == 3 and info["category"] == "mug"
     # The grasp point is the deprojection of that pixel: 0.7 m below a camera 0.75 m above the base.
     x, y = (120 - W / 2) * 0.7 / 150.0, -(80 - H / 2) * 0.7 / 150.0
@@ -137,10 +137,10 @@ def test_below_threshold_takes_the_best_box_and_says_so(detector, monkeypatch):
     m.grasp_rule = "paper"  # a flat frame (see above)
     m.safety = WIDE
     res = m.act(_obs("pick up the bowl"))
-    info = res["_method"]["box"]
+    info = res.info["box"]
     assert info["box"] == [0, 0, 41, 31] and not info["above_threshold"] and info["n_above"] == 0
     assert info["score"] < 0.1 and info["threshold"] == 0.1
-    assert res["action"]["pixel"] == [20, 15]  # the clipped box's centre
+    assert res.result["action"]["pixel"] == [20, 15]  # the clipped box's centre
 
 
 def test_random_checkpoint_gets_a_processor_and_the_bundle_names_it(tmp_path):
