@@ -1,5 +1,5 @@
 """The grasp and push geometry in closed loop: ground-truth affordance maps against box centres,
-the map grasp rule against the paper's, on the six paper scenes and on fresh draws (issue 13).
+the map grasp rule against the paper's, on the six paper scenes and on fresh draws.
 
     .venv/bin/python benchmarks/closed_loop_geometry.py --draws paper,1,2,3 --rules map,paper \
         --methods affordance-gt,box-center-gt --workers 2 --out /tmp/geom

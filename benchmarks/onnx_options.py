@@ -1,4 +1,4 @@
-"""ONNX Runtime session options and graph slimming, side by side at batch 1 (issue 8).
+"""ONNX Runtime session options and graph slimming, side by side at batch 1.
 
     .venv/bin/python benchmarks/onnx_options.py [--config b32] [--runs 20]
     .venv/bin/python benchmarks/onnx_options.py --vision --vision-size 768 --vision-runs 8

@@ -1,4 +1,4 @@
-"""Scene generator throughput and dataset size (numbers for docs/BENCHMARKS.md, issue 4).
+"""Scene generator throughput and dataset size (numbers for docs/BENCHMARKS.md).
 
     .venv/bin/python benchmarks/synth_throughput.py [--scenes 40] [--repeats 3] [--default-set 300]
 

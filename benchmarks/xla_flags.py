@@ -1,4 +1,4 @@
-"""XLA:CPU flags against the b32 train step, one fresh process per flag set (issue 8).
+"""XLA:CPU flags against the b32 train step, one fresh process per flag set.
 
     .venv/bin/python benchmarks/xla_flags.py [--config b32] [--batch 8] [--steps 4]
     .venv/bin/python benchmarks/xla_flags.py --only ynn_conv ynn_all --rounds 2   # a subset, repeated

@@ -1,1 +1,1 @@
-"""Data stage: the synthetic feature cache, grain loaders (later: datasets, importers, augmentation)."""
+"""Data stage: datasets (format v1), importers, the PyBullet scene generator, augmentation, feature caches and their loaders."""

@@ -16,7 +16,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="action", required=True, metavar="{build,merge,synth,verify,info}")
     b = sub.add_parser("build", help="run the frozen encoders over a dataset into a cache (resumable, shardable)",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    b.add_argument("--data", required=True, help="dataset: a directory with records.jsonl, or the .jsonl file (see data/cache_build.py)")
+    b.add_argument("--data", required=True, help="dataset in format v1 (a directory with dataset.json, docs/DATA.md), or a directory "
+                   "with records.jsonl / the .jsonl file itself (the older flat form, see data/cache_build.py)")
     b.add_argument("--out", required=True, help="cache directory; an existing one with equal fingerprints is resumed/extended")
     b.add_argument("--config", default="demo", help=f"config giving the map size and the default encoders: {', '.join(config_lib.names())} (default: demo)")
     b.add_argument("--vision", default=None, help="vision encoder spec, e.g. effnet-lite0 (offline, ImageNet), effnet-lite0-s32, owlvit:google/owlvit-base-patch32, owlvit:DIR, owlvit-random:demo (default: the config's encoders.vision)")

@@ -100,6 +100,9 @@ class TaskRecord:
     instruction_split: str
     axis: dict | None
     raw: dict
+    # What the task is for, beside the robot primitive `action`: the affordance's name (contain,
+    # pound, cut, scoop, support, ..., or the grammar's intent in generated scenes); None if unlabeled.
+    intent: str | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -358,7 +361,7 @@ def _scene_record(raw: dict, d: Path, split: str) -> SceneRecord:
         TaskRecord(
             id=str(t["id"]), instruction=t["instruction"], action=t["action"], target=int(t["target"]), part=t.get("part"),
             affordance_path=d / t["affordance"], goal=t.get("goal"), object_split=t["split"]["object"],
-            instruction_split=t["split"]["instruction"], axis=t.get("axis"), raw=t,
+            instruction_split=t["split"]["instruction"], axis=t.get("axis"), raw=t, intent=t.get("intent"),
         )
         for t in raw["tasks"]
     ]
@@ -386,13 +389,25 @@ def write_scene(scenes_dir: Path, scene: dict, images: dict[str, bytes], extra_j
     return final
 
 
+def _any_intrinsics(scenes_dir: Path, scene_ids: Iterator[str]) -> bool:
+    for sid in scene_ids:
+        p = scenes_dir / sid / "scene.json"
+        if p.is_file() and json.loads(p.read_text()).get("camera", {}).get("fx") is not None:
+            return True
+    return False
+
+
 def scene_complete(scenes_dir: Path, scene_id: str) -> bool:
     return (Path(scenes_dir) / scene_id / "scene.json").is_file()
 
 
 def write_dataset_json(root: Path, splits: dict[str, list[str]], **meta: Any) -> None:
-    """dataset.json last, once every scene it lists is complete."""
-    doc = {"format": FORMAT, "version": VERSION, "camera_model": "pinhole", "depth_unit_m": DEPTH_UNIT_M, "scenes_dir": "scenes", **meta}
+    """dataset.json last, once every scene it lists is complete. `camera_model` says how to read
+    intrinsics, so it is written only when a scene has them."""
+    doc: dict[str, Any] = {"format": FORMAT, "version": VERSION}
+    if _any_intrinsics(Path(root) / "scenes", (sid for ids in splits.values() for sid in ids)):
+        doc["camera_model"] = "pinhole"
+    doc.update({"depth_unit_m": DEPTH_UNIT_M, "scenes_dir": "scenes", **meta})
     doc["splits"] = {s: list(splits.get(s, [])) for s in SPLITS if splits.get(s)}
     io.atomic_write_json(Path(root) / "dataset.json", doc)
 

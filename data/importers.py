@@ -90,6 +90,20 @@ def _axis(region: np.ndarray) -> dict:
     return {"image_center": c, "image_angle_deg": ang}
 
 
+def _task_extras(task: dict, row: dict, region: np.ndarray, where: str) -> dict:
+    """`task` with what its label row adds: a grasp's axis, a push's goal (required), the intent."""
+    if row["action"] == "grasp":
+        task["axis"] = _axis(region)
+    goal = _goal(row.get("goal"), where)
+    if row["action"] == "push" and goal is None:
+        raise DatasetError(f"{where}: goal: a push needs a goal (a direction or 'u,v' pixels)")
+    if goal:
+        task["goal"] = goal
+    if row.get("intent"):
+        task["intent"] = str(row["intent"])  # the affordance's own name; `action` is the primitive
+    return task
+
+
 def _affordance_from(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(stored uint16 map, region mask) from a labeled affordance image: binary masks are smoothed
     by the dataset rule, graded maps kept."""
@@ -198,14 +212,7 @@ def import_folder(src: str | Path, out: str | Path, *, overwrite: bool = False) 
             tid = f"t{k:02d}"
             files[f"affordance_{tid}.png"] = encode_png(amap)
             task = {"id": tid, "instruction": r["instruction"], "action": r["action"], "target": o["id"], "part": part, "affordance": f"affordance_{tid}.png", "split": _task_split(r, where)}
-            if r["action"] == "grasp":
-                task["axis"] = _axis(region)
-            goal = _goal(r.get("goal"), where)
-            if r["action"] == "push" and goal is None:
-                raise DatasetError(f"{where}: goal: a push needs a goal (a direction or 'u,v' pixels)")
-            if goal:
-                task["goal"] = goal
-            tasks.append(task)
+            tasks.append(_task_extras(task, r, region, where))
         scene_objects = []
         for o in objects.values():
             mask = o["mask"] if o["mask"] is not None else o["union"]
@@ -353,14 +360,7 @@ def import_labelme(src: str | Path, out: str | Path, *, overwrite: bool = False)
             task = {"id": tid, "instruction": r["instruction"], "action": r["action"], "target": o["id"], "affordance": f"affordance_{tid}.png", "split": _task_split(r, where)}
             if part:
                 task["part"] = part
-            if r["action"] == "grasp":
-                task["axis"] = _axis(region)
-            goal = _goal(r.get("goal"), where)
-            if r["action"] == "push" and goal is None:
-                raise DatasetError(f"{where}: goal: a push needs a goal (a direction or 'u,v' pixels)")
-            if goal:
-                task["goal"] = goal
-            tasks.append(task)
+            tasks.append(_task_extras(task, r, region, where))
         split = doc.get("flags", {}).get("split") if isinstance(doc.get("flags", {}).get("split"), str) else "train"
         scene = {"id": sid, "split": split, "rgb": "rgb.png", "depth": "depth.png" if "depth.png" in files else None, "camera": _camera(src, h, w),
                  "objects": scene_objects, "tasks": tasks, "source": {"importer": "labelme", "file": f.name}}

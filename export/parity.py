@@ -15,7 +15,7 @@ import numpy as np
 
 from iga_jax.errors import ExportError
 
-TOLERANCE = 1e-4  # max relative error allowed between ONNX and the reference (issue 6)
+TOLERANCE = 1e-4  # max relative error allowed between ONNX and the reference
 
 
 def rel_error(got: np.ndarray, ref: np.ndarray) -> float:

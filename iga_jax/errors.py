@@ -72,9 +72,9 @@ class EncoderError(IgaError):
     exit_code = 7
 
 
-# --- export and robot-side errors (issue 6). Each kind of bad input has its own exit code so a
+# --- export and robot-side errors. Each kind of bad input has its own exit code so a
 # robot supervisor can tell "refused for safety" (3) from "the camera sent garbage" (10/11/13).
-# 7 is left to the encoders (issue 3); 15 is a robot that rejected a motion.
+# 7 is left to the encoders; 15 is a robot that rejected a motion.
 
 
 class SafetyRefusal(IgaError):

@@ -101,7 +101,7 @@ class IGANet(nnx.Module):
         self.upsample = tuple(upsample)
         self.upsample_impl = upsample_impl
         # Params stay float32 (the optimiser state and checkpoints do not change); `dtype` is the
-        # compute dtype of every conv and dense layer (bfloat16: see docs/BENCHMARKS.md, issue 8).
+        # compute dtype of every conv and dense layer (bfloat16: see docs/BENCHMARKS.md).
         self.dtype = jnp.dtype(dtype)
         dt = self.dtype
         self.stem = nnx.Conv(feat_dim, stem_width, kernel_size=(1, 1), dtype=dt, rngs=rngs)

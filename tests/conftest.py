@@ -11,7 +11,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# Keep XLA from spreading one test over many threads; the suite runs on 2 cores.
+# Quiet the C++ logging of XLA and TensorFlow (TF_CPP_MIN_LOG_LEVEL covers both) in test output.
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 

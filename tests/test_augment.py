@@ -1,4 +1,4 @@
-"""Augmentation (issue 5): rotations keep labels exact, restyles never change a labeled pixel,
+"""Augmentation: rotations keep labels exact, restyles never change a labeled pixel,
 paraphrases never reach the unseen split, provenance, determinism and resume after SIGKILL.
 Scenes are small PyBullet renders (160x120) so the whole file runs in well under a minute."""
 

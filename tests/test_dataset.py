@@ -129,6 +129,19 @@ def test_folder_import_round_trip_with_camera_and_depth(tmp_path):
     assert np.array_equal(sc.load_mask(1), mask > 0)
 
 
+def test_camera_model_only_with_intrinsics(labelme_ds, tmp_path):
+    """A LabelMe import has no intrinsics: dataset.json names no camera model, and still validates.
+    With a camera.json beside the images, the same import says `pinhole`."""
+    assert "camera_model" not in json.loads((labelme_ds / "dataset.json").read_text())
+    assert validate(labelme_ds) == []
+    (tmp_path / "with_k").mkdir()
+    src = _labelme_folder(tmp_path / "with_k")
+    (src / "camera.json").write_text(json.dumps({"fx": 100.0, "fy": 100.0, "cx": 64.0, "cy": 48.0}))
+    import_labelme(src, tmp_path / "ds_k")
+    assert json.loads((tmp_path / "ds_k" / "dataset.json").read_text())["camera_model"] == "pinhole"
+    assert validate(tmp_path / "ds_k") == []
+
+
 def _break(ds: Path, tmp_path: Path, name: str) -> Path:
     out = tmp_path / name
     shutil.copytree(ds, out)
@@ -216,3 +229,15 @@ def test_affordance_rule_and_boxes():
     bbox, obb = mask_boxes(m)
     assert bbox == [5, 10, 45, 20]
     assert obb["size"][0] > obb["size"][1] and abs(obb["angle_deg"]) < 1e-6
+
+
+def test_intent_is_carried_beside_the_primitive(tmp_path):
+    """A real affordance label (here `pound`) is kept as the task's intent; `action` stays the primitive."""
+    src = _labelme_folder(tmp_path)
+    rows = json.loads((src / "instructions.json").read_text())
+    rows[0]["intent"] = "pound"
+    (src / "instructions.json").write_text(json.dumps(rows))
+    import_labelme(src, tmp_path / "ds")
+    assert validate(tmp_path / "ds") == []
+    tasks = Dataset(tmp_path / "ds").scene("img0").tasks
+    assert (tasks[0].action, tasks[0].intent) == ("grasp", "pound") and tasks[1].intent is None

@@ -1,4 +1,4 @@
-"""Augmentation (issue 5): label-exact rotations, prompt-driven restyles, instruction paraphrases."""
+"""Augmentation: label-exact rotations, prompt-driven restyles, instruction paraphrases."""
 
 from data.augment.pipeline import Options, augment
 

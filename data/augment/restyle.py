@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 import re
 from pathlib import Path
 
@@ -339,7 +338,3 @@ def parse_backend(spec: str) -> tuple[str, str | None]:
 def make_backend(spec: str, **diffusers_kw):
     kind, src = parse_backend(spec)
     return OpenCVBackend() if kind == "opencv" else DiffusersBackend(src, **diffusers_kw)
-
-
-def fingerprint_text(fp: dict) -> str:
-    return hashlib.sha256(json.dumps(fp, sort_keys=True).encode()).hexdigest()[:16]

@@ -13,7 +13,6 @@ import numpy as np
 from deploy.cameras.base import Frame
 from deploy.geometry import Intrinsics
 from deploy.inputs import Camera
-from iga_jax import io
 from iga_jax.errors import CameraError, ConfigError
 
 
@@ -59,14 +58,6 @@ class RealSenseCamera:
         rgb = np.asanyarray(color.get_data()).copy()
         d = np.asanyarray(depth.get_data()).astype(np.float32) * self.depth_scale
         return Frame(rgb, d, self.camera, f"realsense-{color.get_frame_number()}")
-
-    def write_camera_json(self, path) -> None:
-        """A camera.json for `iga control --camera` from the device's own calibration."""
-        K = self.camera.intrinsics
-        io.atomic_write_json(path, {
-            "width": K.width, "height": K.height, "fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy,
-            "depth_scale": self.depth_scale, "T_base_camera": self.camera.T_base_camera.tolist(),
-        })
 
     def close(self) -> None:
         self.pipeline.stop()

@@ -1,4 +1,4 @@
-# ruff: noqa: I001 - import order differs until the controller (issue 6) is in the tree
+# ruff: noqa: I001 - import order differs until the controller is in the tree
 """5. Hostile inputs to the controller: hypothesis throws malformed images, depth, intrinsics,
 instructions and scene files at the `iga control` input path and the controller.
 
@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 import pytest
 
-pytest.importorskip("deploy.controller", reason="the controller (issue 6) is not in this tree yet")
+pytest.importorskip("deploy.controller", reason="the controller is not in this tree yet")
 hyp = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402

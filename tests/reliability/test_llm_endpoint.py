@@ -1,4 +1,4 @@
-# ruff: noqa: I001 - import order differs until the controller (issue 6) is in the tree
+# ruff: noqa: I001 - import order differs until the controller is in the tree
 """6. The LLM endpoint misbehaving: a real OpenAI-compatible server on 127.0.0.1, started here,
 hangs, answers 500 or 429, sends truncated JSON, JSON that fails the schema, or a push end point
 far outside the image/workspace. The controller must end with a safe action or a refusal, within
@@ -15,7 +15,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
 
-pytest.importorskip("deploy.planner", reason="the controller's LLM planner (issue 6) is not in this tree yet")
+pytest.importorskip("deploy.planner", reason="the controller's LLM planner is not in this tree yet")
 
 from iga_jax.errors import SafetyRefusal  # noqa: E402
 from tests.conftest import iga  # noqa: E402

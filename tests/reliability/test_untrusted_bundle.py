@@ -1,4 +1,4 @@
-# ruff: noqa: I001 - import order differs until the controller (issue 6) is in the tree
+# ruff: noqa: I001 - import order differs until the controller is in the tree
 """3 and 7 for export bundles: a flipped bit, truncation or deletion of any bundle file is refused
 by its sha256 in model_card.json, a bundle whose hashes do not match is refused, and so is an
 ONNX file with unexpected input/output names or shapes even when its hash was updated to match.
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("deploy.runtime", reason="the bundle and the controller (issue 6) are not in this tree yet")
+pytest.importorskip("deploy.runtime", reason="the bundle and the controller are not in this tree yet")
 
 from iga_jax.errors import BundleError  # noqa: E402
 from tests.reliability.report import FULL, Row, size  # noqa: E402
