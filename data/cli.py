@@ -76,9 +76,10 @@ def _size(s: str) -> tuple[int, int]:
 
 def run(args: argparse.Namespace) -> int:
     from data import dataset
+    from data.validate import validate
 
     if args.action == "validate":
-        problems = dataset.validate(args.dir, check_images=not args.quick)
+        problems = validate(args.dir, check_images=not args.quick)
         if problems:
             for line in problems[:200]:
                 print(line, file=sys.stderr)
@@ -94,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"imported {res['scenes']} scenes, {res['tasks']} tasks into {res['path']}")
         for what, msg in res["missing"].items():
             print(f"  missing {what}: {msg}")
-        problems = dataset.validate(args.out)
+        problems = validate(args.out)
         if problems:
             for line in problems:
                 print(line, file=sys.stderr)
@@ -120,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
         workers = args.workers or (1 if args.inpaint.startswith("diffusers:") and (args.restyle or args.rotations) else os.cpu_count() or 1)
         res = augment(args.src, args.out, opts, workers=workers, llm_cache=args.llm_cache, llm_timeout=args.llm_timeout,
                       llm_retries=args.llm_retries, overwrite=args.overwrite, progress=True)
-        problems = dataset.validate(args.out)
+        problems = validate(args.out)
         if problems:
             for line in problems[:50]:
                 print(line, file=sys.stderr)

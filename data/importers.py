@@ -32,10 +32,10 @@ from data.dataset import (
     mask_axis,
     mask_boxes,
     mask_to_affordance,
-    read_png,
     write_dataset_json,
     write_scene,
 )
+from data.records import read_png
 from data.sim.grammar import DIRECTIONS
 from iga_jax import io
 

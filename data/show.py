@@ -12,7 +12,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from data.dataset import Dataset, SceneRecord
+from data.dataset import Dataset
+from data.records import SceneRecord
 from iga_jax import io
 
 TILE_W = 320

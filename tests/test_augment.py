@@ -23,8 +23,9 @@ from data.augment import paraphrase as para_lib  # noqa: E402
 from data.augment import rotate as rot  # noqa: E402
 from data.augment.pipeline import load_arrays  # noqa: E402
 from data.augment.restyle import style_from_prompt  # noqa: E402
-from data.dataset import Dataset, mask_axis, mask_boxes, validate  # noqa: E402
+from data.dataset import Dataset, mask_axis, mask_boxes  # noqa: E402
 from data.sim import grammar, synth  # noqa: E402
+from data.validate import validate  # noqa: E402
 from tests.conftest import ROOT, iga  # noqa: E402
 
 W, H = 160, 120

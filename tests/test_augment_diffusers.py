@@ -12,8 +12,9 @@ pytest.importorskip("pybullet")
 
 from data.augment import Options, augment  # noqa: E402
 from data.augment import restyle as restyle_lib  # noqa: E402
-from data.dataset import Dataset, validate  # noqa: E402
+from data.dataset import Dataset  # noqa: E402
 from data.sim import synth  # noqa: E402
+from data.validate import validate  # noqa: E402
 from tests.tiny_diffusers import build_tiny_inpaint_pipeline  # noqa: E402
 
 

@@ -174,8 +174,9 @@ def test_reply_parsing_is_strict():
 
 def test_augment_with_an_openai_compatible_server_end_to_end(server, tmp_path):
     pytest.importorskip("pybullet")
-    from data.dataset import Dataset, validate
+    from data.dataset import Dataset
     from data.sim import synth
+    from data.validate import validate
     from tests.conftest import iga
 
     src = tmp_path / "src"

@@ -13,8 +13,9 @@ import cv2
 import numpy as np
 import pytest
 
-from data.dataset import Dataset, DatasetError, mask_boxes, mask_to_affordance, validate
+from data.dataset import Dataset, DatasetError, mask_boxes, mask_to_affordance
 from data.importers import import_folder, import_labelme
+from data.validate import validate
 from tests.conftest import iga
 
 H, W = 96, 128

@@ -12,8 +12,9 @@ import pytest
 
 pytest.importorskip("pybullet")
 
-from data.dataset import Dataset, validate  # noqa: E402
+from data.dataset import Dataset  # noqa: E402
 from data.sim import grammar, objects, scene, synth  # noqa: E402
+from data.validate import validate  # noqa: E402
 
 W, H = 160, 120
 

@@ -44,13 +44,12 @@ from data.augment.llm import ChatJSON, Stats, parse_source
 from data.dataset import (
     Dataset,
     DatasetError,
-    SceneRecord,
     affordance_png,
     encode_png,
-    read_png,
     write_dataset_json,
     write_scene,
 )
+from data.records import SceneRecord, read_png
 from iga_jax import io
 
 OP_ROTATE, OP_RESTYLE, OP_PROMPT, OP_PARAPHRASE = 1, 2, 3, 4
