@@ -8,6 +8,7 @@ import dataclasses
 import os
 from pathlib import Path
 
+from deploy import flags
 from iga_jax.errors import ConfigError
 
 DEFAULT_METHODS = "iganet,iganet-noaug,box-center-owl,box-center-gt,affordance-gt"
@@ -39,11 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="evaluate on fresh draw S of six evaluation scenes of the same recipe (same targets and clutter, 1-3 seen and "
                         "4-6 held-out models and phrasings, tasks from the same grammar); default: the six paper scenes. With "
                         "--eval-data, the dataset must be 'iga data synth --eval-scenes --eval-seed S'")
-    p.add_argument("--grasp-rule", default=None, choices=["map", "paper"],
-                   help="how the controller places a grasp, for every method alike (deploy/controller.py GRASP_RULES): map "
-                        "(default: the map's best point, jaws across the part's local width, opening from that width capped by the "
-                        "stroke, both fingers' landing spots clear, z from the part's local top) or paper (short side of the target's "
-                        "rotated box, z = h - 2 cm, fully open)")
+    flags.add_grasp_rule(p, default=None, note="; the same for every method")
     p.add_argument("--safety", default=None,
                    help="safety JSON whose `gripper` section (iga_jax/gripper.py) the controller plans for and the simulated gripper "
                         "is built from (default: the 85 mm stroke gripper)")

@@ -223,17 +223,22 @@ def _first_contact(backend: GripperBackend, body: int) -> list[dict]:
     return [c for c in hits if c["step"] == s]
 
 
-def execute_grasp(scene: LiveScene, backend: GripperBackend, path: Sequence[Any], task: dict, crit: Criteria) -> Outcome:
-    """Run a grasp's waypoints (open, pre_grasp, descend, close, lift), hold, and judge it."""
-    inst = int(task["target"])
-    body = scene.bodies[inst]
-    z0 = scene.pose(inst)[0][2]
+def _replay(backend: GripperBackend, path: Sequence[Any]) -> None:
+    """Run the waypoints as given (deploy.robots.Waypoint), each contact logged under its name."""
     for w in path:
         backend.phase = w.name
         if w.gripper is not None:
             backend.set_gripper(w.gripper == "close", getattr(w, "width", None))
         if w.pose is not None:
             backend.move_linear(list(w.pose))
+
+
+def execute_grasp(scene: LiveScene, backend: GripperBackend, path: Sequence[Any], task: dict, crit: Criteria) -> Outcome:
+    """Run a grasp's waypoints (open, pre_grasp, descend, close, lift), hold, and judge it."""
+    inst = int(task["target"])
+    body = scene.bodies[inst]
+    z0 = scene.pose(inst)[0][2]
+    _replay(backend, path)
     backend.phase = "hold"
     z_lift = scene.pose(inst)[0][2]
     backend.settle(crit.grasp_hold_s)
@@ -261,12 +266,7 @@ def execute_push(scene: LiveScene, backend: GripperBackend, path: Sequence[Any],
     inst = int(task["target"])
     p0, q0 = scene.pose(inst)
     goal0 = _goal_position(scene, task)
-    for w in path:
-        backend.phase = w.name
-        if w.gripper is not None:
-            backend.set_gripper(w.gripper == "close", getattr(w, "width", None))
-        if w.pose is not None:
-            backend.move_linear(list(w.pose))
+    _replay(backend, path)
     backend.phase = "after"
     backend.settle(0.3)  # let it come to rest before judging
     p1, q1 = scene.pose(inst)

@@ -187,8 +187,12 @@ class BundleMethod(Method):
         return Acted(_control(self.perception, obs, self))
 
 
-class BoxCenterGT(Method):
-    name = "box-center-gt"
+class BoxCenter(Method):
+    """Act at the centre of a box for the planner's target; `locate` finds the box for that detection
+    and says what to record about it (the task's `method_info.box`)."""
+
+    def locate(self, obs: Observation, det: Detection) -> tuple[Sequence[float] | None, dict[str, Any]]:
+        raise NotImplementedError
 
     def act(self, obs: Observation) -> Acted:
         h, w = obs.rgb.shape[:2]
@@ -198,13 +202,20 @@ class BoxCenterGT(Method):
             i = planner_target(instruction, obs.detections, (w, h))
             if i is None:
                 return None
-            info["box"] = {"source": "ground truth", "category": obs.detections[i].category, "box": [round(float(v), 2) for v in obs.detections[i].box]}
-            return obs.detections[i].box
+            box, info["box"] = self.locate(obs, obs.detections[i])
+            return box
 
         return _control_recording(BoxCenterPerception(boxes_for), obs, info, self)
 
 
-class BoxCenterOwl(Method):
+class BoxCenterGT(BoxCenter):
+    name = "box-center-gt"
+
+    def locate(self, obs: Observation, det: Detection) -> tuple[Sequence[float] | None, dict[str, Any]]:
+        return det.box, {"source": "ground truth", "category": det.category, "box": [round(float(v), 2) for v in det.box]}
+
+
+class BoxCenterOwl(BoxCenter):
     """The centre of OWL-ViT's best box for the target's category (closedloop/owl.py).
 
     The planner reads the instruction's target among the scene's objects, as for box-center-gt;
@@ -220,22 +231,11 @@ class BoxCenterOwl(Method):
 
         self.detector = detector or owl.OwlDetector.load(model, threshold=owl.DEFAULT_THRESHOLD if threshold is None else threshold, threads=threads)
 
-    def act(self, obs: Observation) -> Acted:
-        h, w = obs.rgb.shape[:2]
-        info: dict[str, Any] = {}
-
-        def boxes_for(instruction):
-            i = planner_target(instruction, obs.detections, (w, h))
-            if i is None:
-                return None
-            found = self.detector.detect(obs.rgb, obs.detections[i].category)
-            if found is None:
-                info["box"] = {"source": "owl-vit", "category": obs.detections[i].category, "box": None}
-                return None
-            info["box"] = {"source": "owl-vit", "category": obs.detections[i].category, **found.to_dict()}
-            return found.box
-
-        return _control_recording(BoxCenterPerception(boxes_for), obs, info, self)
+    def locate(self, obs: Observation, det: Detection) -> tuple[Sequence[float] | None, dict[str, Any]]:
+        found = self.detector.detect(obs.rgb, det.category)
+        if found is None:
+            return None, {"source": "owl-vit", "category": det.category, "box": None}
+        return found.box, {"source": "owl-vit", "category": det.category, **found.to_dict()}
 
 
 class AffordanceGT(Method):

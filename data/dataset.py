@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -233,6 +234,22 @@ def _any_intrinsics(scenes_dir: Path, scene_ids: Iterator[str]) -> bool:
 
 def scene_complete(scenes_dir: Path, scene_id: str) -> bool:
     return (Path(scenes_dir) / scene_id / "scene.json").is_file()
+
+
+def claim_output(out: Path, args: dict[str, Any], overwrite: bool, command: str, args_file: str) -> None:
+    """Make `out` the output folder of a resumable generator (`iga data synth`, `iga data augment`):
+    an empty or new folder, or one this command wrote with the same arguments (resume); --overwrite
+    empties it. Anything else is refused, naming the file. The arguments are recorded first."""
+    f = out / args_file
+    if out.exists() and any(out.iterdir()):
+        if overwrite:
+            shutil.rmtree(out)
+        elif not f.is_file():
+            raise DatasetError(f"{out}: exists and was not written by `{command}`; pass --overwrite to replace it")
+        elif (old := json.loads(f.read_text())) != args:
+            raise DatasetError(f"{f}: written with other arguments {old}; pass --overwrite, or the same arguments to resume")
+    out.mkdir(parents=True, exist_ok=True)
+    io.atomic_write_json(f, args)
 
 
 def write_dataset_json(root: Path, splits: dict[str, list[str]], **meta: Any) -> None:

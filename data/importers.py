@@ -90,6 +90,28 @@ def _axis(region: np.ndarray) -> dict:
     return {"image_center": c, "image_angle_deg": ang}
 
 
+def _write_imported(out: Path, sid: str, split: str, camera: dict, objects: list[dict], tasks: list[dict], files: dict[str, bytes],
+                    source: dict, splits: dict[str, list[str]], missing: dict[str, list[str]]) -> int:
+    """Write one imported scene (scene.json and its files), note it in `splits` and `missing`; its task count."""
+    scene = {"id": sid, "split": split, "rgb": "rgb.png", "depth": "depth.png" if "depth.png" in files else None, "camera": camera,
+             "objects": objects, "tasks": tasks, "source": source}
+    write_scene(out / "scenes", scene, files)
+    splits.setdefault(split, []).append(sid)
+    _note_missing(missing, sid, scene)
+    return len(tasks)
+
+
+def _object_entry(o: dict, mask: np.ndarray, files: dict[str, bytes]) -> dict:
+    """scene.json's entry for object `o` (id, category, name, parts masks), its mask PNGs added to `files`."""
+    files[f"mask_{o['id']}.png"] = encode_png(mask)
+    parts = {}
+    for p, pm in o["parts"].items():
+        files[f"mask_{o['id']}_{p}.png"] = encode_png(pm)
+        parts[p] = f"mask_{o['id']}_{p}.png"
+    bbox, obb = mask_boxes(mask)
+    return {"id": o["id"], "category": o["category"], "name": o["name"], "mask": f"mask_{o['id']}.png", "bbox": bbox, "obb": obb, "parts": parts}
+
+
 def _task_extras(task: dict, row: dict, region: np.ndarray, where: str) -> dict:
     """`task` with what its label row adds: a grasp's axis, a push's goal (required), the intent."""
     if row["action"] == "grasp":
@@ -213,23 +235,9 @@ def import_folder(src: str | Path, out: str | Path, *, overwrite: bool = False) 
             files[f"affordance_{tid}.png"] = encode_png(amap)
             task = {"id": tid, "instruction": r["instruction"], "action": r["action"], "target": o["id"], "part": part, "affordance": f"affordance_{tid}.png", "split": _task_split(r, where)}
             tasks.append(_task_extras(task, r, region, where))
-        scene_objects = []
-        for o in objects.values():
-            mask = o["mask"] if o["mask"] is not None else o["union"]
-            files[f"mask_{o['id']}.png"] = encode_png(mask)
-            parts = {}
-            for p, pm in o["parts"].items():
-                files[f"mask_{o['id']}_{p}.png"] = encode_png(pm)
-                parts[p] = f"mask_{o['id']}_{p}.png"
-            bbox, obb = mask_boxes(mask)
-            scene_objects.append({"id": o["id"], "category": o["category"], "name": o["name"], "mask": f"mask_{o['id']}.png", "bbox": bbox, "obb": obb, "parts": parts})
+        scene_objects = [_object_entry(o, o["mask"] if o["mask"] is not None else o["union"], files) for o in objects.values()]
         split = next((r.get("split") for _, r in items if isinstance(r.get("split"), str) and r.get("split")), "train")
-        scene = {"id": sid, "split": split, "rgb": "rgb.png", "depth": "depth.png" if "depth.png" in files else None, "camera": cam,
-                 "objects": scene_objects, "tasks": tasks, "source": {"importer": "folder", "image": image}}
-        write_scene(out / "scenes", scene, files)
-        splits.setdefault(split, []).append(sid)
-        _note_missing(missing, sid, scene)
-        n_tasks += len(tasks)
+        n_tasks += _write_imported(out, sid, split, cam, scene_objects, tasks, files, {"importer": "folder", "image": image}, splits, missing)
     res = _finish(out, splits, missing, len(by_image), "folder")
     res["tasks"] = n_tasks
     return res
@@ -328,16 +336,8 @@ def import_labelme(src: str | Path, out: str | Path, *, overwrite: bool = False)
             if d.dtype != np.uint16 or d.shape != (h, w):
                 raise DatasetError(f"{depth_f}: depth: expected a {w}x{h} 16-bit PNG in mm, found {d.shape[1]}x{d.shape[0]} {d.dtype}")
             files["depth.png"] = encode_png(d)
-        scene_objects = []
-        for o in objs.values():
-            mask = o["whole"] if o["whole"] is not None else np.any(list(o["parts"].values()), axis=0)
-            files[f"mask_{o['id']}.png"] = encode_png(mask)
-            parts = {}
-            for p, pm in o["parts"].items():
-                files[f"mask_{o['id']}_{p}.png"] = encode_png(pm)
-                parts[p] = f"mask_{o['id']}_{p}.png"
-            bbox, obb = mask_boxes(mask)
-            scene_objects.append({"id": o["id"], "category": o["category"], "name": o["name"], "mask": f"mask_{o['id']}.png", "bbox": bbox, "obb": obb, "parts": parts})
+        scene_objects = [_object_entry(o, o["whole"] if o["whole"] is not None else np.any(list(o["parts"].values()), axis=0), files)
+                         for o in objs.values()]
         tasks = []
         for k, r in enumerate(_sidecar(src, f, doc)):
             where = f"{f.stem} instructions[{k}]"
@@ -362,12 +362,8 @@ def import_labelme(src: str | Path, out: str | Path, *, overwrite: bool = False)
                 task["part"] = part
             tasks.append(_task_extras(task, r, region, where))
         split = doc.get("flags", {}).get("split") if isinstance(doc.get("flags", {}).get("split"), str) else "train"
-        scene = {"id": sid, "split": split, "rgb": "rgb.png", "depth": "depth.png" if "depth.png" in files else None, "camera": _camera(src, h, w),
-                 "objects": scene_objects, "tasks": tasks, "source": {"importer": "labelme", "file": f.name}}
-        write_scene(out / "scenes", scene, files)
-        splits.setdefault(split, []).append(sid)
-        _note_missing(missing, sid, scene)
-        n_tasks += len(tasks)
+        n_tasks += _write_imported(out, sid, split, _camera(src, h, w), scene_objects, tasks, files, {"importer": "labelme", "file": f.name},
+                                   splits, missing)
     res = _finish(out, splits, missing, len(files_), "labelme")
     res["tasks"] = n_tasks
     return res

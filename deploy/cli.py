@@ -14,6 +14,8 @@ import logging
 import sys
 import time
 
+from deploy import flags
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.description = (
@@ -22,7 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "is in image pixels and marked 2-D. Exit codes: 3 safety refusal, 8 bundle, 10 image, "
         "11 depth, 12 instruction, 13 camera, 14 planner, 15 robot."
     )
-    p.add_argument("--bundle", required=True, help="bundle directory from 'iga export' (hashes are checked)")
+    flags.add_bundle(p)
     p.add_argument("--rgb", required=True, help="colour image (PNG/JPEG, 8-bit, 3 channels) or .npy uint8 [H,W,3] RGB")
     p.add_argument("--depth", default=None, help="depth aligned to --rgb: 16-bit PNG (x depth_scale) or .npy float metres")
     p.add_argument("--camera", default=None, help="CAM.json: intrinsics, depth_scale, T_base_camera or an extrinsics file")
@@ -34,12 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--llm-retries", type=int, default=2, help="extra LLM attempts after a failure before falling back")
     p.add_argument("--llm-cache", default=None, help="directory of cached LLM replies (default $IGA_LLM_CACHE or ~/.cache/iga/llm)")
     p.add_argument("--safety", default=None, help="safety JSON: workspace bounds, max depth, offsets, the gripper (see deploy/default_safety.json)")
-    p.add_argument("--grasp-rule", default="map", choices=["map", "paper"],  # deploy.controller.DEFAULT_GRASP_RULE
-                   help="how a 3-D grasp is placed (recorded in action.json as grasp_rule): map (default: the map's best point, the jaw "
-                        "axis across the part's local width on a height map from the depth, the opening that width needs plus a margin, "
-                        "refused when wider than the safety file's gripper stroke or when a finger would land on a taller neighbour; z from "
-                        "the part's local top) or paper (the paper's rule: the short side of the target's rotated box, z = h - "
-                        "grasp_z_offset_m, the gripper fully open). 2-D actions always use the rotated box")
+    flags.add_grasp_rule(p)
     p.add_argument("--out", required=True, help="action.json to write (also written, with the reason, when refused)")
     p.add_argument("--overlay", default=None, help="PNG: affordance heatmap over the RGB with the grasp or push drawn")
     p.add_argument("--timing", action="store_true", help="print per-stage latency (ms) to stderr")

@@ -7,6 +7,8 @@ import json
 import logging
 import sys
 
+from deploy import flags
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.description = (
@@ -15,12 +17,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "Retry-After, 401 without the token). GET /v1/health, GET /v1/metrics. Every response and log line "
         "carries a request id (X-Request-Id). The bundle is checked and loaded once."
     )
-    p.add_argument("--bundle", required=True, help="bundle directory from 'iga export'")
+    flags.add_bundle(p)
     p.add_argument("--camera", default=None, help="CAM.json of the fixed camera (needed for 3-D actions)")
     p.add_argument("--safety", default=None, help="safety JSON (workspace, gripper, limits; see deploy/default_safety.json)")
-    p.add_argument("--grasp-rule", default="map", choices=["map", "paper"],  # deploy.controller.GRASP_RULES
-                   help="how a 3-D grasp is placed, as in 'iga control --grasp-rule': map (default: the map's best point, jaws "
-                        "across the part's local width, opening from that width) or paper (the short side of the target box)")
+    flags.add_grasp_rule(p, note="; as in 'iga control --grasp-rule'")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default localhost only; any other needs --token-file)")
     p.add_argument("--port", type=int, default=8765, help="port (0: any free port; the chosen one is printed)")
     p.add_argument("--token-file", default=None,

@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from deploy import geometry
+from deploy.flags import DEFAULT_GRASP_RULE, GRASP_RULES  # the rules are described there, with the flag
 from deploy.inputs import Camera, SceneObject, check_camera_matches, check_instruction, check_rgb
 from deploy.planner import Decision, SceneSummary, rules_plan
 from deploy.safety import SafetyConfig, check_action
@@ -31,13 +32,6 @@ from iga_jax.geometry import box_from_mask
 ACTION_FORMAT = "iga-action"
 ACTION_VERSION = 1
 COMPONENT_THRESHOLD = 0.5  # without detections, the target is the region >= this fraction of the peak
-# How a 3-D grasp is placed (`iga control --grasp-rule`, `iga eval sim --grasp-rule`):
-#   paper  the paper's rule: at the map's peak, jaws across the short side of the target's rotated
-#          box, z = h - grasp_z_offset_m, the gripper opened to its full stroke
-#   map    geometry.grasp_3d_map: the peak's local width on a height map, the opening it needs
-#          (refused above the stroke), both fingers' landing spots clear, z from the part's local top
-GRASP_RULES = ("map", "paper")
-DEFAULT_GRASP_RULE = "map"  # what `iga control` and `iga eval sim` use (measured better: docs/BENCHMARKS.md)
 
 
 class Perception(Protocol):

@@ -170,14 +170,14 @@ def sweep_stale(directory: str | os.PathLike) -> int:
     return n
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    path = Path(path)
+def _atomic_write(path: Path, write: Any) -> None:
+    """`write(f)` into a temporary file beside `path`, fsync, then rename it over `path`."""
     with no_space_as_error(path):
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
         try:
             with os.fdopen(fd, "wb") as f:
-                f.write(data)
+                write(f)
                 f.flush()
                 os.fsync(f.fileno())
             os.replace(tmp, path)
@@ -185,6 +185,10 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
             Path(tmp).unlink(missing_ok=True)
             raise
     _fsync_dir(path.parent)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    _atomic_write(Path(path), lambda f: f.write(data))
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
@@ -200,19 +204,7 @@ def atomic_save_npy(path: str | os.PathLike, array: np.ndarray) -> None:
     array = np.asarray(array)
     if array.dtype.hasobject:
         raise TypeError(f"{path}: refusing to save an object array (it would need pickle)")
-    path = Path(path)
-    with no_space_as_error(path):
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.save(f, array, allow_pickle=False)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+    _atomic_write(Path(path), lambda f: np.save(f, array, allow_pickle=False))
 
 
 @contextlib.contextmanager

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any, TextIO
 
 
@@ -19,6 +19,30 @@ def progress_bar(total: int | None = None, *, desc: str, unit: str, enabled: boo
 
     return tqdm(iterable, total=total, initial=initial, desc=desc, unit=unit, dynamic_ncols=True, file=sys.stderr,
                 disable=None if enabled else True)
+
+
+def run_jobs(fn: Callable[[Any], Any], jobs: Sequence[Any], *, workers: int, desc: str, unit: str, progress: bool = True,
+             chunksize: int = 1) -> list[Any]:
+    """`[fn(j) for j in jobs]`, in order, in `workers` spawned processes (a clean interpreter each:
+    no inherited pybullet or thread state) or in this one, with a bar that advances per job."""
+    bar = progress_bar(len(jobs), desc=desc, unit=unit, enabled=progress)
+    results = []
+    try:
+        if workers <= 1:
+            for j in jobs:
+                results.append(fn(j))
+                bar.update()
+        else:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+                for r in ex.map(fn, jobs, chunksize=chunksize):
+                    results.append(r)
+                    bar.update()
+    finally:
+        bar.close()
+    return results
 
 
 def _duration(s: float) -> str:

@@ -114,6 +114,7 @@ class Reply:
     error: str | None = None
 
 
+@dataclasses.dataclass
 class ChatJSON:
     """JSON answers from an OpenAI-compatible chat-completions endpoint, cached on disk.
 
@@ -123,18 +124,20 @@ class ChatJSON:
     how many times a reply that is not valid JSON for the schema is sent back with the error.
     """
 
-    def __init__(self, model: str, cache_dir: str | os.PathLike, *, base_url: str | None = None, api_key: str | None = None,
-                 timeout: float = 60.0, max_retries: int = 4, repair_attempts: int = 2, temperature: float = 0.7):
-        self.model = model
-        self.cache_dir = Path(cache_dir)
-        self.base_url = base_url
-        self.api_key = api_key
-        self.timeout = timeout
-        self.max_retries = max_retries
-        self.repair_attempts = repair_attempts
-        self.temperature = temperature
-        self.stats = Stats()
-        self._client = None
+    model: str
+    cache_dir: Path
+    _: dataclasses.KW_ONLY
+    base_url: str | None = None
+    api_key: str | None = None
+    timeout: float = 60.0
+    max_retries: int = 4
+    repair_attempts: int = 2
+    temperature: float = 0.7
+    stats: Stats = dataclasses.field(default_factory=Stats, init=False)
+    _client: Any = dataclasses.field(default=None, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.cache_dir = Path(self.cache_dir)
 
     def fingerprint(self) -> dict:
         return {"backend": "openai-compatible", "model": self.model, "base_url": self._base_url()}

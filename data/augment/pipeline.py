@@ -26,11 +26,9 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
-import multiprocessing as mp
 import os
-import shutil
 from collections import Counter
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -45,6 +43,7 @@ from data.dataset import (
     Dataset,
     DatasetError,
     affordance_png,
+    claim_output,
     encode_png,
     write_dataset_json,
     write_scene,
@@ -429,30 +428,17 @@ def _job(args: tuple) -> dict:
 # ---------------------------------------------------------------- driver
 
 
-def _check_args(out: Path, args: dict, overwrite: bool) -> None:
-    f = out / "augment.json"
-    if out.exists() and any(out.iterdir()):
-        if overwrite:
-            shutil.rmtree(out)
-        elif not f.is_file():
-            raise DatasetError(f"{out}: exists and was not written by `iga data augment`; pass --overwrite to replace it")
-        elif json.loads(f.read_text()) != args:
-            raise DatasetError(f"{f}: written with other arguments {json.loads(f.read_text())}; pass --overwrite, or the same arguments to resume")
-    out.mkdir(parents=True, exist_ok=True)
-    io.atomic_write_json(f, args)
-
-
 def augment(src: str | os.PathLike, out: str | os.PathLike, opts: Options, *, workers: int = 1, llm_cache: str | os.PathLike | None = None,
             llm_timeout: float = 60.0, llm_retries: int = 4, overwrite: bool = False, progress: bool = False) -> dict:
     """Write the augmented dataset of `src` to `out` (resumable). Returns a summary with counts."""
-    from iga_jax.progress import progress_bar
+    from iga_jax.progress import run_jobs
 
     opts.check()
     ds = Dataset(src)
     out = Path(out).resolve()
     if out == ds.root or ds.root in out.parents:
         raise DatasetError(f"--out {out}: must not be inside the source dataset {ds.root}")
-    _check_args(out, {"source": str(ds.root), **opts.to_json()}, overwrite)
+    claim_output(out, {"source": str(ds.root), **opts.to_json()}, overwrite, "iga data augment", "augment.json")
     for d in (out / "scenes", out / ".jobs"):  # half-written scenes and job records of a killed run
         io.sweep_stale(d)
     cache_dir = Path(llm_cache) if llm_cache else out / "llm_cache"
@@ -460,18 +446,7 @@ def augment(src: str | os.PathLike, out: str | os.PathLike, opts: Options, *, wo
     opts_d = opts.to_json()
     jobs = [(str(ds.root), i, sid) for i, sid in enumerate(ds.scene_ids())]
     jobs = [(src_root, str(out), i, sid, texts.get(sid), opts_d) for src_root, i, sid in jobs]
-    results = []
-    bar = progress_bar(len(jobs), desc="augment", unit="scene", enabled=progress)
-    if workers <= 1:
-        for j in jobs:
-            results.append(_job(j))
-            bar.update()
-    else:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
-            for r in ex.map(_job, jobs, chunksize=1):
-                results.append(r)
-                bar.update()
-    bar.close()
+    results = run_jobs(_job, jobs, workers=workers, desc="augment", unit="scene", progress=progress)
     splits: dict[str, list[str]] = {}
     counts: Counter = Counter()
     for r in results:

@@ -9,15 +9,12 @@ atomically and dataset.json last; a rerun with the same arguments skips finished
 from __future__ import annotations
 
 import dataclasses
-import json
-import multiprocessing as mp
 import os
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
-from data.dataset import DatasetError, scene_complete, write_dataset_json, write_scene
+from data.dataset import DatasetError, claim_output, scene_complete, write_dataset_json, write_scene
 from data.sim import scene as scene_lib
 from iga_jax import io
 
@@ -105,21 +102,6 @@ def _eval_job(args: tuple) -> tuple[str, str, int]:
     return sid, "test", sum(len(v) for v in images.values())
 
 
-def _check_args(out: Path, args: dict, overwrite: bool) -> None:
-    f = out / "synth.json"
-    if out.exists() and any(out.iterdir()):
-        if overwrite:
-            import shutil
-
-            shutil.rmtree(out)
-        elif not f.is_file():
-            raise DatasetError(f"{out}: exists and was not written by `iga data synth`; pass --overwrite to replace it")
-        elif json.loads(f.read_text()) != args:
-            raise DatasetError(f"{out / 'synth.json'}: written with other arguments {json.loads(f.read_text())}; pass --overwrite, or the same arguments to resume")
-    out.mkdir(parents=True, exist_ok=True)
-    io.atomic_write_json(f, args)
-
-
 def synthesize(out: str | os.PathLike, *, scenes: int, seed: int = 0, workers: int = 1, width: int = 640, height: int = 480,
                val_frac: float = 0.1, test_frac: float = 0.1, eval_scenes: bool = False, tasks: int = 20,
                eval_seed: int | None = None, overwrite: bool = False, progress: bool = False) -> dict:
@@ -141,23 +123,13 @@ def synthesize(out: str | os.PathLike, *, scenes: int, seed: int = 0, workers: i
         args = {"scenes": scenes, "seed": seed, "width": width, "height": height, "val_frac": val_frac, "test_frac": test_frac}
         jobs = [(str(out), seed, i, split, cfg) for i, split in enumerate(plan(scenes, val_frac, test_frac))]
         fn = _job
-    _check_args(out, args, overwrite)
+    claim_output(out, args, overwrite, "iga data synth", "synth.json")
     io.sweep_stale(out / "scenes")  # half-written scenes of a killed run
-    from iga_jax.progress import progress_bar
+    from iga_jax.progress import run_jobs
 
-    results = []
-    bar = progress_bar(len(jobs), desc="scenes", unit="scene", enabled=progress)
-    if workers <= 1:
-        for j in jobs:
-            results.append(fn(j))
-            bar.update()
-    else:
-        # spawn: a clean interpreter per worker (no inherited pybullet state); chunks keep order cheap.
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
-            for r in ex.map(fn, jobs, chunksize=max(1, min(8, len(jobs) // (4 * workers)))):
-                results.append(r)
-                bar.update()
-    bar.close()
+    # chunks keep the ordered map cheap
+    results = run_jobs(fn, jobs, workers=workers, desc="scenes", unit="scene", progress=progress,
+                       chunksize=max(1, min(8, len(jobs) // (4 * max(workers, 1)))))
     splits: dict[str, list[str]] = {}
     for sid, split, _ in results:
         splits.setdefault(split, []).append(sid)
