@@ -8,6 +8,7 @@ import dataclasses
 import os
 from pathlib import Path
 
+from deploy import flags
 from iga_jax.errors import ConfigError
 
 DEFAULT_METHODS = "iganet,iganet-noaug,box-center-owl,box-center-gt,affordance-gt"
@@ -18,7 +19,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "Closed-loop evaluation: each of the six evaluation scenes is reloaded in PyBullet, rendered, the method "
         "chooses an action through the controller, a floating parallel-jaw gripper executes it and the outcome is "
         "judged (docs/EVAL.md). Writes DIR/results.json, DIR/report.md, DIR/success.png and DIR/strips/. "
-        "Success thresholds are overrides: criteria.grasp_lift_m=0.05 (see data/sim/execute.py Criteria)."
+        "Success thresholds are overrides: criteria.grasp_lift_m=0.05 (see closedloop/execute.py Criteria)."
     )
     p.add_argument("--bundle", default=None, help="bundle directory (from 'iga export') for the method iganet")
     p.add_argument("--bundle-noaug", default=None, help="bundle trained with the same budget on the unaugmented set, for iganet-noaug")
@@ -39,11 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="evaluate on fresh draw S of six evaluation scenes of the same recipe (same targets and clutter, 1-3 seen and "
                         "4-6 held-out models and phrasings, tasks from the same grammar); default: the six paper scenes. With "
                         "--eval-data, the dataset must be 'iga data synth --eval-scenes --eval-seed S'")
-    p.add_argument("--grasp-rule", default=None, choices=["map", "paper"],
-                   help="how the controller places a grasp, for every method alike (deploy/controller.py GRASP_RULES): map "
-                        "(default: the map's best point, jaws across the part's local width, opening from that width capped by the "
-                        "stroke, both fingers' landing spots clear, z from the part's local top) or paper (short side of the target's "
-                        "rotated box, z = h - 2 cm, fully open)")
+    flags.add_grasp_rule(p, default=None, note="; the same for every method")
     p.add_argument("--safety", default=None,
                    help="safety JSON whose `gripper` section (iga_jax/gripper.py) the controller plans for and the simulated gripper "
                         "is built from (default: the 85 mm stroke gripper)")
@@ -72,21 +69,10 @@ def parse_scenes(s: str) -> list[int]:
 
 
 def criteria_from(overrides: list[str]) -> dict:
-    from data.sim.execute import Criteria
+    from closedloop.execute import Criteria
+    from iga_jax.config import override_sections
 
-    fields = {f.name: f for f in dataclasses.fields(Criteria)}
-    vals = {}
-    for o in overrides:
-        key, _, v = o.lstrip("-").partition("=")
-        sec, _, name = key.partition(".")
-        if sec != "criteria" or name not in fields:
-            raise ConfigError(f"override {o!r}: expected criteria.<field>=value with a field of {', '.join(fields)}")
-        typ = type(getattr(Criteria(), name))
-        try:
-            vals[name] = (v.lower() in ("1", "true", "yes")) if typ is bool else typ(v)
-        except ValueError:
-            raise ConfigError(f"override {o!r}: expected a {typ.__name__}") from None
-    return dataclasses.asdict(Criteria(**vals))
+    return dataclasses.asdict(override_sections({"criteria": Criteria()}, overrides)["criteria"])
 
 
 def owl_options(args: argparse.Namespace) -> dict:
@@ -100,6 +86,13 @@ def owl_options(args: argparse.Namespace) -> dict:
     owl.ensure_processor(src)
     owl.OwlDetector.load(src.model, threshold=args.owl_threshold).check()
     return {"owl": src.model, "owl_threshold": args.owl_threshold, "owl_origin": src.origin, "owl_random_weights": src.random_weights}
+
+
+def parse(p: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespace:
+    """Flags, and `criteria.<field>=value` overrides (iga_jax.config.override_sections)."""
+    from iga_jax.cli import parse_with_overrides
+
+    return parse_with_overrides(p, argv)
 
 
 def run(args: argparse.Namespace) -> int:

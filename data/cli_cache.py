@@ -16,14 +16,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="action", required=True, metavar="{build,merge,synth,verify,info}")
     b = sub.add_parser("build", help="run the frozen encoders over a dataset into a cache (resumable, shardable)",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    b.add_argument("--data", required=True, help="dataset: a directory with records.jsonl, or the .jsonl file (see data/cache_build.py)")
+    b.add_argument("--data", required=True, help="dataset in format v1 (a directory with dataset.json, docs/DATA.md), or a directory "
+                   "with records.jsonl / the .jsonl file itself (the older flat form, see data/cache_build.py)")
     b.add_argument("--out", required=True, help="cache directory; an existing one with equal fingerprints is resumed/extended")
     b.add_argument("--config", default="demo", help=f"config giving the map size and the default encoders: {', '.join(config_lib.names())} (default: demo)")
     b.add_argument("--vision", default=None, help="vision encoder spec, e.g. effnet-lite0 (offline, ImageNet), effnet-lite0-s32, owlvit:google/owlvit-base-patch32, owlvit:DIR, owlvit-random:demo (default: the config's encoders.vision)")
     b.add_argument("--text", default=None, help="text encoder spec, e.g. use:https://tfhub.dev/google/universal-sentence-encoder/4, use:DIR, minilm (default: the config's encoders.text)")
     b.add_argument("--batch", type=int, default=None, help="images per vision forward pass (default: the config's encoders.batch)")
     b.add_argument("--shard", default=None, metavar="i/n", help="build only part i of n (by image id); join the parts with 'iga cache merge'")
-    b.add_argument("--image-size", type=int, default=None, help="vision input size in px (default: encoders.image_size; 0 = the checkpoint's own)")
+    b.add_argument("--image-size", type=int, default=None, help="vision input size in px, as for `iga export` (default: encoders.image_size; 0 = the checkpoint's own)")
     b.add_argument("--threads", type=int, default=None, help="torch/TF CPU threads (default: encoders.threads)")
     b.epilog = ("Config overrides (section.field=value, e.g. data.shard_size=128) may follow.\n"
                 "Rerunning the same command after an interruption skips every committed sample.")

@@ -1,38 +1,78 @@
 """The controller: RGB (+ depth, camera, scene) + instruction -> a checked grasp or push.
 
-    perception = Perception(bundle)
+    perception = deploy.runtime.Perception(bundle)      # or any `Perception` (closedloop's maps)
     result = control(perception, rgb, "push the mug to the left", depth=d, camera=cam)
+    result.record                                       # action.json's content; result["action"] reads it
+    result.affordance                                   # [H, W] the map it acted on (for --overlay)
 
 Stages (each timed into result["timings_ms"]): preprocess, vision, text, decoder, plan, target,
 action, safety. A refused action raises SafetyRefusal (exit code 3); nothing non-finite is
-ever returned.
+ever returned. `action_record` / `refusal_record` build every action.json (`iga control`,
+`iga serve`, the closed-loop report) with the one format name and version.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Iterator, Mapping, Sequence
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
 
 from deploy import geometry
+from deploy.flags import DEFAULT_GRASP_RULE, GRASP_RULES  # the rules are described there, with the flag
 from deploy.inputs import Camera, SceneObject, check_camera_matches, check_instruction, check_rgb
 from deploy.planner import Decision, SceneSummary, rules_plan
 from deploy.safety import SafetyConfig, check_action
 from iga_jax.errors import SafetyRefusal
+from iga_jax.geometry import box_from_mask
 
 ACTION_FORMAT = "iga-action"
 ACTION_VERSION = 1
 COMPONENT_THRESHOLD = 0.5  # without detections, the target is the region >= this fraction of the peak
-# How a 3-D grasp is placed (`iga control --grasp-rule`, `iga eval sim --grasp-rule`):
-#   paper  the paper's rule: at the map's peak, jaws across the short side of the target's rotated
-#          box, z = h - grasp_z_offset_m, the gripper opened to its full stroke
-#   map    geometry.grasp_3d_map: the peak's local width on a height map, the opening it needs
-#          (refused above the stroke), both fingers' landing spots clear, z from the part's local top
-GRASP_RULES = ("map", "paper")
-DEFAULT_GRASP_RULE = "map"  # what `iga control` and `iga eval sim` use (measured better: docs/BENCHMARKS.md)
+
+
+class Perception(Protocol):
+    """What the controller asks of perception: deploy.runtime.Perception (the bundle's ONNX models)
+    and closedloop.methods' MapPerception (a given map, no model) implement it."""
+
+    def text_embedding(self, instruction: str) -> np.ndarray: ...
+
+    def pixels(self, rgb: np.ndarray) -> np.ndarray: ...
+
+    def vision_features(self, pixels: np.ndarray) -> np.ndarray: ...
+
+    def affordance(self, features: np.ndarray, text: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray: ...
+
+
+@dataclasses.dataclass(frozen=True)
+class ControlResult(Mapping[str, Any]):
+    """One control step: `record` is what action.json holds (and what reading the result by key reads);
+    `affordance` is the [H, W] map acted on, which action.json does not hold."""
+
+    record: dict[str, Any]
+    affordance: np.ndarray
+
+    def __getitem__(self, key: str) -> Any:
+        return self.record[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.record)
+
+    def __len__(self) -> int:
+        return len(self.record)
+
+
+def action_record(**fields: Any) -> dict[str, Any]:
+    """An action.json object: the format name and version, then `fields`."""
+    return {"format": ACTION_FORMAT, "version": ACTION_VERSION, **fields}
+
+
+def refusal_record(error: Exception, **fields: Any) -> dict[str, Any]:
+    """The action.json of a refused step: `refused`, the reason and the exit code, then `fields`."""
+    return action_record(refused=True, reason=str(error), exit_code=getattr(error, "exit_code", 3), action=None, **fields)
 
 
 class Timer:
@@ -83,7 +123,7 @@ def _scene_summary(objects: Sequence[SceneObject], image_size: tuple[int, int]) 
 
 
 def control(
-    perception: Any,
+    perception: Perception,
     rgb: np.ndarray,
     instruction: str,
     *,
@@ -93,7 +133,7 @@ def control(
     planner: Any = None,
     safety: SafetyConfig | None = None,
     grasp_rule: str = DEFAULT_GRASP_RULE,
-) -> dict[str, Any]:
+) -> ControlResult:
     """Run the whole perception-to-action path; see the module docstring."""
     if grasp_rule not in GRASP_RULES:
         from iga_jax.errors import ConfigError
@@ -138,7 +178,7 @@ def control(
         "source": "scene" if scene else "affordance",
         "index": index,
         "category": scene[index].category if index is not None else None,
-        "box": [float(x) for x in scene[index].box] if index is not None else _mask_box(mask),
+        "box": [float(x) for x in scene[index].box] if index is not None else [float(x) for x in box_from_mask(mask)],
         "chosen_by": how,
         "mask_area_px": int(mask.sum()),
         "peak_px": [u, v],
@@ -150,10 +190,8 @@ def control(
     end_hint = None
     if decision.primitive == "push":
         end_hint = decision.end_point
-        if decision.planner == "rules" or decision.fallback:
-            if decision.reason.startswith("direction"):
-                # Direction words are relative: re-anchor at the target's own affordance peak.
-                end_hint = (u + end_hint[0] - gu, v + end_hint[1] - gv)
+        if decision.end_relative:  # a direction word: re-anchor at the target's own affordance peak
+            end_hint = (u + end_hint[0] - gu, v + end_hint[1] - gv)
     if three_d:
         K, T = camera.intrinsics, camera.T_base_camera
         common = dict(radius=safety.depth_window_px, max_depth=safety.max_depth_m, min_valid=safety.min_valid_depth_pixels)
@@ -176,26 +214,19 @@ def control(
     timer.lap("safety")
     timings = dict(timer.ms)
     timings["total"] = round(sum(timings.values()), 3)
-    return {
-        "format": ACTION_FORMAT,
-        "version": ACTION_VERSION,
-        "mode": "3d" if three_d else "2d",
-        "instruction": instruction,
-        "action": action,
-        "target": target,
-        "planner": decision.to_dict(),
-        "grasp_rule": grasp_rule if three_d else "paper",
-        "fallback": bool(decision.fallback),
-        "image_size": [w, h],
-        "overlay": _overlay_geometry(action, box, (u, v), end_hint, camera if three_d else None),
-        "timings_ms": timings,
-        "_affordance": aff,  # for --overlay; removed before writing action.json
-    }
-
-
-def _mask_box(mask: np.ndarray) -> list[float]:
-    ys, xs = np.nonzero(mask)
-    return [float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)]
+    record = action_record(
+        mode="3d" if three_d else "2d",
+        instruction=instruction,
+        action=action,
+        target=target,
+        planner=decision.to_dict(),
+        grasp_rule=grasp_rule if three_d else "paper",
+        fallback=bool(decision.fallback),
+        image_size=[w, h],
+        overlay=_overlay_geometry(action, box, (u, v), end_hint, camera if three_d else None),
+        timings_ms=timings,
+    )
+    return ControlResult(record, aff)
 
 
 def _overlay_geometry(action, box, peak, end_hint, camera) -> dict[str, Any]:

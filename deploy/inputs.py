@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from deploy.geometry import Intrinsics
+from iga_jax import io
 from iga_jax.errors import CameraError, DepthError, ImageError, InstructionError
 
 MAX_INSTRUCTION_CHARS = 500  # far above any real command; longer text is a pasted log, not an instruction
@@ -128,14 +129,7 @@ def _matrix(value: Any, where: str) -> np.ndarray:
 
 def load_camera(path: str | Path) -> Camera:
     p = Path(path)
-    try:
-        raw = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise CameraError(f"camera file {p}: no such file") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise CameraError(f"camera file {p}: not valid JSON ({e})") from None
-    if not isinstance(raw, dict):
-        raise CameraError(f"camera file {p}: expected a JSON object")
+    raw = io.read_json(p, CameraError, name=f"camera file {p}", expect=dict)
     for key in ("width", "height", "fx", "fy", "cx", "cy"):
         v = raw.get(key)
         if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v) or v <= 0:
@@ -192,21 +186,22 @@ class SceneObject:
 
 
 def load_scene(path: str | Path, image_size: tuple[int, int]) -> list[SceneObject]:
-    """Detections from SCENE.json; a box without mask or polygon becomes a box mask."""
+    """Detections from SCENE.json (`parse_scene`); mask files are relative to its folder."""
     p = Path(path)
+    return parse_scene(io.read_json(p, ImageError, name=f"scene file {p}"), image_size, f"scene file {p}", p.parent)
+
+
+def parse_scene(raw: Any, image_size: tuple[int, int], source: str, mask_dir: Path | None = None) -> list[SceneObject]:
+    """Detections from a parsed scene document {"objects": [...]}; a box without mask or polygon becomes
+    a box mask. Without `mask_dir` (a request over HTTP) a mask file is refused: it would name a file
+    on the server."""
     w, h = image_size
-    try:
-        raw = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise ImageError(f"scene file {p}: no such file") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ImageError(f"scene file {p}: not valid JSON ({e})") from None
     objs = raw.get("objects") if isinstance(raw, dict) else None
     if not isinstance(objs, list):
-        raise ImageError(f"scene file {p}: expected {{'objects': [...]}}")
+        raise ImageError(f"{source}: expected {{'objects': [...]}}")
     out = []
     for i, o in enumerate(objs):
-        where = f"scene file {p}: objects[{i}]"
+        where = f"{source}: objects[{i}]"
         if not isinstance(o, dict) or not isinstance(o.get("category"), str):
             raise ImageError(f"{where}: expected an object with a 'category' string")
         box = o.get("box")
@@ -217,7 +212,9 @@ def load_scene(path: str | Path, image_size: tuple[int, int]) -> list[SceneObjec
             raise ImageError(f"{where}: box {box} is not inside the {w}x{h} image")
         mask = np.zeros((h, w), np.uint8)
         if "mask" in o:
-            mp = p.parent / str(o["mask"])
+            if mask_dir is None:
+                raise ImageError(f"{where}: mask: a mask file is not accepted here; give a polygon or a box")
+            mp = mask_dir / str(o["mask"])
             m = cv2.imread(str(mp), cv2.IMREAD_GRAYSCALE)
             if m is None:
                 raise ImageError(f"{where}: mask {mp} cannot be read")

@@ -1,4 +1,4 @@
-"""Augmentation (issue 5): rotations keep labels exact, restyles never change a labeled pixel,
+"""Augmentation: rotations keep labels exact, restyles never change a labeled pixel,
 paraphrases never reach the unseen split, provenance, determinism and resume after SIGKILL.
 Scenes are small PyBullet renders (160x120) so the whole file runs in well under a minute."""
 
@@ -23,8 +23,9 @@ from data.augment import paraphrase as para_lib  # noqa: E402
 from data.augment import rotate as rot  # noqa: E402
 from data.augment.pipeline import load_arrays  # noqa: E402
 from data.augment.restyle import style_from_prompt  # noqa: E402
-from data.dataset import Dataset, mask_axis, mask_boxes, validate  # noqa: E402
+from data.dataset import Dataset, mask_axis, mask_boxes  # noqa: E402
 from data.sim import grammar, synth  # noqa: E402
+from data.validate import validate  # noqa: E402
 from tests.conftest import ROOT, iga  # noqa: E402
 
 W, H = 160, 120
