@@ -399,15 +399,8 @@ def best_point(hm: HeightMap, rc: RegionCells) -> tuple[np.ndarray, float]:
     dt = cv2.distanceTransform(np.pad(fp, 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
     deep = dt >= 0.8 * float(dt.max())
     r, c = np.unravel_index(int(np.argmax(np.where(deep, rc.score + 1e-6, -1.0))), dt.shape)
-    rr, cc = np.nonzero(rc.top)
-    if rr.size == 0:
-        return hm.xy(r, c), float(hm.height[r, c])
-    dist = np.hypot(rr - r, cc - c) * hm.res
-    for radius in (0.01, 0.02, 0.03):
-        near = dist <= radius
-        if near.sum() >= 3:
-            return hm.xy(r, c), float(np.median(hm.height[rr[near], cc[near]]))
-    return hm.xy(r, c), float(hm.height[r, c])
+    xy = hm.xy(r, c)
+    return xy, local_top(hm, rc, xy)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -533,11 +526,24 @@ def occupancy_gradient(hm: HeightMap, z_tip: float, tol: float) -> np.ndarray:
     return np.stack([cv2.Sobel(blur, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(blur, cv2.CV_32F, 0, 1, ksize=3)])
 
 
-def antipodal(hm: HeightMap, fit: JawFit, grad: np.ndarray, cone_deg: float = GRASP_FRICTION_CONE_DEG) -> bool:
+GRASP_PAD_LINES_FRAC = 0.4  # antipodal() also checks the lines this fraction of the pad's width to either side
+
+
+def antipodal(hm: HeightMap, fit: JawFit, grad: np.ndarray, cone_deg: float = GRASP_FRICTION_CONE_DEG, *, occupied_thr: float | None = None,
+              pad_width_m: float = 0.0) -> bool:
     """Whether the part's outline at both ends of the jaws' run faces the pads: its inward normal
-    within `cone_deg` of the closing direction (the friction cone of the pads)."""
+    within `cone_deg` of the closing direction (the friction cone of the pads).
+
+    With `occupied_thr` (the fingertips' height plus the tolerance fit_jaws used) and the pads'
+    width, the part must also face the pads beside the jaw axis: on the lines GRASP_PAD_LINES_FRAC
+    of the width to either side, where the part reaches them, each end of the run may recede from
+    the centre line's by at most off x tan(cone) (plus a cell: the grid). A pad is a face, not a
+    point: across a box's corner the centre line meets the corner's tip, whose blurred normal is the
+    diagonal (it passes), but 8 mm beside it the edges are 8 mm back (45 deg): the squeeze turns
+    the box and slips. A bar or a round part recedes far less (a 3.5 cm radius: 0.9 mm at 8 mm)."""
     a = math.radians(fit.angle_deg)
     d = np.array([math.cos(a), math.sin(a)])
+    nrm = np.array([-d[1], d[0]])
     n = grad.shape[1]
     for side in (-1.0, 1.0):
         q = fit.centre_xy + side * d * fit.width_m / 2
@@ -547,6 +553,21 @@ def antipodal(hm: HeightMap, fit: JawFit, grad: np.ndarray, cone_deg: float = GR
         g = grad[:, r, c].astype(np.float64)
         norm = float(np.hypot(*g))
         if norm < 1e-6 or float(g @ (-side * d)) / norm < math.cos(math.radians(cone_deg)):
+            return False
+    if occupied_thr is None or pad_width_m <= 0:
+        return True
+    step = hm.res / 2
+    half = fit.width_m / 2 + 2 * hm.res
+    ts = np.arange(-half, half + step / 2, step)
+    off = GRASP_PAD_LINES_FRAC * pad_width_m
+    allowed = off * math.tan(math.radians(cone_deg)) + hm.res
+    for sgn in (-1.0, 1.0):
+        c = fit.centre_xy + nrm * sgn * off
+        ext = _run_extent(hm.sample(c[None, :] + ts[:, None] * d[None, :]), ts, occupied_thr)
+        if ext is None:
+            continue  # the part does not reach this side of the pad (a bar's end): nothing to slip on
+        lo, hi = float(ts[ext[0]]) - step / 2, float(ts[ext[1]]) + step / 2
+        if lo - (-fit.width_m / 2) > allowed or fit.width_m / 2 - hi > allowed:
             return False
     return True
 
@@ -577,6 +598,11 @@ def plan_map_grasp(hm: HeightMap, point_xy, part_top: float, gripper, *, z_offse
     of the part across the narrowest fit (the midpoint of its run along the perpendicular; on a
     round part, the centre, where every chord is a diameter). Only when that finds none either is
     the narrowest fit taken as it is."""
+    return _grasp_at(hm, point_xy, part_top, gripper, z_offset=z_offset, region_top=region_top, angles=angles)[0]
+
+
+def _grasp_at(hm: HeightMap, point_xy, part_top: float, gripper, *, z_offset: float, region_top: np.ndarray | None, angles: int) -> tuple[JawFit, bool]:
+    """plan_map_grasp's fit and whether it is antipodal (held); raises SafetyRefusal when none closes."""
     floor = hm.ground + 0.002
     offsets = [z_offset] + [o for o in GRASP_BITES_M if o < z_offset]
     first_fail = None
@@ -585,18 +611,20 @@ def plan_map_grasp(hm: HeightMap, point_xy, part_top: float, gripper, *, z_offse
         fits = [fit_jaws(hm, point_xy, z_tip, -90.0 + 180.0 * k / angles, gripper, part_top, region_top) for k in range(angles)]
         good = [f for f in fits if f.ok]
         if good:
-            grad = occupancy_gradient(hm, z_tip, _height_tol(part_top, z_tip))
-            held = [f for f in good if antipodal(hm, f, grad)]
+            tol = _height_tol(part_top, z_tip)
+            grad = occupancy_gradient(hm, z_tip, tol)
+            pads = dict(occupied_thr=z_tip + tol, pad_width_m=gripper.finger_width_m)
+            held = [f for f in good if antipodal(hm, f, grad, **pads)]
             if held:
-                return _narrowest(held, hm.res)
+                return _narrowest(held, hm.res), True
             first = _narrowest(good, hm.res)
             across = fit_jaws(hm, first.centre_xy, z_tip, first.angle_deg + 90.0, gripper, part_top)
             if across.width_m > 0 and float(np.linalg.norm(across.centre_xy - first.centre_xy)) > hm.res:
                 moved = [fit_jaws(hm, across.centre_xy, z_tip, -90.0 + 180.0 * k / angles, gripper, part_top, region_top) for k in range(angles)]
-                held = [f for f in moved if f.ok and antipodal(hm, f, grad)]
+                held = [f for f in moved if f.ok and antipodal(hm, f, grad, **pads)]
                 if held:
-                    return _narrowest(held, hm.res)
-            return first
+                    return _narrowest(held, hm.res), True
+            return first, False
         measured = [f for f in fits if f.width_m > 0]
         first_fail = first_fail or (min(measured, key=lambda f: f.width_m) if measured else fits[0])
         if z_tip <= floor:
@@ -604,6 +632,114 @@ def plan_map_grasp(hm: HeightMap, point_xy, part_top: float, gripper, *, z_offse
     assert first_fail is not None
     raise SafetyRefusal(f"no grasp that can close on the part: at its narrowest it is {first_fail.width_m * 100:.1f} cm wide ({first_fail.why}); "
                         f"the gripper's stroke is {gripper.stroke_m * 100:.1f} cm")
+
+
+GRASP_CANDIDATES = 8  # other points of the region tried when the best point has no antipodal grasp
+GRASP_CANDIDATE_SPACING_M = 0.01  # at least this far apart
+GRASP_CANDIDATE_ANGLES = 18  # jaw directions per candidate (10 deg apart: well inside the 25 deg friction cone)
+
+
+def candidate_points(hm: HeightMap, rc: RegionCells, first_xy, k: int = GRASP_CANDIDATES, spacing: float = GRASP_CANDIDATE_SPACING_M) -> list[np.ndarray]:
+    """Up to k points of the region's footprint besides `first_xy`: its cells ordered by affordance
+    (then by depth inside the footprint), each kept only when at least `spacing` from the points
+    already kept, so they spread over the region instead of crowding at its peak."""
+    fp = cv2.morphologyEx(rc.any.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    dt = cv2.distanceTransform(np.pad(fp, 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
+    rr, cc = np.nonzero(fp)
+    order = np.lexsort((-dt[rr, cc], -rc.score[rr, cc]))
+    kept = [np.asarray(first_xy, np.float64)]
+    out = []
+    for i in order:
+        xy = hm.xy(float(rr[i]), float(cc[i]))
+        if all(float(np.linalg.norm(xy - q)) >= spacing for q in kept):
+            kept.append(xy)
+            out.append(xy)
+            if len(out) >= k:
+                break
+    return out
+
+
+def local_top(hm: HeightMap, rc: RegionCells, xy) -> float:
+    """The part's local top at `xy`: the median height of the region's top cells within 1 cm (3 cm
+    when another part covers it), else the map's height there (best_point's rule)."""
+    r, c = (int(round(v)) for v in hm.cell(xy))
+    rr, cc = np.nonzero(rc.top)
+    if rr.size:
+        dist = np.hypot(rr - r, cc - c) * hm.res
+        for radius in (0.01, 0.02, 0.03):
+            near = dist <= radius
+            if near.sum() >= 3:
+                return float(np.median(hm.height[rr[near], cc[near]]))
+    n = hm.height.shape[0]
+    return float(hm.height[min(max(r, 0), n - 1), min(max(c, 0), n - 1)])
+
+
+GRASP_CLEARANCE_WANTED_M = 0.01  # pads closer than this to a surface that is not the part: other points are tried
+
+
+def pad_clearance(hm: HeightMap, fit: JawFit, part: np.ndarray, gripper, cap: float = 0.03) -> float:
+    """How far (metres, up to `cap`) the two pads, over what they sweep from the opening to the part
+    and where they land, stay from any surface that is not the part and stands above the fingertips.
+    A pad that passes 2 mm from a teapot's body beside its handle touches the body where the body
+    bulges out of the camera's sight; calibration errors of a few millimetres do the same."""
+    obstacle = (hm.height > fit.z_tip + 0.002) & ~part  # 2 mm: the table's own noise is no obstacle
+    if not obstacle.any():
+        return cap
+    dist = cv2.distanceTransform((~obstacle).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * hm.res
+    a = math.radians(fit.angle_deg)
+    d = np.array([math.cos(a), math.sin(a)])
+    n = np.array([-d[1], d[0]])
+    step = hm.res / 2
+    half_w = gripper.finger_width_m / 2
+    along = np.arange(fit.width_m / 2 + step / 2, fit.opening_m / 2 + gripper.finger_thickness_m + step / 2, step)
+    A, C = np.meshgrid(along, np.arange(-half_w, half_w + step / 2, step))
+    best = cap
+    for side in (-1.0, 1.0):
+        pts = fit.centre_xy[None, :] + side * A.reshape(-1, 1) * d[None, :] + C.reshape(-1, 1) * n[None, :]
+        j = np.clip(np.floor((pts[:, 0] - hm.x0) / hm.res).astype(int), 0, dist.shape[1] - 1)
+        i = np.clip(np.floor((pts[:, 1] - hm.y0) / hm.res).astype(int), 0, dist.shape[0] - 1)
+        best = min(best, float(dist[i, j].min()))
+    return best
+
+
+def plan_region_grasp(hm: HeightMap, rc: RegionCells, gripper, *, z_offset: float) -> tuple[JawFit, np.ndarray, float]:
+    """(fit, point, local top): plan_map_grasp at the region's best point; when that has no
+    antipodal grasp (it would squeeze the part out, or none closes at all), or its pads pass within
+    GRASP_CLEARANCE_WANTED_M of a surface that is not the part (`pad_clearance`), the same at up to
+    GRASP_CANDIDATES other points of the region (`candidate_points`): the first antipodal one in
+    their order with that clearance, else the antipodal one with the most. Only when none is
+    antipodal, the best point's own answer (its narrowest fit, or its refusal)."""
+    point, top = best_point(hm, rc)
+    part = cv2.dilate(rc.any.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0  # a pixel of the part's edge may fall one cell out
+    try:
+        fit, held = _grasp_at(hm, point, top, gripper, z_offset=z_offset, region_top=rc.top, angles=36)
+        refusal = None
+    except SafetyRefusal as e:
+        fit, held, refusal = None, False, e
+    best = None  # (clearance, fit, point, top) of the roomiest antipodal grasp so far
+    if held:
+        clear = pad_clearance(hm, fit, part, gripper)
+        if clear >= GRASP_CLEARANCE_WANTED_M:
+            return fit, point, top
+        best = (clear, fit, point, top)
+    for q in candidate_points(hm, rc, point):
+        q_top = local_top(hm, rc, q)
+        try:
+            f, ok = _grasp_at(hm, q, q_top, gripper, z_offset=z_offset, region_top=rc.top, angles=GRASP_CANDIDATE_ANGLES)
+        except SafetyRefusal:
+            continue
+        if not ok:
+            continue
+        clear = pad_clearance(hm, f, part, gripper)
+        if clear >= GRASP_CLEARANCE_WANTED_M:
+            return f, q, q_top
+        if best is None or clear > best[0] + hm.res / 2:
+            best = (clear, f, q, q_top)
+    if best is not None:
+        return best[1], best[2], best[3]
+    if refusal is not None:
+        raise refusal
+    return fit, point, top
 
 
 def grasp_3d_map(
@@ -627,8 +763,7 @@ def grasp_3d_map(
     hm = height_map(pts, p[:2])
     in_region = np.asarray(region, bool).reshape(-1)[flat]
     rc = region_cells(hm, pts, in_region, np.asarray(aff, np.float64).reshape(-1)[flat])
-    point, top = best_point(hm, rc)
-    fit = plan_map_grasp(hm, point, top, gripper, z_offset=z_offset, region_top=rc.top)
+    fit, point, top = plan_region_grasp(hm, rc, gripper, z_offset=z_offset)
     return {
         "primitive": "grasp",
         "frame": "base",
@@ -795,6 +930,29 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
     raise SafetyRefusal(f"the push's approach is blocked: {why} (lines through the centre at ({c[0]:.3f}, {c[1]:.3f}) and up to {100 * max(abs(o) for o in offsets):.0f} cm beside it)")
 
 
+PUSH_TURNS_DEG = (10.0, -10.0, 20.0, -20.0)  # when every line is blocked: the push turned by these, nearest first
+
+
+def plan_push_turning(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float, in_view=None, turns=PUSH_TURNS_DEG) -> dict:
+    """plan_push along the instructed direction; when its approach is blocked on every line, the
+    same turned by PUSH_TURNS_DEG (the object then moves along the turned line, still within the
+    30 deg an instruction like "push it left" allows, with 10 deg to spare for the object's own
+    drift). The plan records the turn (`turned_deg`); the first refusal is raised when none is clear."""
+    d = np.asarray(direction_xy, np.float64)[:2]
+    try:
+        return {**plan_push(hm, point_xy, d, gripper, length_m=length_m, in_view=in_view), "turned_deg": 0.0}
+    except SafetyRefusal as e:
+        first = e
+    for t in turns:
+        a = math.radians(t)
+        rot = np.array([d[0] * math.cos(a) - d[1] * math.sin(a), d[0] * math.sin(a) + d[1] * math.cos(a)])
+        try:
+            return {**plan_push(hm, point_xy, rot, gripper, length_m=length_m, in_view=in_view), "turned_deg": float(t)}
+        except SafetyRefusal:
+            continue
+    raise SafetyRefusal(f"{first} (also turned by {', '.join(f'{t:+.0f}' for t in turns)} deg)")
+
+
 def push_3d_planned(
     start: tuple[int, int],
     end_hint: tuple[float, float],
@@ -821,7 +979,7 @@ def push_3d_planned(
         m = PUSH_VIEW_MARGIN_PX
         return bool(m <= uv[0] < w - m and m <= uv[1] < h - m)
 
-    plan = plan_push(hm, p[:2], base["direction"][:2], gripper, length_m=length_m, in_view=in_view)
+    plan = plan_push_turning(hm, p[:2], base["direction"][:2], gripper, length_m=length_m, in_view=in_view)
     return {
         **base,
         "start": plan["approach"],
@@ -833,6 +991,7 @@ def push_3d_planned(
         "object_centre": plan["object_centre"],
         "edge_behind_centre_m": plan["edge_behind_centre_m"],
         "line_offset_m": plan["line_offset_m"],
+        "turned_deg": plan["turned_deg"],
         "object_found": plan["object_found"],
         "ground_height_m": plan["ground_height_m"],
     }

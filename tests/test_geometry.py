@@ -433,3 +433,98 @@ def test_push_height_from_what_the_fingers_meet_first():
     plan = geometry.plan_push(hm, (-0.04, 0.0), (1.0, 0.0), Gripper(), length_m=0.13)
     assert plan["contact"][0] == pytest.approx(-0.08, abs=RES)
     assert plan["contact"][2] == pytest.approx(0.005)
+
+
+# --- issue 13, third pass: pad faces, candidate points, turned pushes ------------------------------
+
+
+def test_antipodal_needs_the_whole_pad_face_not_a_corner():
+    # A 4 cm square 15 cm tall turned 45 deg (a diamond, corners at +-2.83 cm on the axes). Jaws
+    # along x through its centre meet the two corner tips: the blurred outline there faces the pads
+    # (its normal is the diagonal's, along x), so the centre line alone passes. On the lines 8 mm to
+    # either side (0.4 of the 2 cm pad) the edges are 8 mm back from the tips (45 deg), more than
+    # 8 x tan 25 + 2.5 (a cell) = 6.2 mm: refused. Jaws at 45 deg close on two faces: held.
+    hm = _hm(lambda X, Y: np.where(np.abs(X) + np.abs(Y) <= 0.02 * math.sqrt(2), 0.15, 0.0))
+    grad = geometry.occupancy_gradient(hm, 0.13, 0.004)
+    pads = dict(occupied_thr=0.134, pad_width_m=Gripper().finger_width_m)
+    corners = geometry.fit_jaws(hm, (0.0, 0.0), 0.13, 0.0, Gripper())
+    assert corners.ok and corners.width_m == pytest.approx(0.04 * math.sqrt(2), abs=1.5 * RES)
+    assert geometry.antipodal(hm, corners, grad)
+    assert not geometry.antipodal(hm, corners, grad, **pads)
+    faces = geometry.fit_jaws(hm, (0.0, 0.0), 0.13, 45.0, Gripper())
+    assert faces.ok and faces.width_m == pytest.approx(0.04, abs=1.5 * RES)
+    assert geometry.antipodal(hm, faces, grad, **pads)
+
+
+def test_region_grasp_moves_along_the_part_when_its_best_point_has_no_grasp():
+    # A handle bar 1.4 cm wide (|y| <= 7 mm), 8 cm tall, along x from 0.5 to 6 cm, its root against a
+    # body 9 cm tall at x <= 2 mm, |y| <= 3 cm; the affordance highest next to the body (score
+    # falling with x). The best point is the deepest cell nearest the body, x < 1.2 cm: across the
+    # bar the fingers (2 cm wide: x +- 1 cm, |y| in [1.1, 2.9] cm) would land on the body, along it the
+    # run goes through the body (wider than the stroke). The next candidates (>= 1 cm apart, by
+    # affordance) are tried until one has room and its pads stay 1 cm from the body
+    # (GRASP_CLEARANCE_WANTED_M): the fingers' edge (x - 1 cm) at least 1 cm beyond the body's
+    # last cell (x < 2.5 mm), the jaws across the bar, z = 8 - 2 cm.
+    def fill(X, Y):
+        bar = (X >= 0.005) & (X <= 0.06) & (np.abs(Y) <= 0.007)
+        body = (X <= 0.002) & (X >= -0.05) & (np.abs(Y) <= 0.03)
+        return np.where(body, 0.09, np.where(bar, 0.08, 0.0))
+
+    hm = _hm(fill)
+    n = hm.height.shape[0]
+    X = hm.x0 + (np.arange(n) + 0.5) * RES
+    bar = (hm.height == 0.08) & (X[None, :] >= 0.005)
+    rc = geometry.RegionCells(bar, bar, np.where(bar, 1.0 - X[None, :], 0.0))
+    point, _ = geometry.best_point(hm, rc)
+    assert point[0] < 0.012
+    with pytest.raises(SafetyRefusal, match="land on a surface 9.0 cm"):
+        geometry.plan_map_grasp(hm, point, 0.08, Gripper(), z_offset=0.02, region_top=bar)
+    fit, q, top = geometry.plan_region_grasp(hm, rc, Gripper(), z_offset=0.02)
+    assert top == pytest.approx(0.08) and fit.z_tip == pytest.approx(0.06)
+    assert abs(fit.angle_deg) == pytest.approx(90.0, abs=10.0)
+    assert fit.centre_xy[0] - Gripper().finger_width_m / 2 >= 0.0025 + geometry.GRASP_CLEARANCE_WANTED_M - RES
+    assert geometry.pad_clearance(hm, fit, bar, Gripper()) >= geometry.GRASP_CLEARANCE_WANTED_M
+    assert float(np.linalg.norm(q - point)) >= geometry.GRASP_CANDIDATE_SPACING_M - 1e-9
+
+
+def test_pad_clearance_is_the_distance_from_the_pads_to_what_is_not_the_part():
+    # The 1.4 cm bar along x (|y| <= 7 mm, 8 cm tall), a 10 cm wall at x <= edge; jaws across the bar
+    # at x = 3 cm: each pad spans x in [2, 4] cm. By hand, on the 2.5 mm grid: the pads' nearest cell
+    # is centred at x = 2.125 cm, the wall's last at edge - 1.25 mm: the clearance is their distance.
+    for edge, want in ((0.0, 0.0225), (0.015, 0.0075)):
+        hm = _hm(lambda X, Y, e=edge: np.where(X <= e, 0.10, np.where((np.abs(Y) <= 0.007) & (X > e) & (X <= 0.06), 0.08, 0.0)))
+        bar = hm.height == 0.08
+        fit = geometry.fit_jaws(hm, (0.03, 0.0), 0.06, 90.0, Gripper(), 0.08)
+        assert fit.ok
+        assert geometry.pad_clearance(hm, fit, bar, Gripper()) == pytest.approx(want, abs=1e-6)
+    # Nothing but the part above the fingertips: the cap.
+    hm = _hm(lambda X, Y: np.where((np.abs(Y) <= 0.007) & (np.abs(X) <= 0.06), 0.08, 0.0))
+    fit = geometry.fit_jaws(hm, (0.03, 0.0), 0.06, 90.0, Gripper(), 0.08)
+    assert geometry.pad_clearance(hm, fit, hm.height == 0.08, Gripper()) == 0.03
+
+
+def test_push_blocked_on_every_line_is_turned_within_the_instruction():
+    # The 6 cm cylinder 8 cm high at (5, 2) cm pushed along +x, a 10 cm wall behind it at x <= 1.2 cm,
+    # y in [0, 5] cm. Straight, the lines 0, +-1 and +-2 cm aside (a narrow object: within 2 cm) put
+    # the closed fingers (1.2 cm either side of the line) over y in [-1.2, 5.2] cm, on the wall all
+    # along the approach search: refused. Turned by +-10 deg still on the wall; turned by +20 deg
+    # with the line 1 cm to its right, the approach is at y < 0, the fingers' footprint clear of it.
+    def fill(X, Y):
+        cyl = np.hypot(X - 0.05, Y - 0.02) <= 0.03
+        wall = (X >= -0.10) & (X <= 0.012) & (Y >= 0.0) & (Y <= 0.05)
+        return np.where(wall, 0.10, np.where(cyl, 0.08, 0.0))
+
+    hm = _hm(fill)
+    with pytest.raises(SafetyRefusal, match="blocked"):
+        geometry.plan_push(hm, (0.05, 0.02), (1.0, 0.0), Gripper(), length_m=0.13)
+    plan = geometry.plan_push_turning(hm, (0.05, 0.02), (1.0, 0.0), Gripper(), length_m=0.13)
+    assert plan["turned_deg"] == 20.0 and plan["line_offset_m"] == pytest.approx(-0.01)
+    t = math.radians(20.0)
+    assert plan["direction"][:2] == pytest.approx([math.cos(t), math.sin(t)], abs=1e-9)
+    # The footprint's far corner across the push: approach y + 1.2 cm x cos 20 + 1 cm x sin 20 < 0.
+    assert plan["approach"][1] + Gripper().finger_thickness_m * math.cos(t) + Gripper().finger_width_m / 2 * math.sin(t) < 0.0
+    # The contact is the cylinder's back edge on that line (3 cm from its axis, within a cell).
+    assert math.hypot(plan["contact"][0] - 0.05, plan["contact"][1] - 0.02) == pytest.approx(0.03, abs=RES)
+    # Beyond the turns an instruction allows, the push stays refused.
+    with pytest.raises(SafetyRefusal, match="turned by"):
+        geometry.plan_push_turning(hm, (0.05, 0.02), (1.0, 0.0), Gripper(), length_m=0.13, turns=(10.0, -10.0))
