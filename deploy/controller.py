@@ -148,12 +148,15 @@ def control(
     timer.lap("target")
 
     end_hint = None
+    end_is_place = False  # the end pixel is a place in the scene (a goal object, an LLM's point), not a direction
     if decision.primitive == "push":
         end_hint = decision.end_point
+        end_is_place = True
         if decision.planner == "rules" or decision.fallback:
             if decision.reason.startswith("direction"):
                 # Direction words are relative: re-anchor at the target's own affordance peak.
                 end_hint = (u + end_hint[0] - gu, v + end_hint[1] - gv)
+                end_is_place = False
     if three_d:
         K, T = camera.intrinsics, camera.T_base_camera
         common = dict(radius=safety.depth_window_px, max_depth=safety.max_depth_m, min_valid=safety.min_valid_depth_pixels)
@@ -164,7 +167,7 @@ def control(
             # The paper sets no opening: the gripper opens fully, as it did on the paper's robot.
             action.update(rule="paper", opening_m=safety.gripper.stroke_m)
         else:
-            action = geometry.push_3d_planned((u, v), end_hint, depth, K, T, safety.gripper, length_m=safety.push_length_m, **common)
+            action = geometry.push_3d_planned((u, v), end_hint, depth, K, T, safety.gripper, length_m=safety.push_length_m, end_is_place=end_is_place, **common)
     else:
         if decision.primitive == "grasp":
             action = geometry.grasp_2d(box, (u, v), safety.pixels_per_metre)

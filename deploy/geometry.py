@@ -219,15 +219,28 @@ def push_3d(
     min_valid: int,
     z_offset: float,
     length_m: float,
+    end_is_place: bool = False,
 ) -> dict:
     """A straight, horizontal push in the base frame, `length_m` long, toward the planner's end point.
 
-    The end pixel is taken at the start's depth, so only its direction matters: the push
-    keeps the tip at one height (parallel to the table) whatever surface the end pixel shows.
+    Only the end point's direction matters: the push keeps the tip at one height (parallel to the
+    table). A synthetic end pixel (a direction word: the start moved across the image) is taken at
+    the start's depth. With `end_is_place` (the end pixel is a place in the scene: the goal
+    object's box centre, an LLM's end point) it is taken at the depth the camera measures there:
+    the same pixel at the start's depth is another point on its ray, and with an oblique camera the
+    direction to it can be 30-55 deg off the direction to the goal (measured on the evaluation
+    scenes). Without enough depth there, the start's depth is used.
     """
     u, v = start
     s, d, n = supported_point(depth_m, K, T_base_camera, start, "push start", radius=radius, max_depth=max_depth, min_valid=min_valid)
-    e_ray = to_base(T_base_camera, deproject(K, end_hint[0], end_hint[1], d))
+    d_end = d
+    if end_is_place:
+        h, w = np.asarray(depth_m).shape
+        ue, ve = int(round(end_hint[0])), int(round(end_hint[1]))
+        if 0 <= ue < w and 0 <= ve < h:
+            de, ne = robust_depth(depth_m, ue, ve, radius, max_depth)
+            d_end = de if ne >= min_valid else d
+    e_ray = to_base(T_base_camera, deproject(K, end_hint[0], end_hint[1], d_end))
     delta = e_ray - s
     delta[2] = 0.0
     direction = unit(delta)
@@ -965,10 +978,12 @@ def push_3d_planned(
     max_depth: float,
     min_valid: int,
     length_m: float,
+    end_is_place: bool = False,
 ) -> dict:
     """The push as the robot executes it: `push_3d`'s direction from the affordance point, then
-    `plan_push` (approach behind the object, contact, the line through its centre)."""
-    base = push_3d(start, end_hint, depth_m, K, T_base_camera, radius=radius, max_depth=max_depth, min_valid=min_valid, z_offset=0.0, length_m=length_m)
+    `plan_push_turning` (approach behind the object, contact, the line through its centre)."""
+    base = push_3d(start, end_hint, depth_m, K, T_base_camera, radius=radius, max_depth=max_depth, min_valid=min_valid, z_offset=0.0, length_m=length_m,
+                   end_is_place=end_is_place)
     p = np.asarray(base["start"], np.float64)
     pts, _ = base_points(depth_m, K, T_base_camera, max_depth, around=(p, HEIGHT_MAP_HALF_M))
     hm = height_map(pts, p[:2])

@@ -528,3 +528,35 @@ def test_push_blocked_on_every_line_is_turned_within_the_instruction():
     # Beyond the turns an instruction allows, the push stays refused.
     with pytest.raises(SafetyRefusal, match="turned by"):
         geometry.plan_push_turning(hm, (0.05, 0.02), (1.0, 0.0), Gripper(), length_m=0.13, turns=(10.0, -10.0))
+
+
+def _table_view():
+    """A camera at (0, 0, 0.6) m looking at (0.6, 0, 0) on a flat table z = 0: K, T, the depth image."""
+    K = geometry.Intrinsics(640, 480, fx=600.0, fy=600.0, cx=320.0, cy=240.0)
+    f = np.array([0.6, 0.0, -0.6]) / math.hypot(0.6, 0.6)
+    right = np.array([0.0, -1.0, 0.0])
+    down = np.cross(f, right)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([right, down, f], 1)
+    T[:3, 3] = [0.0, 0.0, 0.6]
+    uu, vv = np.meshgrid(np.arange(640.0), np.arange(480.0))
+    rays_z = T[2, 0] * (uu - K.cx) / K.fx + T[2, 1] * (vv - K.cy) / K.fy + T[2, 2]
+    depth = np.where(rays_z < 0, -0.6 / np.minimum(rays_z, -1e-9), 0.0).astype(np.float32)
+    return K, T, depth
+
+
+def test_push_toward_a_place_aims_at_it_in_3d_not_at_the_start_depth():
+    # On the table, the push starts at A = (0.5, 0, 0) toward the place B = (0.7, 0.1, 0) (a goal
+    # object's box centre). By hand the direction is (0.2, 0.1) / |(0.2, 0.1)| = (0.894, 0.447).
+    # B's pixel taken at A's depth is another point of B's ray, nearer the camera: a different
+    # direction (the old behaviour, still right for a direction word's synthetic end pixel).
+    K, T, depth = _table_view()
+    a = geometry.project(K, T, [0.5, 0.0, 0.0])
+    b = geometry.project(K, T, [0.7, 0.1, 0.0])
+    kw = dict(radius=1, max_depth=3.0, min_valid=5, z_offset=0.0, length_m=0.13)
+    start = (int(round(a[0])), int(round(a[1])))
+    place = geometry.push_3d(start, tuple(b), depth, K, T, end_is_place=True, **kw)
+    assert place["direction"][:2] == pytest.approx([0.2 / math.hypot(0.2, 0.1), 0.1 / math.hypot(0.2, 0.1)], abs=0.01)
+    ray = geometry.push_3d(start, tuple(b), depth, K, T, **kw)
+    off = math.degrees(math.acos(float(np.clip(np.dot(ray["direction"][:2], place["direction"][:2]), -1, 1))))
+    assert off > 5.0
