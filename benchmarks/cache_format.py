@@ -42,7 +42,7 @@ def main() -> None:
 
     from data.loader import train_dataset
     from data.synth_cache import build_synthetic_cache
-    from iga_jax.features import FeatureCache
+    from iga_jax.cache import FeatureCache
 
     cfg = config_lib.get_config(args.config, [f"data.synth_train={args.samples}", "data.synth_val=32"])
     m = cfg.model

@@ -105,7 +105,7 @@ def bench_loader_vs_train(cache_dir: Path, steps: int = 5) -> dict:
 
     from data.loader import train_dataset
     from iga_jax import config
-    from iga_jax.features import FeatureCache
+    from iga_jax.cache import FeatureCache
     from train.trainer import make_optimizer, train_step
 
     cfg = config.get_config("b32", ["model.text_dim=384"])  # the cache holds MiniLM embeddings
@@ -157,7 +157,7 @@ def main() -> None:
         for size in (768, 384):
             results["sizes"].append(bench_size(size, images, data, tmp / "caches", args.repeats, args.threads, args.batch))
             print(json.dumps(results["sizes"][-1]), file=sys.stderr)
-        from iga_jax.features import FeatureCache
+        from iga_jax.cache import FeatureCache
 
         info = FeatureCache(tmp / "caches" / "768-0").info()
         results["bytes_per_sample_768"] = int(info["bytes_per_sample"])

@@ -74,7 +74,7 @@ def _val_metrics(model, cache, batch: int, vision_dtype=None) -> tuple[dict, np.
 
 def accuracy(steps: int) -> dict[str, dict]:
     from data.synth_cache import build_synthetic_cache
-    from iga_jax.features import FeatureCache
+    from iga_jax.cache import FeatureCache
     from train.evaluate import load_run
     from train.trainer import train
 
@@ -104,7 +104,7 @@ def accuracy(steps: int) -> dict[str, dict]:
 
 
 def roundtrip(cache_dir: str, n: int = 64) -> dict[str, float]:
-    from iga_jax.features import FeatureCache
+    from iga_jax.cache import FeatureCache
 
     cache = FeatureCache(cache_dir)
     v = np.stack([cache[i]["vision"] for i in range(min(n, len(cache)))]).astype(np.float32)

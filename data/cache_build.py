@@ -42,8 +42,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from iga_jax.cache import SPLITS, TAGS, UNKNOWN, CacheWriter, FeatureCache, Shapes, fingerprint_diff
 from iga_jax.errors import CacheError, InputError
-from iga_jax.features import SPLITS, TAGS, UNKNOWN, CacheWriter, FeatureCache, Shapes
 from iga_jax.preprocess import check_rgb
 
 RECORDS_FILE = "records.jsonl"
@@ -312,6 +312,7 @@ def build_cache(
                         added += 1
                         if kill_after and added == kill_after:
                             os.kill(os.getpid(), signal.SIGKILL)
+                    writer.end_image()  # a full shard is committed before the next image is touched
                 if bar is not None:
                     bar.update(len(chunk))
         if bar is not None:
@@ -336,11 +337,9 @@ def merge_caches(parts: Sequence[str | os.PathLike], out: str | os.PathLike, *, 
         c.verify()  # a corrupt part must not spread into the merged cache
         for role in ("vision", "text"):
             if c.encoders.get(role) != first.encoders.get(role):
-                from iga_jax.features import _fingerprint_diff
-
                 raise CacheError(
                     f"merge: {c.root}: the {role} encoder fingerprint differs from {first.root}'s "
-                    f"({_fingerprint_diff(first.encoders.get(role) or {}, c.encoders.get(role) or {})})"
+                    f"({fingerprint_diff(first.encoders.get(role) or {}, c.encoders.get(role) or {})})"
                 )
         if c.shapes != first.shapes:
             raise CacheError(f"merge: {c.root}: shapes {c.shapes} differ from {first.root}'s {first.shapes}")
@@ -360,16 +359,8 @@ def merge_caches(parts: Sequence[str | os.PathLike], out: str | os.PathLike, *, 
         meta = {"merged_from": [{"path": str(c.root), "samples": c.count, "meta": c.manifest.get("meta", {})} for c in caches]}
         with CacheWriter(tmp, encoders=first.encoders, shapes=first.shapes, shard_size=size, meta=meta) as w:
             for c in caches:
-                texts, table = c.instructions, c.text_table
-                sids, iids, splits = c.meta("sample_id"), c.meta("image_id"), c.meta("split")
-                objs, instrs = c.meta("object_split"), c.meta("instruction_split")
-                for g in range(c.count):
-                    shard, row = c._index[g]
-                    s = c[g]
-                    ti = int(c._array(shard, "text_index")[row])
-                    w.add(vision=s["vision"], instruction=texts[ti], text_embedding=table[ti], target=s["target"],
-                          region=s["region"], sample_id=str(sids[g]), image_id=str(iids[g]), split=str(splits[g]),
-                          object_split=str(objs[g]), instruction_split=str(instrs[g]))
+                for sample in c.iter_samples():
+                    w.add(**sample)
                     if bar is not None:
                         bar.update(1)
         if out.exists():

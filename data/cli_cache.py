@@ -1,4 +1,4 @@
-"""iga cache build | merge | synth | verify | info"""
+"""iga cache build | merge | migrate | synth | verify | info"""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from iga_jax.errors import CacheError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    sub = p.add_subparsers(dest="action", required=True, metavar="{build,merge,synth,verify,info}")
+    sub = p.add_subparsers(dest="action", required=True, metavar="{build,merge,migrate,synth,verify,info}")
     b = sub.add_parser("build", help="run the frozen encoders over a dataset into a cache (resumable, shardable)",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     b.add_argument("--data", required=True, help="dataset: a directory with records.jsonl, or the .jsonl file (see data/cache_build.py)")
@@ -31,6 +31,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     mg.add_argument("--out", required=True, help="the merged cache directory (must not exist)")
     mg.add_argument("parts", nargs="+", help="input cache directories")
     mg.add_argument("--shard-size", type=int, default=None, help="samples per shard of the merged cache (default: the inputs' largest)")
+    mi = sub.add_parser("migrate", help="convert a format v1 cache (features once per task) into a new v2 cache (once per image)")
+    mi.add_argument("dir", help="the v1 cache directory (read only)")
+    mi.add_argument("--out", required=True, help="the new v2 cache directory (must not exist)")
+    mi.add_argument("--shard-size", type=int, default=None, help="samples per shard of the new cache (default: the old cache's largest shard)")
     s = sub.add_parser("synth", help="write a synthetic cache in a config's shapes (tests, demo)")
     s.add_argument("--config", required=True, help=f"config whose model shapes to use: {', '.join(config_lib.names())}")
     s.add_argument("--out", required=True, help="output cache directory (must not exist, unless --overwrite)")
@@ -51,7 +55,7 @@ def parse(p: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespace:
 def _build(args: argparse.Namespace) -> int:
     from data.cache_build import build_cache, check_files, in_shard, parse_shard, read_records
     from iga_jax import encoders
-    from iga_jax.features import FeatureCache
+    from iga_jax.cache import FeatureCache
 
     cfg = config_lib.get_config(args.config, args.overrides)
     e = cfg.encoders
@@ -83,7 +87,7 @@ def _build(args: argparse.Namespace) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from iga_jax.features import FeatureCache
+    from iga_jax.cache import FeatureCache
 
     if args.action == "build":
         return _build(args)
@@ -94,6 +98,15 @@ def run(args: argparse.Namespace) -> int:
 
         info = merge_caches(args.parts, args.out, shard_size=args.shard_size)
         print(f"merged {len(args.parts)} caches into {args.out}: {info['samples']} samples {info['splits']}")
+        return 0
+    if args.action == "migrate":
+        if args.overrides:
+            raise CacheError(f"migrate takes no config overrides, found {' '.join(args.overrides)}")
+        from iga_jax.cache.migrate import migrate
+
+        info = migrate(args.dir, args.out, shard_size=args.shard_size)
+        print(f"migrated {args.dir} to {args.out} (v2): {info['samples']} samples on {info['images']} feature rows, "
+              f"{info['bytes'] / 1e6:.1f} MB")
         return 0
     if args.action == "synth":
         cfg = config_lib.get_config(args.config, args.overrides)
@@ -121,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(info, indent=2))
         return 0
     print(f"{info['path']}  ({info['format']})")
-    print(f"  samples: {info['samples']}  splits: {info['splits']}  shards: {info['shards']}  instructions: {info['instructions']}")
+    print(f"  samples: {info['samples']}  images: {info['images']}  splits: {info['splits']}  shards: {info['shards']}  instructions: {info['instructions']}")
     print(f"  seen/unseen groups: {info['groups']}")
     print(f"  shapes: vision {info['shapes']['vision']}  text {info['shapes']['text']}  map {info['shapes']['map']}")
     print(f"  bytes: {info['bytes'] / 1e6:.1f} MB  ({info['bytes_per_sample'] / 1e3:.1f} kB per sample)")

@@ -7,6 +7,14 @@ processes sees exactly the global batches of a run on one (tests/test_scaling.py
 iterator's `get_state()` goes into every checkpoint, so a resumed run continues with the exact
 next batch (tests/test_resume.py).
 
+Memory: a MapDataset iterated as is gets grain's default ReadOptions, 16 threads and a
+500-element prefetch buffer; at batch 16 of 24x24x432 features that was 500 fp32 batches
+(~7 GB) read ahead, and the evaluation set read whole. Both pipelines here read ahead
+`PREFETCH` batches on `THREADS` threads instead, so memory is a few batches whatever the cache
+size; the features themselves stay in the page cache (memmap). docs/BENCHMARKS.md has the RSS.
+The iterator state (`{"next_index": n}`) does not depend on these options, so checkpoints of
+older runs resume unchanged.
+
 Loading runs in-process: on 2 cores, worker processes were slower than the main thread, and
 the loader is already far faster than a train step (docs/BENCHMARKS.md).
 """
@@ -18,8 +26,36 @@ from typing import Any
 import grain
 import numpy as np
 
+from iga_jax.cache import FeatureCache
 from iga_jax.errors import CacheError
-from iga_jax.features import CacheSource, FeatureCache
+
+THREADS = 1  # one reader thread overlaps I/O with the train step; more only contend for the 2 cores
+PREFETCH = 2  # batches read ahead
+READ_OPTIONS = grain.ReadOptions(num_threads=THREADS, prefetch_buffer_size=PREFETCH)
+
+
+class CacheSource:
+    """The samples of one split, by position in the split (repr-stable for grain's iterator state)."""
+
+    def __init__(self, cache: FeatureCache, split: str):
+        self.cache = cache
+        self.split = split
+        self._idx = cache.indices(split)
+        if len(self._idx) == 0:
+            raise CacheError(f"{cache.root}: split {split!r} is empty (splits: {cache.manifest.get('splits')})")
+
+    def __len__(self) -> int:
+        return len(self._idx)
+
+    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+        return self.cache[self._idx[i]]
+
+    def take(self, positions: np.ndarray) -> dict[str, np.ndarray]:
+        """The samples at `positions` of the split, stacked (one read per shard and field)."""
+        return self.cache.take(self._idx[np.asarray(positions, np.int64)])
+
+    def __repr__(self) -> str:
+        return f"CacheSource({str(self.cache.root)!r}, {self.split!r}, n={len(self)})"
 
 
 def to_float32(batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -32,20 +68,14 @@ def to_float32(batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     }
 
 
-def gather(source: CacheSource, indices: np.ndarray) -> dict[str, np.ndarray]:
-    """Read the samples at `indices` and stack them into a batch."""
-    samples = [source[int(i)] for i in indices]
-    return {k: np.stack([s[k] for s in samples]) for k in samples[0]}
-
-
 class _Gather:
-    """The per-process slice of a global batch of indices, read from the cache (repr-stable for grain)."""
+    """The per-process slice [lo, hi) of a batch of split positions, read from the cache (repr-stable for grain)."""
 
-    def __init__(self, source: CacheSource, lo: int, hi: int):
+    def __init__(self, source: CacheSource, lo: int | None = None, hi: int | None = None):
         self.source, self.lo, self.hi = source, lo, hi
 
-    def __call__(self, indices: np.ndarray) -> dict[str, np.ndarray]:
-        return to_float32(gather(self.source, indices[self.lo : self.hi]))
+    def __call__(self, positions: np.ndarray) -> dict[str, np.ndarray]:
+        return to_float32(self.source.take(np.asarray(positions)[self.lo : self.hi]))
 
     def __repr__(self) -> str:
         return f"_Gather({self.source!r}, {self.lo}, {self.hi})"
@@ -58,7 +88,7 @@ def train_dataset(
     seed: int,
     process_index: int = 0,
     process_count: int = 1,
-) -> grain.MapDataset:
+) -> grain.IterDataset:
     """Global batches of `batch_size`, reshuffled every epoch; this process's slice of each."""
     source = CacheSource(cache, split)
     if len(source) < batch_size:
@@ -73,10 +103,16 @@ def train_dataset(
         .repeat(None)
         .batch(batch_size, drop_remainder=True)
         .map(_Gather(source, process_index * local, (process_index + 1) * local))
+        .to_iter_dataset(READ_OPTIONS)
     )
 
 
 def eval_batches(cache: FeatureCache, split: str, batch_size: int) -> Any:
     """Every sample of `split` once, in cache order, in batches (the last one may be smaller)."""
     source = CacheSource(cache, split)
-    return grain.MapDataset.source(source).batch(batch_size, drop_remainder=False).map(to_float32)
+    return (
+        grain.MapDataset.range(len(source))
+        .batch(batch_size, drop_remainder=False)
+        .map(_Gather(source))
+        .to_iter_dataset(READ_OPTIONS)
+    )

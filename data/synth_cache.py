@@ -22,8 +22,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from iga_jax.cache import CacheWriter, Shapes, fingerprint
 from iga_jax.config import Config
-from iga_jax.features import CacheWriter, Shapes, fingerprint
 
 VARIANTS_TRAIN = 3  # paraphrase variants seen in train; val also uses one more, unseen variant
 _PART_NAMES = ("handle", "body", "spout", "lid")

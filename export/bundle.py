@@ -27,8 +27,8 @@ import numpy as np
 from iga_jax import bundle as bundle_fmt
 from iga_jax import config as config_lib
 from iga_jax import io
+from iga_jax.cache import fingerprint
 from iga_jax.errors import BundleError, ExportError, RunDirError
-from iga_jax.features import fingerprint
 
 
 def _spec(ref: str | None, kind: str) -> str | None:
@@ -111,7 +111,7 @@ def read_instructions(path: str) -> list[str]:
 
 
 def _read_table(cache_path: Path) -> tuple[list[str], np.ndarray]:
-    from iga_jax.features import FeatureCache
+    from iga_jax.cache import FeatureCache
 
     cache = FeatureCache(cache_path)
     return list(cache.instructions), np.asarray(cache.text_table, np.float32)

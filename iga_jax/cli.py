@@ -18,7 +18,7 @@ from iga_jax.errors import ConfigError, IgaError
 COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("train.cli", "train the decoder on a feature cache"),
     "eval": ("train.cli_eval", "evaluate a run on a feature cache (RUN/eval.json; per seen/unseen group into --report DIR), or `eval sim`: closed loop in simulation"),
-    "cache": ("data.cli_cache", "feature caches: build | merge | synth | verify | info"),
+    "cache": ("data.cli_cache", "feature caches: build | merge | migrate | synth | verify | info"),
     "data": ("data.cli", "datasets: validate | import | synth | show | augment"),
     "export": ("export.cli", "export a run as an ONNX bundle for the robot (decoder, vision, text, model card)"),
     "control": ("deploy.cli", "run the onnxruntime controller: image + instruction -> grasp or push action.json"),

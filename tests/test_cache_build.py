@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from iga_jax.features import FeatureCache
+from iga_jax.cache import FeatureCache
 from tests.conftest import iga
 
 # The tiny decoder config with MiniLM's width: 8x8x32 features, 384-d text, 16x16 maps.
@@ -90,7 +90,7 @@ def _one_line_error(r):
 
 def test_build_contents(built, dataset, env, encs):
     from data.cache_build import load_rgb, read_records
-    from iga_jax.features import FeatureCache
+    from iga_jax.cache import FeatureCache
 
     c = FeatureCache(built)
     assert c.verify()["samples"] == 12
@@ -128,17 +128,18 @@ def test_rerun_skips_everything(built, dataset, encs, tmp_path):
 
 
 def test_sigkill_mid_build_then_rerun(dataset, env, tmp_path):
-    from iga_jax.features import FeatureCache
+    from iga_jax.cache import FeatureCache
 
     out = tmp_path / "killed"
     args = ("cache", "build", *TINY, "--data", str(dataset), "--out", str(out), "--batch", "2", "data.shard_size=3")
     r = iga(*args, env={**env, "IGA_FAULT_KILL_AFTER_SAMPLES": "7"})
     assert r.returncode == -9, (r.returncode, r.stderr)  # SIGKILL: no cleanup ran
     partial = FeatureCache(out)
-    assert partial.count == 6 and partial.verify()["samples"] == 6  # two whole shards; the 7th sample died pending
+    # One whole shard: shards close at image boundaries (images 0-1, 4 samples); samples 5-7 died pending.
+    assert partial.count == 4 and partial.verify()["samples"] == 4 and partial.images == 2
     r = iga(*args, env=env)
     assert r.returncode == 0, r.stderr
-    assert "added 6 samples" in r.stdout
+    assert "added 8 samples" in r.stdout
     assert iga("cache", "verify", str(out), env=env).returncode == 0
     c = FeatureCache(out)
     ids = c.sample_ids()
@@ -149,7 +150,7 @@ def test_sigkill_mid_build_then_rerun(dataset, env, tmp_path):
 
 
 def test_shards_and_merge(built, dataset, encs, env, tmp_path):
-    from iga_jax.features import FeatureCache
+    from iga_jax.cache import FeatureCache
 
     parts = []
     for i in range(2):
@@ -229,8 +230,8 @@ def test_resume_refuses_other_encoders(built, dataset, env, encs, tmp_path):
 
 def test_bad_records_and_specs(dataset, encs, env, tmp_path):
     from data.cache_build import read_records
+    from iga_jax.cache import FeatureCache
     from iga_jax.errors import InputError
-    from iga_jax.features import FeatureCache
 
     ds = tmp_path / "ds"
     shutil.copytree(dataset, ds)

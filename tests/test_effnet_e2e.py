@@ -18,7 +18,7 @@ pytestmark = pytest.mark.slow
 
 
 def test_cache_run_and_card_follow_the_encoder(effnet_built):
-    from iga_jax.features import FeatureCache
+    from iga_jax.cache import FeatureCache
 
     cache = FeatureCache(effnet_built["cache"])
     fp = cache.encoders["vision"]
@@ -40,7 +40,7 @@ def test_robot_pixels_and_features_equal_the_caches(effnet_built, monkeypatch):
     from data.cache_build import load_rgb
     from deploy.runtime import Perception
     from iga_jax import encoders
-    from iga_jax.features import FeatureCache
+    from iga_jax.cache import FeatureCache
 
     monkeypatch.setenv("IGA_HOME", str(effnet_built["run"].parent / "home"))
     p = Perception(effnet_built["bundle"])
@@ -82,7 +82,7 @@ def test_a_given_width_that_disagrees_with_the_cache_is_refused(effnet_built, tm
 
 
 def test_eval_refuses_a_cache_of_another_encoder_with_the_same_shapes(effnet_built, tmp_path):
-    from iga_jax.features import CacheWriter, FeatureCache
+    from iga_jax.cache import CacheWriter, FeatureCache
 
     src = FeatureCache(effnet_built["cache"])
     other_fp = {**src.encoders["vision"], "name": "effnet-lite0-other", "weights_sha256": "ab" * 32}

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from iga_jax.features import CacheWriter, FeatureCache
+from iga_jax.cache import CacheWriter, FeatureCache
 from tests.conftest import iga
 
 # How the val images of the tiny synthetic cache are tagged (image k, by k % 4): both samples in
@@ -34,15 +34,13 @@ def tagged_cache(tmp_path_factory, tiny_cache) -> Path:
     images = sorted(set(src.meta("image_id")[idx].tolist()))
     seen_in_image: dict[str, int] = {}
     with CacheWriter(out, encoders=src.encoders, shapes=src.shapes, shard_size=48) as w:
-        for g in idx:
-            img = str(src.meta("image_id")[g])
+        for s in src.iter_samples():
+            if s["split"] != "val":
+                continue
+            img = s["image_id"]
             j = seen_in_image.get(img, 0)
             seen_in_image[img] = j + 1
-            shard, row = src._index[g]
-            ti = int(src._array(shard, "text_index")[row])
-            s = src[g]
-            w.add(vision=s["vision"], instruction=src.instructions[ti], text_embedding=s["text"], target=s["target"],
-                  region=s["region"], sample_id=str(src.meta("sample_id")[g]), image_id=img, **_tags(images.index(img), j))
+            w.add(**{**s, **_tags(images.index(img), j)})
     return out
 
 

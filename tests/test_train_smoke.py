@@ -30,7 +30,7 @@ def test_without_fusion_stays_near_chance(tmp_path, tiny_cache):
 
 
 def test_instruction_changes_the_map(trained, tiny_cache):
-    from iga_jax.features import FeatureCache
+    from iga_jax.cache import FeatureCache
 
     run, _ = trained
     cfg, model, _ = load_run(run)

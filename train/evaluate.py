@@ -5,7 +5,7 @@
 
 `offline_eval` computes the metrics of every evaluated split, of all of them together, and of
 each (object seen/unseen, instruction seen/unseen) group present in the cache's per-sample tags
-(iga_jax/features.py). Each row is `metrics.summarize` of exactly its samples, so instruction
+(iga_jax/cache/format.py). Each row is `metrics.summarize` of exactly its samples, so instruction
 sensitivity only pairs samples of one image that fall in the same group (None: no such pair).
 """
 
@@ -22,8 +22,8 @@ from flax import nnx
 from data.loader import eval_batches
 from iga_jax import config as config_lib
 from iga_jax import io, metrics
+from iga_jax.cache import TAGS, UNKNOWN, FeatureCache, fingerprint_diff, group_name
 from iga_jax.errors import CacheError, RunDirError
-from iga_jax.features import TAGS, UNKNOWN, FeatureCache, _fingerprint_diff, group_name
 
 # Group rows in reading order: the 2x2 seen/unseen table first, partial tags after.
 GROUPS = [group_name(o, i) for o in TAGS for i in TAGS if (o, i) != (UNKNOWN, UNKNOWN)]
@@ -98,7 +98,7 @@ def check_encoders(run: str | Path, cache: FeatureCache) -> None:
         if a != b:
             raise CacheError(
                 f"{cache.root}: its {role} encoder is {_fp_name(b)}, the run {run} was trained on {_fp_name(a)} "
-                f"(fingerprints differ: {_fingerprint_diff(a, b)[:300]})"
+                f"(fingerprints differ: {fingerprint_diff(a, b)[:300]})"
             )
 
 

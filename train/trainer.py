@@ -35,8 +35,8 @@ from flax import nnx
 from data.loader import train_dataset
 from iga_jax import config as config_lib
 from iga_jax import io
+from iga_jax.cache import FeatureCache, fingerprint_diff
 from iga_jax.errors import CacheError, RunDirError, TrainingDiverged
-from iga_jax.features import FeatureCache
 from iga_jax.loss import cross_entropy
 from train import parallel
 from train.checkpoint import Checkpointer
@@ -107,14 +107,12 @@ def _check_same_encoders(workdir: Path, cache: FeatureCache, resume: bool) -> No
     saved = workdir / "cache.json"
     if not (resume and saved.exists()):
         return
-    from iga_jax.features import _fingerprint_diff
-
     old = json.loads(saved.read_text()).get("encoders", {})
     for role in sorted(set(old) | set(cache.encoders)):
         if old.get(role) != cache.encoders.get(role):
             raise RunDirError(
                 f"{workdir}: cannot resume on {cache.root}: its {role} encoder fingerprint differs from the run's "
-                f"({_fingerprint_diff(old.get(role) or {}, cache.encoders.get(role) or {})})"
+                f"({fingerprint_diff(old.get(role) or {}, cache.encoders.get(role) or {})})"
             )
 
 

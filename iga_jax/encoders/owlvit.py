@@ -22,9 +22,9 @@ from typing import Any
 import numpy as np
 
 from iga_jax import io, preprocess
+from iga_jax.cache import fingerprint
 from iga_jax.encoders import weights
 from iga_jax.errors import EncoderError
-from iga_jax.features import fingerprint
 
 # Files that define the computation (config + tensors); their hash goes into the fingerprint.
 WEIGHT_FILES = ("config.json", "*.safetensors", "*.bin")

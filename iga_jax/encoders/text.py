@@ -19,9 +19,9 @@ from typing import Any
 
 import numpy as np
 
+from iga_jax.cache import fingerprint
 from iga_jax.encoders import unique_rows, weights
 from iga_jax.errors import EncoderError
-from iga_jax.features import fingerprint
 
 
 def _import_hub():

@@ -2,7 +2,7 @@
 
     python -m tests.reliability._cache_child OUT N [KILL_AT]
 
-Appends N deterministic samples (features from each sample's index; a new instruction every
+Appends N deterministic samples (two per image, features from the image's index; a new instruction every
 third sample, so the text table grows between shards) to the cache OUT through CacheWriter,
 skipping the ones already committed, as a resumed `iga cache build` does. KILL_AT=k SIGKILLs
 this process just before its k-th write (atomic file write or shard-directory rename); k<0
@@ -18,7 +18,7 @@ import sys
 import numpy as np
 
 from iga_jax import io
-from iga_jax.features import CacheWriter, Shapes, fingerprint
+from iga_jax.cache import CacheWriter, Shapes, fingerprint
 
 SHAPES = Shapes(vision=(2, 2, 4), text_dim=3, map=(4, 4))
 SHARD = 4
@@ -32,7 +32,8 @@ def sample(i: int) -> dict:
     rng = np.random.default_rng(i)
     instr = f"instruction {i // 3}"
     return {
-        "vision": rng.normal(size=SHAPES.vision).astype(np.float32),
+        # Two samples per image, sharing its features (the writer refuses an image id with two).
+        "vision": np.random.default_rng(10**6 + i // 2).normal(size=SHAPES.vision).astype(np.float32),
         "instruction": instr,
         "text_embedding": np.full(3, i // 3, np.float32),
         "target": rng.random(SHAPES.map).astype(np.float32),

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from iga_jax.features import FeatureCache
+from iga_jax.cache import FeatureCache
 from tests.conftest import ROOT
 from tests.reliability.report import FULL, Row
 

@@ -74,7 +74,7 @@ def test_cache_corruption_detected_named_and_refused(small_cache, tmp_path, repo
         else:
             what = damage(root / rel, kind, rng)
         with pytest.raises(CacheError) as e:
-            from iga_jax.features import FeatureCache
+            from iga_jax.cache import FeatureCache
 
             FeatureCache(root).verify()
         detected += 1

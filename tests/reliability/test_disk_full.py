@@ -43,7 +43,7 @@ def _tree_hashes(root: Path) -> dict[str, str]:
 
 
 def test_cache_append_on_a_full_disk(small_cache, tmpfs, tmp_path, report):
-    from iga_jax.features import CacheWriter, FeatureCache
+    from iga_jax.cache import CacheWriter, FeatureCache
 
     fs = tmpfs(4 << 20)
     root = fs / "cache"
@@ -61,6 +61,7 @@ def test_cache_append_on_a_full_disk(small_cache, tmpfs, tmp_path, report):
                 w.add(vision=rng.normal(size=old.shapes.vision), instruction=f"new instruction {i}",
                       text_embedding=np.zeros(old.shapes.text_dim), target=np.zeros(old.shapes.map), region=np.zeros(old.shapes.map),
                       sample_id=f"new-{i}", image_id=f"new-{i}", split="train")
+            w.flush()  # a shard is written at the next image boundary or here
         trials += 1
         msg = str(e.value)
         assert "disk full" in msg and "shard" in msg and "\n" not in msg, msg

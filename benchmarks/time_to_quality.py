@@ -1,0 +1,242 @@
+"""Time to quality: wall time and steps until offline top-1 on the evaluation scenes reaches a threshold.
+
+    python benchmarks/time_to_quality.py --train-cache D/cache_aug --eval-cache D/cache_eval \
+        --threshold 0.5 --eval-every 50 --max-steps 1000 [--frameworks jax torch] [OVERRIDE ...]
+
+What users wait for is not samples per second but the wall time until the model is good, with the
+data pipeline, evaluation and checkpoints included. For each framework this trains config `demo`
+(`--config`; widths from the cache, then any `section.field=value` OVERRIDEs) on the train split of
+`--train-cache`, and every `--eval-every` steps computes top-1 hit (metrics.summarize) over every
+sample of `--eval-cache` (the six evaluation scenes' tasks, all splits and groups together). It
+stops at the first evaluation at or above `--threshold`, or after `--max-steps`
+(which is also `train.steps`, so the warmup-cosine schedule is the one such a run would use).
+
+Both frameworks get the same everything but the framework:
+  - data: data/loader.py `train_dataset` (seeded shuffle, batch `train.batch_size`), one iterator
+    each, so the same batches in the same order; evaluation through `eval_batches`;
+  - initial weights: the JAX model at `train.seed`, copied into the PyTorch twin
+    (benchmarks/torch_reference.py, checked against the JAX forward by tests/test_torch_reference.py);
+  - optimiser: global-norm clip `train.grad_clip`, AdamW (`train.weight_decay`, betas 0.9/0.999,
+    eps 1e-8) with the learning rate of train/trainer.py's optax schedule at every step;
+  - checkpoints every `train.ckpt_every` steps: JAX through train/checkpoint.py (orbax, async, as
+    the trainer saves), torch with torch.save of model and optimiser state.
+"jax" is the shipped train step (train/trainer.py `train_step`, jitted, donated); "torch" is eager
+PyTorch (torch.compile is left out: its compile alone costs minutes here).
+
+The clock starts before the first batch is read and includes everything after: compilation, data,
+steps, evaluation and checkpoints (evaluation and checkpoint seconds are also reported apart).
+Prints one JSON line per framework and a markdown table; `--out FILE` appends the JSON rows.
+Record the load average (printed) beside any number: on a shared machine it moves the wall time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # this checkout's iga_jax, not an installed one
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # torch_reference lives beside this script
+
+
+def _load() -> str:
+    return Path("/proc/loadavg").read_text().split()[0]
+
+
+def eval_top1(forward, cache, batch: int) -> float:
+    """top-1 hit over every sample of `cache` (all splits in cache order), batches padded to `batch`."""
+    from data.loader import eval_batches
+    from iga_jax import metrics
+
+    preds, regions, targets, ids = [], [], [], []
+    for split in [s for s in ("train", "val", "test") if cache.manifest.get("splits", {}).get(s)]:
+        for b in eval_batches(cache, split, batch):
+            n = len(b["vision"])
+            pad = batch - n
+            v, t = b["vision"], b["text"]
+            if pad:  # one compiled shape for the JAX forward
+                v = np.concatenate([v, np.zeros((pad, *v.shape[1:]), v.dtype)])
+                t = np.concatenate([t, np.zeros((pad, *t.shape[1:]), t.dtype)])
+            preds.append(metrics.softmax_map(np.asarray(forward(v, t))[:n]))
+            regions.append(b["region"])
+            targets.append(b["target"])
+        ids.append(cache.meta("image_id")[cache.indices(split)])
+    s = metrics.summarize(np.concatenate(preds), np.concatenate(targets), np.concatenate(regions), np.concatenate(ids))
+    return float(s["top1_hit"])
+
+
+class Loop:
+    """The shared driver: steps, evaluation every K, checkpoints, the clock."""
+
+    def __init__(self, name: str, args: argparse.Namespace, cfg, train_cache, eval_cache, ckpt_dir: Path):
+        self.name, self.args, self.cfg = name, args, cfg
+        self.train_cache, self.eval_cache, self.ckpt_dir = train_cache, eval_cache, ckpt_dir
+
+    def run(self, step_fn, forward, save) -> dict[str, Any]:
+        from data.loader import train_dataset
+
+        tc = self.cfg.train
+        it = iter(train_dataset(self.train_cache, "train", tc.batch_size, tc.seed))
+        evals, eval_s, ckpt_s, reached = [], 0.0, 0.0, None
+        load0 = _load()
+        t0 = time.perf_counter()
+        step = 0
+        for step in range(1, tc.steps + 1):
+            batch = next(it)
+            loss = step_fn(batch, step)
+            if not np.isfinite(loss):
+                raise RuntimeError(f"{self.name}: non-finite loss {loss} at step {step}")
+            if step % tc.ckpt_every == 0:
+                t = time.perf_counter()
+                save(step, it.get_state())
+                ckpt_s += time.perf_counter() - t
+            if step % self.args.eval_every == 0 or step == tc.steps:
+                t = time.perf_counter()
+                top1 = eval_top1(forward, self.eval_cache, tc.eval_batch)
+                eval_s += time.perf_counter() - t
+                evals.append({"step": step, "top1": round(top1, 4), "wall_s": round(time.perf_counter() - t0, 1), "loss": round(loss, 4)})
+                print(f"{self.name}: step {step} top-1 {top1:.3f} loss {loss:.4f} at {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+                if top1 >= self.args.threshold:
+                    reached = step
+                    break
+        wall = time.perf_counter() - t0
+        return {"framework": self.name, "threshold": self.args.threshold, "reached_at_step": reached,
+                "steps_run": step, "wall_s": round(wall, 1), "eval_s": round(eval_s, 1), "ckpt_s": round(ckpt_s, 1),
+                "final_top1": evals[-1]["top1"] if evals else None, "evals": evals,
+                "load_before": load0, "load_after": _load()}
+
+
+def run_jax(loop: Loop) -> dict[str, Any]:
+    import jax
+    from flax import nnx
+
+    from train.checkpoint import Checkpointer
+    from train.evaluate import _forward
+    from train.trainer import make_optimizer, train_step
+
+    cfg = loop.cfg
+    model = cfg.model.create(cfg.train.seed)
+    optimizer = nnx.Optimizer(model, make_optimizer(cfg.train)[0], wrt=nnx.Param)
+    ckpt = Checkpointer(loop.ckpt_dir / "jax", keep=cfg.train.keep_ckpts)
+
+    def step_fn(batch, step):
+        loss, _ = train_step(model, optimizer, {k: batch[k] for k in ("vision", "text", "target")})
+        return float(loss)  # the trainer syncs every step too (its NaN guard)
+
+    def save(step, data_state):
+        ckpt.save(step, params=nnx.to_pure_dict(nnx.state(model, nnx.Param)), opt=nnx.to_pure_dict(nnx.state(optimizer)),
+                  data=data_state, meta={"step": step})
+
+    try:
+        out = loop.run(step_fn, lambda v, t: _forward(model, v, t), save)
+        ckpt.wait()
+    finally:
+        ckpt.close()
+    return {**out, "impl": f"jax {jax.__version__} (train/trainer.py train_step)"}
+
+
+def run_torch(loop: Loop, threads: int) -> dict[str, Any]:
+    import torch
+    import torch_reference as tr
+
+    from train.trainer import make_optimizer
+
+    torch.set_num_threads(threads)
+    cfg = loop.cfg
+    tc = cfg.train
+    net = tr.from_jax(cfg.model, cfg.model.create(tc.seed))  # the JAX run's initial weights
+    _, schedule = make_optimizer(tc)
+    opt = torch.optim.AdamW(net.parameters(), lr=0.0, betas=(0.9, 0.999), eps=1e-8, weight_decay=tc.weight_decay)
+    (loop.ckpt_dir / "torch").mkdir(parents=True, exist_ok=True)
+
+    def step_fn(batch, step):
+        for g in opt.param_groups:
+            g["lr"] = float(schedule(step - 1))  # optax counts updates from 0
+        opt.zero_grad(set_to_none=True)
+        loss = tr.cross_entropy(net(torch.from_numpy(batch["vision"]), torch.from_numpy(batch["text"])), torch.from_numpy(batch["target"]))
+        loss.backward()
+        if tc.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(net.parameters(), tc.grad_clip)
+        opt.step()
+        return float(loss)
+
+    def forward(v, t):
+        with torch.no_grad():
+            return net(torch.from_numpy(v), torch.from_numpy(t)).numpy()
+
+    def save(step, data_state):
+        torch.save({"model": net.state_dict(), "opt": opt.state_dict(), "step": step, "data": data_state}, loop.ckpt_dir / "torch" / f"{step}.pt")
+
+    return {**loop.run(step_fn, forward, save), "impl": f"torch {torch.__version__} eager, {threads} threads (benchmarks/torch_reference.py)"}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--train-cache", required=True, help="feature cache to train on (its 'train' split), e.g. the demo's cache_aug")
+    p.add_argument("--eval-cache", required=True, help="feature cache of the evaluation scenes; top-1 is over all of its samples")
+    p.add_argument("--threshold", type=float, required=True, help="offline top-1 hit (0..1) that counts as 'good'; pick it from what the default model reaches")
+    p.add_argument("--eval-every", type=int, default=50, help="steps between evaluations on --eval-cache (their time is counted); default 50")
+    p.add_argument("--max-steps", type=int, default=1000, help="give up after this many steps; also train.steps, the schedule's length (default 1000, the demo's budget)")
+    p.add_argument("--config", default="demo", help="registry config (default demo: batch 16, lr 2e-3, widths from the cache)")
+    p.add_argument("--frameworks", nargs="+", choices=["jax", "torch"], default=["jax", "torch"], help="which to run, in this order (default: jax torch)")
+    p.add_argument("--torch-threads", type=int, default=os.cpu_count() or 1, help="torch.set_num_threads for the twin (default: all CPUs, as JAX uses)")
+    p.add_argument("--out", default=None, help="append the JSON rows to this file")
+    p.add_argument("--workdir", default=None, help="where checkpoints go (default: a temporary directory, removed after)")
+    p.add_argument("overrides", nargs="*", metavar="OVERRIDE", help="config overrides section.field=value, e.g. train.lr=3e-3 train.ckpt_every=100")
+    args = p.parse_args()
+    if args.eval_every < 1 or args.max_steps < 1:
+        p.error("--eval-every and --max-steps must be >= 1")
+
+    from iga_jax import config as config_lib
+    from iga_jax.cache import FeatureCache
+    from train.trainer import widths_from_cache
+
+    train_cache, eval_cache = FeatureCache(args.train_cache), FeatureCache(args.eval_cache)
+    cfg = config_lib.get_config(args.config, [*args.overrides, f"train.steps={args.max_steps}"])
+    cfg = widths_from_cache(cfg, train_cache)
+    m = cfg.model
+    for c in (train_cache, eval_cache):
+        c.check_model(m.feat_hw, m.feat_dim, m.text_dim, m.map_hw, where=f"config {cfg.name!r}")
+    work = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="ttq-"))
+    rows = []
+    try:
+        for fw in args.frameworks:
+            d = work / fw
+            shutil.rmtree(d, ignore_errors=True)
+            loop = Loop(fw, args, cfg, train_cache, eval_cache, d)
+            row = run_jax(loop) if fw == "jax" else run_torch(loop, args.torch_threads)
+            row.update(config=cfg.name, overrides=args.overrides, train_cache=str(Path(args.train_cache).resolve()),
+                       eval_cache=str(Path(args.eval_cache).resolve()), eval_every=args.eval_every, max_steps=args.max_steps,
+                       machine=f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs")
+            rows.append(row)
+            print(json.dumps(row))
+            if args.out:
+                with open(args.out, "a") as f:
+                    f.write(json.dumps(row) + "\n")
+    finally:
+        if not args.workdir:
+            shutil.rmtree(work, ignore_errors=True)
+    print("| framework | threshold | reached at step | wall (s) | of which eval (s) | ckpt (s) | final top-1 | load before→after |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        reached = r["reached_at_step"] if r["reached_at_step"] is not None else f"not in {r['steps_run']}"
+        print(f"| {r['framework']} | {r['threshold']} | {reached} | {r['wall_s']} | {r['eval_s']} | {r['ckpt_s']} | {r['final_top1']} | "
+              f"{r['load_before']}→{r['load_after']} |")
+    jax_row = next((r for r in rows if r["framework"] == "jax"), None)
+    torch_row = next((r for r in rows if r["framework"] == "torch"), None)
+    if jax_row and torch_row and jax_row["reached_at_step"] and torch_row["reached_at_step"]:
+        print(f"JAX wall / torch wall: {jax_row['wall_s'] / torch_row['wall_s']:.2f}x (target <= 0.8x)")
+
+
+if __name__ == "__main__":
+    main()
