@@ -8,10 +8,12 @@ iterator's `get_state()` goes into every checkpoint, so a resumed run continues 
 next batch (tests/test_resume.py).
 
 Memory: a MapDataset iterated as is gets grain's default ReadOptions, 16 threads and a
-500-element prefetch buffer; at batch 16 of 24x24x432 features that was 500 fp32 batches
-(~7 GB) read ahead, and the evaluation set read whole. Both pipelines here read ahead
-`PREFETCH` batches on `THREADS` threads instead, so memory is a few batches whatever the cache
-size; the features themselves stay in the page cache (memmap). docs/BENCHMARKS.md has the RSS.
+500-element prefetch buffer: at batch 16 of 24x24x432 features that is up to 500 fp32 batches
+of 16 MB read ahead (`iga train --config demo` peaked at 9.9-10.7 GB RSS, 9 GB of it anonymous),
+and the evaluation split read whole. Both pipelines here read ahead `PREFETCH` batches on
+`THREADS` threads instead, so memory is a few batches whatever the cache size; the features
+themselves stay in the page cache (memmap). docs/BENCHMARKS.md has the RSS before and after;
+tests/test_loader.py counts the samples read ahead.
 The iterator state (`{"next_index": n}`) does not depend on these options, so checkpoints of
 older runs resume unchanged.
 

@@ -279,3 +279,18 @@ def test_migrate_refuses_a_corrupt_v1_cache(tmp_path):
     with pytest.raises(CacheError, match="shard shard-00001: file target.npy: sha256 mismatch"):
         migrate(old, tmp_path / "new", progress=False)
     assert not (tmp_path / "new").exists()
+
+
+def test_cli_refuses_v1_in_one_line_and_migrates_it(tmp_path):
+    from tests.conftest import iga
+
+    old = _as_v1(_write_images(tmp_path / "old")[0])
+    r = iga("cache", "info", str(old))
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode not in (0, 1) and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert "found 1" in lines[0] and f"iga cache migrate {old} --out" in lines[0]
+    r = iga("cache", "migrate", str(old), "--out", str(tmp_path / "new"))
+    assert r.returncode == 0, r.stderr
+    assert "15 samples on 5 feature rows" in r.stdout
+    r = iga("cache", "verify", str(tmp_path / "new"))
+    assert r.returncode == 0 and "15 samples" in r.stdout, r.stderr
