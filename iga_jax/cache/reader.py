@@ -284,7 +284,7 @@ class FeatureCache:
             "target": np.empty((n, *self.shapes.map), np.float16),
             "region": np.empty((n, *self.shapes.map), np.uint8),
         }
-        for shard in np.unique(loc[:, 0]):
+        for shard in map(int, np.unique(loc[:, 0])):
             at = np.nonzero(loc[:, 0] == shard)[0]
             rows = loc[at, 1]
             image_rows = np.asarray(self._array(shard, "image_row")[rows])
