@@ -103,8 +103,10 @@ class Loop:
             if step % self.args.eval_every == 0 or step == tc.steps:
                 t = time.perf_counter()
                 top1 = eval_top1(forward, self.eval_cache, tc.eval_batch)
-                eval_s += time.perf_counter() - t
-                evals.append({"step": step, "top1": round(top1, 4), "wall_s": round(time.perf_counter() - t0, 1), "loss": round(loss, 4)})
+                dt = time.perf_counter() - t
+                eval_s += dt
+                evals.append({"step": step, "top1": round(top1, 4), "wall_s": round(time.perf_counter() - t0, 1),
+                              "eval_s": round(dt, 1), "loss": round(loss, 4)})
                 print(f"{self.name}: step {step} top-1 {top1:.3f} loss {loss:.4f} at {time.perf_counter() - t0:.0f} s", file=sys.stderr)
                 if top1 >= self.args.threshold:
                     reached = step
@@ -168,7 +170,7 @@ def run_torch(loop: Loop, threads: int) -> dict[str, Any]:
         if tc.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(net.parameters(), tc.grad_clip)
         opt.step()
-        return float(loss)
+        return loss.item()
 
     def forward(v, t):
         with torch.no_grad():
