@@ -82,6 +82,15 @@ class Loop:
         self.name, self.args, self.cfg = name, args, cfg
         self.train_cache, self.eval_cache, self.ckpt_dir = train_cache, eval_cache, ckpt_dir
 
+    def time_eval(self, forward, n: int) -> dict[str, Any]:
+        """Seconds of `n` evaluations of the untrained model: the first includes JAX's compile of the forward."""
+        secs = []
+        for _ in range(n):
+            t = time.perf_counter()
+            eval_top1(forward, self.eval_cache, self.cfg.train.eval_batch)
+            secs.append(round(time.perf_counter() - t, 2))
+        return {"framework": self.name, "eval_seconds": secs, "eval_samples": self.eval_cache.count, "load": _load()}
+
     def run(self, step_fn, forward, save) -> dict[str, Any]:
         from data.loader import train_dataset
 
@@ -139,6 +148,9 @@ def run_jax(loop: Loop) -> dict[str, Any]:
         ckpt.save(step, params=nnx.to_pure_dict(nnx.state(model, nnx.Param)), opt=nnx.to_pure_dict(nnx.state(optimizer)),
                   data=data_state, meta={"step": step})
 
+    if loop.args.time_eval:
+        ckpt.close()
+        return loop.time_eval(lambda v, t: _forward(model, v, t), loop.args.time_eval)
     try:
         out = loop.run(step_fn, lambda v, t: _forward(model, v, t), save)
         ckpt.wait()
@@ -179,6 +191,8 @@ def run_torch(loop: Loop, threads: int) -> dict[str, Any]:
     def save(step, data_state):
         torch.save({"model": net.state_dict(), "opt": opt.state_dict(), "step": step, "data": data_state}, loop.ckpt_dir / "torch" / f"{step}.pt")
 
+    if loop.args.time_eval:
+        return loop.time_eval(forward, loop.args.time_eval)
     return {**loop.run(step_fn, forward, save), "impl": f"torch {torch.__version__} eager, {threads} threads (benchmarks/torch_reference.py)"}
 
 
@@ -192,6 +206,8 @@ def main() -> None:
     p.add_argument("--config", default="demo", help="registry config (default demo: batch 16, lr 2e-3, widths from the cache)")
     p.add_argument("--frameworks", nargs="+", choices=["jax", "torch"], default=["jax", "torch"], help="which to run, in this order (default: jax torch)")
     p.add_argument("--torch-threads", type=int, default=os.cpu_count() or 1, help="torch.set_num_threads for the twin (default: all CPUs, as JAX uses)")
+    p.add_argument("--time-eval", type=int, default=0, metavar="N",
+                   help="instead of training, time N evaluations of the untrained model per framework (the first includes JAX's compile)")
     p.add_argument("--out", default=None, help="append the JSON rows to this file")
     p.add_argument("--workdir", default=None, help="where checkpoints go (default: a temporary directory, removed after)")
     p.add_argument("overrides", nargs="*", metavar="OVERRIDE", help="config overrides section.field=value, e.g. train.lr=3e-3 train.ckpt_every=100")
@@ -217,6 +233,9 @@ def main() -> None:
             shutil.rmtree(d, ignore_errors=True)
             loop = Loop(fw, args, cfg, train_cache, eval_cache, d)
             row = run_jax(loop) if fw == "jax" else run_torch(loop, args.torch_threads)
+            if args.time_eval:
+                print(json.dumps(row))
+                continue
             row.update(config=cfg.name, overrides=args.overrides, train_cache=str(Path(args.train_cache).resolve()),
                        eval_cache=str(Path(args.eval_cache).resolve()), eval_every=args.eval_every, max_steps=args.max_steps,
                        machine=f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs")
@@ -228,6 +247,8 @@ def main() -> None:
     finally:
         if not args.workdir:
             shutil.rmtree(work, ignore_errors=True)
+    if args.time_eval:
+        return
     print("| framework | threshold | reached at step | wall (s) | of which eval (s) | ckpt (s) | final top-1 | load before→after |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
