@@ -21,7 +21,7 @@ Both frameworks get the same everything but the framework:
   - checkpoints every `train.ckpt_every` steps: JAX through train/checkpoint.py (orbax, async, as
     the trainer saves), torch with torch.save of model and optimiser state.
 "jax" is the shipped train step (train/trainer.py `train_step`, jitted, donated); "torch" is eager
-PyTorch (torch.compile is left out: its compile alone costs minutes here).
+PyTorch (torch.compile is not run here; benchmarks/train_throughput.py times its step).
 
 The clock starts before the first batch is read and includes everything after: compilation, data,
 steps, evaluation and checkpoints (evaluation and checkpoint seconds are also reported apart).
