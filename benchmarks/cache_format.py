@@ -52,8 +52,10 @@ def main() -> None:
         n = cache.count
         samples = []
         for k, sh in enumerate(cache.manifest["shards"]):
+            rows = cache._array(k, "image_row")  # format v2: vision.npy holds one row per image
             for r in range(sh["count"]):
-                samples.append({f: np.asarray(cache._array(k, f)[r]) for f in ("vision", "target", "region", "text_index")})
+                s = {f: np.asarray(cache._array(k, f)[r]) for f in ("target", "region", "text_index")}
+                samples.append({"vision": np.asarray(cache._array(k, "vision")[int(rows[r])]), **s})
         ar_path = Path(tmp) / "cache.array_record"
         _write_array_record(ar_path, samples)
 

@@ -42,8 +42,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from iga_jax.cache import SPLITS, TAGS, UNKNOWN, CacheWriter, FeatureCache, Shapes, fingerprint_diff
+from iga_jax.cache import SPLITS, TAGS, UNKNOWN, CacheWriter, FeatureCache, Shapes
 from iga_jax.errors import CacheError, InputError
+from iga_jax.fingerprints import fingerprint_diff
 from iga_jax.preprocess import check_rgb
 
 RECORDS_FILE = "records.jsonl"

@@ -32,11 +32,12 @@ from data.dataset import (
     mask_axis,
     mask_boxes,
     mask_to_affordance,
-    read_png,
     write_dataset_json,
     write_scene,
 )
+from data.records import read_png
 from data.sim.grammar import DIRECTIONS
+from iga_jax import io
 
 MISSING_EFFECTS = {
     "depth": "`iga control` gives actions in image pixels (2-D) only; closed-loop simulation needs synthetic scenes",
@@ -54,10 +55,7 @@ def _camera(src: Path, h: int, w: int) -> dict:
     cam = {"width": w, "height": h}
     f = src / "camera.json"
     if f.is_file():
-        try:
-            c = json.loads(f.read_text())
-        except json.JSONDecodeError as e:
-            raise DatasetError(f"{f}: not valid JSON ({e})") from None
+        c = io.read_json(f, DatasetError)
         for k in ("fx", "fy", "cx", "cy"):
             if k not in c:
                 raise DatasetError(f"{f}: {k}: missing (need fx, fy, cx, cy)")
@@ -90,6 +88,42 @@ def _axis(region: np.ndarray) -> dict:
     """The grasp region's principal axis in the image (no 3-D axis without a simulator)."""
     c, ang = mask_axis(region)
     return {"image_center": c, "image_angle_deg": ang}
+
+
+def _write_imported(out: Path, sid: str, split: str, camera: dict, objects: list[dict], tasks: list[dict], files: dict[str, bytes],
+                    source: dict, splits: dict[str, list[str]], missing: dict[str, list[str]]) -> int:
+    """Write one imported scene (scene.json and its files), note it in `splits` and `missing`; its task count."""
+    scene = {"id": sid, "split": split, "rgb": "rgb.png", "depth": "depth.png" if "depth.png" in files else None, "camera": camera,
+             "objects": objects, "tasks": tasks, "source": source}
+    write_scene(out / "scenes", scene, files)
+    splits.setdefault(split, []).append(sid)
+    _note_missing(missing, sid, scene)
+    return len(tasks)
+
+
+def _object_entry(o: dict, mask: np.ndarray, files: dict[str, bytes]) -> dict:
+    """scene.json's entry for object `o` (id, category, name, parts masks), its mask PNGs added to `files`."""
+    files[f"mask_{o['id']}.png"] = encode_png(mask)
+    parts = {}
+    for p, pm in o["parts"].items():
+        files[f"mask_{o['id']}_{p}.png"] = encode_png(pm)
+        parts[p] = f"mask_{o['id']}_{p}.png"
+    bbox, obb = mask_boxes(mask)
+    return {"id": o["id"], "category": o["category"], "name": o["name"], "mask": f"mask_{o['id']}.png", "bbox": bbox, "obb": obb, "parts": parts}
+
+
+def _task_extras(task: dict, row: dict, region: np.ndarray, where: str) -> dict:
+    """`task` with what its label row adds: a grasp's axis, a push's goal (required), the intent."""
+    if row["action"] == "grasp":
+        task["axis"] = _axis(region)
+    goal = _goal(row.get("goal"), where)
+    if row["action"] == "push" and goal is None:
+        raise DatasetError(f"{where}: goal: a push needs a goal (a direction or 'u,v' pixels)")
+    if goal:
+        task["goal"] = goal
+    if row.get("intent"):
+        task["intent"] = str(row["intent"])  # the affordance's own name; `action` is the primitive
+    return task
 
 
 def _affordance_from(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -141,10 +175,7 @@ def _rows(src: Path) -> tuple[list[dict], Path]:
             if name.endswith(".csv"):
                 with open(f, newline="") as fh:
                     return [dict(r) for r in csv.DictReader(fh)], f
-            try:
-                rows = json.loads(f.read_text())
-            except json.JSONDecodeError as e:
-                raise DatasetError(f"{f}: not valid JSON ({e})") from None
+            rows = io.read_json(f, DatasetError)
             if not isinstance(rows, list):
                 raise DatasetError(f"{f}: expected a list of rows, found {type(rows).__name__}")
             return rows, f
@@ -203,31 +234,10 @@ def import_folder(src: str | Path, out: str | Path, *, overwrite: bool = False) 
             tid = f"t{k:02d}"
             files[f"affordance_{tid}.png"] = encode_png(amap)
             task = {"id": tid, "instruction": r["instruction"], "action": r["action"], "target": o["id"], "part": part, "affordance": f"affordance_{tid}.png", "split": _task_split(r, where)}
-            if r["action"] == "grasp":
-                task["axis"] = _axis(region)
-            goal = _goal(r.get("goal"), where)
-            if r["action"] == "push" and goal is None:
-                raise DatasetError(f"{where}: goal: a push needs a goal (a direction or 'u,v' pixels)")
-            if goal:
-                task["goal"] = goal
-            tasks.append(task)
-        scene_objects = []
-        for o in objects.values():
-            mask = o["mask"] if o["mask"] is not None else o["union"]
-            files[f"mask_{o['id']}.png"] = encode_png(mask)
-            parts = {}
-            for p, pm in o["parts"].items():
-                files[f"mask_{o['id']}_{p}.png"] = encode_png(pm)
-                parts[p] = f"mask_{o['id']}_{p}.png"
-            bbox, obb = mask_boxes(mask)
-            scene_objects.append({"id": o["id"], "category": o["category"], "name": o["name"], "mask": f"mask_{o['id']}.png", "bbox": bbox, "obb": obb, "parts": parts})
+            tasks.append(_task_extras(task, r, region, where))
+        scene_objects = [_object_entry(o, o["mask"] if o["mask"] is not None else o["union"], files) for o in objects.values()]
         split = next((r.get("split") for _, r in items if isinstance(r.get("split"), str) and r.get("split")), "train")
-        scene = {"id": sid, "split": split, "rgb": "rgb.png", "depth": "depth.png" if "depth.png" in files else None, "camera": cam,
-                 "objects": scene_objects, "tasks": tasks, "source": {"importer": "folder", "image": image}}
-        write_scene(out / "scenes", scene, files)
-        splits.setdefault(split, []).append(sid)
-        _note_missing(missing, sid, scene)
-        n_tasks += len(tasks)
+        n_tasks += _write_imported(out, sid, split, cam, scene_objects, tasks, files, {"importer": "folder", "image": image}, splits, missing)
     res = _finish(out, splits, missing, len(by_image), "folder")
     res["tasks"] = n_tasks
     return res
@@ -298,10 +308,7 @@ def import_labelme(src: str | Path, out: str | Path, *, overwrite: bool = False)
     missing: dict[str, list[str]] = {"depth": [], "intrinsics": [], "extrinsics": []}
     n_tasks = 0
     for f in files_:
-        try:
-            doc = json.loads(f.read_text())
-        except json.JSONDecodeError as e:
-            raise DatasetError(f"{f}: not valid JSON ({e})") from None
+        doc = io.read_json(f, DatasetError, expect=dict)
         if "shapes" not in doc:
             raise DatasetError(f"{f}: shapes: missing (not a LabelMe file)")
         bgr = _labelme_image(f, doc)
@@ -329,16 +336,8 @@ def import_labelme(src: str | Path, out: str | Path, *, overwrite: bool = False)
             if d.dtype != np.uint16 or d.shape != (h, w):
                 raise DatasetError(f"{depth_f}: depth: expected a {w}x{h} 16-bit PNG in mm, found {d.shape[1]}x{d.shape[0]} {d.dtype}")
             files["depth.png"] = encode_png(d)
-        scene_objects = []
-        for o in objs.values():
-            mask = o["whole"] if o["whole"] is not None else np.any(list(o["parts"].values()), axis=0)
-            files[f"mask_{o['id']}.png"] = encode_png(mask)
-            parts = {}
-            for p, pm in o["parts"].items():
-                files[f"mask_{o['id']}_{p}.png"] = encode_png(pm)
-                parts[p] = f"mask_{o['id']}_{p}.png"
-            bbox, obb = mask_boxes(mask)
-            scene_objects.append({"id": o["id"], "category": o["category"], "name": o["name"], "mask": f"mask_{o['id']}.png", "bbox": bbox, "obb": obb, "parts": parts})
+        scene_objects = [_object_entry(o, o["whole"] if o["whole"] is not None else np.any(list(o["parts"].values()), axis=0), files)
+                         for o in objs.values()]
         tasks = []
         for k, r in enumerate(_sidecar(src, f, doc)):
             where = f"{f.stem} instructions[{k}]"
@@ -361,21 +360,10 @@ def import_labelme(src: str | Path, out: str | Path, *, overwrite: bool = False)
             task = {"id": tid, "instruction": r["instruction"], "action": r["action"], "target": o["id"], "affordance": f"affordance_{tid}.png", "split": _task_split(r, where)}
             if part:
                 task["part"] = part
-            if r["action"] == "grasp":
-                task["axis"] = _axis(region)
-            goal = _goal(r.get("goal"), where)
-            if r["action"] == "push" and goal is None:
-                raise DatasetError(f"{where}: goal: a push needs a goal (a direction or 'u,v' pixels)")
-            if goal:
-                task["goal"] = goal
-            tasks.append(task)
+            tasks.append(_task_extras(task, r, region, where))
         split = doc.get("flags", {}).get("split") if isinstance(doc.get("flags", {}).get("split"), str) else "train"
-        scene = {"id": sid, "split": split, "rgb": "rgb.png", "depth": "depth.png" if "depth.png" in files else None, "camera": _camera(src, h, w),
-                 "objects": scene_objects, "tasks": tasks, "source": {"importer": "labelme", "file": f.name}}
-        write_scene(out / "scenes", scene, files)
-        splits.setdefault(split, []).append(sid)
-        _note_missing(missing, sid, scene)
-        n_tasks += len(tasks)
+        n_tasks += _write_imported(out, sid, split, _camera(src, h, w), scene_objects, tasks, files, {"importer": "labelme", "file": f.name},
+                                   splits, missing)
     res = _finish(out, splits, missing, len(files_), "labelme")
     res["tasks"] = n_tasks
     return res

@@ -18,6 +18,7 @@ import numpy as np
 
 from iga_jax import bundle as bundle_fmt
 from iga_jax.errors import BundleError, ConfigError, InstructionError
+from iga_jax.instructions import instruction_key
 
 OPT_LEVELS = ("disable", "basic", "extended", "all")
 SPINNING_KEY = "session.intra_op.allow_spinning"
@@ -93,10 +94,6 @@ def _check_io(sess, path: Path, inputs: dict[str, list], outputs: dict[str, list
                 raise BundleError(f"{path}: {kind} {name!r} is {have} in the ONNX file, {shape} in model_card.json (mismatched bundle)")
 
 
-def _key(s: str) -> str:
-    return " ".join(s.lower().split())
-
-
 class TextTable:
     """instructions.npz: exact (case- and whitespace-insensitive) lookup, nearest names on a miss."""
 
@@ -106,12 +103,14 @@ class TextTable:
             self.embeddings = np.asarray(z["embeddings"], np.float32)
         self._rows: dict[str, int] = {}
         for i, s in enumerate(self.instructions):
-            self._rows.setdefault(_key(s), i)
+            j = self._rows.setdefault(instruction_key(s), i)
+            if j != i:  # export refuses this; a hand-made table must not pick a row silently
+                raise BundleError(f"{path}: rows {j} {self.instructions[j]!r} and {i} {s!r} are the same instruction (key {instruction_key(s)!r})")
 
     def __call__(self, instruction: str) -> np.ndarray:
-        row = self._rows.get(_key(instruction))
+        row = self._rows.get(instruction_key(instruction))
         if row is None:
-            near = difflib.get_close_matches(_key(instruction), list(self._rows), n=3, cutoff=0.0)
+            near = difflib.get_close_matches(instruction_key(instruction), list(self._rows), n=3, cutoff=0.0)
             names = [self.instructions[self._rows[k]] for k in near]
             raise InstructionError(
                 f"instruction {instruction!r} is not in this bundle's table ({len(self.instructions)} known, the text "
@@ -158,6 +157,7 @@ class Perception:
         self.verify_ms = (time.perf_counter() - t0) * 1e3
         c = self.card
         self.vision_entry, self.decoder_entry = c["vision"], c["decoder"]
+        self.map_activation = bundle_fmt.map_activation(c)
         self.size = int(c["vision"]["input_size"])
         v, d = c["vision"], c["decoder"]
         self.vision = _session(self.root / v["file"], self.settings)
@@ -201,10 +201,11 @@ class Perception:
         return np.asarray(self.text(instruction), np.float32)
 
     def affordance(self, features: np.ndarray, text: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
-        """relu(decoder logits), resized to the image (the square map covers the whole image)."""
+        """The card's map head on the decoder logits (iga_jax.bundle.affordance_map), resized to the
+        image (the square map covers the whole image)."""
         e = self.decoder_entry
         names = e["input_names"]
         logits = self.decoder.run([e["output_name"]], {names[0]: features, names[1]: text})[0][0]
-        aff = np.maximum(logits, 0.0).astype(np.float32)
+        aff = bundle_fmt.affordance_map(logits, self.map_activation).astype(np.float32)
         h, w = image_hw
         return cv2.resize(aff, (w, h), interpolation=cv2.INTER_LINEAR)

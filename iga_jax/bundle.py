@@ -36,6 +36,21 @@ CARD = "model_card.json"
 TEXT_KINDS = ("onnx", "table")
 SEAL_FIELD = "card_sha256"
 
+# How the robot turns the decoder's logits into the affordance map it acts on (the card's
+# map.activation). Training minimises a spatial softmax cross-entropy, which adding a constant to
+# every logit leaves unchanged, so the logits' zero is arbitrary: relu(logits), the paper's head,
+# can be zero everywhere on a map whose argmax is right, and the controller then refuses (17 of
+# 120 tasks of the trained demo model, docs/BENCHMARKS.md "The map head").
+# - "relu_softmax_fallback" (new exports): the paper's relu(logits), and where that is zero
+#   everywhere the spatial softmax exp(logits - max) instead (the distribution training fits,
+#   scaled to a peak of 1). Measured side by side it beat both pure heads in closed loop.
+# - "spatial_softmax": always exp(logits - max). Its 0.5-of-peak component is far smaller than
+#   relu's (median 0.78k against 3.6k px, the part 3.4k; benchmarks/map_head_components.py), and
+#   the map grasp rule then takes the rest of the part for another one.
+# - "relu": exactly relu(logits), what bundles exported before the field was read ran.
+MAP_ACTIVATIONS = ("relu_softmax_fallback", "spatial_softmax", "relu")
+DEFAULT_MAP_ACTIVATION = "relu_softmax_fallback"
+
 
 def card_digest(card: dict[str, Any]) -> str:
     """sha256 of a card's canonical JSON (sorted keys, no spaces) without its own `card_sha256`."""
@@ -79,11 +94,6 @@ def _first_difference(a: str, b: str) -> str:
     return f" (first difference at line {a.count(chr(10)) + 1})" if len(a) != len(b) else ""
 
 
-def file_entry(path: str | os.PathLike) -> dict[str, Any]:
-    p = Path(path)
-    return {"sha256": io.sha256_file(p), "bytes": p.stat().st_size}
-
-
 def read_card(bundle: str | os.PathLike) -> dict[str, Any]:
     """The parsed model card of a bundle directory (structure checked, files not yet hashed)."""
     root = Path(bundle)
@@ -92,11 +102,9 @@ def read_card(bundle: str | os.PathLike) -> dict[str, Any]:
         raise BundleError(f"bundle {root}: no such directory")
     if not path.exists():
         raise BundleError(f"{root} is not an iga bundle: it has no {CARD}")
-    try:
-        text = path.read_bytes().decode()
-        card = json.loads(text)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise BundleError(f"{path}: not valid JSON ({e}); the card was altered or truncated, re-export the bundle") from None
+    raw = path.read_bytes()
+    card = io.parse_json(raw, BundleError, str(path), hint="; the card was altered or truncated, re-export the bundle")
+    text = raw.decode()  # valid UTF-8: parse_json decoded it
     if not isinstance(card, dict) or card.get("format") != FORMAT:
         found = card.get("format") if isinstance(card, dict) else type(card).__name__
         raise BundleError(f"{path}: format: expected {FORMAT!r}, found {found!r}")
@@ -117,18 +125,7 @@ def verify_files(bundle: str | os.PathLike, card: dict[str, Any]) -> None:
         # Names are plain file names: a card cannot point the controller outside its bundle.
         if Path(name).name != name or name in (".", ".."):
             raise BundleError(f"{root / CARD}: files: {name!r} is not a plain file name")
-        p = root / name
-        if not p.is_file():
-            raise BundleError(f"bundle {root}: file {name} is missing")
-        size = p.stat().st_size
-        if size != info.get("bytes"):
-            raise BundleError(f"bundle {root}: file {name} has {size} bytes, the card says {info.get('bytes')} (tampered or truncated)")
-        digest = io.sha256_file(p)
-        if digest != info.get("sha256"):
-            raise BundleError(
-                f"bundle {root}: file {name}: sha256 mismatch (card {str(info.get('sha256'))[:12]}…, "
-                f"found {digest[:12]}…); the bundle was altered, re-export it"
-            )
+        io.verify_entry(root / name, info, BundleError, f"bundle {root}", name, recorded="the card says", fix="; re-export the bundle")
     for name in referenced_files(card):
         if name not in files:
             raise BundleError(f"{root / CARD}: {name} is used but has no hash in files")
@@ -139,6 +136,26 @@ def referenced_files(card: dict[str, Any]) -> list[str]:
     text = card["text"]
     out += [text["file"]] + ([text["tokenizer"]] if text.get("kind") == "onnx" else [])
     return out
+
+
+def affordance_map(logits, activation: str):
+    """The card's map head on decoder logits [..., H, W] (numpy; the robot has no jax)."""
+    import numpy as np
+
+    logits = np.asarray(logits, np.float32)
+    top = logits.max(axis=(-2, -1), keepdims=True)
+    if activation == "relu":
+        return np.maximum(logits, 0.0)
+    if activation == "spatial_softmax":
+        return np.exp(logits - top)
+    if activation == "relu_softmax_fallback":
+        return np.where(top > 0, np.maximum(logits, 0.0), np.exp(logits - top))
+    raise BundleError(f"map.activation: expected one of {', '.join(MAP_ACTIVATIONS)}, found {activation!r}")
+
+
+def map_activation(card: dict[str, Any]) -> str:
+    """The card's map.activation (cards that don't name one are relu: they predate the field's use)."""
+    return (card.get("map") or {}).get("activation", "relu")
 
 
 def check_consistency(card: dict[str, Any], where: str = "bundle") -> None:
@@ -154,6 +171,9 @@ def check_consistency(card: dict[str, Any], where: str = "bundle") -> None:
     t_dim = int(card["text"]["dim"])
     if t_dim != int(t_in[1]):
         raise BundleError(f"{where}: the text encoder gives {t_dim}-d embeddings, decoder.onnx expects {t_in[1]} (mismatched bundle)")
+    act = map_activation(card)
+    if act not in MAP_ACTIVATIONS:
+        raise BundleError(f"{where}: map.activation: expected one of {', '.join(MAP_ACTIVATIONS)}, found {act!r}")
     kind = card["text"].get("kind")
     if kind not in TEXT_KINDS:
         raise BundleError(f"{where}: text.kind: expected one of {TEXT_KINDS}, found {kind!r}")

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from iga_jax.errors import DiskFullError
+from iga_jax.errors import DiskFullError, IgaError
 
 _NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
 
@@ -83,12 +83,59 @@ def no_space_as_error(path: str | os.PathLike, what: str = "writing") -> Iterato
         raise
 
 
+def read_json(path: str | os.PathLike, error: type[IgaError] = IgaError, *, name: str | None = None, expect: type | None = None,
+              missing: str = "no such file", hint: str = "") -> Any:
+    """The JSON document at `path`, or `error` with one line naming it (`name`, default the path):
+    "<name>: no such file", "<name>: not valid JSON (<why>)<hint>", "<name>: expected a JSON object".
+
+    `expect` (dict or list) refuses another top-level type; `hint` says what to do about a broken file."""
+    p = Path(path)
+    where = name or str(p)
+    try:
+        data = p.read_bytes()
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+        raise error(f"{where}: {missing}") from None
+    return parse_json(data, error, where, expect=expect, hint=hint)
+
+
+def parse_json(data: bytes | str, error: type[IgaError], where: str, *, expect: type | None = None, hint: str = "") -> Any:
+    """`read_json` for bytes already in hand (a request body, a card whose text is also hashed)."""
+    try:
+        doc = json.loads(data.decode("utf-8") if isinstance(data, bytes) else data)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise error(f"{where}: not valid JSON ({e}){hint}") from None
+    if expect is not None and not isinstance(doc, expect):
+        raise error(f"{where}: expected a JSON {'object' if expect is dict else 'list'}, found {type(doc).__name__}")
+    return doc
+
+
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 22) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         while block := f.read(chunk):
             h.update(block)
     return h.hexdigest()
+
+
+def file_entry(path: str | os.PathLike) -> dict[str, Any]:
+    """{sha256, bytes} of a file: how a bundle card, a checkpoint seal and a cache manifest list it."""
+    p = Path(path)
+    return {"sha256": sha256_file(p), "bytes": p.stat().st_size}
+
+
+def verify_entry(path: str | os.PathLike, entry: dict[str, Any], error: type[IgaError], where: str, name: str, *,
+                 recorded: str = "expected", fix: str = "") -> None:
+    """Refuse a file that is missing, or whose size or sha256 differ from its `file_entry`, with one
+    line: "<where>: file <name> is missing", "... has N bytes, <recorded> M", "...: sha256 mismatch"."""
+    p = Path(path)
+    if not p.is_file():
+        raise error(f"{where}: file {name} is missing{fix}")
+    size = p.stat().st_size
+    if size != entry.get("bytes"):
+        raise error(f"{where}: file {name} has {size} bytes, {recorded} {entry.get('bytes')} (truncated or altered){fix}")
+    digest = sha256_file(p)
+    if digest != entry.get("sha256"):
+        raise error(f"{where}: file {name}: sha256 mismatch ({recorded} {str(entry.get('sha256'))[:12]}…, found {digest[:12]}…){fix}")
 
 
 def _fsync_dir(path: Path) -> None:
@@ -123,14 +170,14 @@ def sweep_stale(directory: str | os.PathLike) -> int:
     return n
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    path = Path(path)
+def _atomic_write(path: Path, write: Any) -> None:
+    """`write(f)` into a temporary file beside `path`, fsync, then rename it over `path`."""
     with no_space_as_error(path):
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
         try:
             with os.fdopen(fd, "wb") as f:
-                f.write(data)
+                write(f)
                 f.flush()
                 os.fsync(f.fileno())
             os.replace(tmp, path)
@@ -138,6 +185,10 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
             Path(tmp).unlink(missing_ok=True)
             raise
     _fsync_dir(path.parent)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    _atomic_write(Path(path), lambda f: f.write(data))
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
@@ -153,19 +204,24 @@ def atomic_save_npy(path: str | os.PathLike, array: np.ndarray) -> None:
     array = np.asarray(array)
     if array.dtype.hasobject:
         raise TypeError(f"{path}: refusing to save an object array (it would need pickle)")
-    path = Path(path)
-    with no_space_as_error(path):
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.save(f, array, allow_pickle=False)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+    _atomic_write(Path(path), lambda f: np.save(f, array, allow_pickle=False))
+
+
+@contextlib.contextmanager
+def staged_dir(final: str | os.PathLike) -> Iterator[Path]:
+    """A fresh temporary directory beside `final` to write a whole directory into. On a clean exit
+    it replaces `final` atomically (atomic_replace_dir); on an error it is removed. A SIGKILL
+    leaves a `.tmp-<name>-*` folder, which `sweep_stale` removes."""
+    final = Path(final)
+    with no_space_as_error(final):
+        final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{final.name}-", dir=final.parent))
+    try:
+        yield tmp
+        atomic_replace_dir(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 def atomic_replace_dir(tmp_dir: Path, final: Path) -> None:

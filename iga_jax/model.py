@@ -101,7 +101,7 @@ class IGANet(nnx.Module):
         self.upsample = tuple(upsample)
         self.upsample_impl = upsample_impl
         # Params stay float32 (the optimiser state and checkpoints do not change); `dtype` is the
-        # compute dtype of every conv and dense layer (bfloat16: see docs/BENCHMARKS.md, issue 8).
+        # compute dtype of every conv and dense layer (bfloat16: see docs/BENCHMARKS.md).
         self.dtype = jnp.dtype(dtype)
         dt = self.dtype
         self.stem = nnx.Conv(feat_dim, stem_width, kernel_size=(1, 1), dtype=dt, rngs=rngs)
@@ -144,6 +144,18 @@ class IGANet(nnx.Module):
         return self.head(x)[..., 0].astype(jnp.float32)
 
 
-def affordance(logits: jax.Array) -> jax.Array:
-    """The paper's output head: ReLU of the 1x1-conv logits, a non-negative map [B, H, W]."""
-    return jax.nn.relu(logits)
+def affordance(logits: jax.Array, activation: str = "relu_softmax_fallback") -> jax.Array:
+    """The map head on the logits [B, H, W], as iga_jax.bundle.affordance_map runs it on the robot.
+
+    "relu" is the paper's ReLU of the 1x1-conv logits; "spatial_softmax" the distribution the
+    cross-entropy trains, scaled to a peak of 1. That loss fixes the logits only up to a constant,
+    so their ReLU may be zero everywhere: the default is the ReLU, with the softmax where the ReLU
+    is all zero (see iga_jax.bundle.MAP_ACTIVATIONS)."""
+    top = logits.max(axis=(-2, -1), keepdims=True)
+    if activation == "relu":
+        return jax.nn.relu(logits)
+    if activation == "spatial_softmax":
+        return jnp.exp(logits - top)
+    if activation == "relu_softmax_fallback":
+        return jnp.where(top > 0, jax.nn.relu(logits), jnp.exp(logits - top))
+    raise ValueError(f"map activation: expected relu_softmax_fallback, spatial_softmax or relu, found {activation!r}")

@@ -45,9 +45,10 @@ def tiny_detector(path, image_size=128, patch=16):
 def owl_dir(tmp_path_factory):
     """A tiny OWL-ViT (128 px, patch 16: 64 boxes) with its processor, as a user would save one."""
     from closedloop import owl
+    from iga_jax.encoders import owlvit
 
     d = tiny_detector(tmp_path_factory.mktemp("owl") / "tiny-owl")
-    owl.save_processor(d, owl.query_words(), image_size=128, max_length=16)
+    owlvit.save_processor(d, owl.query_words(), image_size=128, max_length=16)
     return d
 
 
@@ -113,9 +114,9 @@ def test_box_center_owl_acts_at_the_detected_box_centre(detector, monkeypatch):
     m.safety = WIDE  # the 41 px box is 9.3 cm at this camera, past the default 85 mm stroke
     res = m.act(_obs("pick up the mug"))
     assert queries == ["a photo of a mug"]  # queried with the planner's target's category
-    act = res["action"]
+    act = res.result["action"]
     assert act["primitive"] == "grasp" and act["pixel"] == [120, 80]
-    info = res["_method"]["box"]
+    info = res.info["box"]
     assert info["box"] == [100, 60, 141, 101] and info["above_threshold"] and info["n_above"] == 3 and info["category"] == "mug"
     # The grasp point is the deprojection of that pixel: 0.7 m below a camera 0.75 m above the base.
     x, y = (120 - W / 2) * 0.7 / 150.0, -(80 - H / 2) * 0.7 / 150.0
@@ -136,10 +137,10 @@ def test_below_threshold_takes_the_best_box_and_says_so(detector, monkeypatch):
     m.grasp_rule = "paper"  # a flat frame (see above)
     m.safety = WIDE
     res = m.act(_obs("pick up the bowl"))
-    info = res["_method"]["box"]
+    info = res.info["box"]
     assert info["box"] == [0, 0, 41, 31] and not info["above_threshold"] and info["n_above"] == 0
     assert info["score"] < 0.1 and info["threshold"] == 0.1
-    assert res["action"]["pixel"] == [20, 15]  # the clipped box's centre
+    assert res.result["action"]["pixel"] == [20, 15]  # the clipped box's centre
 
 
 def test_random_checkpoint_gets_a_processor_and_the_bundle_names_it(tmp_path):
@@ -157,9 +158,9 @@ def test_random_checkpoint_gets_a_processor_and_the_bundle_names_it(tmp_path):
     (bundle / "model_card.json").write_text(json.dumps({"encoders": {"vision": {"name": f"owlvit:{enc}", "weights_sha256": sha}}}))
     src = owl.resolve_source(None, str(bundle))
     assert src.model == str(enc) and src.random_weights and "bundle" in src.origin and "RANDOM" in src.describe()
-    assert not owl.has_processor(enc)
+    assert not owlvit.has_processor(enc)
     owl.ensure_processor(src)
-    assert owl.has_processor(enc) and weights.hash_files(enc, owlvit.WEIGHT_FILES) == sha
+    assert owlvit.has_processor(enc) and weights.hash_files(enc, owlvit.WEIGHT_FILES) == sha
     b = owl.OwlDetector.load(src.model).detect(np.zeros((H, W, 3), np.uint8), "kettle")
     assert 0 <= b.box[0] < b.box[2] <= W and 0 <= b.box[1] < b.box[3] <= H
     # --owl wins over the bundle; a bundle whose encoder directory now holds other weights is refused.

@@ -26,11 +26,9 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
-import multiprocessing as mp
 import os
-import shutil
 from collections import Counter
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -44,13 +42,13 @@ from data.augment.llm import ChatJSON, Stats, parse_source
 from data.dataset import (
     Dataset,
     DatasetError,
-    SceneRecord,
     affordance_png,
+    claim_output,
     encode_png,
-    read_png,
     write_dataset_json,
     write_scene,
 )
+from data.records import SceneRecord, read_png
 from iga_jax import io
 
 OP_ROTATE, OP_RESTYLE, OP_PROMPT, OP_PARAPHRASE = 1, 2, 3, 4
@@ -107,7 +105,7 @@ def plan_texts(ds: Dataset, opts: Options, cache_dir: Path, *, timeout: float = 
                progress: bool = False) -> tuple[dict[str, dict], dict]:
     """scene id -> {"prompts": [(prompt, provenance)], "paraphrases": {task id: [(text, provenance)]}} for
     every scene to augment, and counts (drops by reason, LLM requests and cache hits)."""
-    from tqdm import tqdm
+    from iga_jax.progress import progress_bar
 
     guard = para_lib.UnseenGuard.for_dataset(ds)
     prompt_chat = _chat(opts.prompts, "--prompts", ("templates", "llm"), cache_dir, timeout, max_retries) if opts.restyle else None
@@ -135,7 +133,7 @@ def plan_texts(ds: Dataset, opts: Options, cache_dir: Path, *, timeout: float = 
 
     if todo:
         with ThreadPoolExecutor(max_workers=threads) as ex:
-            for (kind, key), res in tqdm(ex.map(ask, todo), total=len(todo), desc="llm", unit="req", disable=None if progress else True):
+            for (kind, key), res in progress_bar(len(todo), iterable=ex.map(ask, todo), desc="llm", unit="req", enabled=progress):
                 (llm_para if kind == "para" else llm_prompt)[key] = res
 
     for sc in scenes:
@@ -430,30 +428,17 @@ def _job(args: tuple) -> dict:
 # ---------------------------------------------------------------- driver
 
 
-def _check_args(out: Path, args: dict, overwrite: bool) -> None:
-    f = out / "augment.json"
-    if out.exists() and any(out.iterdir()):
-        if overwrite:
-            shutil.rmtree(out)
-        elif not f.is_file():
-            raise DatasetError(f"{out}: exists and was not written by `iga data augment`; pass --overwrite to replace it")
-        elif json.loads(f.read_text()) != args:
-            raise DatasetError(f"{f}: written with other arguments {json.loads(f.read_text())}; pass --overwrite, or the same arguments to resume")
-    out.mkdir(parents=True, exist_ok=True)
-    io.atomic_write_json(f, args)
-
-
 def augment(src: str | os.PathLike, out: str | os.PathLike, opts: Options, *, workers: int = 1, llm_cache: str | os.PathLike | None = None,
             llm_timeout: float = 60.0, llm_retries: int = 4, overwrite: bool = False, progress: bool = False) -> dict:
     """Write the augmented dataset of `src` to `out` (resumable). Returns a summary with counts."""
-    from tqdm import tqdm
+    from iga_jax.progress import run_jobs
 
     opts.check()
     ds = Dataset(src)
     out = Path(out).resolve()
     if out == ds.root or ds.root in out.parents:
         raise DatasetError(f"--out {out}: must not be inside the source dataset {ds.root}")
-    _check_args(out, {"source": str(ds.root), **opts.to_json()}, overwrite)
+    claim_output(out, {"source": str(ds.root), **opts.to_json()}, overwrite, "iga data augment", "augment.json")
     for d in (out / "scenes", out / ".jobs"):  # half-written scenes and job records of a killed run
         io.sweep_stale(d)
     cache_dir = Path(llm_cache) if llm_cache else out / "llm_cache"
@@ -461,18 +446,7 @@ def augment(src: str | os.PathLike, out: str | os.PathLike, opts: Options, *, wo
     opts_d = opts.to_json()
     jobs = [(str(ds.root), i, sid) for i, sid in enumerate(ds.scene_ids())]
     jobs = [(src_root, str(out), i, sid, texts.get(sid), opts_d) for src_root, i, sid in jobs]
-    results = []
-    bar = tqdm(total=len(jobs), desc="augment", unit="scene", disable=None if progress else True)
-    if workers <= 1:
-        for j in jobs:
-            results.append(_job(j))
-            bar.update()
-    else:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
-            for r in ex.map(_job, jobs, chunksize=1):
-                results.append(r)
-                bar.update()
-    bar.close()
+    results = run_jobs(_job, jobs, workers=workers, desc="augment", unit="scene", progress=progress)
     splits: dict[str, list[str]] = {}
     counts: Counter = Counter()
     for r in results:

@@ -18,7 +18,6 @@ from iga_jax.cache.format import (
     VERSION,
     Shapes,
     fingerprint,
-    fingerprint_diff,
     group_name,
     manifest_digest,
 )
@@ -27,5 +26,5 @@ from iga_jax.cache.writer import CacheWriter
 
 __all__ = [
     "FORMAT", "META_FIELDS", "SPLITS", "TAG_FIELDS", "TAGS", "UNKNOWN", "VERSION",
-    "CacheWriter", "FeatureCache", "Shapes", "fingerprint", "fingerprint_diff", "group_name", "manifest_digest",
+    "CacheWriter", "FeatureCache", "Shapes", "fingerprint", "group_name", "manifest_digest",
 ]

@@ -89,13 +89,6 @@ def fingerprint(
     }
 
 
-def fingerprint_diff(a: dict, b: dict) -> str:
-    """The fields in which two fingerprints differ, for refusals ("identical" if none)."""
-    keys = sorted(set(a) | set(b))
-    diffs = [f"{k}: {a.get(k)!r} != {b.get(k)!r}" for k in keys if a.get(k) != b.get(k)]
-    return "; ".join(diffs) if diffs else "identical"
-
-
 @dataclasses.dataclass(frozen=True)
 class Shapes:
     vision: tuple[int, int, int]  # (h, w, Dv)

@@ -20,12 +20,12 @@ from iga_jax.cache.format import (
     UNKNOWN,
     VERSION,
     Shapes,
-    fingerprint_diff,
     group_name,
     manifest_digest,
 )
 from iga_jax.cache.reader import FeatureCache
 from iga_jax.errors import CacheError
+from iga_jax.fingerprints import fingerprint_diff
 
 
 class CacheWriter:

@@ -223,17 +223,22 @@ def _first_contact(backend: GripperBackend, body: int) -> list[dict]:
     return [c for c in hits if c["step"] == s]
 
 
-def execute_grasp(scene: LiveScene, backend: GripperBackend, path: Sequence[Any], task: dict, crit: Criteria) -> Outcome:
-    """Run a grasp's waypoints (open, pre_grasp, descend, close, lift), hold, and judge it."""
-    inst = int(task["target"])
-    body = scene.bodies[inst]
-    z0 = scene.pose(inst)[0][2]
+def _replay(backend: GripperBackend, path: Sequence[Any]) -> None:
+    """Run the waypoints as given (deploy.robots.Waypoint), each contact logged under its name."""
     for w in path:
         backend.phase = w.name
         if w.gripper is not None:
             backend.set_gripper(w.gripper == "close", getattr(w, "width", None))
         if w.pose is not None:
             backend.move_linear(list(w.pose))
+
+
+def execute_grasp(scene: LiveScene, backend: GripperBackend, path: Sequence[Any], task: dict, crit: Criteria) -> Outcome:
+    """Run a grasp's waypoints (open, pre_grasp, descend, close, lift), hold, and judge it."""
+    inst = int(task["target"])
+    body = scene.bodies[inst]
+    z0 = scene.pose(inst)[0][2]
+    _replay(backend, path)
     backend.phase = "hold"
     z_lift = scene.pose(inst)[0][2]
     backend.settle(crit.grasp_hold_s)
@@ -261,12 +266,7 @@ def execute_push(scene: LiveScene, backend: GripperBackend, path: Sequence[Any],
     inst = int(task["target"])
     p0, q0 = scene.pose(inst)
     goal0 = _goal_position(scene, task)
-    for w in path:
-        backend.phase = w.name
-        if w.gripper is not None:
-            backend.set_gripper(w.gripper == "close", getattr(w, "width", None))
-        if w.pose is not None:
-            backend.move_linear(list(w.pose))
+    _replay(backend, path)
     backend.phase = "after"
     backend.settle(0.3)  # let it come to rest before judging
     p1, q1 = scene.pose(inst)
@@ -318,37 +318,3 @@ def execute(scene: LiveScene, path: Sequence[Any], task: dict, crit: Criteria, m
     backend = GripperBackend(scene, motion, gripper)
     run = execute_grasp if task["action"] == "grasp" else execute_push
     return run(scene, backend, path, task, crit), backend
-
-
-@dataclasses.dataclass(frozen=True)
-class Step:
-    """One waypoint (the same fields as deploy.robots.Waypoint, which the evaluator passes)."""
-
-    name: str
-    pose: tuple[float, ...] | None
-    gripper: str | None = None
-
-
-def down_pose(xyz: Sequence[float], yaw: float) -> tuple[float, ...]:
-    """[x, y, z, rx, ry, rz] of a downward tool whose jaw axis is at `yaw` (radians) about base z."""
-    import cv2
-
-    c, s = math.cos(yaw), math.sin(yaw)
-    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.diag([1.0, -1.0, -1.0])
-    rv, _ = cv2.Rodrigues(R)
-    return (*[float(v) for v in xyz], *[float(v) for v in rv.ravel()])
-
-
-def grasp_path(xyz: Sequence[float], yaw: float, approach: float = 0.10, lift: float = 0.15) -> list[Step]:
-    x, y, z = xyz
-    return [Step("open", None, "open"), Step("pre_grasp", down_pose((x, y, z + approach), yaw)), Step("descend", down_pose((x, y, z), yaw)),
-            Step("close", None, "close"), Step("lift", down_pose((x, y, z + lift), yaw))]
-
-
-def push_path(start: Sequence[float], direction: Sequence[float], length: float, approach: float = 0.10) -> list[Step]:
-    s = np.asarray(start, np.float64)
-    d = np.asarray([direction[0], direction[1], 0.0]) / max(float(np.hypot(direction[0], direction[1])), 1e-9)
-    e = s + d * length
-    yaw = math.atan2(d[1], d[0]) + math.pi / 2  # closed jaws' flat side faces the push
-    return [Step("close", None, "close"), Step("pre_push", down_pose(s + [0, 0, approach], yaw)), Step("push_start", down_pose(s, yaw)),
-            Step("push_end", down_pose(e, yaw)), Step("retreat", down_pose(e + [0, 0, approach], yaw))]
