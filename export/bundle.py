@@ -25,8 +25,8 @@ import numpy as np
 from iga_jax import bundle as bundle_fmt
 from iga_jax import config as config_lib
 from iga_jax import io
+from iga_jax.cache import fingerprint
 from iga_jax.errors import BundleError, ExportError, RunDirError
-from iga_jax.features import fingerprint
 from iga_jax.fingerprints import same_weights
 from iga_jax.instructions import unique_instructions
 from iga_jax.progress import progress_bar
@@ -104,7 +104,7 @@ def read_instructions(path: str) -> list[str]:
 
 
 def _read_table(cache_path: Path) -> tuple[list[str], np.ndarray]:
-    from iga_jax.features import FeatureCache
+    from iga_jax.cache import FeatureCache
 
     cache = FeatureCache(cache_path)
     names = list(cache.instructions)

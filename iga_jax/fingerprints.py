@@ -1,6 +1,6 @@
 """Encoder-fingerprint equality: one rule for "were these features made by the same encoder?".
 
-A fingerprint (iga_jax.features.fingerprint) names an encoder by spec, weights sha256, input size,
+A fingerprint (iga_jax.cache.fingerprint) names an encoder by spec, weights sha256, input size,
 preprocessing and output shape/dtype. The cache writer, `iga cache merge`, a resumed `iga train`,
 `iga eval` and `iga export` all refuse to mix two that differ, and say which fields differ.
 """

@@ -34,8 +34,8 @@ from flax import nnx
 from data.loader import train_dataset
 from iga_jax import config as config_lib
 from iga_jax import io
+from iga_jax.cache import FeatureCache
 from iga_jax.errors import CacheError, RunDirError, TrainingDiverged
-from iga_jax.features import FeatureCache
 from iga_jax.loss import cross_entropy
 from train import parallel
 from train.checkpoint import Checkpointer
