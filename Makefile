@@ -109,7 +109,7 @@ $(D)/.owl: | demo-data
 	touch $@
 
 demo: demo-banner demo-data $(D)/.bundle-aug $(D)/.bundle-noaug $(D)/.cache-eval $(if $(findstring owlvit-random-,$(DEMO_OWL)),$(D)/.owl)
-	$(BIN)/python -m closedloop.frame $(D)/eval_scenes/scenes/eval-1 $(D)/control
+	$(BIN)/python -m iga_jax.closedloop.frame $(D)/eval_scenes/scenes/eval-1 $(D)/control
 	$(BIN)/iga control --bundle $(D)/bundle_aug --rgb $(D)/eval_scenes/scenes/eval-1/rgb.png --depth $(D)/eval_scenes/scenes/eval-1/depth.png \
 		--camera $(D)/control/cam.json --instruction "$$(cat $(D)/control/instruction.txt)" --out $(D)/control/action.json --overlay $(D)/control/overlay.png \
 		|| echo "iga demo: the controller refused this instruction (see above); continuing"

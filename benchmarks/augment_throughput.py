@@ -23,9 +23,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from data.augment import Options, augment  # noqa: E402
-from data.dataset import Dataset  # noqa: E402
-from data.sim import synth  # noqa: E402
+from iga_jax.data.augment import Options, augment  # noqa: E402
+from iga_jax.data.dataset import Dataset  # noqa: E402
+from iga_jax.data.sim import synth  # noqa: E402
 
 
 def generated_samples(out: Path) -> int:

@@ -37,7 +37,7 @@ def main() -> None:
         from iga_jax.cache import FeatureCache
     except ImportError:  # a v1 checkout
         from iga_jax.features import FeatureCache
-    from data.loader import train_dataset
+    from iga_jax.data.loader import train_dataset
 
     cache = FeatureCache(a.cache)
     info = cache.info()

@@ -37,14 +37,14 @@ def main() -> None:
     a = ap.parse_args()
     import dataclasses
 
-    from closedloop import run as cl
-    from closedloop.execute import Criteria
+    from iga_jax.closedloop import run as cl
+    from iga_jax.closedloop.execute import Criteria
 
     scenes = [int(s) for s in a.scenes.split(",")]
     methods = [m.strip() for m in a.method.split(",") if m.strip()]
     kw = {"bundle": a.bundle, "bundle_noaug": None, "owl": a.owl, "threads": 1}
     if "box-center-owl" in methods:
-        from closedloop import owl
+        from iga_jax.closedloop import owl
 
         src = owl.resolve_source(a.owl, a.bundle)
         owl.ensure_processor(src)

@@ -43,14 +43,15 @@ def rates(results: list[dict], method: str) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--draws", default="paper,1,2,3", help="'paper' (the six fixed scenes) and/or --eval-seed values")
-    ap.add_argument("--rules", default="map,paper", help="grasp rules (deploy.controller.GRASP_RULES)")
+    ap.add_argument("--rules", default="map,paper", help="grasp rules (iga_jax.deploy.controller.GRASP_RULES)")
     ap.add_argument("--methods", default="affordance-gt,box-center-gt")
     ap.add_argument("--tasks", type=int, default=20)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
-    from closedloop import run as cl
-    from closedloop.execute import Criteria
+    from iga_jax.closedloop import run as cl
+    from iga_jax.closedloop.execute import Criteria
+
     from iga_jax.gripper import Gripper
 
     for draw in a.draws.split(","):
@@ -64,7 +65,7 @@ def main() -> None:
             t0 = time.perf_counter()
             res = cl.evaluate(spec, progress=False)
             wall = time.perf_counter() - t0
-            from closedloop.report import write_report
+            from iga_jax.closedloop.report import write_report
 
             write_report(res, out)
             for m in spec.methods:

@@ -23,7 +23,7 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 import numpy as np
 from flax import nnx
 from iga_jax import config
-from train.trainer import make_optimizer, train_step
+from iga_jax.train.trainer import make_optimizer, train_step
 cfg = config.get_config(sys.argv[2])
 m = cfg.model
 b = int(sys.argv[3])

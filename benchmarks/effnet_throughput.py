@@ -74,7 +74,8 @@ def tower_runtimes(repeats: int, threads: int) -> list[str]:
 
 
 def cache_build_rate(n: int, threads: int) -> dict:
-    from data.cache_build import build_cache, read_records
+    from iga_jax.data.cache_build import build_cache, read_records
+
     from iga_jax import encoders
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -89,10 +90,10 @@ def cache_build_rate(n: int, threads: int) -> dict:
 
 
 def controller(run: Path, runs: int, frame_dir: str | None, instruction: str) -> dict:
-    import deploy.inputs as inputs
-    from deploy.controller import control
-    from deploy.runtime import Perception
-    from export.bundle import build_bundle
+    import iga_jax.deploy.inputs as inputs
+    from iga_jax.deploy.controller import control
+    from iga_jax.deploy.runtime import Perception
+    from iga_jax.export.bundle import build_bundle
 
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -125,7 +126,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3, help="timed repetitions per tower measurement")
     ap.add_argument("--runs", type=int, default=10, help="warm control calls per bundle")
     ap.add_argument("--threads", type=int, default=2, help="torch / onnxruntime intra-op threads")
-    ap.add_argument("--frame", default=None, help="a directory with rgb.png, depth.png, cam.json (e.g. `python -m closedloop.frame "
+    ap.add_argument("--frame", default=None, help="a directory with rgb.png, depth.png, cam.json (e.g. `python -m iga_jax.closedloop.frame "
                     "EVAL_SCENE OUT`'s); default: controller_latency.py's synthetic frame")
     ap.add_argument("--instruction", default="pick up the mug by its handle", help="the instruction of the control calls")
     ap.add_argument("--skip", default="", help="comma-separated steps to skip: tower,build,control")

@@ -35,8 +35,8 @@ def main() -> None:
     import torch
     import torch_reference as tr
     from flax import nnx
+    from iga_jax.export.decoder import export_decoder
 
-    from export.decoder import export_decoder
     from iga_jax import config
 
     cfg = config.get_config(args.config).model

@@ -1,7 +1,7 @@
 """How large the controller's target region is under each map head (iga_jax.bundle.MAP_ACTIVATIONS).
 
 For every task of an evaluation dataset: the bundle's logits, the map under each head, the
-connected component the controller targets without detections (deploy.controller.
+connected component the controller targets without detections (iga_jax.deploy.controller.
 affordance_component, >= 0.5 of the peak), its area and the share of it inside the task's
 ground-truth region. Prints medians (docs/BENCHMARKS.md, "The map head").
 
@@ -14,10 +14,10 @@ import argparse
 
 import cv2
 import numpy as np
+from iga_jax.data.dataset import Dataset
+from iga_jax.deploy.controller import affordance_component
+from iga_jax.deploy.runtime import Perception
 
-from data.dataset import Dataset
-from deploy.controller import affordance_component
-from deploy.runtime import Perception
 from iga_jax import bundle as bundle_fmt
 
 

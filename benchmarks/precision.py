@@ -56,8 +56,8 @@ def speed(config: str, batch: int, rounds: int, steps: int) -> dict[str, dict]:
 
 def _val_metrics(model, cache, batch: int, vision_dtype=None) -> tuple[dict, np.ndarray]:
     """Metrics on the val split, optionally with vision features rounded through `vision_dtype`."""
-    from data.loader import eval_batches
-    from train.evaluate import _forward
+    from iga_jax.data.loader import eval_batches
+    from iga_jax.train.evaluate import _forward
 
     logits, targets, regions = [], [], []
     for b in eval_batches(cache, "val", batch):
@@ -73,10 +73,11 @@ def _val_metrics(model, cache, batch: int, vision_dtype=None) -> tuple[dict, np.
 
 
 def accuracy(steps: int) -> dict[str, dict]:
-    from data.synth_cache import build_synthetic_cache
+    from iga_jax.data.synth_cache import build_synthetic_cache
+    from iga_jax.train.evaluate import load_run
+    from iga_jax.train.trainer import train
+
     from iga_jax.cache import FeatureCache
-    from train.evaluate import load_run
-    from train.trainer import train
 
     keep = ("top1_hit", "kld", "sim", "nss", "instruction_sensitivity")
     out: dict[str, dict] = {}

@@ -46,8 +46,8 @@ def main() -> None:
     ap.add_argument("--default-set", type=int, default=300, help="scenes in the default training set (Makefile DEMO_SCENES)")
     args = ap.parse_args()
 
-    from data.dataset import Dataset
-    from data.sim import scene, synth
+    from iga_jax.data.dataset import Dataset
+    from iga_jax.data.sim import scene, synth
 
     tmp = Path(tempfile.mkdtemp(prefix="iga-synth-bench-"))
     res: dict = {"size": "640x480", "scenes": args.scenes, "load_average_at_start": os.getloadavg()}

@@ -55,7 +55,8 @@ def _load() -> str:
 
 def eval_top1(forward, cache, batch: int) -> float:
     """top-1 hit over every sample of `cache` (all splits in cache order), batches padded to `batch`."""
-    from data.loader import eval_batches
+    from iga_jax.data.loader import eval_batches
+
     from iga_jax import metrics
 
     preds, regions, targets, ids = [], [], [], []
@@ -92,7 +93,7 @@ class Loop:
         return {"framework": self.name, "eval_seconds": secs, "eval_samples": self.eval_cache.count, "load": _load()}
 
     def run(self, step_fn, forward, save) -> dict[str, Any]:
-        from data.loader import train_dataset
+        from iga_jax.data.loader import train_dataset
 
         tc = self.cfg.train
         it = iter(train_dataset(self.train_cache, "train", tc.batch_size, tc.seed))
@@ -130,10 +131,9 @@ class Loop:
 def run_jax(loop: Loop) -> dict[str, Any]:
     import jax
     from flax import nnx
-
-    from train.checkpoint import Checkpointer
-    from train.evaluate import _forward
-    from train.trainer import make_optimizer, train_step
+    from iga_jax.train.checkpoint import Checkpointer
+    from iga_jax.train.evaluate import _forward
+    from iga_jax.train.trainer import make_optimizer, train_step
 
     cfg = loop.cfg
     model = cfg.model.create(cfg.train.seed)
@@ -162,8 +162,7 @@ def run_jax(loop: Loop) -> dict[str, Any]:
 def run_torch(loop: Loop, threads: int) -> dict[str, Any]:
     import torch
     import torch_reference as tr
-
-    from train.trainer import make_optimizer
+    from iga_jax.train.trainer import make_optimizer
 
     torch.set_num_threads(threads)
     cfg = loop.cfg
@@ -215,9 +214,10 @@ def main() -> None:
     if args.eval_every < 1 or args.max_steps < 1:
         p.error("--eval-every and --max-steps must be >= 1")
 
+    from iga_jax.train.trainer import widths_from_cache
+
     from iga_jax import config as config_lib
     from iga_jax.cache import FeatureCache
-    from train.trainer import widths_from_cache
 
     train_cache, eval_cache = FeatureCache(args.train_cache), FeatureCache(args.eval_cache)
     cfg = config_lib.get_config(args.config, [*args.overrides, f"train.steps={args.max_steps}"])

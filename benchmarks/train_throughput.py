@@ -29,9 +29,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+from iga_jax.train.trainer import make_optimizer, train_step
 
 from iga_jax import config as config_lib
-from train.trainer import make_optimizer, train_step
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # torch_reference lives beside this script
 

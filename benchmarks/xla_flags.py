@@ -97,7 +97,7 @@ if f64:
 import jax.numpy as jnp, numpy as np
 from flax import nnx
 from iga_jax import config
-from train.trainer import loss_fn
+from iga_jax.train.trainer import loss_fn
 m = config.get_config(sys.argv[1]).model
 model = m.create(0)
 dt = np.float64 if f64 else np.float32

@@ -8,7 +8,8 @@ import dataclasses
 import os
 from pathlib import Path
 
-from deploy import flags
+from iga_jax.deploy import flags
+
 from iga_jax.errors import ConfigError
 
 DEFAULT_METHODS = "iganet,iganet-noaug,box-center-owl,box-center-gt,affordance-gt"
@@ -69,7 +70,8 @@ def parse_scenes(s: str) -> list[int]:
 
 
 def criteria_from(overrides: list[str]) -> dict:
-    from closedloop.execute import Criteria
+    from iga_jax.closedloop.execute import Criteria
+
     from iga_jax.config import override_sections
 
     return dataclasses.asdict(override_sections({"criteria": Criteria()}, overrides)["criteria"])
@@ -78,7 +80,7 @@ def criteria_from(overrides: list[str]) -> dict:
 def owl_options(args: argparse.Namespace) -> dict:
     """box-center-owl's detector, resolved and loaded once here so a bad one fails before any work
     (the workers then load the same checkpoint); what results.json records about it."""
-    from closedloop import owl
+    from iga_jax.closedloop import owl
 
     if not 0.0 <= args.owl_threshold <= 1.0:
         raise ConfigError(f"--owl-threshold: expected a score in [0, 1], found {args.owl_threshold}")
@@ -98,9 +100,9 @@ def parse(p: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespace:
 def run(args: argparse.Namespace) -> int:
     import shutil
 
-    from closedloop.methods import METHODS
-    from closedloop.report import write_report
-    from closedloop.run import EvalSpec, evaluate
+    from iga_jax.closedloop.methods import METHODS
+    from iga_jax.closedloop.report import write_report
+    from iga_jax.closedloop.run import EvalSpec, evaluate
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     unknown = [m for m in methods if m not in METHODS]
@@ -112,8 +114,8 @@ def run(args: argparse.Namespace) -> int:
         w, h = (int(x) for x in args.size.lower().split("x"))
     except ValueError:
         raise ConfigError(f"--size: expected WxH like 640x480, found {args.size!r}") from None
-    from deploy.controller import DEFAULT_GRASP_RULE
-    from deploy.safety import load_safety
+    from iga_jax.deploy.controller import DEFAULT_GRASP_RULE
+    from iga_jax.deploy.safety import load_safety
 
     kw = {"bundle": args.bundle, "bundle_noaug": args.bundle_noaug, "owl": args.owl, "grasp_rule": args.grasp_rule or DEFAULT_GRASP_RULE,
           "gripper": load_safety(args.safety).gripper.to_dict()}
@@ -133,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
                     criteria_from(args.overrides), args.eval_data, (w, h), args.eval_seed)
     res = evaluate(spec)
     out = write_report(res, report, per=args.strip_samples)
-    from closedloop.report import tally
+    from iga_jax.closedloop.report import tally
 
     t = tally(res["results"])
     for m in methods:

@@ -23,8 +23,8 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from iga_jax.data.sim.scene import LiveScene
 
-from data.sim.scene import LiveScene
 from iga_jax.gripper import Gripper
 
 PALM_HALF_Y, PALM_HALF_Z = 0.012, 0.01  # the palm's size across the jaw axis and its thickness
@@ -224,7 +224,7 @@ def _first_contact(backend: GripperBackend, body: int) -> list[dict]:
 
 
 def _replay(backend: GripperBackend, path: Sequence[Any]) -> None:
-    """Run the waypoints as given (deploy.robots.Waypoint), each contact logged under its name."""
+    """Run the waypoints as given (iga_jax.deploy.robots.Waypoint), each contact logged under its name."""
     for w in path:
         backend.phase = w.name
         if w.gripper is not None:

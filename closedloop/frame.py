@@ -1,4 +1,4 @@
-"""One evaluation scene as `iga control` inputs: `python -m closedloop.frame SCENE_DIR OUT_DIR [TASK_ID]`.
+"""One evaluation scene as `iga control` inputs: `python -m iga_jax.closedloop.frame SCENE_DIR OUT_DIR [TASK_ID]`.
 
 Writes OUT_DIR/cam.json (the controller's camera file: intrinsics, depth_scale, T_base_camera)
 and OUT_DIR/instruction.txt (the task's instruction; default the first grasp task), and prints
@@ -42,7 +42,7 @@ def main(argv: list[str]) -> int:
     try:
         info = write_frame(*argv)
     except IgaError as e:
-        print(f"closedloop.frame: error: {e}", file=sys.stderr)
+        print(f"iga_jax.closedloop.frame: error: {e}", file=sys.stderr)
         return e.exit_code
     print(json.dumps(info))
     return 0

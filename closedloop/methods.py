@@ -2,7 +2,7 @@
 
 An observation is what a robot has (`Observation`): RGB, metric depth, the camera, the
 instruction, and the scene's detections (category, box, mask). Every method runs the same
-controller (`deploy.controller.control`: the rules planner, target selection, grasp/push
+controller (`iga_jax.deploy.controller.control`: the rules planner, target selection, grasp/push
 geometry, safety check); only the affordance map differs:
 
     iganet, iganet-noaug   the bundle's affordance map (onnxruntime), acted on where it peaks
@@ -52,7 +52,7 @@ class Detection:
 class Observation:
     rgb: np.ndarray  # [H, W, 3] uint8
     depth: np.ndarray  # [H, W] float32 metres, 0 = no reading
-    camera: Any  # deploy.inputs.Camera
+    camera: Any  # iga_jax.deploy.inputs.Camera
     instruction: str
     detections: Sequence[Detection]
     gt_affordance: np.ndarray | None = None  # [H, W] the task's ground-truth map (affordance-gt only reads it)
@@ -62,12 +62,12 @@ class ScenePlanner:
     """The rules planner, told the scene's detections (the controller then acts on the map alone)."""
 
     def __init__(self, detections: Sequence[Detection], image_size: tuple[int, int]):
-        from deploy.planner import SceneSummary
+        from iga_jax.deploy.planner import SceneSummary
 
         self.summary = SceneSummary([d.category for d in detections], [d.box for d in detections], image_size)
 
     def plan(self, instruction, summary, rgb, start, push_len_px):
-        from deploy.planner import rules_plan
+        from iga_jax.deploy.planner import rules_plan
 
         return rules_plan(instruction, self.summary, start, push_len_px)
 
@@ -88,7 +88,7 @@ def box_map(box: Sequence[float], hw: tuple[int, int]) -> np.ndarray:
 
 
 class MapPerception:
-    """The controller's `Perception` (deploy.controller) answering with a given affordance map: no model runs."""
+    """The controller's `Perception` (iga_jax.deploy.controller) answering with a given affordance map: no model runs."""
 
     def __init__(self, aff: np.ndarray | None = None):
         self.aff = aff
@@ -122,7 +122,8 @@ class BoxCenterPerception(MapPerception):
 
 def planner_target(instruction: str, detections: Sequence[Detection], image_size: tuple[int, int]) -> int | None:
     """The detection the rules planner reads as the instruction's target (None if it names none)."""
-    from deploy.planner import SceneSummary, rules_plan
+    from iga_jax.deploy.planner import SceneSummary, rules_plan
+
     from iga_jax.errors import IgaError
 
     summary = SceneSummary([d.category for d in detections], [d.box for d in detections], image_size)
@@ -130,7 +131,7 @@ def planner_target(instruction: str, detections: Sequence[Detection], image_size
         return rules_plan(instruction, summary, (0.0, 0.0), 1.0).target
     except IgaError:
         # A push with no direction the planner understands still names its object.
-        from deploy.planner import _find_category
+        from iga_jax.deploy.planner import _find_category
 
         return _find_category(instruction, summary.categories)
 
@@ -140,7 +141,7 @@ class Acted:
     """What a method did: the controller's result (its action record and the map acted on) and what
     the method saw that the record does not hold (`info`: e.g. the box a box-centre method used)."""
 
-    result: Any  # deploy.controller.ControlResult
+    result: Any  # iga_jax.deploy.controller.ControlResult
     info: dict[str, Any] | None = None
 
 
@@ -148,16 +149,16 @@ class Method:
     """name, and act(obs) -> Acted; raises IgaError to refuse."""
 
     name: str
-    grasp_rule: str = "map"  # deploy.controller's grasp rule (GRASP_RULES); every method gets the same one
+    grasp_rule: str = "map"  # iga_jax.deploy.controller's grasp rule (GRASP_RULES); every method gets the same one
     gripper: Any = None  # iga_jax.gripper.Gripper: the controller plans for it and the executor builds it
-    safety: Any = None  # deploy.safety.SafetyConfig with that gripper (else the defaults)
+    safety: Any = None  # iga_jax.deploy.safety.SafetyConfig with that gripper (else the defaults)
 
     def act(self, obs: Observation) -> Acted:
         raise NotImplementedError
 
 
 def _control(perception, obs: Observation, method: Method) -> Any:
-    from deploy.controller import control
+    from iga_jax.deploy.controller import control
 
     h, w = obs.rgb.shape[:2]
     return control(perception, obs.rgb, obs.instruction, depth=obs.depth, camera=obs.camera, scene=(), planner=ScenePlanner(obs.detections, (w, h)),
@@ -171,14 +172,14 @@ def _control_recording(perception, obs: Observation, info: dict[str, Any], metho
     try:
         result = _control(perception, obs, method)
     except IgaError as e:
-        e.method_info = info  # closedloop.run records it with the refusal
+        e.method_info = info  # iga_jax.closedloop.run records it with the refusal
         raise
     return Acted(result, info)
 
 
 class BundleMethod(Method):
     def __init__(self, name: str, bundle: str, threads: int | None = 1):
-        from deploy.runtime import Perception
+        from iga_jax.deploy.runtime import Perception
 
         self.name, self.bundle = name, bundle
         self.perception = Perception(bundle, threads=threads)
@@ -227,7 +228,7 @@ class BoxCenterOwl(BoxCenter):
     name = "box-center-owl"
 
     def __init__(self, model: str, threshold: float | None = None, threads: int | None = 1, detector: Any = None):
-        from closedloop import owl
+        from iga_jax.closedloop import owl
 
         self.detector = detector or owl.OwlDetector.load(model, threshold=owl.DEFAULT_THRESHOLD if threshold is None else threshold, threads=threads)
 
@@ -241,7 +242,7 @@ class BoxCenterOwl(BoxCenter):
 class AffordanceGT(Method):
     """The task's ground-truth affordance map through the same controller: what a perfect model gets.
 
-    The map is `data.dataset.mask_to_affordance` of the instructed part's mask, the same function
+    The map is `iga_jax.data.dataset.mask_to_affordance` of the instructed part's mask, the same function
     that wrote the dataset's affordance_<task>.png; the evaluator derives the mask from the render's
     segmentation, which equals the stored one (the render equals the stored rgb.png).
     """
@@ -260,7 +261,8 @@ def make_method(name: str, *, bundle: str | None, bundle_noaug: str | None, owl:
 
     grasp_rule and gripper (iga_jax.gripper.Gripper's fields) are the controller's, the same for every method.
     """
-    from deploy.safety import SafetyConfig
+    from iga_jax.deploy.safety import SafetyConfig
+
     from iga_jax.gripper import Gripper
 
     m = _make_method(name, bundle=bundle, bundle_noaug=bundle_noaug, owl=owl, threads=threads, owl_threshold=owl_threshold)
@@ -287,7 +289,7 @@ def _make_method(name: str, *, bundle: str | None, bundle_noaug: str | None, owl
     if name == "box-center-owl":
         if not owl:
             # Workers are normally handed the resolved checkpoint; resolve here too for direct callers.
-            from closedloop import owl as owl_lib
+            from iga_jax.closedloop import owl as owl_lib
 
             src = owl_lib.resolve_source(None, bundle, bundle_noaug)
             owl_lib.ensure_processor(src)

@@ -137,7 +137,7 @@ def resolve_source(owl: str | None, bundle: str | None = None, bundle_noaug: str
 
 def query_words() -> list[str]:
     """The words box-center-owl queries with: the prompt template and every object category."""
-    from data.sim.objects import CATEGORIES
+    from iga_jax.data.sim.objects import CATEGORIES
 
     return [*QUERY.format("").split(), *CATEGORIES]
 

@@ -13,10 +13,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from iga_jax.train.offline import offline_section
 
 from iga_jax import io
 from iga_jax.errors import InputError
-from train.offline import offline_section
 
 SEEN, UNSEEN = (1, 2, 3), (4, 5, 6)
 
@@ -50,7 +50,7 @@ def tally(results: list[dict]) -> dict[tuple[str, int], tuple[int, int]]:
 
 def label(m: str, res: dict[str, Any]) -> str:
     """The method's row label; a random-weight OWL-ViT says so where the number is read."""
-    from closedloop.methods import LABELS
+    from iga_jax.closedloop.methods import LABELS
 
     out = LABELS.get(m, m)
     if m == "box-center-owl" and res.get("method_options", {}).get("owl_random_weights"):
@@ -251,7 +251,7 @@ def render(report: str | Path) -> Path:
 
 
 def _draw(res: dict[str, Any]) -> str:
-    from data.sim.synth import draw_name
+    from iga_jax.data.sim.synth import draw_name
 
     return draw_name(res.get("eval_seed"))
 

@@ -25,8 +25,8 @@ THUMB_W = 256  # before / overlay / after frames kept per task for the report's 
 
 def detections_from(scene_json: dict, seg: np.ndarray, live) -> list:
     """Ground-truth detections of the labelled objects (category, box, mask) from the segmentation."""
-    from closedloop.methods import Detection
-    from data.sim.scene import decode_seg
+    from iga_jax.closedloop.methods import Detection
+    from iga_jax.data.sim.scene import decode_seg
 
     obj, _ = decode_seg(seg)
     out = []
@@ -43,11 +43,11 @@ def detections_from(scene_json: dict, seg: np.ndarray, live) -> list:
 def gt_affordance(task: dict, seg: np.ndarray, live) -> np.ndarray | None:
     """The task's ground-truth affordance map from the render's segmentation (None if the part is hidden).
 
-    The same function on the same mask as the dataset's affordance_<task>.png (data.sim.scene.generate):
+    The same function on the same mask as the dataset's affordance_<task>.png (iga_jax.data.sim.scene.generate):
     the render equals the stored image, so this is that map, for generated and stored scenes alike.
     """
-    from data.dataset import mask_to_affordance
-    from data.sim.scene import decode_seg
+    from iga_jax.data.dataset import mask_to_affordance
+    from iga_jax.data.sim.scene import decode_seg
 
     inst = int(task["target"])
     obj, link = decode_seg(seg)
@@ -59,8 +59,8 @@ def gt_affordance(task: dict, seg: np.ndarray, live) -> np.ndarray | None:
 
 
 def camera_of(live):
-    from deploy.geometry import Intrinsics
-    from deploy.inputs import Camera
+    from iga_jax.deploy.geometry import Intrinsics
+    from iga_jax.deploy.inputs import Camera
 
     c = live.camera()
     K = Intrinsics(c["width"], c["height"], c["fx"], c["fy"], c["cx"], c["cy"])
@@ -78,11 +78,11 @@ def _thumb(bgr: np.ndarray) -> bytes:
 
 def run_task(method, scene_json: dict, spec: dict, task: dict, crit, frames_dir: Path | None) -> dict[str, Any]:
     import cv2
+    from iga_jax.closedloop import execute as ex
+    from iga_jax.closedloop.methods import Observation
+    from iga_jax.data.sim.scene import reload_scene
+    from iga_jax.deploy.robots import waypoints
 
-    from closedloop import execute as ex
-    from closedloop.methods import Observation
-    from data.sim.scene import reload_scene
-    from deploy.robots import waypoints
     from iga_jax.errors import IgaError
 
     t0 = time.perf_counter()
@@ -104,7 +104,7 @@ def run_task(method, scene_json: dict, spec: dict, task: dict, crit, frames_dir:
         t2 = time.perf_counter()
         overlay = None
         if acted is not None:
-            from deploy.overlay import render as draw
+            from iga_jax.deploy.overlay import render as draw
 
             result = acted.result.record
             if acted.info:
@@ -160,8 +160,8 @@ class Job:
 def _job(job: Job) -> dict[str, Any]:
     method_name, k, scene_json, spec, task_ids = job.method, job.scene, job.scene_json, job.sim_spec, job.task_ids
     crit_dict, method_kw, report, seed, eval_seed = job.criteria, job.method_kw, job.report, job.seed, job.eval_seed
-    from closedloop.execute import Criteria
-    from closedloop.methods import make_method
+    from iga_jax.closedloop.execute import Criteria
+    from iga_jax.closedloop.methods import make_method
 
     path = Path(report) / "jobs" / f"{method_name}-scene{k}.json"
     if path.is_file():
@@ -200,7 +200,7 @@ class EvalSpec:
     criteria: dict
     eval_data: str | None = None
     size: tuple[int, int] = (640, 480)
-    eval_seed: int | None = None  # None: the six paper scenes; S: fresh draw S (data.sim.synth.eval_scene)
+    eval_seed: int | None = None  # None: the six paper scenes; S: fresh draw S (iga_jax.data.sim.synth.eval_scene)
 
 
 def load_scenes(spec: EvalSpec) -> dict[int, tuple[dict, dict]]:
@@ -208,7 +208,7 @@ def load_scenes(spec: EvalSpec) -> dict[int, tuple[dict, dict]]:
     out = {}
     for k in spec.scenes:
         if spec.eval_data:
-            from data.dataset import Dataset
+            from iga_jax.data.dataset import Dataset
 
             ds = Dataset(spec.eval_data)
             sc = next((s for s in ds.scenes("test") if s.raw.get("id") == f"eval-{k}"), None) if hasattr(ds, "scenes") else None
@@ -218,14 +218,15 @@ def load_scenes(spec: EvalSpec) -> dict[int, tuple[dict, dict]]:
                 raise ConfigError(f"--eval-data {spec.eval_data}: no scene eval-{k} (write it with 'iga data synth --eval-scenes')")
             found = (sc.raw.get("source") or {}).get("eval_seed")
             if found != spec.eval_seed:
-                from data.sim import draw_name
+                from iga_jax.data.sim import draw_name
+
                 from iga_jax.errors import ConfigError
 
                 raise ConfigError(f"--eval-data {spec.eval_data}: scene eval-{k} is {draw_name(found)}, but {draw_name(spec.eval_seed)} was asked "
                                   "(match --eval-seed to the 'iga data synth --eval-scenes' that wrote it)")
             out[k] = (sc.raw, sc.load_sim())
         else:
-            from data.sim import eval_scene
+            from iga_jax.data.sim import eval_scene
 
             sc, _, sim = eval_scene(k, tasks=max(20, spec.tasks), width=spec.size[0], height=spec.size[1], eval_seed=spec.eval_seed)
             out[k] = (sc, sim)

@@ -80,7 +80,7 @@ def read_dataset_v1(data: Path) -> Iterator[SampleRecord]:
     The region is the instructed part's mask (the map's support when the task names no part);
     the image id is the scene id, so the tasks of one scene share their vision features.
     """
-    from data.dataset import Dataset
+    from iga_jax.data.dataset import Dataset
 
     ds = Dataset(data)
     for sc in ds.scenes():

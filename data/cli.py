@@ -75,8 +75,8 @@ def _size(s: str) -> tuple[int, int]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from data import dataset
-    from data.validate import validate
+    from iga_jax.data import dataset
+    from iga_jax.data.validate import validate
 
     if args.action == "validate":
         problems = validate(args.dir, check_images=not args.quick)
@@ -89,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"ok: {args.dir}: {sum(info['scenes'].values())} scenes {info['scenes']}, {info['objects']} objects, {info['tasks']} tasks")
         return 0
     if args.action == "import":
-        from data.importers import IMPORTERS
+        from iga_jax.data.importers import IMPORTERS
 
         res = IMPORTERS[args.format](args.src, args.out, overwrite=args.overwrite)
         print(f"imported {res['scenes']} scenes, {res['tasks']} tasks into {res['path']}")
@@ -102,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
             raise dataset.DatasetError(f"{args.out}: the imported dataset has {len(problems)} problem(s)")
         return 0
     if args.action == "synth":
-        from data.sim.synth import synthesize
+        from iga_jax.data.sim.synth import synthesize
 
         w, h = _size(args.size)
         workers = args.workers or os.cpu_count() or 1
@@ -112,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {res['written']} scenes ({res['skipped']} already there) to {res['path']}: {info['scenes']}, {info['tasks']} tasks, {res['bytes_written'] / 1e6:.1f} MB written")
         return 0
     if args.action == "augment":
-        from data.augment import Options, augment
+        from iga_jax.data.augment import Options, augment
 
         opts = Options(rotations=args.rotations, rotation_mode=args.rotation_mode, max_image_angle=args.max_image_angle, restyle=args.restyle,
                        inpaint=args.inpaint, prompts=args.prompts, paraphrases=args.paraphrases, llm=args.llm, seed=args.seed,
@@ -135,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
         if llm["requests"] or llm["cache_hits"]:
             print(f"llm: {llm['requests']} requests, {llm['cache_hits']} cache hits, {llm['repairs']} repaired, {llm['invalid']} invalid, {llm['transport_failures']} transport failures")
         return 0
-    from data.show import show
+    from iga_jax.data.show import show
 
     paths = show(args.dir, args.out, max_scenes=args.max_scenes, split=args.split, generated=args.generated, progress=True)
     print(f"wrote {len(paths)} contact sheets to {args.out}")

@@ -54,7 +54,8 @@ def parse(p: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespace:
 
 
 def _build(args: argparse.Namespace) -> int:
-    from data.cache_build import build_cache, check_files, in_shard, parse_shard, read_records
+    from iga_jax.data.cache_build import build_cache, check_files, in_shard, parse_shard, read_records
+
     from iga_jax import encoders
     from iga_jax.cache import FeatureCache
 
@@ -95,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
     if args.action == "merge":
         if args.overrides:
             raise CacheError(f"merge takes no config overrides, found {' '.join(args.overrides)}")
-        from data.cache_build import merge_caches
+        from iga_jax.data.cache_build import merge_caches
 
         info = merge_caches(args.parts, args.out, shard_size=args.shard_size)
         print(f"merged {len(args.parts)} caches into {args.out}: {info['samples']} samples {info['splits']}")
@@ -119,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
             if not args.overwrite:
                 raise CacheError(f"{out} exists; pass --overwrite to replace it")
             shutil.rmtree(out)
-        from data.synth_cache import build_synthetic_cache
+        from iga_jax.data.synth_cache import build_synthetic_cache
 
         build_synthetic_cache(cfg, out, seed=args.seed, progress=True)
         info = FeatureCache(out).info()

@@ -28,8 +28,7 @@ from typing import Any
 
 import cv2
 import numpy as np
-
-from data.records import (
+from iga_jax.data.records import (
     DEPTH_UNIT_M,
     FORMAT,
     SPLITS,
@@ -41,6 +40,7 @@ from data.records import (
     TaskRecord,
     load_json,
 )
+
 from iga_jax import geometry, io
 from iga_jax.errors import DatasetError
 

@@ -24,8 +24,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
-from data.dataset import (
+from iga_jax.data.dataset import (
     DatasetError,
     affordance_png,
     encode_png,
@@ -35,8 +34,9 @@ from data.dataset import (
     write_dataset_json,
     write_scene,
 )
-from data.records import read_png
-from data.sim.grammar import DIRECTIONS
+from iga_jax.data.records import read_png
+from iga_jax.data.sim.grammar import DIRECTIONS
+
 from iga_jax import io
 
 MISSING_EFFECTS = {

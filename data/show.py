@@ -11,9 +11,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from iga_jax.data.dataset import Dataset
+from iga_jax.data.records import SceneRecord
 
-from data.dataset import Dataset
-from data.records import SceneRecord
 from iga_jax import io
 
 TILE_W = 320
@@ -118,7 +118,8 @@ def show(dataset: str | Path, out: str | Path, *, max_scenes: int = 16, split: s
     """Write one contact sheet per scene (the first `max_scenes`) to `out`; returns the paths.
     A generated scene's sheet starts with its source's RGB (before) next to it (after);
     generated=True: only generated scenes."""
-    from data.dataset import encode_png
+    from iga_jax.data.dataset import encode_png
+
     from iga_jax.progress import progress_bar
 
     ds = Dataset(dataset)

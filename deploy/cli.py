@@ -14,7 +14,7 @@ import logging
 import sys
 import time
 
-from deploy import flags
+from iga_jax.deploy import flags
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -48,7 +48,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def add_session_arguments(p: argparse.ArgumentParser) -> None:
-    """onnxruntime session options (deploy.runtime.SessionSettings; defaults measured in docs/BENCHMARKS.md)."""
+    """onnxruntime session options (iga_jax.deploy.runtime.SessionSettings; defaults measured in docs/BENCHMARKS.md)."""
     p.add_argument("--ort-opt-level", default="all", choices=["disable", "basic", "extended", "all"],
                    help="onnxruntime graph optimisation level (default all: the fastest measured)")
     p.add_argument("--ort-spinning", default="on", choices=["on", "off"],
@@ -57,7 +57,7 @@ def add_session_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def session_settings(args: argparse.Namespace):
-    from deploy.runtime import SessionSettings
+    from iga_jax.deploy.runtime import SessionSettings
 
     return SessionSettings(threads=args.threads, opt_level=args.ort_opt_level, spinning=args.ort_spinning == "on")
 
@@ -72,12 +72,12 @@ def run(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     logging.basicConfig(level=logging.WARNING, format="iga control: %(message)s", stream=sys.stderr)
     import cv2
+    from iga_jax.deploy import inputs
+    from iga_jax.deploy.controller import control, refusal_record
+    from iga_jax.deploy.planner import make_planner
+    from iga_jax.deploy.runtime import Perception
+    from iga_jax.deploy.safety import load_safety
 
-    from deploy import inputs
-    from deploy.controller import control, refusal_record
-    from deploy.planner import make_planner
-    from deploy.runtime import Perception
-    from deploy.safety import load_safety
     from iga_jax.errors import CameraError, DepthError, SafetyRefusal
 
     if (args.depth is None) != (args.camera is None):
@@ -114,14 +114,14 @@ def run(args: argparse.Namespace) -> int:
     result["bundle"] = bundle_info
     result["safety"] = safety.to_dict()
     if args.overlay:
-        from deploy.overlay import render
+        from iga_jax.deploy.overlay import render
 
         ok, buf = cv2.imencode(".png", render(rgb, aff, result))
         from iga_jax import io
 
         io.atomic_write_bytes(args.overlay, buf.tobytes())
     if args.robot:
-        from deploy.robots import make_robot, waypoints
+        from iga_jax.deploy.robots import make_robot, waypoints
 
         path = waypoints(result["action"])
         result["waypoints"] = [w.to_dict() for w in path]

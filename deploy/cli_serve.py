@@ -7,7 +7,7 @@ import json
 import logging
 import sys
 
-from deploy import flags
+from iga_jax.deploy import flags
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -34,14 +34,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="seconds a client has to send its whole request; a stalled or slow one is dropped (default 10)")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: all cores)")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning"], help="stderr log level (default info: one line per request)")
-    from deploy.cli import add_session_arguments
+    from iga_jax.deploy.cli import add_session_arguments
 
     add_session_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
-    from deploy.cli import session_settings
-    from deploy.serve import Controller, RequestIdFilter, is_loopback, make_server, read_token
+    from iga_jax.deploy.cli import session_settings
+    from iga_jax.deploy.serve import Controller, RequestIdFilter, is_loopback, make_server, read_token
+
     from iga_jax.errors import ConfigError
 
     # Refuse an unsafe binding before spending seconds on the bundle.

@@ -1,6 +1,6 @@
 """The controller: RGB (+ depth, camera, scene) + instruction -> a checked grasp or push.
 
-    perception = deploy.runtime.Perception(bundle)      # or any `Perception` (closedloop's maps)
+    perception = iga_jax.deploy.runtime.Perception(bundle)      # or any `Perception` (closedloop's maps)
     result = control(perception, rgb, "push the mug to the left", depth=d, camera=cam)
     result.record                                       # action.json's content; result["action"] reads it
     result.affordance                                   # [H, W] the map it acted on (for --overlay)
@@ -20,12 +20,15 @@ from typing import Any, Protocol
 
 import cv2
 import numpy as np
+from iga_jax.deploy import geometry
+from iga_jax.deploy.flags import (  # the rules are described there, with the flag
+    DEFAULT_GRASP_RULE,
+    GRASP_RULES,
+)
+from iga_jax.deploy.inputs import Camera, SceneObject, check_camera_matches, check_instruction, check_rgb
+from iga_jax.deploy.planner import Decision, SceneSummary, rules_plan
+from iga_jax.deploy.safety import SafetyConfig, check_action
 
-from deploy import geometry
-from deploy.flags import DEFAULT_GRASP_RULE, GRASP_RULES  # the rules are described there, with the flag
-from deploy.inputs import Camera, SceneObject, check_camera_matches, check_instruction, check_rgb
-from deploy.planner import Decision, SceneSummary, rules_plan
-from deploy.safety import SafetyConfig, check_action
 from iga_jax.errors import SafetyRefusal
 from iga_jax.geometry import box_from_mask
 
@@ -35,8 +38,8 @@ COMPONENT_THRESHOLD = 0.5  # without detections, the target is the region >= thi
 
 
 class Perception(Protocol):
-    """What the controller asks of perception: deploy.runtime.Perception (the bundle's ONNX models)
-    and closedloop.methods' MapPerception (a given map, no model) implement it."""
+    """What the controller asks of perception: iga_jax.deploy.runtime.Perception (the bundle's ONNX models)
+    and iga_jax.closedloop.methods' MapPerception (a given map, no model) implement it."""
 
     def text_embedding(self, instruction: str) -> np.ndarray: ...
 

@@ -3,7 +3,7 @@
 Each check raises the IgaError subclass of its input (ImageError 10, DepthError 11,
 InstructionError 12, CameraError 13) with one line that names the file and what was expected.
 
-Camera file (CAM.json), as written by `deploy.cameras` or by hand:
+Camera file (CAM.json), as written by `iga_jax.deploy.cameras` or by hand:
     {"width": 640, "height": 480, "fx": 605.1, "fy": 604.8, "cx": 319.5, "cy": 239.5,
      "depth_scale": 0.001,                       metres per unit of an integer depth PNG
      "T_base_camera": [[...4x4...]]              camera-to-base extrinsics, or
@@ -24,8 +24,8 @@ from typing import Any
 
 import cv2
 import numpy as np
+from iga_jax.deploy.geometry import Intrinsics
 
-from deploy.geometry import Intrinsics
 from iga_jax import io
 from iga_jax.errors import CameraError, DepthError, ImageError, InstructionError
 

@@ -118,12 +118,12 @@ class Controller:
 
     def __init__(self, bundle: str, camera: str | None = None, safety: str | None = None, threads: int | None = None,
                  settings=None, grasp_rule: str | None = None):
-        from deploy import inputs
-        from deploy.controller import DEFAULT_GRASP_RULE
-        from deploy.runtime import Perception
-        from deploy.safety import load_safety
+        from iga_jax.deploy import inputs
+        from iga_jax.deploy.controller import DEFAULT_GRASP_RULE
+        from iga_jax.deploy.runtime import Perception
+        from iga_jax.deploy.safety import load_safety
 
-        self.perception = Perception(bundle, threads=threads, settings=settings)  # settings: deploy.runtime.SessionSettings
+        self.perception = Perception(bundle, threads=threads, settings=settings)  # settings: iga_jax.deploy.runtime.SessionSettings
         self.camera = inputs.load_camera(camera) if camera else None
         self.safety = load_safety(safety)
         self.bundle = bundle
@@ -131,9 +131,10 @@ class Controller:
         self._lock = threading.Lock()
 
     def act(self, req: dict[str, Any]) -> dict[str, Any]:
-        from deploy import inputs
-        from deploy.controller import control
-        from deploy.planner import make_planner
+        from iga_jax.deploy import inputs
+        from iga_jax.deploy.controller import control
+        from iga_jax.deploy.planner import make_planner
+
         from iga_jax.errors import DepthError
 
         if not isinstance(req, dict) or "rgb_png" not in req:

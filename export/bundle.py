@@ -130,7 +130,7 @@ def build_bundle(
     `slim`: run decoder.onnx through onnxslim after its parity check and check the slimmed file
     again (export/decoder.py); the card's decoder entry then holds "slimmed".
     """
-    from train.evaluate import load_run
+    from iga_jax.train.evaluate import load_run
 
     run, out = Path(run), Path(out)
     if out.exists() and any(out.iterdir()) and not overwrite:
@@ -154,7 +154,7 @@ def build_bundle(
 
     with io.staged_dir(out) as tmp:
         # --- vision tower ----------------------------------------------------------------------
-        from export.vision import export_vision
+        from iga_jax.export.vision import export_vision
 
         v_fp_train = train_enc.get("vision", {})
         enc = _vision_encoder(v_fp_train, vision_encoder, image_size or _train_size(v_fp_train))
@@ -173,7 +173,8 @@ def build_bundle(
         t_fp_train = train_enc.get("text", {})
         t_spec = _spec(text_encoder, "minilm") or (t_fp_train.get("name") if _is_spec(t_fp_train.get("name"), "text") else None)
         if t_spec and t_spec.split(":")[0] == "minilm":
-            from export.text import export_minilm
+            from iga_jax.export.text import export_minilm
+
             from iga_jax import encoders
 
             if instructions:
@@ -182,7 +183,7 @@ def build_bundle(
             t_fp = encoders.load_text(t_spec).fingerprint
             _same_weights(t_fp, t_fp_train, "text")
         else:
-            from export.text import export_table
+            from iga_jax.export.text import export_table
 
             if instructions:
                 if not t_spec:
@@ -210,7 +211,7 @@ def build_bundle(
         advance("text")
 
         # --- decoder -----------------------------------------------------------------------------
-        from export.decoder import export_decoder
+        from iga_jax.export.decoder import export_decoder
 
         grid = vision["output_shape"][1]
         decoder = export_decoder(model, cfg.model, tmp / "decoder.onnx", feat_hw=grid, slim=slim)

@@ -45,7 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from export.bundle import build_bundle, read_instructions
+    from iga_jax.export.bundle import build_bundle, read_instructions
 
     card = build_bundle(
         args.run, args.out, image_size=args.image_size, vision_encoder=args.vision_encoder,

@@ -80,7 +80,7 @@ def write_checked(
         write(tmp)
         parity = check_parity(path.name, str(tmp), reference, make_inputs, tolerance=tolerance)
         if slim:
-            from export.slim import slim_onnx
+            from iga_jax.export.slim import slim_onnx
 
             slimmed = slim_onnx(tmp)
             slimmed["parity_before"] = parity

@@ -18,8 +18,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from iga_jax.export.parity import TOLERANCE, write_checked
 
-from export.parity import TOLERANCE, write_checked
 from iga_jax.errors import ExportError
 
 INPUT_NAMES = ("input_ids", "attention_mask", "token_type_ids")

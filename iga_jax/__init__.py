@@ -28,3 +28,17 @@ def _apply_default_xla_flags() -> None:
 
 
 _apply_default_xla_flags()
+
+
+def _stage_path() -> None:
+    """One namespace: the stage folders data/, train/, export/, deploy/ and closedloop/ are the
+    packages iga_jax.data, ... (pyproject.toml `package-dir`). An installed wheel has them inside
+    this folder; in a checkout (`make test` from the repository root, an editable install) they
+    sit beside it, so the repository root joins this package's search path (docs/ARCHITECTURE.md)."""
+    here = _os.path.dirname(_os.path.abspath(__file__))
+    root = _os.path.dirname(here)
+    if not _os.path.isdir(_os.path.join(here, "deploy")) and _os.path.isfile(_os.path.join(root, "deploy", "__init__.py")):
+        __path__.append(root)  # noqa: F821 - a package's own __path__
+
+
+_stage_path()

@@ -16,19 +16,19 @@ from iga_jax.errors import ConfigError, IgaError
 # name -> (module, one-line summary). The module provides add_arguments(parser) and run(args);
 # it must import only light modules at import time.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "train": ("train.cli", "train the decoder on a feature cache"),
-    "eval": ("train.cli_eval", "evaluate a run on a feature cache (RUN/eval.json; per seen/unseen group into --report DIR), or `eval sim`: closed loop in simulation"),
-    "cache": ("data.cli_cache", "feature caches: build | merge | migrate | synth | verify | info"),
-    "data": ("data.cli", "datasets: validate | import | synth | show | augment"),
-    "export": ("export.cli", "export a run as an ONNX bundle for the robot (decoder, vision, text, model card)"),
-    "control": ("deploy.cli", "run the onnxruntime controller: image + instruction -> grasp or push action.json"),
-    "serve": ("deploy.cli_serve", "serve the controller over HTTP/JSON (POST /v1/act), bundle loaded once"),
-    "calibrate": ("deploy.cli_calibrate", "camera calibration: handeye (ChArUco, eye-to-hand) -> camera-to-base extrinsics"),
+    "train": ("iga_jax.train.cli", "train the decoder on a feature cache"),
+    "eval": ("iga_jax.train.cli_eval", "evaluate a run on a feature cache (RUN/eval.json; per seen/unseen group into --report DIR), or `eval sim`: closed loop in simulation"),
+    "cache": ("iga_jax.data.cli_cache", "feature caches: build | merge | migrate | synth | verify | info"),
+    "data": ("iga_jax.data.cli", "datasets: validate | import | synth | show | augment"),
+    "export": ("iga_jax.export.cli", "export a run as an ONNX bundle for the robot (decoder, vision, text, model card)"),
+    "control": ("iga_jax.deploy.cli", "run the onnxruntime controller: image + instruction -> grasp or push action.json"),
+    "serve": ("iga_jax.deploy.cli_serve", "serve the controller over HTTP/JSON (POST /v1/act), bundle loaded once"),
+    "calibrate": ("iga_jax.deploy.cli_calibrate", "camera calibration: handeye (ChArUco, eye-to-hand) -> camera-to-base extrinsics"),
 }
 # "COMMAND WORD" -> module, for a command whose second word is a stage of its own (`iga eval sim`:
 # the closed loop is closedloop/, not train/). Listed under its command's summary, not apart.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "eval sim": ("closedloop.cli", "closed-loop evaluation in simulation: success rates of grasp/push methods (docs/EVAL.md)"),
+    "eval sim": ("iga_jax.closedloop.cli", "closed-loop evaluation in simulation: success rates of grasp/push methods (docs/EVAL.md)"),
 }
 
 
@@ -57,7 +57,7 @@ def _folded(e: IgaError) -> str:
     """On a full disk, what the writer threads reported too (train/writers.py folds their tracebacks)."""
     from iga_jax.errors import DiskFullError
 
-    writers = sys.modules.get("train.writers")
+    writers = sys.modules.get("iga_jax.train.writers")
     if writers is None or not isinstance(e, DiskFullError):
         return ""
     writers.DISK_FULL.set()  # from here on, a writer thread's failure is this error's echo

@@ -10,10 +10,10 @@ import sys
 import cv2
 import numpy as np
 import pytest
+from iga_jax.deploy.cameras.files import FilesCamera
+from iga_jax.deploy.robots import make_robot, tool_rotvec, waypoints
+from iga_jax.deploy.robots.sim import SimRobot
 
-from deploy.cameras.files import FilesCamera
-from deploy.robots import make_robot, tool_rotvec, waypoints
-from deploy.robots.sim import SimRobot
 from iga_jax.errors import ConfigError, ImageError
 
 GRASP = {"primitive": "grasp", "frame": "base", "units": "m", "position": [0.4, -0.1, 0.03], "angle_deg": 30.0}
@@ -115,7 +115,7 @@ def test_files_camera_replays_frames_in_order(tmp_path):
 
 def test_realsense_without_the_sdk_is_a_clear_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "pyrealsense2", None)  # import fails as if not installed
-    from deploy.cameras.realsense import RealSenseCamera
+    from iga_jax.deploy.cameras.realsense import RealSenseCamera
 
     with pytest.raises(ConfigError, match=r"iga-jax\[camera\]"):
         RealSenseCamera(np.eye(4))

@@ -18,14 +18,15 @@ import pytest
 
 pytest.importorskip("pybullet")
 
-from data.augment import Options, augment  # noqa: E402
-from data.augment import paraphrase as para_lib  # noqa: E402
-from data.augment import rotate as rot  # noqa: E402
-from data.augment.pipeline import load_arrays  # noqa: E402
-from data.augment.restyle import style_from_prompt  # noqa: E402
-from data.dataset import Dataset, mask_axis, mask_boxes  # noqa: E402
-from data.sim import grammar, synth  # noqa: E402
-from data.validate import validate  # noqa: E402
+from iga_jax.data.augment import Options, augment  # noqa: E402
+from iga_jax.data.augment import paraphrase as para_lib  # noqa: E402
+from iga_jax.data.augment import rotate as rot  # noqa: E402
+from iga_jax.data.augment.pipeline import load_arrays  # noqa: E402
+from iga_jax.data.augment.restyle import style_from_prompt  # noqa: E402
+from iga_jax.data.dataset import Dataset, mask_axis, mask_boxes  # noqa: E402
+from iga_jax.data.sim import grammar, synth  # noqa: E402
+from iga_jax.data.validate import validate  # noqa: E402
+
 from tests.conftest import ROOT, iga  # noqa: E402
 
 W, H = 160, 120

@@ -10,11 +10,12 @@ import pytest
 pytest.importorskip("diffusers")
 pytest.importorskip("pybullet")
 
-from data.augment import Options, augment  # noqa: E402
-from data.augment import restyle as restyle_lib  # noqa: E402
-from data.dataset import Dataset  # noqa: E402
-from data.sim import synth  # noqa: E402
-from data.validate import validate  # noqa: E402
+from iga_jax.data.augment import Options, augment  # noqa: E402
+from iga_jax.data.augment import restyle as restyle_lib  # noqa: E402
+from iga_jax.data.dataset import Dataset  # noqa: E402
+from iga_jax.data.sim import synth  # noqa: E402
+from iga_jax.data.validate import validate  # noqa: E402
+
 from tests.tiny_diffusers import build_tiny_inpaint_pipeline  # noqa: E402
 
 
@@ -31,7 +32,7 @@ def test_tiny_diffusers_pipeline_end_to_end(tmp_path, monkeypatch):
         real_init(self, *a, **kw)
 
     monkeypatch.setattr(restyle_lib.DiffusersBackend, "__init__", counting_init)
-    monkeypatch.setattr("data.augment.pipeline._BACKEND", None)
+    monkeypatch.setattr("iga_jax.data.augment.pipeline._BACKEND", None)
     out = tmp_path / "out"
     res = augment(src, out, Options(rotations=1, restyle=2, inpaint=f"diffusers:{pipe_dir}", steps=2, batch=2, size=64, seed=0), workers=1)
     assert validate(out) == []

@@ -15,7 +15,7 @@ import pytest
 
 pytest.importorskip("openai")
 
-from data.augment.llm import ChatJSON, cache_key, parse_json_reply  # noqa: E402
+from iga_jax.data.augment.llm import ChatJSON, cache_key, parse_json_reply  # noqa: E402
 
 SCHEMA = {"type": "object", "additionalProperties": False, "required": ["paraphrases"],
           "properties": {"paraphrases": {"type": "array", "items": {"type": "string", "minLength": 3}}}}
@@ -174,9 +174,10 @@ def test_reply_parsing_is_strict():
 
 def test_augment_with_an_openai_compatible_server_end_to_end(server, tmp_path):
     pytest.importorskip("pybullet")
-    from data.dataset import Dataset
-    from data.sim import synth
-    from data.validate import validate
+    from iga_jax.data.dataset import Dataset
+    from iga_jax.data.sim import synth
+    from iga_jax.data.validate import validate
+
     from tests.conftest import iga
 
     src = tmp_path / "src"

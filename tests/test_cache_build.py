@@ -61,7 +61,7 @@ def encs(env):
 
 
 def _build(dataset, out, encs, **kw):
-    from data.cache_build import build_cache, read_records
+    from iga_jax.data.cache_build import build_cache, read_records
 
     vision, text = encs
     kw.setdefault("shard_size", 5)
@@ -89,7 +89,8 @@ def _one_line_error(r):
 
 
 def test_build_contents(built, dataset, env, encs):
-    from data.cache_build import load_rgb, read_records
+    from iga_jax.data.cache_build import load_rgb, read_records
+
     from iga_jax.cache import FeatureCache
 
     c = FeatureCache(built)
@@ -144,7 +145,7 @@ def test_sigkill_mid_build_then_rerun(dataset, env, tmp_path):
     c = FeatureCache(out)
     ids = c.sample_ids()
     assert c.count == 12 and len(set(ids)) == 12
-    from data.cache_build import read_records
+    from iga_jax.data.cache_build import read_records
 
     assert set(ids) == {r.sample_id for r in read_records(dataset)}
 
@@ -201,9 +202,10 @@ def test_refusals_other_fingerprint(built, dataset, encs, env, tmp_path):
 
 
 def test_trains_on_built_cache(built, tmp_path):
+    from iga_jax.train.trainer import train
+
     from iga_jax import config
     from iga_jax.errors import CacheError
-    from train.trainer import train
 
     cfg = config.get_config("tiny", ["model.text_dim=384", "train.steps=3", "train.batch_size=4", "train.eval_every=0", "train.progress=false"])
     train(cfg, tmp_path / "run", built)
@@ -214,9 +216,10 @@ def test_trains_on_built_cache(built, tmp_path):
 
 def test_resume_refuses_other_encoders(built, dataset, env, encs, tmp_path):
     # Same dims, other vision weights: resuming a run on it would mix two feature spaces.
+    from iga_jax.train.trainer import train
+
     from iga_jax import config, encoders
     from iga_jax.errors import RunDirError
-    from train.trainer import train
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("IGA_HOME", env["IGA_HOME"])
@@ -229,7 +232,8 @@ def test_resume_refuses_other_encoders(built, dataset, env, encs, tmp_path):
 
 
 def test_bad_records_and_specs(dataset, encs, env, tmp_path):
-    from data.cache_build import read_records
+    from iga_jax.data.cache_build import read_records
+
     from iga_jax.cache import FeatureCache
     from iga_jax.errors import InputError
 
@@ -260,7 +264,8 @@ def test_bad_records_and_specs(dataset, encs, env, tmp_path):
 
 
 def test_seen_unseen_tags_carried_through_build_and_merge(dataset, encs, tmp_path):
-    from data.cache_build import merge_caches, read_records
+    from iga_jax.data.cache_build import merge_caches, read_records
+
     from iga_jax.errors import InputError
 
     ds = tmp_path / "ds"
@@ -304,7 +309,8 @@ def test_seen_unseen_tags_carried_through_build_and_merge(dataset, encs, tmp_pat
     ],
 )
 def test_wrong_dtype_or_channels_named(tmp_path, image, why):
-    from data.cache_build import load_rgb
+    from iga_jax.data.cache_build import load_rgb
+
     from iga_jax.errors import InputError
 
     path = tmp_path / "bad.png"
@@ -319,9 +325,9 @@ def test_wrong_dtype_or_channels_named(tmp_path, image, why):
 def test_build_from_dataset_v1(tmp_path, env, encs):
     """`iga cache build --data` reads dataset format v1: one sample per task, regions = part masks."""
     pytest.importorskip("pybullet")
-    from data.cache_build import read_records, resize_map, sample_maps
-    from data.dataset import Dataset
-    from data.sim.synth import synthesize
+    from iga_jax.data.cache_build import read_records, resize_map, sample_maps
+    from iga_jax.data.dataset import Dataset
+    from iga_jax.data.sim.synth import synthesize
 
     ds_dir = tmp_path / "ds"
     synthesize(ds_dir, scenes=2, seed=3, width=160, height=120)

@@ -7,8 +7,8 @@ import json
 import cv2
 import numpy as np
 import pytest
+from iga_jax.deploy import calibrate
 
-from deploy import calibrate
 from tests.conftest import iga
 
 K = np.array([[800.0, 0, 320.0], [0, 800.0, 240.0], [0, 0, 1]])
@@ -105,7 +105,7 @@ def test_cli_handeye_on_rendered_views(tmp_path):
     assert out["frames_skipped"] == ["blank.png"]
     assert 0 < out["residual"]["translation_mm_rms"] < 2.0
     # The file plugs into a camera file as "extrinsics".
-    from deploy.inputs import load_camera
+    from iga_jax.deploy.inputs import load_camera
 
     (tmp_path / "cam2.json").write_text(json.dumps({"width": 640, "height": 480, "fx": 800.0, "fy": 800.0, "cx": 320.0, "cy": 240.0, "extrinsics": "handeye.json"}))
     assert np.allclose(load_camera(tmp_path / "cam2.json").T_base_camera, T)

@@ -128,7 +128,7 @@ def test_one_name_for_the_vision_input_size():
     """`--image-size` for `iga cache build` and `iga export` alike; export's old `--vision-size` still parses."""
     import argparse
 
-    from export import cli as export_cli
+    from iga_jax.export import cli as export_cli
 
     p = argparse.ArgumentParser()
     export_cli.add_arguments(p)

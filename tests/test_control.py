@@ -68,10 +68,10 @@ def test_card_records_what_the_robot_needs(table_bundle):
 def test_robot_preprocessing_and_features_match_training(table_bundle, tiny_owlvit_dir, frame):
     """The controller's pixels are training's function's, bit for bit; its features match torch."""
     import torch
+    from iga_jax.deploy.inputs import load_rgb
+    from iga_jax.deploy.runtime import Perception
     from transformers import OwlViTForObjectDetection
 
-    from deploy.inputs import load_rgb
-    from deploy.runtime import Perception
     from iga_jax.preprocess import owlvit_pixels
 
     p = Perception(table_bundle)
@@ -240,8 +240,8 @@ def write_sealed(bundle, card):
 def test_the_robot_runs_the_map_head_its_card_names(table_bundle, frame, tmp_path):
     """Each head the card may name is run as named (iga_jax.bundle.affordance_map); any other head
     is refused before a session is built."""
-    from deploy.inputs import load_rgb
-    from deploy.runtime import Perception
+    from iga_jax.deploy.inputs import load_rgb
+    from iga_jax.deploy.runtime import Perception
 
     card = json.loads((table_bundle / "model_card.json").read_text())
     assert card["map"]["activation"] == card["decoder"]["activation"] == "relu_softmax_fallback"
@@ -338,8 +338,9 @@ def test_target_region_over_several_objects_is_refused(table_bundle, frame, tmp_
 
 def test_safety_limits_unit():
     """check_action alone, on hand-made actions: each refusal names its limit; the area uses the depth."""
-    from deploy.geometry import Intrinsics
-    from deploy.safety import SafetyConfig, check_action, target_area_m2
+    from iga_jax.deploy.geometry import Intrinsics
+    from iga_jax.deploy.safety import SafetyConfig, check_action, target_area_m2
+
     from iga_jax.errors import SafetyRefusal
 
     cfg = SafetyConfig()
@@ -365,7 +366,7 @@ def test_safety_limits_unit():
 def test_default_safety_file_documents_every_limit():
     import dataclasses
 
-    from deploy.safety import SafetyConfig, load_safety
+    from iga_jax.deploy.safety import SafetyConfig, load_safety
 
     raw = json.loads((ROOT / "deploy" / "default_safety.json").read_text())
     fields = {f.name for f in dataclasses.fields(SafetyConfig)} - {"source"}

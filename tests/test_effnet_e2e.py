@@ -37,8 +37,9 @@ def test_cache_run_and_card_follow_the_encoder(effnet_built):
 
 
 def test_robot_pixels_and_features_equal_the_caches(effnet_built, monkeypatch):
-    from data.cache_build import load_rgb
-    from deploy.runtime import Perception
+    from iga_jax.data.cache_build import load_rgb
+    from iga_jax.deploy.runtime import Perception
+
     from iga_jax import encoders
     from iga_jax.cache import FeatureCache
 

@@ -12,8 +12,8 @@ import shutil
 
 import numpy as np
 import pytest
+from iga_jax.deploy.safety import SafetyConfig
 
-from deploy.safety import SafetyConfig
 from iga_jax.gripper import Gripper
 from tests.conftest import iga
 
@@ -44,7 +44,8 @@ def tiny_detector(path, image_size=128, patch=16):
 @pytest.fixture(scope="module")
 def owl_dir(tmp_path_factory):
     """A tiny OWL-ViT (128 px, patch 16: 64 boxes) with its processor, as a user would save one."""
-    from closedloop import owl
+    from iga_jax.closedloop import owl
+
     from iga_jax.encoders import owlvit
 
     d = tiny_detector(tmp_path_factory.mktemp("owl") / "tiny-owl")
@@ -54,16 +55,16 @@ def owl_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def detector(owl_dir):
-    from closedloop.owl import OwlDetector
+    from iga_jax.closedloop.owl import OwlDetector
 
     return OwlDetector.load(str(owl_dir))
 
 
 def _obs(instruction="pick up the mug", rgb=None):
     """A 160x120 frame, a flat table 0.7 m below a camera looking straight down, a mug and a bowl."""
-    from closedloop.methods import Detection, Observation
-    from deploy.geometry import Intrinsics
-    from deploy.inputs import Camera
+    from iga_jax.closedloop.methods import Detection, Observation
+    from iga_jax.deploy.geometry import Intrinsics
+    from iga_jax.deploy.inputs import Camera
 
     if rgb is None:
         rgb = np.random.default_rng(0).integers(0, 255, (H, W, 3), dtype=np.uint8)
@@ -98,7 +99,7 @@ def test_detect_returns_a_box_inside_the_image(detector):
 
 def test_box_center_owl_acts_at_the_detected_box_centre(detector, monkeypatch):
     """Pin the detector's output to known boxes: the action's pixel must be the best box's centre."""
-    from closedloop.methods import BoxCenterOwl
+    from iga_jax.closedloop.methods import BoxCenterOwl
 
     boxes = np.array([[0, 0, 20, 20], [100, 60, 141, 101], [20, 80, 60, 118]], np.float64)  # best: centre (120, 80)
     queries = []
@@ -124,7 +125,7 @@ def test_box_center_owl_acts_at_the_detected_box_centre(detector, monkeypatch):
 
 
 def test_below_threshold_takes_the_best_box_and_says_so(detector, monkeypatch):
-    from closedloop.methods import BoxCenterOwl
+    from iga_jax.closedloop.methods import BoxCenterOwl
 
     boxes = np.array([[-30, -20, 41, 31], [60, 60, 80, 80]], np.float64)  # best box runs off the image: clipped to 0..41 x 0..31
 
@@ -146,7 +147,8 @@ def test_below_threshold_takes_the_best_box_and_says_so(detector, monkeypatch):
 def test_random_checkpoint_gets_a_processor_and_the_bundle_names_it(tmp_path):
     """The default source: the bundle's recorded vision encoder; a random-weight one without a
     tokenizer gets one written beside its weights (which keep their hash), then loads offline."""
-    from closedloop import owl
+    from iga_jax.closedloop import owl
+
     from iga_jax.encoders import owlvit, weights
     from iga_jax.errors import ConfigError
 
@@ -177,7 +179,7 @@ def test_random_checkpoint_gets_a_processor_and_the_bundle_names_it(tmp_path):
 
 def test_default_without_owl_bundle_is_the_random_demo_owlvit(tmp_path, monkeypatch):
     """No --owl and no OWL-ViT bundle: owlvit-random:demo, generated under IGA_HOME (768 px)."""
-    from closedloop import owl
+    from iga_jax.closedloop import owl
 
     monkeypatch.setenv("IGA_HOME", str(tmp_path / "home"))
     src = owl.resolve_source(None)
@@ -233,7 +235,7 @@ def test_closed_loop_box_center_owl(tmp_path, owl_dir):
 
 def test_bundle_of_another_encoder_falls_back_to_the_random_demo_owlvit(tmp_path, monkeypatch):
     """An EfficientNet bundle has no detection head: box-center-owl uses the random demo OWL-ViT, not the card."""
-    from closedloop import owl
+    from iga_jax.closedloop import owl
 
     monkeypatch.setenv("IGA_HOME", str(tmp_path / "home"))
     bundle = tmp_path / "bundle"

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from iga_jax.deploy import geometry
+from iga_jax.deploy.safety import SafetyConfig, check_action
 
-from deploy import geometry
-from deploy.safety import SafetyConfig, check_action
 from iga_jax.errors import SafetyRefusal
 from iga_jax.gripper import Gripper
 
@@ -439,7 +439,7 @@ def test_push_height_from_what_the_fingers_meet_first():
 def test_labels_and_robot_share_one_angle_convention(theta):
     """A part tilted by theta (counter-clockwise) has the same angles in its dataset labels as in the
     robot's box: the obb's long side and the PCA axis at theta + 90, the short side at theta."""
-    from data.dataset import mask_axis, mask_boxes
+    from iga_jax.data.dataset import mask_axis, mask_boxes
 
     m = rect_mask(theta)
     box = geometry.rotated_box(m)

@@ -22,7 +22,7 @@ def test_unique_refuses_two_spellings_of_one_key():
 
 
 def test_export_instruction_file_refuses_collisions(tmp_path):
-    from export.bundle import read_instructions
+    from iga_jax.export.bundle import read_instructions
 
     f = tmp_path / "i.txt"
     f.write_text("grasp  the mug\ngrasp the mug\npush the cup\n")
@@ -37,7 +37,7 @@ def _table(path, names):
 
 
 def test_robot_lookup_uses_the_key_and_refuses_a_colliding_table(tmp_path):
-    from deploy.runtime import TextTable
+    from iga_jax.deploy.runtime import TextTable
 
     _table(tmp_path / "t.npz", ["grasp the mug", "push the cup"])
     t = TextTable(tmp_path / "t.npz")
@@ -50,7 +50,7 @@ def test_robot_lookup_uses_the_key_and_refuses_a_colliding_table(tmp_path):
 
 
 def test_unseen_guard_compares_words():
-    from data.augment.paraphrase import UnseenGuard
+    from iga_jax.data.augment.paraphrase import UnseenGuard
 
     g = UnseenGuard({"Grasp the mug by the handle"})
     assert not g.allows("grasp the mug, by the handle!")

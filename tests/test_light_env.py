@@ -75,11 +75,44 @@ def _safety(d):
     return p
 
 
+@pytest.mark.slow
+def test_base_install_adds_one_top_level_name(light_python, tmp_path):
+    """One namespace: the installed distribution holds `iga_jax` and nothing else at the top level,
+    so no `data`, `train`, `export`, `deploy` or `closedloop` of ours can shadow (or be shadowed by)
+    another package on the robot PC; the stages are importable as iga_jax.<stage>."""
+    code = (
+        "import importlib.metadata as md, importlib.util as u, json\n"
+        "d = md.distribution('iga-jax')\n"
+        "top = sorted({f.parts[0] for f in d.files if f.parts[0] != '..' and not f.parts[0].endswith('.dist-info')})\n"
+        "stages = [s for s in ('data', 'train', 'export', 'deploy', 'closedloop') if u.find_spec(s)]\n"
+        "import iga_jax.deploy.controller, iga_jax.data\n"
+        "print(json.dumps({'top': top, 'old_names': stages, 'schema': (d.locate_file('iga_jax/data/schema/dataset-v1.schema.json')).is_file()}))\n"
+    )
+    r = subprocess.run([str(light_python), "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    assert got == {"top": ["iga_jax"], "old_names": [], "schema": True}, got
+
+
+def test_package_list_matches_the_folders():
+    """pyproject.toml lists every package folder (setuptools cannot find mapped subpackages itself)."""
+    import tomllib
+
+    cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    dirs = cfg["package-dir"]
+    listed = set(cfg["packages"])
+    found = set()
+    for name, folder in dirs.items():
+        for init in (ROOT / folder).rglob("__init__.py"):
+            found.add(".".join((name, *init.parent.relative_to(ROOT / folder).parts)))
+    assert listed == found, (sorted(listed - found), sorted(found - listed))
+
+
 def test_deploy_modules_import_no_training_stack():
     """Fast check in this venv: importing every deploy module pulls in none of the heavy packages."""
     code = (
-        "import sys, pkgutil, importlib, deploy, deploy.robots, deploy.cameras\n"
-        "for pkg in (deploy, deploy.robots, deploy.cameras):\n"
+        "import sys, pkgutil, importlib, iga_jax.deploy, iga_jax.deploy.robots, iga_jax.deploy.cameras\n"
+        "for pkg in (iga_jax.deploy, iga_jax.deploy.robots, iga_jax.deploy.cameras):\n"
         "    for m in pkgutil.iter_modules(pkg.__path__, pkg.__name__ + '.'):\n"
         "        importlib.import_module(m.name)\n"
         "import iga_jax.cli, iga_jax.bundle\n"

@@ -7,8 +7,8 @@ import time
 
 import numpy as np
 import pytest
+from iga_jax.data import loader
 
-from data import loader
 from iga_jax.cache import FeatureCache
 
 

@@ -53,8 +53,9 @@ def run(tmp_path_factory, tiny_cache) -> Path:
 
 def _direct(run: Path, cache: Path, mask_of) -> dict:
     """metrics.summarize over the samples `mask_of(cache)` selects, predicted one at a time: no grouping code involved."""
+    from iga_jax.train.evaluate import load_run
+
     from iga_jax import metrics
-    from train.evaluate import load_run
 
     _, model, _ = load_run(run)
     c = FeatureCache(cache)
@@ -90,7 +91,7 @@ def test_tags_round_trip(tagged_cache):
 
 
 def test_groups_equal_summarize_on_the_subset(run, tagged_cache):
-    from train.evaluate import offline_eval
+    from iga_jax.train.evaluate import offline_eval
 
     e = offline_eval(run, tagged_cache)
     rows = e["groups"]
@@ -126,9 +127,9 @@ def _closed_loop_results() -> dict:
 
 
 def test_cli_report_writes_offline_json_and_renders(run, tagged_cache, tmp_path):
-    from closedloop.report import render, write_report
-    from train.evaluate import offline_eval
-    from train.offline import write_offline
+    from iga_jax.closedloop.report import render, write_report
+    from iga_jax.train.evaluate import offline_eval
+    from iga_jax.train.offline import write_offline
 
     rep = tmp_path / "report"
     eval_json = (run / "eval.json").read_text()
@@ -159,9 +160,9 @@ def test_cli_report_writes_offline_json_and_renders(run, tagged_cache, tmp_path)
 
 
 def test_report_without_closed_loop_results(run, tagged_cache, tmp_path):
-    from closedloop.report import render
-    from train.evaluate import offline_eval
-    from train.offline import write_offline
+    from iga_jax.closedloop.report import render
+    from iga_jax.train.evaluate import offline_eval
+    from iga_jax.train.offline import write_offline
 
     rep = tmp_path / "only-offline"
     write_offline(rep, "x", offline_eval(run, tagged_cache, ["val"]))

@@ -10,10 +10,10 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 import pytest
+from iga_jax.export.decoder import export_decoder
+from iga_jax.export.parity import rel_error
+from iga_jax.export.slim import slim_onnx
 
-from export.decoder import export_decoder
-from export.parity import rel_error
-from export.slim import slim_onnx
 from iga_jax.errors import ExportError
 
 
@@ -113,9 +113,9 @@ def test_slim_refuses_a_changed_interface(exported, tmp_path, monkeypatch):
 
 def test_iga_export_slim_bundle_runs_in_the_controller(table_bundle, tiny_owlvit_dir, tmp_path):
     """`iga export --slim`: the card records it, the bundle verifies, and its maps equal the unslimmed bundle's."""
-    from deploy.runtime import Perception
-    from export import cli as export_cli
-    from export.bundle import build_bundle
+    from iga_jax.deploy.runtime import Perception
+    from iga_jax.export import cli as export_cli
+    from iga_jax.export.bundle import build_bundle
 
     p = argparse.ArgumentParser()
     export_cli.add_arguments(p)
@@ -148,7 +148,7 @@ def _options(sess):
 
 
 def test_session_settings_are_applied_to_every_session(table_bundle):
-    from deploy.runtime import Perception, SessionSettings
+    from iga_jax.deploy.runtime import Perception, SessionSettings
 
     L = ort.GraphOptimizationLevel
     seq = ort.ExecutionMode.ORT_SEQUENTIAL
@@ -164,16 +164,17 @@ def test_session_settings_are_applied_to_every_session(table_bundle):
 
 
 def test_text_onnx_session_gets_the_settings(minilm_bundle):
-    from deploy.runtime import Perception, SessionSettings
+    from iga_jax.deploy.runtime import Perception, SessionSettings
 
     p = Perception(minilm_bundle, settings=SessionSettings(threads=1, opt_level="extended"))
     assert _options(p.text.sess) == (ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED, 1, ort.ExecutionMode.ORT_SEQUENTIAL, "1")
 
 
 def test_session_flags_of_control_and_serve():
-    from deploy import cli as control_cli
-    from deploy import cli_serve
-    from deploy.runtime import SessionSettings
+    from iga_jax.deploy import cli as control_cli
+    from iga_jax.deploy import cli_serve
+    from iga_jax.deploy.runtime import SessionSettings
+
     from iga_jax.errors import ConfigError
 
     for mod, base in ((control_cli, ["--bundle", "B", "--rgb", "x.png", "--instruction", "i", "--out", "a.json"]),

@@ -8,9 +8,9 @@ import sys
 
 import numpy as np
 import pytest
+from iga_jax.train.writers import read_metrics
 
 from tests.conftest import ROOT, iga
-from train.writers import read_metrics
 
 ARGS = ["--config", "tiny", "train.steps=12", "train.log_every=1", "train.eval_every=0", "train.progress=false", "--compile-cache="]
 

@@ -12,9 +12,9 @@ import pytest
 
 pytest.importorskip("pybullet")
 
-from data.dataset import Dataset  # noqa: E402
-from data.sim import grammar, objects, scene, synth  # noqa: E402
-from data.validate import validate  # noqa: E402
+from iga_jax.data.dataset import Dataset  # noqa: E402
+from iga_jax.data.sim import grammar, objects, scene, synth  # noqa: E402
+from iga_jax.data.validate import validate  # noqa: E402
 
 W, H = 160, 120
 
@@ -87,7 +87,7 @@ def test_resume_skips_finished_scenes_and_refuses_other_arguments(tmp_path):
     res = synth.synthesize(out, scenes=3, seed=1, workers=1, width=W, height=H)
     assert res["written"] == 1 and res["skipped"] == 2
     assert _digest(out) == before
-    from data.dataset import DatasetError
+    from iga_jax.data.dataset import DatasetError
 
     with pytest.raises(DatasetError, match="other arguments"):
         synth.synthesize(out, scenes=3, seed=2, workers=1, width=W, height=H)
@@ -280,7 +280,7 @@ def test_killed_synth_resumes_to_the_same_bytes(tmp_path):
 
 
 def test_eval_scene_in_memory_matches_the_written_one(eval_dir):
-    from data.sim import eval_scene
+    from iga_jax.data.sim import eval_scene
 
     sc, images, spec = eval_scene(5, tasks=8, width=W, height=H)
     stored = eval_dir / "scenes" / "eval-5"

@@ -11,11 +11,11 @@ from tests.conftest import iga
 
 pytest.importorskip("pybullet")
 
-from data.sim import (
+from iga_jax.data.sim import (
     eval_scene,  # noqa: E402
     grammar,  # noqa: E402
 )
-from data.sim.synth import EVAL_SEEDS, EVAL_TARGETS  # noqa: E402
+from iga_jax.data.sim.synth import EVAL_SEEDS, EVAL_TARGETS  # noqa: E402
 
 
 def _draw(k, seed):
@@ -43,7 +43,7 @@ def test_paper_scenes_are_unchanged_without_a_draw():
     # The paper scene is generated from its fixed seed alone, as before fresh draws existed.
     import dataclasses
 
-    from data.sim import scene as scene_lib
+    from iga_jax.data.sim import scene as scene_lib
 
     sc, images, spec = eval_scene(1, tasks=6, width=160, height=120)
     cfg = dataclasses.replace(scene_lib.SceneConfig(width=160, height=120), targets=EVAL_TARGETS)

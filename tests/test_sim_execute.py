@@ -14,9 +14,9 @@ import pytest
 
 pytest.importorskip("pybullet")
 
-from closedloop import execute as ex  # noqa: E402
-from data.sim import eval_scene, reload_scene  # noqa: E402
-from deploy.robots.base import waypoints  # noqa: E402
+from iga_jax.closedloop import execute as ex  # noqa: E402
+from iga_jax.data.sim import eval_scene, reload_scene  # noqa: E402
+from iga_jax.deploy.robots.base import waypoints  # noqa: E402
 
 
 @pytest.fixture(scope="module")

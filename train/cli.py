@@ -46,8 +46,8 @@ def run(args: argparse.Namespace) -> int:
     if args.compile_cache:
         jax.config.update("jax_compilation_cache_dir", args.compile_cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    from train import parallel
-    from train.trainer import train
+    from iga_jax.train import parallel
+    from iga_jax.train.trainer import train
 
     parallel.initialize(args.coordinator, args.num_processes, args.process_id)
 

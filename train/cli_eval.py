@@ -28,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
     if args.report is None:
         if args.name is not None:
             raise ConfigError("--name only applies with --report DIR")
-        from train.evaluate import eval_run
+        from iga_jax.train.evaluate import eval_run
 
         result = eval_run(args.run, args.cache, args.split)
         print(json.dumps(result, indent=2))
@@ -58,16 +58,18 @@ def _report(args: argparse.Namespace) -> int:
     name = args.name if args.name is not None else Path(args.run).resolve().name
     if not name.strip() or any(c in name for c in "|\n\r`"):
         raise ConfigError(f"--name: expected a non-empty name without '|', '`' or line breaks, found {name!r}")
-    from train.offline import read_offline, write_offline
+    from iga_jax.train.offline import read_offline, write_offline
 
     read_offline(report)  # a damaged offline.json is refused before the evaluation, not after
-    from train.evaluate import offline_eval  # the training stack (jax) only once the inputs look right
+    from iga_jax.train.evaluate import (
+        offline_eval,  # the training stack (jax) only once the inputs look right
+    )
 
     entry = offline_eval(args.run, args.cache, args.split)
     path = write_offline(report, name, entry)
     # report.md is the closed-loop report's (it may hold `iga eval sim` results too): its renderer
     # redraws it. The one place a stage names a later one, lazily, in a CLI.
-    from closedloop.report import render
+    from iga_jax.closedloop.report import render
 
     md = render(report)
     print(f"{'group':<36} {'n':>6} {'KLD':>8} {'SIM':>7} {'NSS':>7} {'top-1':>7} {'sens.':>7}")

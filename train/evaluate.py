@@ -18,8 +18,8 @@ from typing import Any
 import jax
 import numpy as np
 from flax import nnx
+from iga_jax.data.loader import eval_batches
 
-from data.loader import eval_batches
 from iga_jax import config as config_lib
 from iga_jax import io, metrics
 from iga_jax.cache import TAGS, UNKNOWN, FeatureCache, group_name
@@ -63,7 +63,7 @@ def load_run(run: str | Path, compute_dtype: str | None = None) -> tuple[config_
     `compute_dtype` overrides `model.dtype` (params are float32 either way): the exporter asks
     for float32 so that a model trained with bfloat16 compute ships as a float32 ONNX graph.
     """
-    from train.checkpoint import Checkpointer
+    from iga_jax.train.checkpoint import Checkpointer
 
     run = Path(run)
     cfg_path = run / "config.json"

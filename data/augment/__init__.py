@@ -1,5 +1,5 @@
 """Augmentation: label-exact rotations, prompt-driven restyles, instruction paraphrases."""
 
-from data.augment.pipeline import Options, augment
+from iga_jax.data.augment.pipeline import Options, augment
 
 __all__ = ["Options", "augment"]

@@ -33,13 +33,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
-from data.augment import paraphrase as para_lib
-from data.augment import prompts as prompt_lib
-from data.augment import restyle as restyle_lib
-from data.augment import rotate as rot_lib
-from data.augment.llm import ChatJSON, Stats, parse_source
-from data.dataset import (
+from iga_jax.data.augment import paraphrase as para_lib
+from iga_jax.data.augment import prompts as prompt_lib
+from iga_jax.data.augment import restyle as restyle_lib
+from iga_jax.data.augment import rotate as rot_lib
+from iga_jax.data.augment.llm import ChatJSON, Stats, parse_source
+from iga_jax.data.dataset import (
     Dataset,
     DatasetError,
     affordance_png,
@@ -48,7 +47,8 @@ from data.dataset import (
     write_dataset_json,
     write_scene,
 )
-from data.records import SceneRecord, read_png
+from iga_jax.data.records import SceneRecord, read_png
+
 from iga_jax import io
 
 OP_ROTATE, OP_RESTYLE, OP_PROMPT, OP_PARAPHRASE = 1, 2, 3, 4

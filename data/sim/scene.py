@@ -25,9 +25,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from data.dataset import affordance_png, encode_png, mask_axis, mask_boxes, mask_to_affordance
-from data.sim import grammar, objects, textures
+from iga_jax.data.dataset import affordance_png, encode_png, mask_axis, mask_boxes, mask_to_affordance
+from iga_jax.data.sim import grammar, objects, textures
 
 SPEC_VERSION = 1
 TIME_STEP = 1.0 / 240.0
@@ -326,7 +325,7 @@ def reload_scene(spec: dict | str | os.PathLike, pb=None) -> LiveScene:
 
         spec = json.loads(Path(spec).read_text())
     if spec.get("version") != SPEC_VERSION:
-        from data.dataset import DatasetError
+        from iga_jax.data.dataset import DatasetError
 
         raise DatasetError(f"sim spec: version: expected {SPEC_VERSION}, found {spec.get('version')!r}")
     return build(spec, pb)

@@ -4,6 +4,6 @@
     realsense  Intel RealSense through pyrealsense2 (`pip install 'iga-jax[camera]'`)
 """
 
-from deploy.cameras.base import CameraSource, Frame
+from iga_jax.deploy.cameras.base import CameraSource, Frame
 
 __all__ = ["CameraSource", "Frame"]

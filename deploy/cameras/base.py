@@ -6,8 +6,7 @@ import dataclasses
 from typing import Protocol
 
 import numpy as np
-
-from deploy.inputs import Camera
+from iga_jax.deploy.inputs import Camera
 
 
 @dataclasses.dataclass

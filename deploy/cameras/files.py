@@ -6,8 +6,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from deploy.cameras.base import Frame
-from deploy.inputs import check_camera_matches, load_camera, load_depth, load_rgb
+from iga_jax.deploy.cameras.base import Frame
+from iga_jax.deploy.inputs import check_camera_matches, load_camera, load_depth, load_rgb
+
 from iga_jax.errors import ImageError
 
 

@@ -4,7 +4,7 @@
     sim   any simulator backend with move_linear / set_gripper (the PyBullet evaluation plugs in here)
 """
 
-from deploy.robots.base import Robot, Waypoint, tool_rotvec, waypoints
+from iga_jax.deploy.robots.base import Robot, Waypoint, tool_rotvec, waypoints
 
 __all__ = ["Robot", "Waypoint", "tool_rotvec", "waypoints", "make_robot"]
 
@@ -12,11 +12,11 @@ __all__ = ["Robot", "Waypoint", "tool_rotvec", "waypoints", "make_robot"]
 def make_robot(name: str, **kw) -> Robot:
     """'ur5' or 'sim' (the sim adapter needs a backend object: `SimRobot(backend)`)."""
     if name == "ur5":
-        from deploy.robots.ur5 import UR5
+        from iga_jax.deploy.robots.ur5 import UR5
 
         return UR5(**kw)
     if name == "sim":
-        from deploy.robots.sim import SimRobot
+        from iga_jax.deploy.robots.sim import SimRobot
 
         return SimRobot(**kw)
     from iga_jax.errors import ConfigError

@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Protocol
 
-from deploy.robots.base import Waypoint
+from iga_jax.deploy.robots.base import Waypoint
 
 
 class SimBackend(Protocol):

@@ -12,7 +12,8 @@ import sys
 import time
 from collections.abc import Sequence
 
-from deploy.robots.base import Waypoint
+from iga_jax.deploy.robots.base import Waypoint
+
 from iga_jax.errors import ConfigError, IgaError
 
 

@@ -37,7 +37,7 @@ def tiny_config(*overrides: str):
 
 @pytest.fixture(scope="session")
 def small_cache(tmp_path_factory) -> Path:
-    from data.synth_cache import build_synthetic_cache
+    from iga_jax.data.synth_cache import build_synthetic_cache
 
     return build_synthetic_cache(tiny_config(), tmp_path_factory.mktemp("rel-cache") / "cache")
 
@@ -46,7 +46,7 @@ def small_cache(tmp_path_factory) -> Path:
 def reference_run(small_cache, tmp_path_factory) -> Path:
     """An uninterrupted run trained in this process (the code path of `iga train`), shared by the
     pre-emption (the result to equal), corruption (sealed steps to damage) and determinism tests."""
-    from train.trainer import train
+    from iga_jax.train.trainer import train
 
     run = tmp_path_factory.mktemp("ref") / "run"
     train(tiny_config(*REF_OVERRIDES), run, small_cache)
@@ -59,8 +59,7 @@ def params_digest(run: Path) -> dict[str, str]:
 
     import numpy as np
     from flax import nnx
-
-    from train.evaluate import load_run
+    from iga_jax.train.evaluate import load_run
 
     _, model, step = load_run(run)
     flat = nnx.to_flat_state(nnx.state(model, nnx.Param))
@@ -70,7 +69,7 @@ def params_digest(run: Path) -> dict[str, str]:
 
 
 def losses(run: Path) -> list[tuple[int, float]]:
-    from train.writers import read_metrics
+    from iga_jax.train.writers import read_metrics
 
     return [(r["step"], r["loss"]) for r in read_metrics(run / "metrics.jsonl") if "loss" in r]
 

@@ -3,7 +3,7 @@
 instructions and scene files at the `iga control` input path and the controller.
 
 Each case writes its inputs to files and runs what `iga control` runs (deploy/cli.py): the
-loaders of deploy/inputs.py, then deploy.controller.control on the exported tiny bundle. Outcomes:
+loaders of deploy/inputs.py, then iga_jax.deploy.controller.control on the exported tiny bundle. Outcomes:
   refusal  an IgaError (one line, an exit code): the clean way to say no
   action   checked here independently of deploy/safety.py: every number finite, a 3-D point
            inside the workspace, a 2-D point inside the image
@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 import pytest
 
-pytest.importorskip("deploy.controller", reason="the controller is not in this tree yet")
+pytest.importorskip("iga_jax.deploy.controller", reason="the controller is not in this tree yet")
 hyp = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
@@ -187,10 +187,10 @@ def write_case(d: Path, rgb, depth, camera, scene) -> dict[str, str | None]:
 
 def run_case(perception, files: dict, instruction: str, safety=None):
     """What deploy/cli.py's run() does between parsing flags and writing action.json."""
-    from deploy.controller import control
-    from deploy.safety import SafetyConfig
+    from iga_jax.deploy.controller import control
+    from iga_jax.deploy.safety import SafetyConfig
 
-    inputs = importlib.import_module("deploy.inputs")
+    inputs = importlib.import_module("iga_jax.deploy.inputs")
     safety = safety or SafetyConfig()
     instruction = inputs.check_instruction(instruction)
     rgb = inputs.load_rgb(files["rgb"])
@@ -235,7 +235,7 @@ def unsafe(result: dict, safety, shape) -> str | None:
 
 
 def test_hostile_inputs(table_bundle, tmp_path, report):
-    from deploy.runtime import Perception
+    from iga_jax.deploy.runtime import Perception
 
     perception = Perception(table_bundle)
     stats: Counter = Counter()
@@ -452,11 +452,11 @@ FIELDS = {"rgb": hostile_rgb, "depth": hostile_depth, "camera": hostile_camera, 
 
 def test_single_hostile_field(minilm_bundle, tmp_path, report, monkeypatch):
     """Each case: exactly one hostile field (its kind drawn by hypothesis), every other field the
-    valid base frame, 2-D or 3-D. The geometry functions are counted (a spy around deploy.geometry),
+    valid base frame, 2-D or 3-D. The geometry functions are counted (a spy around iga_jax.deploy.geometry),
     and every emitted action is checked against the invariants of `unsafe`, outside the code under test."""
-    from deploy import geometry
-    from deploy.runtime import Perception
-    from deploy.safety import SafetyConfig
+    from iga_jax.deploy import geometry
+    from iga_jax.deploy.runtime import Perception
+    from iga_jax.deploy.safety import SafetyConfig
 
     # 300 px/m: a 13 cm 2-D push is 39 px, so it fits this 160x120 frame.
     safety = SafetyConfig(pixels_per_metre=300.0, source="fuzz")

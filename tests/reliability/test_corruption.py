@@ -57,7 +57,7 @@ def _trials(files: list, rng: random.Random, light: int) -> list[tuple]:
 
 
 def test_cache_corruption_detected_named_and_refused(small_cache, tmp_path, report):
-    from train.trainer import train
+    from iga_jax.train.trainer import train
 
     rng = random.Random(3)
     rels = [p.relative_to(small_cache) for p in _cache_files(small_cache)]
@@ -99,8 +99,8 @@ def test_cache_corruption_detected_named_and_refused(small_cache, tmp_path, repo
 
 
 def test_checkpoint_corruption_detected_named_and_refused(small_cache, reference_run, tmp_path, report):
-    from train.checkpoint import SEAL
-    from train.trainer import train
+    from iga_jax.train.checkpoint import SEAL
+    from iga_jax.train.trainer import train
 
     rng = random.Random(5)
     newest = max(int(p.name) for p in (reference_run / "checkpoints").iterdir() if p.name.isdigit())

@@ -33,14 +33,13 @@ def _combine(items: dict[str, str]) -> str:
 
 def artefact_hashes(cache: Path, run: Path) -> dict[str, str]:
     from flax import nnx
-
-    from train.checkpoint import Checkpointer
-    from train.evaluate import load_run
+    from iga_jax.train.checkpoint import Checkpointer
+    from iga_jax.train.evaluate import load_run
 
     cache_files = {p.relative_to(cache).as_posix(): io.sha256_file(p) for p in sorted(cache.rglob("*")) if p.is_file()}
     cfg, model, step = load_run(run)
     params = nnx.to_pure_dict(nnx.state(model, nnx.Param))
-    from train.trainer import make_optimizer
+    from iga_jax.train.trainer import make_optimizer
 
     # An optimizer of the same structure, so the Adam moments are restored and compared too.
     opt = nnx.Optimizer(model, make_optimizer(cfg.train)[0], wrt=nnx.Param)
@@ -86,8 +85,8 @@ def test_same_seeds_same_artefacts(small_cache, reference_run, tmp_path, report,
                 p.rename(p.with_name(f"{p.name}-{k}"))
             runs[k] = (tmp_path / f"cache-{k}", tmp_path / f"run-{k}")
     else:
-        from data.synth_cache import build_synthetic_cache
-        from train.trainer import train
+        from iga_jax.data.synth_cache import build_synthetic_cache
+        from iga_jax.train.trainer import train
 
         cache_b = build_synthetic_cache(tiny_config(), tmp_path / "cache-b")
         train(tiny_config(*REF_OVERRIDES), tmp_path / "run-b", cache_b)

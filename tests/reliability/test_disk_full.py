@@ -88,9 +88,8 @@ def test_cache_append_on_a_full_disk(small_cache, tmpfs, tmp_path, report):
 
 def test_checkpoint_save_on_a_full_disk(reference_run, tmpfs, report):
     from flax import nnx
-
-    from train.checkpoint import Checkpointer, check_seal
-    from train.evaluate import load_run
+    from iga_jax.train.checkpoint import Checkpointer, check_seal
+    from iga_jax.train.evaluate import load_run
 
     _, model, _ = load_run(reference_run)
     params = nnx.to_pure_dict(nnx.state(model, nnx.Param))
@@ -148,7 +147,7 @@ def test_training_on_a_full_disk_then_resume(small_cache, reference_run, tmpfs, 
     assert len(lines) == 1 and lines[0].startswith("iga train: error: disk full"), r.stderr[-3000:]
     assert "Traceback" not in r.stderr
     last = lines[0]
-    from train.checkpoint import check_seal
+    from iga_jax.train.checkpoint import check_seal
 
     assert check_seal(run / "checkpoints" / "4")
     ballast.unlink()

@@ -15,7 +15,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
 
-pytest.importorskip("deploy.planner", reason="the controller's LLM planner is not in this tree yet")
+pytest.importorskip("iga_jax.deploy.planner", reason="the controller's LLM planner is not in this tree yet")
 
 from iga_jax.errors import SafetyRefusal  # noqa: E402
 from tests.conftest import iga  # noqa: E402
@@ -87,14 +87,14 @@ def server():
 
 
 def test_controller_survives_a_misbehaving_llm(table_bundle, server, tmp_path, report):
-    from deploy.controller import control
-    from deploy.planner import LLMPlanner
-    from deploy.runtime import Perception
-    from deploy.safety import SafetyConfig
+    from iga_jax.deploy.controller import control
+    from iga_jax.deploy.planner import LLMPlanner
+    from iga_jax.deploy.runtime import Perception
+    from iga_jax.deploy.safety import SafetyConfig
 
     from tests.bundles import scene_files
 
-    inputs = importlib.import_module("deploy.inputs")
+    inputs = importlib.import_module("iga_jax.deploy.inputs")
     frame = scene_files(tmp_path / "frame")
     perception = Perception(table_bundle)
     cam = inputs.load_camera(frame["camera"])

@@ -342,7 +342,7 @@ def test_serve_bearer_token(table_bundle, payload, tmp_path, report):
 def test_token_comparison_is_constant_time(monkeypatch):
     """Structural, not timed: the token goes through hmac.compare_digest, and no `==`/`!=` in
     deploy/serve.py ever has the token (or the client's value) as an operand."""
-    from deploy import serve
+    from iga_jax.deploy import serve
 
     seen = []
     real = serve.hmac.compare_digest

@@ -51,7 +51,7 @@ def _max_step(run: Path) -> int:
 
 def _disk_state(run: Path) -> tuple[int, int, int]:
     """(newest sealed step or 0, unsealed step dirs, orbax tmp dirs); raises if a seal is wrong."""
-    from train.checkpoint import check_seal
+    from iga_jax.train.checkpoint import check_seal
 
     ck = run / "checkpoints"
     if not ck.is_dir():
@@ -69,8 +69,8 @@ def _disk_state(run: Path) -> tuple[int, int, int]:
 
 
 def _resume_point(run: Path) -> int:
-    from train.checkpoint import Checkpointer
-    from train.evaluate import load_run
+    from iga_jax.train.checkpoint import Checkpointer
+    from iga_jax.train.evaluate import load_run
 
     if not (run / "checkpoints").is_dir() or not Checkpointer(run / "checkpoints", read_only=True).steps():
         return 0
@@ -157,8 +157,8 @@ def test_unsealed_newest_step_is_skipped_then_removed(reference_run, tmp_path):
     """The state a kill between orbax's commit and the seal leaves: restore takes the older step."""
     import shutil
 
-    from train.checkpoint import SEAL, Checkpointer
-    from train.evaluate import load_run
+    from iga_jax.train.checkpoint import SEAL, Checkpointer
+    from iga_jax.train.evaluate import load_run
 
     run = tmp_path / "run"
     shutil.copytree(reference_run, run)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("deploy.runtime", reason="the bundle and the controller are not in this tree yet")
+pytest.importorskip("iga_jax.deploy.runtime", reason="the bundle and the controller are not in this tree yet")
 
 from iga_jax.errors import BundleError  # noqa: E402
 from tests.reliability.report import FULL, Row, size  # noqa: E402
@@ -21,7 +21,7 @@ from tests.reliability.test_corruption import KINDS, damage  # noqa: E402
 
 
 def _load(bundle: Path):
-    from deploy.runtime import Perception
+    from iga_jax.deploy.runtime import Perception
 
     return Perception(bundle)
 
