@@ -13,6 +13,7 @@ is a directory holding `records.jsonl`, or the path of such a file. One JSON obj
      "split": "train",                      # optional: train | val | test (default train)
      "object_split": "seen",                # optional: seen | unseen | unknown (default unknown):
      "instruction_split": "unseen",         #   were the object and the phrasing seen in training?
+     "intent": "contain",                   # optional: the affordance name, for grouping offline metrics
      "image_id": "0001", "sample_id": "0001-a"}   # optional; default image path and image_id#k
 
 Paths are relative to the JSONL file. Maps are resized to the config's map size (model.map_hw);
@@ -69,6 +70,7 @@ class SampleRecord:
     where: str  # "FILE:LINE", for error messages
     object_split: str = UNKNOWN  # seen | unseen | unknown: the object model was in training
     instruction_split: str = UNKNOWN  # seen | unseen | unknown: the phrasing was in training
+    intent: str = ""  # the affordance name (grasp, contain, cut, ...); "" when the dataset names none
 
 
 # --- input -----------------------------------------------------------------------------------
@@ -98,6 +100,7 @@ def read_dataset_v1(data: Path) -> Iterator[SampleRecord]:
                 where=f"{sc.dir / 'scene.json'}: task {t.id}",
                 object_split=t.object_split,
                 instruction_split=t.instruction_split,
+                intent=t.intent or "",
             )
 
 
@@ -135,6 +138,9 @@ def read_records(data: str | os.PathLike) -> Iterator[SampleRecord]:
             for k, v in tags.items():
                 if v not in TAGS:
                     raise InputError(f"{where}: field {k!r}: expected one of {TAGS}, found {v!r}")
+            intent = rec.get("intent", "")
+            if not isinstance(intent, str):
+                raise InputError(f"{where}: field 'intent': expected a string (grasp, contain, cut, ...), found {intent!r}")
             image_id = str(rec.get("image_id") or rec["image"])
             k = per_image.get(image_id, 0)
             per_image[image_id] = k + 1
@@ -151,6 +157,7 @@ def read_records(data: str | os.PathLike) -> Iterator[SampleRecord]:
                 image_id=image_id,
                 sample_id=sample_id,
                 where=where,
+                intent=intent.strip(),
                 **tags,
             )
 
@@ -308,7 +315,7 @@ def build_cache(
                         writer.add(
                             vision=f, instruction=r.instruction, text_embedding=embeddings.get(r.instruction),
                             target=target, region=region, sample_id=r.sample_id, image_id=r.image_id, split=r.split,
-                            object_split=r.object_split, instruction_split=r.instruction_split,
+                            object_split=r.object_split, instruction_split=r.instruction_split, intent=r.intent,
                         )
                         added += 1
                         if kill_after and added == kill_after:

@@ -294,3 +294,31 @@ def test_cli_refuses_v1_in_one_line_and_migrates_it(tmp_path):
     assert "15 samples on 5 feature rows" in r.stdout
     r = iga("cache", "verify", str(tmp_path / "new"))
     assert r.returncode == 0 and "15 samples" in r.stdout, r.stderr
+
+
+def test_one_instruction_key_one_text_row_and_the_intent_round_trips(tmp_path):
+    """Two spellings of one instruction (case, spacing) are one embedding row, as on the robot
+    (iga_jax.instructions.instruction_key); each sample's intent is stored with it."""
+    shapes = Shapes(vision=(2, 2, 3), text_dim=4, map=(4, 4))
+    rng = np.random.default_rng(0)
+    spellings = ["Pick up the mug", "pick up  the mug", "PICK UP THE MUG", "pour from the kettle"]
+    with CacheWriter(tmp_path / "c", encoders={"vision": _fp(), "text": _fp("t", (4,))}, shapes=shapes) as w:
+        for i, s in enumerate(spellings):
+            assert w.has_instruction(s) == (0 < i < 3)
+            w.add(vision=rng.normal(size=(2, 2, 3)), instruction=s, text_embedding=np.full(4, i, np.float32),
+                  target=rng.random((4, 4)), region=rng.random((4, 4)) > 0.5, sample_id=f"s{i}", image_id=f"im{i}",
+                  split="train", intent=("grasp", "grasp", None, "contain")[i])
+    c = FeatureCache(tmp_path / "c")
+    assert c.instructions == ["Pick up the mug", "pour from the kettle"]
+    for i in range(3):
+        np.testing.assert_array_equal(c[i]["text"], np.zeros(4))  # the first spelling's embedding
+    assert c.meta("intent").tolist() == ["grasp", "grasp", "", "contain"]
+    assert c.verify()["samples"] == 4
+
+
+def test_a_shard_missing_a_field_is_named(tmp_path):
+    root = _write(tmp_path / "c")
+    name = FeatureCache(root).manifest["shards"][0]["name"]
+    (root / "shards" / name / "intent.npy").unlink()
+    with pytest.raises(CacheError, match=r"file intent\.npy is missing"):
+        FeatureCache(root).verify()

@@ -191,3 +191,28 @@ def test_bad_report_and_missing_run_are_one_line(run, tagged_cache, tmp_path):
     (rep / "offline.json").write_text("{broken")
     msg = _one_line(iga("eval", "--run", str(run), "--cache", str(tagged_cache), "--report", str(rep)))
     assert "offline.json: not valid JSON" in msg and (rep / "offline.json").read_text() == "{broken"
+
+
+def test_offline_metrics_are_grouped_by_intent(run, tiny_cache, tmp_path):
+    """Each task's intent (the affordance name, not the robot primitive) travels through the cache,
+    and offline_eval gives one row per intent equal to summarize on exactly those samples."""
+    from iga_jax.train.evaluate import offline_eval
+    from iga_jax.train.offline import _label
+
+    src = FeatureCache(tiny_cache)
+    out = tmp_path / "cache"
+    names = ("contain", "cut", "grasp")
+    with CacheWriter(out, encoders=src.encoders, shapes=src.shapes, shard_size=48) as w:
+        for k, s in enumerate(x for x in src.iter_samples() if x["split"] == "val"):
+            w.add(**{**s, "intent": names[k % 3]})
+    c = FeatureCache(out)
+    n = len(src.indices("val"))
+    assert c.verify()["samples"] == n
+    assert sorted(set(c.meta("intent").tolist())) == list(names)
+    rows = offline_eval(run, out)["groups"]
+    assert [r for r in rows if r.startswith("intent:")] == ["intent:contain", "intent:cut", "intent:grasp"]
+    assert sum(rows[f"intent:{n}"]["n"] for n in names) == rows["all"]["n"] == n
+    _same(rows["intent:cut"], _direct(run, out, lambda c: c.meta("intent") == "cut"))
+    assert _label("intent:cut") == "intent cut"
+    # A cache that names no intent (or only one) has no intent rows: they would only repeat "all".
+    assert not [r for r in offline_eval(run, tiny_cache)["groups"] if r.startswith("intent:")]

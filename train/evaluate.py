@@ -130,8 +130,10 @@ def _json_number(x: Any) -> Any:
 
 
 def group_metrics(pred: np.ndarray, target: np.ndarray, region: np.ndarray, image_ids: np.ndarray,
-                  splits: np.ndarray, object_split: np.ndarray, instruction_split: np.ndarray) -> dict[str, dict[str, Any]]:
-    """Rows "all", each split and each seen/unseen group present, each `metrics.summarize` of its samples.
+                  splits: np.ndarray, object_split: np.ndarray, instruction_split: np.ndarray,
+                  intents: np.ndarray | None = None) -> dict[str, dict[str, Any]]:
+    """Rows "all", each split, each seen/unseen group present and each intent named ("intent:<name>",
+    when the cache names more than one), each `metrics.summarize` of its samples.
 
     pred/target/region are [N, H, W]; the rest are [N] per-sample tags. Samples whose tags are
     both unknown are in "all" and their split's row only.
@@ -143,6 +145,10 @@ def group_metrics(pred: np.ndarray, target: np.ndarray, region: np.ndarray, imag
     for g in GROUPS:
         if (groups == g).any():
             rows[g] = groups == g
+    named = sorted({str(x) for x in (intents.tolist() if intents is not None else ()) if x})
+    if len(named) > 1:  # one intent would only repeat "all"
+        for name in named:
+            rows[f"intent:{name}"] = intents == name
     out = {}
     for name, mask in rows.items():
         summary = metrics.summarize(pred[mask], target[mask], region[mask], image_ids[mask])
@@ -161,9 +167,9 @@ def offline_eval(run: str | Path, cache_dir: str | Path, splits: list[str] | Non
         regions.append(out["region"])
         index.append(cache.indices(split))  # predict reads a split in cache order, as indices() lists it
     idx = np.concatenate(index)
-    tags = {f: cache.meta(f)[idx] for f in ("image_id", "split", "object_split", "instruction_split")}
+    tags = {f: cache.meta(f)[idx] for f in ("image_id", "split", "object_split", "instruction_split", "intent")}
     groups = group_metrics(np.concatenate(preds), np.concatenate(targets), np.concatenate(regions), tags["image_id"],
-                           tags["split"], tags["object_split"], tags["instruction_split"])
+                           tags["split"], tags["object_split"], tags["instruction_split"], tags["intent"])
     return {
         "run": str(Path(run).resolve()),
         "step": int(step),

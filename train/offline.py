@@ -51,6 +51,8 @@ def _label(row: str) -> str:
     if "-object/" in row:
         o, i = row.split("/")
         return f"{o.removesuffix('-object')} objects, {i.removesuffix('-instruction')} instructions"
+    if row.startswith("intent:"):
+        return f"intent {row.removeprefix('intent:')}"
     return row if row == "all" else f"split {row}"
 
 

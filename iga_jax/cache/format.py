@@ -51,14 +51,16 @@ from typing import Any
 FORMAT = "iga-feature-cache"
 VERSION = 2
 # Per-sample shard files ([N] rows); vision.npy has one row per image instead.
-SAMPLE_FIELDS = ("image_row", "text_index", "target", "region", "sample_id", "image_id", "split", "object_split", "instruction_split")
+# `intent` is the task's affordance name (grasp, contain, cut, ...; "" when the dataset names none),
+# so offline metrics can be grouped by it (docs/DATA.md).
+SAMPLE_FIELDS = ("image_row", "text_index", "target", "region", "sample_id", "image_id", "split", "object_split", "instruction_split", "intent")
 SHARD_FIELDS = ("vision", *SAMPLE_FIELDS)
 SPLITS = ("train", "val", "test")
 # Seen/unseen tags per sample.
 TAG_FIELDS = ("object_split", "instruction_split")
 TAGS = ("seen", "unseen", "unknown")
 UNKNOWN = "unknown"
-META_FIELDS = ("sample_id", "image_id", "split", *TAG_FIELDS)
+META_FIELDS = ("sample_id", "image_id", "split", *TAG_FIELDS, "intent")
 DTYPES = {"vision": "float16", "text": "float32", "target": "float16", "region": "uint8", "image_row": "int32", "text_index": "int32"}
 
 

@@ -104,6 +104,8 @@ def load_npy(path: Path) -> np.ndarray:
     """A shard file, memory-mapped (reading a row touches only its pages)."""
     try:
         return np.load(path, mmap_mode="r", allow_pickle=False)
+    except FileNotFoundError:
+        raise CacheError(f"{path}: missing (the shard lacks a field this version of the format has); rebuild the cache") from None
     except ValueError as e:
         raise CacheError(f"{path}: unreadable .npy ({e})") from None
 

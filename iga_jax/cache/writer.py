@@ -26,6 +26,7 @@ from iga_jax.cache.format import (
 from iga_jax.cache.reader import FeatureCache
 from iga_jax.errors import CacheError
 from iga_jax.fingerprints import fingerprint_diff
+from iga_jax.instructions import instruction_key
 
 
 class CacheWriter:
@@ -90,14 +91,16 @@ class CacheWriter:
             self._instructions = []
             self._embeddings = []
             self.sample_ids = set()
-        self._text_rows = {s: i for i, s in enumerate(self._instructions)}
+        # Keyed by instruction_key: two spellings of one instruction share one embedding row, as they
+        # share one row of the robot's table (iga_jax/instructions.py).
+        self._text_rows = {instruction_key(s): i for i, s in enumerate(self._instructions)}
 
     def has_instruction(self, instruction: str) -> bool:
-        return instruction in self._text_rows
+        return instruction_key(instruction) in self._text_rows
 
     def text_row(self, instruction: str, embedding: np.ndarray) -> int:
         """Row of `instruction` in the text table, adding it (once) if new."""
-        row = self._text_rows.get(instruction)
+        row = self._text_rows.get(instruction_key(instruction))
         if row is None:
             emb = np.asarray(embedding, np.float32).reshape(-1)
             if emb.shape != (self.shapes.text_dim,):
@@ -107,7 +110,7 @@ class CacheWriter:
             row = len(self._instructions)
             self._instructions.append(instruction)
             self._embeddings.append(emb)
-            self._text_rows[instruction] = row
+            self._text_rows[instruction_key(instruction)] = row
         return row
 
     def add(
@@ -123,6 +126,7 @@ class CacheWriter:
         split: str,
         object_split: str = UNKNOWN,
         instruction_split: str = UNKNOWN,
+        intent: str | None = "",
     ) -> None:
         if sample_id in self.sample_ids:
             raise CacheError(f"sample {sample_id!r} is already in {self.root}")
@@ -165,6 +169,7 @@ class CacheWriter:
                 "split": split,
                 "object_split": object_split,
                 "instruction_split": instruction_split,
+                "intent": str(intent or ""),
             }
         )
         self.sample_ids.add(sample_id)
