@@ -32,10 +32,8 @@ import dataclasses
 import hashlib
 import json
 import os
-import shutil
 import signal
 import sys
-import tempfile
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -44,6 +42,7 @@ import cv2
 import numpy as np
 
 from iga_jax.cache import SPLITS, TAGS, UNKNOWN, CacheWriter, FeatureCache, Shapes
+from iga_jax.cache.writer import write_new_cache
 from iga_jax.errors import CacheError, InputError
 from iga_jax.fingerprints import fingerprint_diff
 from iga_jax.preprocess import check_rgb
@@ -356,28 +355,7 @@ def merge_caches(parts: Sequence[str | os.PathLike], out: str | os.PathLike, *, 
                 raise CacheError(f"merge: sample {s!r} is in both {ids[s]} and {c.root} (were the parts built with the same --shard?)")
             ids[s] = c.root
     size = shard_size or max([sh["count"] for c in caches for sh in c.manifest["shards"]] or [256])
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}-", dir=out.parent))
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(ids), desc="cache merge", unit="sample", file=sys.stderr, disable=None)
-    try:
-        meta = {"merged_from": [{"path": str(c.root), "samples": c.count, "meta": c.manifest.get("meta", {})} for c in caches]}
-        with CacheWriter(tmp, encoders=first.encoders, shapes=first.shapes, shard_size=size, meta=meta) as w:
-            for c in caches:
-                for sample in c.iter_samples():
-                    w.add(**sample)
-                    if bar is not None:
-                        bar.update(1)
-        if out.exists():
-            out.rmdir()  # empty (checked above)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    finally:
-        if bar is not None:
-            bar.close()
-    return FeatureCache(out).info()
+    meta = {"merged_from": [{"path": str(c.root), "samples": c.count, "meta": c.manifest.get("meta", {})} for c in caches]}
+    samples = (sample for c in caches for sample in c.iter_samples())
+    return write_new_cache(out, samples, encoders=first.encoders, shapes=first.shapes, shard_size=size, meta=meta,
+                           total=len(ids), desc="cache merge", progress=progress)

@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -23,8 +21,8 @@ from typing import Any
 import numpy as np
 
 from iga_jax.cache.format import TAG_FIELDS, UNKNOWN, VERSION, Shapes
-from iga_jax.cache.reader import FeatureCache, check_hashes, check_sizes, load_npy, read_manifest
-from iga_jax.cache.writer import CacheWriter
+from iga_jax.cache.reader import check_hashes, check_sizes, load_npy, read_manifest
+from iga_jax.cache.writer import write_new_cache
 from iga_jax.errors import CacheError
 
 
@@ -75,26 +73,5 @@ def migrate(src: str | os.PathLike, out: str | os.PathLike, *, shard_size: int |
     shapes = Shapes(vision=tuple(s["vision"]), text_dim=int(s["text"][0]), map=tuple(s["map"]))
     size = shard_size or max([sh["count"] for sh in m["shards"]] or [256])
     meta = {**m.get("meta", {}), "migrated_from": {"path": str(src.absolute()), "version": 1, "manifest_sha256": m["manifest_sha256"]}}
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=m["count"], desc="cache migrate", unit="sample", disable=None)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}-", dir=out.parent))
-    try:
-        with CacheWriter(tmp, encoders=m["encoders"], shapes=shapes, shard_size=size, meta=meta) as w:
-            for sample in v1_samples(src, m):
-                w.add(**sample)
-                if bar is not None:
-                    bar.update(1)
-        if out.exists():
-            out.rmdir()  # empty (checked above)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    finally:
-        if bar is not None:
-            bar.close()
-    return FeatureCache(out).info()
+    return write_new_cache(out, v1_samples(src, m), encoders=m["encoders"], shapes=shapes, shard_size=size, meta=meta,
+                           total=m["count"], desc="cache migrate", progress=progress)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -304,3 +305,21 @@ class CacheWriter:
         # only ever lists complete shards, and a resumed build recomputes the rest.
         if exc_type is None:
             self.close()
+
+
+def write_new_cache(out: str | os.PathLike, samples: Iterable[dict[str, Any]], *, encoders: dict[str, dict[str, Any]], shapes: Shapes,
+                    shard_size: int, meta: dict[str, Any], total: int, desc: str, progress: bool = True) -> dict[str, Any]:
+    """A whole new cache at `out` from `CacheWriter.add` keyword dicts (merge and migrate): written into
+    a staged directory that replaces `out` only when complete, so a failure leaves nothing half-done.
+    Returns the new cache's info."""
+    from iga_jax.progress import progress_bar
+
+    out = Path(out)
+    with progress_bar(total, desc=desc, unit="sample", enabled=progress) as bar, io.staged_dir(out) as tmp:
+        with CacheWriter(tmp, encoders=encoders, shapes=shapes, shard_size=shard_size, meta=meta) as w:
+            for sample in samples:
+                w.add(**sample)
+                bar.update(1)
+        if out.exists():
+            out.rmdir()  # empty: the callers refuse a non-empty --out before they start
+    return FeatureCache(out).info()
