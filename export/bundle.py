@@ -153,93 +153,16 @@ def build_bundle(
             bar.update(1)
 
     with io.staged_dir(out) as tmp:
-        # --- vision tower ----------------------------------------------------------------------
-        from iga_jax.export.vision import export_vision
-
-        v_fp_train = train_enc.get("vision", {})
-        enc = _vision_encoder(v_fp_train, vision_encoder, image_size or _train_size(v_fp_train))
-        if enc.grid[2] != cfg.model.feat_dim:
-            raise ExportError(
-                f"vision encoder {enc.spec}: width {enc.grid[2]}, but the decoder was trained on "
-                f"{cfg.model.feat_dim}-channel features (model.feat_dim)"
-            )
-        vision = export_vision(enc, tmp / "vision.onnx")
-        vision["preprocessing"] = vision_preprocessing(enc.preprocessing, enc.image_size)
-        v_fp = enc.fingerprint
-        del enc
+        vision, v_fp = _export_vision(cfg, train_enc.get("vision", {}), vision_encoder, image_size, tmp)
         advance("vision")
-
-        # --- text --------------------------------------------------------------------------------
-        t_fp_train = train_enc.get("text", {})
-        t_spec = _spec(text_encoder, "minilm") or (t_fp_train.get("name") if _is_spec(t_fp_train.get("name"), "text") else None)
-        if t_spec and t_spec.split(":")[0] == "minilm":
-            from iga_jax.export.text import export_minilm
-
-            from iga_jax import encoders
-
-            if instructions:
-                raise ExportError("--instructions is for table bundles (USE); MiniLM runs on the robot and embeds any instruction")
-            text = export_minilm(_minilm_dir(t_spec), tmp)
-            t_fp = encoders.load_text(t_spec).fingerprint
-            _same_weights(t_fp, t_fp_train, "text")
-        else:
-            from iga_jax.export.text import export_table
-
-            if instructions:
-                if not t_spec:
-                    raise ExportError(
-                        f"--instructions needs the run's text encoder to embed them, but the run was trained on "
-                        f"{t_fp_train.get('name')!r} embeddings; omit --instructions to ship its own instruction table"
-                    )
-                from iga_jax import encoders
-
-                t_enc = encoders.load_text(t_spec)
-                _same_weights(t_enc.fingerprint, t_fp_train, "text")
-                text = export_table(instructions, t_enc.encode(list(instructions)), tmp)
-                t_fp = t_enc.fingerprint
-            else:
-                cache_path = Path(cache_info.get("path", ""))
-                if not (cache_path / "manifest.json").exists():
-                    raise ExportError(f"{run}/cache.json: the training cache {cache_path} is gone; its text table is needed for instructions.npz (or pass --instructions FILE)")
-                names, table = _read_table(cache_path)
-                text = export_table(names, table, tmp)
-                t_fp = dict(t_fp_train) if t_fp_train else fingerprint(
-                    "table", weights_id="", weights_sha256="", input_size=None, preprocessing={}, output_shape=[table.shape[1]], output_dtype="float32"
-                )
-        if int(text["dim"]) != cfg.model.text_dim:
-            raise ExportError(f"text encoder gives {text['dim']}-d embeddings, the decoder was trained on {cfg.model.text_dim} (model.text_dim)")
+        text, t_fp = _export_text(run, cfg, cache_info, train_enc.get("text", {}), text_encoder, instructions, tmp)
         advance("text")
-
-        # --- decoder -----------------------------------------------------------------------------
         from iga_jax.export.decoder import export_decoder
 
         grid = vision["output_shape"][1]
         decoder = export_decoder(model, cfg.model, tmp / "decoder.onnx", feat_hw=grid, slim=slim)
         advance("decoder")
-
-        # --- card ---------------------------------------------------------------------------------
-        import iga_jax
-
-        card: dict[str, Any] = {
-            "format": bundle_fmt.FORMAT,
-            "version": bundle_fmt.VERSION,
-            "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-            "iga_jax": iga_jax.__version__,
-            "run": str(run.absolute()),
-            "step": int(step),
-            "encoders": {"vision": v_fp, "text": t_fp},
-            "vision": vision,
-            "text": text,
-            "decoder": decoder,
-            "map": {"size": decoder["outputs"][decoder["output_name"]][1:], "activation": bundle_fmt.DEFAULT_MAP_ACTIVATION},
-            "training": {
-                "config": config_lib.to_dict(cfg),
-                "encoders": train_enc,
-                "feat_hw": cfg.model.feat_hw,
-                "fast_mode": grid != cfg.model.feat_hw,
-            },
-            "metrics": metrics,
-        }
+        card = _model_card(run, step, cfg, train_enc, metrics, encoders={"vision": v_fp, "text": t_fp}, vision=vision, text=text, decoder=decoder)
         card["files"] = {
             p.name: io.file_entry(p) for p in sorted(tmp.iterdir()) if p.is_file() and not p.name.startswith(".")
         }
@@ -249,6 +172,88 @@ def build_bundle(
         if bar is not None:
             bar.close()
     return card
+
+
+def _export_vision(cfg, v_fp_train: dict[str, Any], vision_encoder: str | None, image_size: int | None, tmp: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """vision.onnx in `tmp`: (its card entry with the preprocessing, the tower's fingerprint)."""
+    from iga_jax.export.vision import export_vision
+
+    enc = _vision_encoder(v_fp_train, vision_encoder, image_size or _train_size(v_fp_train))
+    if enc.grid[2] != cfg.model.feat_dim:
+        raise ExportError(
+            f"vision encoder {enc.spec}: width {enc.grid[2]}, but the decoder was trained on "
+            f"{cfg.model.feat_dim}-channel features (model.feat_dim)"
+        )
+    vision = export_vision(enc, tmp / "vision.onnx")
+    vision["preprocessing"] = vision_preprocessing(enc.preprocessing, enc.image_size)
+    return vision, enc.fingerprint
+
+
+def _export_text(run: Path, cfg, cache_info: dict[str, Any], t_fp_train: dict[str, Any], text_encoder: str | None,
+                 instructions: Sequence[str] | None, tmp: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The text part in `tmp`: MiniLM as text.onnx (any instruction), or an instructions.npz table
+    (the given instructions embedded now, else the training cache's own table). (card entry, fingerprint)."""
+    from iga_jax.export.text import export_minilm, export_table
+
+    from iga_jax import encoders
+
+    t_spec = _spec(text_encoder, "minilm") or (t_fp_train.get("name") if _is_spec(t_fp_train.get("name"), "text") else None)
+    if t_spec and t_spec.split(":")[0] == "minilm":
+        if instructions:
+            raise ExportError("--instructions is for table bundles (USE); MiniLM runs on the robot and embeds any instruction")
+        text = export_minilm(_minilm_dir(t_spec), tmp)
+        t_fp = encoders.load_text(t_spec).fingerprint
+        _same_weights(t_fp, t_fp_train, "text")
+    elif instructions:
+        if not t_spec:
+            raise ExportError(
+                f"--instructions needs the run's text encoder to embed them, but the run was trained on "
+                f"{t_fp_train.get('name')!r} embeddings; omit --instructions to ship its own instruction table"
+            )
+        t_enc = encoders.load_text(t_spec)
+        _same_weights(t_enc.fingerprint, t_fp_train, "text")
+        text = export_table(instructions, t_enc.encode(list(instructions)), tmp)
+        t_fp = t_enc.fingerprint
+    else:
+        cache_path = Path(cache_info.get("path", ""))
+        if not (cache_path / "manifest.json").exists():
+            raise ExportError(f"{run}/cache.json: the training cache {cache_path} is gone; its text table is needed for instructions.npz (or pass --instructions FILE)")
+        names, table = _read_table(cache_path)
+        text = export_table(names, table, tmp)
+        t_fp = dict(t_fp_train) if t_fp_train else fingerprint(
+            "table", weights_id="", weights_sha256="", input_size=None, preprocessing={}, output_shape=[table.shape[1]], output_dtype="float32"
+        )
+    if int(text["dim"]) != cfg.model.text_dim:
+        raise ExportError(f"text encoder gives {text['dim']}-d embeddings, the decoder was trained on {cfg.model.text_dim} (model.text_dim)")
+    return text, t_fp
+
+
+def _model_card(run: Path, step: int, cfg, train_enc: dict[str, Any], metrics: dict[str, Any] | None, *, encoders: dict[str, Any],
+                vision: dict[str, Any], text: dict[str, Any], decoder: dict[str, Any]) -> dict[str, Any]:
+    """The card's content before its file table and seal (iga_jax/bundle.py describes each field)."""
+    import iga_jax
+
+    grid = vision["output_shape"][1]
+    return {
+        "format": bundle_fmt.FORMAT,
+        "version": bundle_fmt.VERSION,
+        "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "iga_jax": iga_jax.__version__,
+        "run": str(run.absolute()),
+        "step": int(step),
+        "encoders": encoders,
+        "vision": vision,
+        "text": text,
+        "decoder": decoder,
+        "map": {"size": decoder["outputs"][decoder["output_name"]][1:], "activation": bundle_fmt.DEFAULT_MAP_ACTIVATION},
+        "training": {
+            "config": config_lib.to_dict(cfg),
+            "encoders": train_enc,
+            "feat_hw": cfg.model.feat_hw,
+            "fast_mode": grid != cfg.model.feat_hw,
+        },
+        "metrics": metrics,
+    }
 
 
 def _same_weights(fp: dict[str, Any], train_fp: dict[str, Any], role: str) -> None:
