@@ -322,3 +322,8 @@ def test_a_shard_missing_a_field_is_named(tmp_path):
     (root / "shards" / name / "intent.npy").unlink()
     with pytest.raises(CacheError, match=r"file intent\.npy is missing"):
         FeatureCache(root).verify()
+    # A manifest that doesn't list the field (a cache of an older layout) reaches the reader's own check.
+    from iga_jax.cache.reader import load_npy
+
+    with pytest.raises(CacheError, match=r"intent\.npy: missing"):
+        load_npy(root / "shards" / name / "intent.npy")

@@ -310,7 +310,8 @@ class CacheWriter:
 def write_new_cache(out: str | os.PathLike, samples: Iterable[dict[str, Any]], *, encoders: dict[str, dict[str, Any]], shapes: Shapes,
                     shard_size: int, meta: dict[str, Any], total: int, desc: str, progress: bool = True) -> dict[str, Any]:
     """A whole new cache at `out` from `CacheWriter.add` keyword dicts (merge and migrate): written into
-    a staged directory that replaces `out` only when complete, so a failure leaves nothing half-done.
+    a staged directory that replaces `out` (absent or empty: the callers refuse any other) only when
+    complete, so a failure leaves nothing half-done.
     Returns the new cache's info."""
     from iga_jax.progress import progress_bar
 
@@ -320,6 +321,4 @@ def write_new_cache(out: str | os.PathLike, samples: Iterable[dict[str, Any]], *
             for sample in samples:
                 w.add(**sample)
                 bar.update(1)
-        if out.exists():
-            out.rmdir()  # empty: the callers refuse a non-empty --out before they start
     return FeatureCache(out).info()
