@@ -28,6 +28,9 @@ from iga_jax.data.sim.scene import LiveScene
 from iga_jax.gripper import Gripper
 
 PALM_HALF_Y, PALM_HALF_Z = 0.012, 0.01  # the palm's size across the jaw axis and its thickness
+# The lowest the fingertips go: the controller's lowest grasp (deploy/geometry.py
+# GRASP_TABLE_CLEARANCE_M, fingertips on the table for a flat part); a real arm's guarded descent stops there.
+TABLE_STOP_M = 0.0005
 APPEAR_ABOVE_M = 0.08  # the gripper appears this far above its first waypoint (pre-grasp / pre-push, already 10 cm up)
 
 
@@ -48,7 +51,7 @@ class Criteria:
 
 @dataclasses.dataclass(frozen=True)
 class Motion:
-    """How the gripper moves (sim seconds): speeds and gripper timing."""
+    """How the gripper moves (sim seconds): speeds, gripper timing and force, and its pads' contact."""
 
     speed_mps: float = 0.3  # Cartesian speed of move_linear
     close_s: float = 0.6  # time given to the fingers to close
@@ -57,6 +60,12 @@ class Motion:
     finger_force_n: float = 40.0
     finger_speed_mps: float = 0.15
     hold_force_n: float = 400.0  # the constraint's strength
+    # The pads are rubber, not rigid (docs/EVAL.md "The gripper"): a spring-damper contact. A
+    # rubber layer (E ~ 3 MPa, 3 mm thick) on a 4 mm x 2 cm contact is ~1e5 N/m, so the 40 N squeeze
+    # sinks it 0.4 mm; damping ~ critical for a 10 g part (2 sqrt(k m) = 63 N s/m). With the default
+    # rigid contact the pads sank 3-6 mm into a thin part and rode over it.
+    pad_stiffness_n_per_m: float = 1e5  # 0: the simulator's default rigid contact
+    pad_damping_n_s_per_m: float = 50.0
 
 
 def _quat_yaw(yaw: float) -> list[float]:
@@ -119,6 +128,11 @@ class GripperBackend:
             # High finger friction holds the object; spinning friction stops handle grasps swinging.
             p.changeDynamics(uid, link, lateralFriction=1.2, spinningFriction=0.02, rollingFriction=0.0)
         for j in (0, 1):
+            if self.motion.pad_stiffness_n_per_m > 0:  # 0: the simulator's rigid contact (before; tests compare)
+                # Rubber pads: a compliant contact, and static friction that holds without creeping
+                # (pybullet's friction anchor; without it a held part drifts out of a 2 mm contact).
+                p.changeDynamics(uid, j, contactStiffness=self.motion.pad_stiffness_n_per_m, contactDamping=self.motion.pad_damping_n_s_per_m,
+                                 frictionAnchor=1)
             p.resetJointState(uid, j, self.max_half_opening)
         return uid
 
@@ -165,7 +179,7 @@ class GripperBackend:
 
     def move_linear(self, pose: Sequence[float]) -> None:
         tcp = np.asarray(pose[:3], np.float64)
-        tcp[2] = max(tcp[2], 0.002)  # the table stops a real arm too (a protective stop, not a crash)
+        tcp[2] = max(tcp[2], TABLE_STOP_M)  # the table stops a real arm too (a protective stop, not a crash)
         yaw = pose_yaw(pose)
         if self.target is None:
             self._place(np.array([tcp[0], tcp[1], tcp[2] + APPEAR_ABOVE_M]), yaw)

@@ -324,6 +324,11 @@ def height_map(points: np.ndarray, centre_xy, *, res: float = HEIGHT_MAP_RES_M, 
 GRASP_MARGINS_M = (0.01, 0.007, 0.004)  # opening beyond the part's width, each side: the widest that fits first
 GRASP_CLEARANCE_M = 0.001  # a finger's landing spot must be this much below the fingertips
 GRASP_BITES_M = (0.015, 0.01, 0.007, 0.004, 0.0025)  # shallower bites tried (after z_offset) when a finger has no room
+# The lowest fingertip height above the measured table. A flat part (a 4 mm scissors blade) is
+# picked the way a real 2-finger gripper does it: fingertips down to the table (a guarded,
+# force-limited descent; the rubber pads give a millimetre) and closed sliding on it. At 2 mm
+# the pads covered half a 4 mm blade's side and rode over it (docs/EVAL.md "The gripper").
+GRASP_TABLE_CLEARANCE_M = 0.0005
 GRASP_HEIGHT_TOL_M = 0.004  # what rises less than this above the fingertips is not between the jaws
 # Both contact normals within this angle of the jaw axis: the squeeze holds for pad friction
 # mu >= tan(25 deg) = 0.47 (rubber-like pads on plastic or ceramic: 0.5-1). A chord off a round
@@ -575,7 +580,7 @@ def plan_map_grasp(hm: HeightMap, point_xy, part_top: float, gripper, *, z_offse
 
 def _grasp_at(hm: HeightMap, point_xy, part_top: float, gripper, *, z_offset: float, region_top: np.ndarray | None, angles: int) -> tuple[JawFit, bool]:
     """plan_map_grasp's fit and whether it is antipodal (held); raises SafetyRefusal when none closes."""
-    floor = hm.ground + 0.002
+    floor = hm.ground + GRASP_TABLE_CLEARANCE_M
     offsets = [z_offset] + [o for o in GRASP_BITES_M if o < z_offset]
     first_fail = None
     for off in offsets:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import cv2
@@ -300,6 +301,24 @@ def test_map_rule_tilted_bar_jaws_across_its_width(tilt):
     assert abs(geometry.normalize_angle(fit.angle_deg - want)) <= 5.0
     assert fit.width_m == pytest.approx(0.02, abs=1.5 * RES)
     assert fit.z_tip == pytest.approx(0.01)
+
+
+def test_map_rule_flat_part_fingertips_down_to_the_table():
+    # A flat plate 4 mm high (a scissors blade), 2.4 cm wide along y, 8 cm long along x, on a table
+    # 1 cm above the map's zero (the measured ground).
+    hm = _hm(lambda X, Y: np.where((np.abs(X) <= 0.04) & (np.abs(Y) <= 0.012), 0.014, 0.01))
+    hm = dataclasses.replace(hm, ground=0.01)
+    fit = geometry.plan_map_grasp(hm, (0.0, 0.0), 0.014, Gripper(), z_offset=0.02)
+    # By hand: 4 mm - 2 cm is below the table, so the fingertips go to the lowest the rule allows,
+    # 0.5 mm above the table (1.05 cm), covering 3.5 of the plate's 4 mm; jaws across its 2.4 cm.
+    assert fit.z_tip == pytest.approx(0.0105)
+    assert abs(abs(fit.angle_deg) - 90.0) <= 5.0
+    assert fit.width_m == pytest.approx(0.024, abs=RES)
+    # Never into the table for a sheet: a 1 mm plate rises 0.5 mm above the fingertips, not more
+    # than the 0.5 mm tolerance (half of what is above them): nothing to close on, refused.
+    sheet = dataclasses.replace(_hm(lambda X, Y: np.where((np.abs(X) <= 0.04) & (np.abs(Y) <= 0.012), 0.011, 0.01)), ground=0.01)
+    with pytest.raises(SafetyRefusal, match="no grasp"):
+        geometry.plan_map_grasp(sheet, (0.0, 0.0), 0.011, Gripper(), z_offset=0.02)
 
 
 def test_push_plan_starts_behind_the_object_through_its_centre():

@@ -124,3 +124,57 @@ def test_sim_gripper_is_the_robots_gripper_and_opens_to_the_commanded_width(scen
         assert live.p.getJointState(b.uid, 0)[0] == pytest.approx(0.03)
     finally:
         live.close()
+
+
+
+def _plate_grasp(spec, motion, z_tip):
+    """Pinch a flat 4 mm plate (a scissors blade: 8 x 2.4 cm, 10 g) alone on the table, jaws across
+    its 2.4 cm width, fingertips `z_tip` above the table, lift 15 cm and hold 1 s. Returns (the
+    plate's rise, the pads' deepest penetration into it when closed, the largest vertical component
+    of their contact normals then, the fingers touching it after the hold)."""
+    from iga_jax.deploy.robots.base import tool_rotvec
+
+    live = reload_scene(spec)
+    try:
+        p = live.p
+        for inst, uid in live.bodies.items():
+            if inst != 0:
+                p.removeBody(uid)  # the table alone
+        shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.04, 0.012, 0.002])
+        plate = p.createMultiBody(baseMass=0.01, baseCollisionShapeIndex=shape, basePosition=[0.5, 0.0, 0.002])
+        p.changeDynamics(plate, -1, lateralFriction=0.6)
+        for _ in range(60):
+            p.stepSimulation()
+        z0 = p.getBasePositionAndOrientation(plate)[0][2]
+        b = ex.GripperBackend(live, motion)
+        down = [*tool_rotvec(90.0)]  # the tool pointing down, jaws along base y
+        b.set_gripper(False, 0.044)
+        b.move_linear([0.5, 0.0, z_tip + 0.1, *down])
+        b.move_linear([0.5, 0.0, z_tip, *down])
+        b.set_gripper(True)
+        pads = [c for c in p.getContactPoints(bodyA=b.uid, bodyB=plate) if c[3] in (0, 1)]
+        depth = max((-c[8] for c in pads), default=0.0)
+        vertical = max((abs(c[7][2]) for c in pads), default=0.0)  # 1: a pad resting on the plate's top
+        b.move_linear([0.5, 0.0, z_tip + 0.15, *down])
+        b.settle(1.0)
+        return p.getBasePositionAndOrientation(plate)[0][2] - z0, depth, vertical, b.fingers_touching(plate)
+    finally:
+        live.close()
+
+
+@pytest.mark.parametrize("z_tip", [0.002, ex.TABLE_STOP_M])
+def test_rubber_pads_pinch_a_flat_part_that_rigid_pads_ride_over(scene1, z_tip):
+    """docs/EVAL.md "The gripper": the pads are a rubber layer's spring-damper contact (1e5 N/m)
+    with static friction, so the 40 N squeeze sinks them F/k = 40 / 1e5 = 0.4 mm (plus the
+    simulator's slop) into the plate, less than the 2 mm (fingertips 2 mm up) or 3.5 mm (0.5 mm up) of its side they cover: the plate
+    is lifted and held. With the simulator's rigid default (stiffness 0) they sink further, the
+    contact turns vertical and they ride over the plate."""
+    _, spec = scene1
+    rise, depth, vertical, fingers = _plate_grasp(spec, ex.Motion(), z_tip)
+    assert rise > 0.05 and fingers == {0, 1}
+    assert vertical < 0.3  # the pads press on the plate's sides
+    # The spring alone: 0.4 mm; pybullet adds its contact's slop (measured 1.2 mm). What matters is
+    # that it stays under the 2 mm of the plate's side the pads cover at the higher fingertips.
+    assert depth < 0.002
+    rise_rigid, _, vertical_rigid, _ = _plate_grasp(spec, ex.Motion(pad_stiffness_n_per_m=0.0), z_tip)
+    assert rise_rigid < 0.01 and vertical_rigid > 0.9  # a pad ends on top of the plate, pressing it down
