@@ -449,7 +449,7 @@ def fit_jaws(hm: HeightMap, point_xy, z_tip: float, angle_deg: float, gripper, p
     ts = np.arange(-reach, reach + step / 2, step)
     line = p[None, :] + ts[:, None] * d[None, :]
     profile = hm.sample(line)
-    # A thin part (a 4 mm blade, fingertips 2 mm above the table) counts above half its height.
+    # A thin part (a 4 mm blade, fingertips just above the table) counts above half its height.
     tol = _height_tol(part_top, z_tip)
     ext = _run_extent(profile, ts, z_tip + tol)
     if ext is None:
