@@ -160,14 +160,18 @@ class Job:
 def _job(job: Job) -> dict[str, Any]:
     method_name, k, scene_json, spec, task_ids = job.method, job.scene, job.scene_json, job.sim_spec, job.task_ids
     crit_dict, method_kw, report, seed, eval_seed = job.criteria, job.method_kw, job.report, job.seed, job.eval_seed
-    from iga_jax.closedloop.execute import Criteria
+    from iga_jax.closedloop.execute import Criteria, Motion
     from iga_jax.closedloop.methods import make_method
 
+    # The executor's own settings (pad contact, speeds, force) are part of what a job measured: a job
+    # run by another executor (e.g. before the rubber pads) is rerun, not resumed.
+    motion = dataclasses.asdict(Motion())
     path = Path(report) / "jobs" / f"{method_name}-scene{k}.json"
     if path.is_file():
         done = json.loads(path.read_text())
         # Resume only a job of the same tasks (a rerun with another --tasks or --seed redoes it).
         same = done.get("grasp_rule") == method_kw.get("grasp_rule") and done.get("eval_seed") == eval_seed and done.get("gripper") == method_kw.get("gripper")
+        same = same and done.get("motion") == motion
         if same and [t.get("task_id") for t in done.get("tasks", [])] == list(task_ids) and all(t.get("seed") == seed for t in done["tasks"]):
             return {**done, "resumed": True}
     key = json.dumps([method_name, method_kw.get("grasp_rule"), method_kw.get("gripper")], sort_keys=True)
@@ -183,7 +187,7 @@ def _job(job: Job) -> dict[str, Any]:
         r.update(method=method_name, scene=k, seed=seed)
         recs.append(r)
     job = {"method": method_name, "scene": k, "tasks": recs, "wall_s": round(time.perf_counter() - t0, 3),
-           "grasp_rule": method_kw.get("grasp_rule"), "eval_seed": eval_seed, "gripper": method_kw.get("gripper")}
+           "grasp_rule": method_kw.get("grasp_rule"), "eval_seed": eval_seed, "gripper": method_kw.get("gripper"), "motion": motion}
     io.atomic_write_json(path, job)
     return job
 

@@ -50,6 +50,14 @@ def test_closed_loop_box_center_gt(tmp_path):
     # A resumed task is not counted as run: no made-up throughput for a rerun that ran nothing.
     assert res2["resumed_tasks"] == 2 and res2["tasks_per_s"] is None and "2 resumed" in r2.stdout
     assert "resumed from an earlier run" in (rep / "report.md").read_text()
+    # A job that another executor ran (here: its pads' contact differs) is rerun, not resumed.
+    stale = json.loads(before)
+    stale["motion"]["pad_stiffness_n_per_m"] = 0.0
+    job.write_text(json.dumps(stale))
+    r_stale = _sim(rep, "--methods", "box-center-gt")
+    assert r_stale.returncode == 0, r_stale.stderr
+    assert json.loads((rep / "results.json").read_text())["resumed_tasks"] == 0
+    assert json.loads(job.read_text())["motion"] == json.loads(before)["motion"]
     # Another task list is another job: it is run, not resumed.
     r3 = _sim(rep, "--methods", "box-center-gt", "--tasks", "1")
     assert r3.returncode == 0, r3.stderr
