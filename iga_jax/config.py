@@ -25,6 +25,7 @@ from typing import Any
 from iga_jax.errors import ConfigError
 
 FUSIONS = ("mult", "film", "add", "none")
+CONV_IMPLS = ("lax", "patches", "taps")  # how iga_jax.model computes a convolution (same function, other kernels)
 WIDTHS = ("feat_hw", "feat_dim", "text_dim")  # model widths a feature cache records (0 in a config: take the cache's)
 
 
@@ -42,12 +43,15 @@ class ModelConfig:
     fusion: str = "mult"  # language fusion: mult (Hadamard, the paper) | film | add | none
     upsample_impl: str = "subpixel"  # x2 upsample+conv as folded 2x2 convs (subpixel, same function) | repeat
     dtype: str = "float32"  # compute dtype of convs and dense layers: float32 | bfloat16 (params and logits stay float32)
+    conv_impl: str = "lax"  # convolutions as lax convs (lax) | patches then one dot (patches) | one dot per tap, summed (taps)
 
     def __post_init__(self):
         if self.fusion not in FUSIONS:
             raise ConfigError(f"model.fusion: expected one of {'|'.join(FUSIONS)}, found {self.fusion!r}")
         if self.upsample_impl not in ("subpixel", "repeat"):
             raise ConfigError(f"model.upsample_impl: expected subpixel|repeat, found {self.upsample_impl!r}")
+        if self.conv_impl not in CONV_IMPLS:
+            raise ConfigError(f"model.conv_impl: expected {'|'.join(CONV_IMPLS)}, found {self.conv_impl!r}")
         if self.dtype not in ("float32", "bfloat16"):
             raise ConfigError(f"model.dtype: expected float32|bfloat16, found {self.dtype!r}")
         if len(self.widths) != len(self.upsample):

@@ -14,6 +14,12 @@ four folded 2x2 convs on the low-resolution grid (`upsample2_conv3x3`, the same 
 2.25x fewer FLOPs); `upsample_impl=repeat` materialises the upsampled input with `jnp.repeat`.
 Both export to ONNX with a symbolic batch and have a cheap backward pass on CPU, unlike
 conv-transpose (see docs/DESIGN.md).
+
+`conv_impl` picks how every convolution is computed, the parameters and the function being the
+same: `lax` (XLA's convolution), `patches` (the kh*kw shifted views concatenated along channels,
+then one dot with the [kh*kw*C, O] kernel) or `taps` (one [C, O] dot per tap, summed). The dot
+forms put the convolutions and their backward passes (dots as well) on the matmul path that the
+YNNPACK dot fusion (iga_jax/__init__.py) accelerates; docs/BENCHMARKS.md, issue 17, has the numbers.
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from iga_jax.config import FUSIONS, ModelConfig
+from iga_jax.config import CONV_IMPLS, FUSIONS, ModelConfig
 
 
 class Fusion(nnx.Module):
@@ -56,7 +62,34 @@ class Fusion(nnx.Module):
 _PHASE_TAPS = jnp.array([[[1, 0, 0], [0, 1, 1]], [[1, 1, 0], [0, 0, 1]]], jnp.float32)  # [phase a, tap t, kernel row]
 
 
-def upsample2_conv3x3(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
+def conv2d(x: jax.Array, kernel: jax.Array, pad: int, impl: str = "lax") -> jax.Array:
+    """Stride-1 convolution of x [B,H,W,C] with kernel [kh,kw,C,O], zero-padded by `pad` on every side.
+
+    `impl` (model.conv_impl) only changes how it is computed: "lax" is XLA's convolution,
+    "patches" one dot of the im2col matrix [B*H'*W', kh*kw*C] with the kernel as [kh*kw*C, O],
+    "taps" kh*kw dots [B*H'*W', C] x [C, O] of shifted views, summed. Both dot forms differentiate
+    into dots (and slice/pad), which XLA:CPU hands to YNNPACK, unlike its convolution backward.
+    """
+    if impl not in CONV_IMPLS:
+        raise ValueError(f"conv impl: expected {'|'.join(CONV_IMPLS)}, found {impl!r}")
+    kernel = kernel.astype(x.dtype)
+    if pad:
+        x = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
+    if impl == "lax":
+        return jax.lax.conv_general_dilated(x, kernel, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    kh, kw, c, o = kernel.shape
+    b, hp, wp, _ = x.shape
+    h, w = hp - kh + 1, wp - kw + 1
+    views = [x[:, i : i + h, j : j + w, :] for i in range(kh) for j in range(kw)]  # tap order = kernel's [kh, kw]
+    if impl == "patches":
+        cols = views[0] if len(views) == 1 else jnp.concatenate(views, axis=-1)
+        return jnp.dot(cols.reshape(b * h * w, kh * kw * c), kernel.reshape(kh * kw * c, o)).reshape(b, h, w, o)
+    taps = kernel.reshape(kh * kw, c, o)
+    y = sum(jnp.dot(v.reshape(b * h * w, c), taps[t]) for t, v in enumerate(views))
+    return y.reshape(b, h, w, o)
+
+
+def upsample2_conv3x3(x: jax.Array, kernel: jax.Array, bias: jax.Array, impl: str = "lax") -> jax.Array:
     """conv3x3_SAME(upsample_nearest(x, 2)) without materialising the upsampled input.
 
     Each of the 4 output phases (a, b) is a 2x2 conv of x with a kernel folded from the 3x3 one,
@@ -67,8 +100,7 @@ def upsample2_conv3x3(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.A
     o = kernel.shape[-1]
     # Fold in float32 (the params' dtype), then compute in x's dtype (bfloat16 with model.dtype).
     folded = jnp.einsum("ati,bsj,ijco->tscabo", _PHASE_TAPS, _PHASE_TAPS, kernel).reshape(2, 2, c, 4 * o).astype(x.dtype)
-    xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
-    y = jax.lax.conv_general_dilated(xp, folded, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    y = conv2d(x, folded, 1, impl)  # [B, h+1, w+1, 4*O]: the 2x2 conv of the once-padded input
     y = y.reshape(b, h + 1, w + 1, 2, 2, o)
     rows = [jnp.stack([y[:, a : a + h, bb : bb + w, a, bb] for bb in range(2)], axis=3) for a in range(2)]
     return jnp.stack(rows, axis=2).reshape(b, 2 * h, 2 * w, o) + bias.astype(x.dtype)
@@ -97,9 +129,11 @@ class IGANet(nnx.Module):
         rngs: nnx.Rngs,
         upsample_impl: str = "subpixel",
         dtype: str = "float32",
+        conv_impl: str = "lax",
     ):
         self.upsample = tuple(upsample)
         self.upsample_impl = upsample_impl
+        self.conv_impl = conv_impl
         # Params stay float32 (the optimiser state and checkpoints do not change); `dtype` is the
         # compute dtype of every conv and dense layer (bfloat16: see docs/BENCHMARKS.md).
         self.dtype = jnp.dtype(dtype)
@@ -127,21 +161,29 @@ class IGANet(nnx.Module):
             rngs=nnx.Rngs(seed),
             upsample_impl=cfg.upsample_impl,
             dtype=cfg.dtype,
+            conv_impl=cfg.conv_impl,
         )
 
     def __call__(self, vision: jax.Array, text: jax.Array) -> jax.Array:
         """vision [B, h, w, Dv], text [B, Dt] -> logits [B, H, W] (H = h * prod(upsample))."""
-        x = jax.nn.relu(self.stem(vision.astype(self.dtype)))
+        x = jax.nn.relu(self._conv(self.stem, vision.astype(self.dtype)))
         for i, (conv, factor) in enumerate(zip(self.blocks, self.upsample, strict=True)):
             if factor == 2 and self.upsample_impl == "subpixel":
-                x = jax.nn.relu(upsample2_conv3x3(x, conv.kernel[...], conv.bias[...]))
+                x = jax.nn.relu(upsample2_conv3x3(x, conv.kernel[...], conv.bias[...], self.conv_impl))
             else:
-                x = jax.nn.relu(conv(upsample_nearest(x, factor)))
+                x = jax.nn.relu(self._conv(conv, upsample_nearest(x, factor)))
             if i in self.fused:
                 x = self.fusers[self.fused.index(i)](x, text)
         # Logits in float32 whatever the compute dtype: the softmax cross-entropy over ~9k pixels
         # needs float32's range and precision.
-        return self.head(x)[..., 0].astype(jnp.float32)
+        return self._conv(self.head, x)[..., 0].astype(jnp.float32)
+
+    def _conv(self, conv: nnx.Conv, x: jax.Array) -> jax.Array:
+        """A SAME, stride-1 nnx.Conv of this model, computed the configured way (same params)."""
+        if self.conv_impl == "lax":
+            return conv(x)  # flax's own call: the lax path is exactly what it always was
+        k = conv.kernel[...]
+        return conv2d(x, k, k.shape[0] // 2, self.conv_impl) + conv.bias[...].astype(x.dtype)
 
 
 def affordance(logits: jax.Array, activation: str = "relu_softmax_fallback") -> jax.Array:
