@@ -46,8 +46,8 @@ def parse_hlo(text: str) -> tuple[dict[str, str], dict[str, list[str]]]:
     """(instruction name -> its line, computation name -> its lines) of an HLO module's text."""
     instrs, comps, cur = {}, {}, None
     for line in text.splitlines():
-        m = re.match(r"\s*(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$", line)
-        if m and "=" not in line.split("{")[0]:
+        m = re.match(r"(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$", line)  # a computation's header starts the line
+        if m:
             cur = m.group(1)
             comps[cur] = []
             continue

@@ -21,7 +21,9 @@ Both frameworks get the same everything but the framework:
   - checkpoints every `train.ckpt_every` steps: JAX through train/checkpoint.py (orbax, async, as
     the trainer saves), torch with torch.save of model and optimiser state.
 "jax" is the shipped train step (train/trainer.py `train_step`, jitted, donated); "torch" is eager
-PyTorch (torch.compile is not run here; benchmarks/train_throughput.py times its step).
+PyTorch (torch.compile is not run here; benchmarks/train_throughput.py times its step), with
+denormals flushed to zero like XLA:CPU (`--torch-denormals keep` for PyTorch's default: the
+softmax over the map drives ~5% of the backward pass's values into the denormal range).
 
 The clock starts before the first batch is read and includes everything after: compilation, data,
 steps, evaluation and checkpoints (evaluation and checkpoint seconds are also reported apart).
@@ -164,6 +166,10 @@ def run_torch(loop: Loop, threads: int) -> dict[str, Any]:
     import torch_reference as tr
     from iga_jax.train.trainer import make_optimizer
 
+    # XLA:CPU computes with denormals flushed to zero; the twin does the same unless told to keep
+    # them (a denormal operand costs an x86 core a microcode assist; docs/BENCHMARKS.md, issue 17).
+    # Set before torch's first parallel op: its worker threads inherit the mode when they start.
+    torch.set_flush_denormal(loop.args.torch_denormals == "flush")
     torch.set_num_threads(threads)
     cfg = loop.cfg
     tc = cfg.train
@@ -192,7 +198,7 @@ def run_torch(loop: Loop, threads: int) -> dict[str, Any]:
 
     if loop.args.time_eval:
         return loop.time_eval(forward, loop.args.time_eval)
-    return {**loop.run(step_fn, forward, save), "impl": f"torch {torch.__version__} eager, {threads} threads (benchmarks/torch_reference.py)"}
+    return {**loop.run(step_fn, forward, save), "impl": f"torch {torch.__version__} eager, {threads} threads, denormals {loop.args.torch_denormals} (benchmarks/torch_reference.py)"}
 
 
 def main() -> None:
@@ -205,6 +211,8 @@ def main() -> None:
     p.add_argument("--config", default="demo", help="registry config (default demo: batch 16, lr 2e-3, widths from the cache)")
     p.add_argument("--frameworks", nargs="+", choices=["jax", "torch"], default=["jax", "torch"], help="which to run, in this order (default: jax torch)")
     p.add_argument("--torch-threads", type=int, default=os.cpu_count() or 1, help="torch.set_num_threads for the twin (default: all CPUs, as JAX uses)")
+    p.add_argument("--torch-denormals", choices=["flush", "keep"], default="flush",
+                   help="torch.set_flush_denormal for the twin: flush (default) as XLA:CPU does, or keep (PyTorch's default)")
     p.add_argument("--time-eval", type=int, default=0, metavar="N",
                    help="instead of training, time N evaluations of the untrained model per framework (the first includes JAX's compile)")
     p.add_argument("--out", default=None, help="append the JSON rows to this file")

@@ -62,6 +62,30 @@ class Fusion(nnx.Module):
 _PHASE_TAPS = jnp.array([[[1, 0, 0], [0, 1, 1]], [[1, 1, 0], [0, 0, 1]]], jnp.float32)  # [phase a, tap t, kernel row]
 
 
+@jax.custom_vjp
+def matmul(x: jax.Array, w: jax.Array) -> jax.Array:
+    """x [M, K] @ w [K, N], with a backward pass whose dots are all row-major (see _matmul_bwd)."""
+    return jnp.dot(x, w)
+
+
+def _matmul_fwd(x, w):
+    return jnp.dot(x, w), (x, w)
+
+
+def _matmul_bwd(res, dy):
+    x, w = res
+    # dW = x^T dy contracts the rows of both, a dot with a column-major left operand, which
+    # XLA:CPU's YNNPACK fusion rejects (ynn_support.cc), so it would run on XLA's slower own dot.
+    # dW^T = dy^T x has a row-major left operand once dy^T is materialised (dy is the small
+    # side: N <= kh*kw*C). The barriers keep XLA from folding the transposes back into the dot
+    # (it would swap the operands into x^T dy again); the final transpose is only [N, K].
+    dyt = jax.lax.optimization_barrier(dy.T)
+    return jnp.dot(dy, w.T), jax.lax.optimization_barrier(jnp.dot(dyt, x)).T
+
+
+matmul.defvjp(_matmul_fwd, _matmul_bwd)
+
+
 def conv2d(x: jax.Array, kernel: jax.Array, pad: int, impl: str = "lax") -> jax.Array:
     """Stride-1 convolution of x [B,H,W,C] with kernel [kh,kw,C,O], zero-padded by `pad` on every side.
 
@@ -83,9 +107,9 @@ def conv2d(x: jax.Array, kernel: jax.Array, pad: int, impl: str = "lax") -> jax.
     views = [x[:, i : i + h, j : j + w, :] for i in range(kh) for j in range(kw)]  # tap order = kernel's [kh, kw]
     if impl == "patches":
         cols = views[0] if len(views) == 1 else jnp.concatenate(views, axis=-1)
-        return jnp.dot(cols.reshape(b * h * w, kh * kw * c), kernel.reshape(kh * kw * c, o)).reshape(b, h, w, o)
+        return matmul(cols.reshape(b * h * w, kh * kw * c), kernel.reshape(kh * kw * c, o)).reshape(b, h, w, o)
     taps = kernel.reshape(kh * kw, c, o)
-    y = sum(jnp.dot(v.reshape(b * h * w, c), taps[t]) for t, v in enumerate(views))
+    y = sum(matmul(v.reshape(b * h * w, c), taps[t]) for t, v in enumerate(views))
     return y.reshape(b, h, w, o)
 
 

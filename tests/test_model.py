@@ -131,3 +131,69 @@ def test_unknown_dtype_is_a_config_error():
 
     with pytest.raises(ConfigError, match="model.dtype"):
         config.get_config("tiny", ["model.dtype=float16"])
+
+
+@pytest.mark.parametrize("impl", ["patches", "taps"])
+@pytest.mark.parametrize("ksize,pad", [(3, 1), (2, 1), (1, 0), (3, 0)])
+def test_conv_as_dots_equals_lax_conv_and_its_gradients(impl, ksize, pad):
+    x = jax.random.normal(jax.random.key(0), (2, 6, 5, 3))
+    k = jax.random.normal(jax.random.key(1), (ksize, ksize, 3, 4))
+    ref = jax.lax.conv_general_dilated(x, k, (1, 1), [(pad, pad)] * 2, dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    np.testing.assert_allclose(model.conv2d(x, k, pad, impl), ref, rtol=1e-5, atol=1e-5)
+
+    def loss(f):
+        return lambda xx, kk: (f(xx, kk) ** 2 * jnp.arange(4.0)).sum()  # a weighting so every output channel counts differently
+
+    gx, gk = jax.grad(loss(lambda xx, kk: model.conv2d(xx, kk, pad, impl)), argnums=(0, 1))(x, k)
+    rx, rk = jax.grad(loss(lambda xx, kk: model.conv2d(xx, kk, pad, "lax")), argnums=(0, 1))(x, k)
+    np.testing.assert_allclose(gx, rx, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(gk, rk, rtol=1e-4, atol=1e-4)
+
+
+def test_matmul_custom_backward_is_the_matmul_gradient():
+    x = jax.random.normal(jax.random.key(0), (7, 5))
+    w = jax.random.normal(jax.random.key(1), (5, 3))
+    dy = jax.random.normal(jax.random.key(2), (7, 3))
+    _, vjp = jax.vjp(model.matmul, x, w)
+    gx, gw = vjp(dy)
+    np.testing.assert_allclose(gx, dy @ w.T, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(gw, x.T @ dy, rtol=1e-5, atol=1e-5)
+
+
+def _tiny_loss_grads(impl: str, upsample_impl: str, f64: bool):
+    from iga_jax.train.trainer import loss_fn
+
+    cfg = config.get_config("tiny", [f"model.conv_impl={impl}", f"model.upsample_impl={upsample_impl}"]).model
+    net = cfg.create(0)
+    rng = np.random.default_rng(0)
+    dt = np.float64 if f64 else np.float32
+    batch = {"vision": rng.normal(size=(3, cfg.feat_hw, cfg.feat_hw, cfg.feat_dim)).astype(dt),
+             "text": rng.normal(size=(3, cfg.text_dim)).astype(dt),
+             "target": rng.random((3, cfg.map_hw, cfg.map_hw)).astype(dt)}
+    if f64:
+        nnx.update(net, jax.tree.map(lambda v: v.astype(jnp.float64), nnx.state(net, nnx.Param)))
+    loss, grads = nnx.jit(nnx.value_and_grad(loss_fn))(net, batch)
+    return float(loss), {"/".join(map(str, k)): np.asarray(v[...], np.float64) for k, v in nnx.to_flat_state(grads)}
+
+
+@pytest.mark.parametrize("upsample_impl", ["subpixel", "repeat"])
+def test_conv_impls_train_the_same_model_close_to_float64(upsample_impl):
+    # The shipped speed-ups must not change the numbers: every conv_impl's loss and gradients
+    # against the same model, weights and batch computed in float64 (the XLA-flag check's method).
+    with jax.enable_x64(True):
+        ref_loss, ref = _tiny_loss_grads("lax", upsample_impl, f64=True)
+    top = max(float(np.abs(v).max()) for v in ref.values())
+    keys = [k for k, v in ref.items() if float(np.abs(v).max()) > 1e-6 * top]  # not the head bias: its exact gradient is 0
+    assert len(keys) == len(ref) - 1
+    for impl in ("lax", "patches", "taps"):
+        loss, g = _tiny_loss_grads(impl, upsample_impl, f64=False)
+        assert abs(loss - ref_loss) <= 1e-5 * abs(ref_loss), (impl, loss, ref_loss)
+        worst = max(float(np.abs(g[k] - ref[k]).max() / np.abs(ref[k]).max()) for k in keys)
+        assert worst < 1e-4, (impl, worst)
+
+
+def test_conv_impl_is_checked():
+    from iga_jax.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"model.conv_impl: expected lax\|patches\|taps, found 'im2col'"):
+        config.get_config("tiny", ["model.conv_impl=im2col"])
