@@ -17,7 +17,8 @@ conv-transpose (see docs/DESIGN.md).
 
 `conv_impl` picks how every convolution is computed, the parameters and the function being the
 same: `lax` (XLA's convolution), `patches` (the kh*kw shifted views concatenated along channels,
-then one dot with the [kh*kw*C, O] kernel) or `taps` (one [C, O] dot per tap, summed). The dot
+then one dot with the [kh*kw*C, O] kernel), `taps` (one [C, O] dot per tap, summed) or `auto`
+(patches for the wide layers, lax for the narrow ones). The dot
 forms put the convolutions and their backward passes (dots as well) on the matmul path that the
 YNNPACK dot fusion (iga_jax/__init__.py) accelerates; docs/BENCHMARKS.md, issue 17, has the numbers.
 """
@@ -62,6 +63,9 @@ class Fusion(nnx.Module):
 _PHASE_TAPS = jnp.array([[[1, 0, 0], [0, 1, 1]], [[1, 1, 0], [0, 0, 1]]], jnp.float32)  # [phase a, tap t, kernel row]
 
 
+AUTO_MIN_OUTPUTS = 64  # conv_impl "auto": patches for convs with at least this many output channels, lax below
+
+
 @jax.custom_vjp
 def matmul(x: jax.Array, w: jax.Array) -> jax.Array:
     """x [M, K] @ w [K, N], with a backward pass whose dots are all row-major (see _matmul_bwd)."""
@@ -91,11 +95,16 @@ def conv2d(x: jax.Array, kernel: jax.Array, pad: int, impl: str = "lax") -> jax.
 
     `impl` (model.conv_impl) only changes how it is computed: "lax" is XLA's convolution,
     "patches" one dot of the im2col matrix [B*H'*W', kh*kw*C] with the kernel as [kh*kw*C, O],
-    "taps" kh*kw dots [B*H'*W', C] x [C, O] of shifted views, summed. Both dot forms differentiate
-    into dots (and slice/pad), which XLA:CPU hands to YNNPACK, unlike its convolution backward.
+    "taps" kh*kw dots [B*H'*W', C] x [C, O] of shifted views, summed; "auto" patches where O >=
+    AUTO_MIN_OUTPUTS, lax below. The dot forms differentiate into dots (and slice/pad), which
+    XLA:CPU hands to YNNPACK, unlike its convolution backward.
     """
     if impl not in CONV_IMPLS:
         raise ValueError(f"conv impl: expected {'|'.join(CONV_IMPLS)}, found {impl!r}")
+    if impl == "auto":
+        # The im2col matrix costs kh*kw*C floats per output pixel for 2*kh*kw*C*O FLOPs: with few
+        # outputs O the dot is memory-bound on it, and XLA's convolution is left to do the layer.
+        impl = "patches" if kernel.shape[-1] >= AUTO_MIN_OUTPUTS else "lax"
     kernel = kernel.astype(x.dtype)
     if pad:
         x = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))

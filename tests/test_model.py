@@ -185,7 +185,7 @@ def test_conv_impls_train_the_same_model_close_to_float64(upsample_impl):
     top = max(float(np.abs(v).max()) for v in ref.values())
     keys = [k for k, v in ref.items() if float(np.abs(v).max()) > 1e-6 * top]  # not the head bias: its exact gradient is 0
     assert len(keys) == len(ref) - 1
-    for impl in ("lax", "patches", "taps"):
+    for impl in ("lax", "patches", "taps", "auto"):
         loss, g = _tiny_loss_grads(impl, upsample_impl, f64=False)
         assert abs(loss - ref_loss) <= 1e-5 * abs(ref_loss), (impl, loss, ref_loss)
         worst = max(float(np.abs(g[k] - ref[k]).max() / np.abs(ref[k]).max()) for k in keys)
@@ -195,5 +195,5 @@ def test_conv_impls_train_the_same_model_close_to_float64(upsample_impl):
 def test_conv_impl_is_checked():
     from iga_jax.errors import ConfigError
 
-    with pytest.raises(ConfigError, match=r"model.conv_impl: expected lax\|patches\|taps, found 'im2col'"):
+    with pytest.raises(ConfigError, match=r"model.conv_impl: expected lax\|patches\|taps\|auto, found 'im2col'"):
         config.get_config("tiny", ["model.conv_impl=im2col"])
