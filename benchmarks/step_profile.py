@@ -5,7 +5,9 @@
 Compiles train/trainer.py's `train_step` for the config (plus `section.field=value` overrides,
 e.g. model.conv_impl=patches), warms it up, then records `--steps` steps with jax.profiler
 (XLA's per-thunk TraceMe events, `--xla_cpu_enable_xprof_traceme`) and reads the trace back
-with jax.profiler.ProfileData. Each thunk is matched to its instruction in the optimised HLO
+with jax.profiler.ProfileData; an asynchronous thunk (XLA's convolutions, YNNPACK fusions) counts
+from its launch to its "end:" event, so those may overlap other thunks and the sum can exceed
+the wall time. Each thunk is matched to its instruction in the optimised HLO
 (`compiled.as_text()`): what it is (a YNNPACK dot fusion, an XLA convolution, a loop fusion, a
 copy), its result shape, its FLOPs for dots and convolutions (from the shapes), and so its own
 GFLOP/s. Prints the thunks by total time per step, and the time per kind. `--dump DIR` also
@@ -96,7 +98,7 @@ def describe(name: str, instrs: dict[str, str], comps: dict[str, list[str]]) -> 
     inner = comps.get(called.group(1), []) if called else [body]
     ops = collections.Counter(m.group(1) for line in inner for m in [re.search(r"\s([a-z\-]+)\(", line)] if m)
     flops = sum(op_flops(line, instrs) for line in inner)
-    heavy = [o for o in ("dot", "convolution", "reduce", "transpose", "concatenate", "pad", "slice", "copy") if ops.get(o)]
+    heavy = [o for o in ("dot", "convolution", "reduce", "reduce-window", "transpose", "concatenate", "pad", "slice", "copy") if ops.get(o)]
     if name.startswith("ynn_fusion"):
         kind = "ynn fusion (" + ",".join(heavy[:3]) + ")"
     elif "convolution" in ops:
@@ -147,16 +149,32 @@ def main() -> None:
     from jax.profiler import ProfileData
 
     pd = ProfileData.from_file(sorted(glob.glob(os.path.join(trace, "**", "*.xplane.pb"), recursive=True))[-1])
-    per_op = collections.defaultdict(float)
+    # A thunk's event covers its launch; an asynchronous one (convolutions, library fusions) ends
+    # at its "end: NAME" event, possibly on another thread. Its time is launch start -> that end.
+    starts, ends = collections.defaultdict(list), collections.defaultdict(list)
     for plane in pd.planes:
         for line in plane.lines:
             for e in line.events:
                 stats = dict(e.stats)
                 if stats.get("hlo_module") == "jit_train_step" and "hlo_op" in stats:
-                    per_op[stats["hlo_op"]] += e.duration_ns / 1e6 / args.steps
+                    starts[stats["hlo_op"]].append((e.start_ns, e.start_ns + e.duration_ns))
+                elif e.name.startswith("end: "):
+                    ends[e.name[5:]].append(e.start_ns + e.duration_ns)
+    per_op = {}
+    for name, spans in starts.items():
+        spans.sort()
+        done = sorted(ends.get(name, []))
+        total = 0.0
+        for t0, t1 in spans:
+            later = [t for t in done if t >= t0]
+            total += max(t1, later[0] if later else t1) - t0
+            if later:
+                done.remove(later[0])
+        per_op[name] = total / 1e6 / args.steps
     busy = sum(per_op.values())
     print(f"{args.config} batch {args.batch} {' '.join(args.overrides)}: step {wall * 1e3:.0f} ms wall, thunks {busy:.0f} ms "
-          f"(summed over threads), XLA cost analysis {total_flops / 1e9:.1f} GFLOP, load {open('/proc/loadavg').read().split()[0]}")
+          f"(launch to end, summed; asynchronous thunks overlap others), XLA cost analysis {total_flops / 1e9:.1f} GFLOP, "
+          f"load {open('/proc/loadavg').read().split()[0]}")
     kinds = collections.defaultdict(lambda: [0.0, 0.0, 0])
     rows = []
     for name, ms in per_op.items():
