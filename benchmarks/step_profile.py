@@ -31,9 +31,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)  # this checkout's iga_jax, not an installed one
 
 import jax  # noqa: E402
-import numpy as np  # noqa: E402
 from flax import nnx  # noqa: E402
 from iga_jax.train.trainer import make_optimizer, train_step  # noqa: E402
+from train_throughput import inputs  # noqa: E402  (this script's folder is on sys.path)
 
 from iga_jax import config as config_lib  # noqa: E402
 
@@ -124,10 +124,7 @@ def main() -> None:
     m = cfg.model
     model = m.create(0)
     optimizer = nnx.Optimizer(model, make_optimizer(cfg.train)[0], wrt=nnx.Param)
-    rng = np.random.default_rng(0)
-    data = {"vision": rng.normal(size=(args.batch, m.feat_hw, m.feat_hw, m.feat_dim)).astype(np.float32),
-            "text": rng.normal(size=(args.batch, m.text_dim)).astype(np.float32),
-            "target": rng.random((args.batch, m.map_hw, m.map_hw)).astype(np.float32)}
+    data = inputs(m, args.batch)  # the batch train_throughput.py times
     compiled = train_step.lower(model, optimizer, data).compile()
     hlo = compiled.as_text()
     total_flops = float(compiled.cost_analysis().get("flops", float("nan")))

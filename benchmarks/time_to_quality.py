@@ -164,7 +164,6 @@ def run_jax(loop: Loop) -> dict[str, Any]:
 def run_torch(loop: Loop, threads: int) -> dict[str, Any]:
     import torch
     import torch_reference as tr
-    from iga_jax.train.trainer import make_optimizer
 
     # XLA:CPU computes with denormals flushed to zero; the twin does the same unless told to keep
     # them (a denormal operand costs an x86 core a microcode assist; docs/BENCHMARKS.md, issue 17).
@@ -174,20 +173,11 @@ def run_torch(loop: Loop, threads: int) -> dict[str, Any]:
     cfg = loop.cfg
     tc = cfg.train
     net = tr.from_jax(cfg.model, cfg.model.create(tc.seed))  # the JAX run's initial weights
-    _, schedule = make_optimizer(tc)
-    opt = torch.optim.AdamW(net.parameters(), lr=0.0, betas=(0.9, 0.999), eps=1e-8, weight_decay=tc.weight_decay)
+    opt, train_step = tr.make_train_step(net, tc)
     (loop.ckpt_dir / "torch").mkdir(parents=True, exist_ok=True)
 
     def step_fn(batch, step):
-        for g in opt.param_groups:
-            g["lr"] = float(schedule(step - 1))  # optax counts updates from 0
-        opt.zero_grad(set_to_none=True)
-        loss = tr.cross_entropy(net(torch.from_numpy(batch["vision"]), torch.from_numpy(batch["text"])), torch.from_numpy(batch["target"]))
-        loss.backward()
-        if tc.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(net.parameters(), tc.grad_clip)
-        opt.step()
-        return loss.item()
+        return train_step(*(torch.from_numpy(batch[k]) for k in ("vision", "text", "target")), step)
 
     def forward(v, t):
         with torch.no_grad():

@@ -59,7 +59,7 @@ def main() -> None:
     import torch
     import torch_reference as tr
     from iga_jax.data.loader import train_dataset
-    from iga_jax.train.trainer import make_optimizer, widths_from_cache
+    from iga_jax.train.trainer import widths_from_cache
 
     from iga_jax import config as config_lib
     from iga_jax.cache import FeatureCache
@@ -67,23 +67,15 @@ def main() -> None:
     cache = FeatureCache(args.train_cache)
     cfg = widths_from_cache(config_lib.get_config("demo", [f"train.steps={args.schedule_steps}"]), cache)
     tc = cfg.train
-    _, schedule = make_optimizer(tc)
     state_path = Path(args.state)
     # Before torch's first parallel op: its worker threads take the floating-point mode of the thread that creates them.
     torch.set_flush_denormal((args.prepare_denormals if not state_path.exists() else args.denormals) == "flush")
     torch.set_num_threads(args.threads)
     net = tr.from_jax(cfg.model, cfg.model.create(tc.seed))
-    opt = torch.optim.AdamW(net.parameters(), lr=0.0, betas=(0.9, 0.999), eps=1e-8, weight_decay=tc.weight_decay)
+    opt, train_step = tr.make_train_step(net, tc)  # time_to_quality.py's twin step
 
     def step(batch, i):
-        for g in opt.param_groups:
-            g["lr"] = float(schedule(i - 1))
-        opt.zero_grad(set_to_none=True)
-        loss = tr.cross_entropy(net(batch["vision"], batch["text"]), batch["target"])
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), tc.grad_clip)
-        opt.step()
-        return loss.item()
+        return train_step(batch["vision"], batch["text"], batch["target"], i)
 
     if not state_path.exists():
         it = iter(train_dataset(cache, "train", tc.batch_size, tc.seed))
@@ -136,6 +128,7 @@ def main() -> None:
     print(json.dumps({"step": saved["step"], "denormals": args.denormals, "steps_timed": args.time,
                       "step_s": [round(t, 4) for t in ts], "median_s": round(statistics.median(ts), 4),
                       "load": open("/proc/loadavg").read().split()[0]}))
+
 
 if __name__ == "__main__":
     main()

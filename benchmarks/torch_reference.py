@@ -105,6 +105,29 @@ def from_jax(cfg: ModelConfig, jax_model, channels_last: bool = True) -> TorchIG
     return load_jax_params(TorchIGANet(cfg, channels_last), nnx.to_pure_dict(nnx.state(jax_model, nnx.Param)))
 
 
+def make_train_step(net: TorchIGANet, tc):
+    """The twin's optimiser and training step, as the JAX run trains (train/trainer.py): AdamW with
+    the same schedule (optax counts updates from 0, so step i uses schedule(i - 1)), weight decay
+    and gradient clipping. step(vision, text, target, i) -> the loss, as a float."""
+    from iga_jax.train.trainer import make_optimizer
+
+    _, schedule = make_optimizer(tc)
+    opt = torch.optim.AdamW(net.parameters(), lr=0.0, betas=(0.9, 0.999), eps=1e-8, weight_decay=tc.weight_decay)
+
+    def step(vision: torch.Tensor, text: torch.Tensor, target: torch.Tensor, i: int) -> float:
+        for g in opt.param_groups:
+            g["lr"] = float(schedule(i - 1))
+        opt.zero_grad(set_to_none=True)
+        loss = cross_entropy(net(vision, text), target)
+        loss.backward()
+        if tc.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(net.parameters(), tc.grad_clip)
+        opt.step()
+        return loss.item()
+
+    return opt, step
+
+
 if __name__ == "__main__":
     from iga_jax import config
 
