@@ -25,7 +25,7 @@ from typing import Any
 from iga_jax.errors import ConfigError
 
 FUSIONS = ("mult", "film", "add", "none")
-CONV_IMPLS = ("lax", "patches", "taps", "auto")  # how iga_jax.model computes a convolution (same function, other kernels)
+CONV_IMPLS = ("lax", "patches", "taps", "auto", "shift")  # how iga_jax.model computes a convolution (same function, other kernels); shift: flat-offset dots, no im2col (model.conv2d_shift)
 WIDTHS = ("feat_hw", "feat_dim", "text_dim")  # model widths a feature cache records (0 in a config: take the cache's)
 
 
@@ -43,7 +43,7 @@ class ModelConfig:
     fusion: str = "mult"  # language fusion: mult (Hadamard, the paper) | film | add | none
     upsample_impl: str = "subpixel"  # x2 upsample+conv as folded 2x2 convs (subpixel, same function) | repeat
     dtype: str = "float32"  # compute dtype of convs and dense layers: float32 | bfloat16 (params and logits stay float32)
-    conv_impl: str = "lax"  # convolutions as lax convs (lax) | patches then one dot (patches) | one dot per tap, summed (taps) | auto (patches where >= 64 outputs, else lax)
+    conv_impl: str = "lax"  # convolutions as lax convs (lax) | patches then one dot (patches) | one dot per tap, summed (taps) | auto (patches where >= 64 outputs, else lax) | one dot per tap over row offsets of the flattened padded map, no copies (shift)
 
     def __post_init__(self):
         if self.fusion not in FUSIONS:

@@ -17,13 +17,16 @@ conv-transpose (see docs/DESIGN.md).
 
 `conv_impl` picks how every convolution is computed, the parameters and the function being the
 same: `lax` (XLA's convolution), `patches` (the kh*kw shifted views concatenated along channels,
-then one dot with the [kh*kw*C, O] kernel), `taps` (one [C, O] dot per tap, summed) or `auto`
-(patches for the wide layers, lax for the narrow ones). The dot
+then one dot with the [kh*kw*C, O] kernel), `taps` (one [C, O] dot per tap, summed), `auto`
+(patches for the wide layers, lax for the narrow ones) or `shift` (taps over the padded map
+flattened to rows, where a tap is a row offset: no im2col and no strided copies; conv2d_shift). The dot
 forms put the convolutions and their backward passes (dots as well) on the matmul path that the
 YNNPACK dot fusion (iga_jax/__init__.py) accelerates; docs/BENCHMARKS.md, issue 17, has the numbers.
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -90,14 +93,87 @@ def _matmul_bwd(res, dy):
 matmul.defvjp(_matmul_fwd, _matmul_bwd)
 
 
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def shift_matmul(x: jax.Array, taps: jax.Array, offsets: tuple[int, ...]) -> jax.Array:
+    """y[s] = sum_t x[s - top + d_t] @ taps[t]: x [N, C], taps [T, C, O], d_t = offsets[t], top = max -> y [N + top, O].
+
+    Rows of x outside [0, N) read as zero, so row top + q of y is sum_t x[q + d_t] @ taps[t]:
+    conv_impl "shift"'s kernel (conv2d_shift). Each tap is written as a dot of x zero-padded by
+    (top - d_t, d_t) rows, never as a slice x[d_t : d_t + n]: XLA:CPU's YNNPACK fusion takes dots,
+    pads and adds (ynn_matcher.h) but not slices, so each slice was copied out of the fusion (9
+    copies of the layer input per 3x3 conv, each way), while this form is one YNNPACK fusion that
+    reads x itself. (Padding each tap's dot *output* instead is the same sum, but jaxlib 0.10.2's
+    YNNPACK segfaults in its dot kernel on two dots with opposite output pads added, at some row
+    counts such as 1010 or 2048: tests/test_conv_shift.py runs those.) The backward pass
+    (_shift_matmul_bwd) has the same form.
+    """
+    return _shift_sum(x, taps, offsets)
+
+
+def _shift_sum(x, taps, offsets):
+    # The taps accumulate in float32 whatever the compute dtype (as a convolution does).
+    top = max(offsets)
+    dots = (
+        jnp.dot(jnp.pad(x, ((top - d, d), (0, 0))), taps[t], preferred_element_type=jnp.float32)
+        for t, d in enumerate(offsets)
+    )
+    return sum(dots).astype(x.dtype)
+
+
+def _shift_matmul_fwd(x, taps, offsets):
+    return _shift_sum(x, taps, offsets), (x, taps)
+
+
+def _shift_matmul_bwd(offsets, res, dy):
+    x, taps = res
+    n, top = x.shape[0], max(offsets)
+    # dx[r] = sum_t dy[r + top - d_t] @ taps[t]^T, the same shifted sum at the mirrored offsets
+    # top - d_t: _shift_sum(dy, taps^T, those) puts it at rows top .. top + n of its result.
+    dx = _shift_sum(dy, jnp.swapaxes(taps, 1, 2), tuple(top - d for d in offsets))[top : top + n]
+    # dtaps[t] = sum_s x[s - top + d_t]^T dy[s] = pad(x, (top - d_t, d_t))^T dy, computed as
+    # (dy^T pad(x, ...))^T so that every dot has a row-major left operand, as YNNPACK wants (see
+    # _matmul_bwd); dy^T [O, N + top] is materialised once for all taps, the pad stays inside
+    # each YNNPACK fusion, and only the small [O, C] results are transposed back.
+    # The barrier on x keeps XLA from sharing these pads with the forward pass's identical ones
+    # (CSE), which would materialise all T padded copies of x between the passes.
+    dyt, x = jax.lax.optimization_barrier((dy.T, x))
+    dtaps = jnp.stack(
+        [jnp.dot(dyt, jnp.pad(x, ((top - d, d), (0, 0))), preferred_element_type=jnp.float32) for d in offsets]
+    )
+    return dx, jnp.swapaxes(jax.lax.optimization_barrier(dtaps), 1, 2).astype(taps.dtype)
+
+
+shift_matmul.defvjp(_shift_matmul_fwd, _shift_matmul_bwd)
+
+
+def conv2d_shift(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """VALID stride-1 conv of the (already padded) x [B,Hp,Wp,C] with kernel [kh,kw,C,O], by flat offsets.
+
+    In x flattened row-major to [B*Hp*Wp, C] (a bitcast), tap (i, j) of output pixel q is input
+    row q + i*Wp + j, so the conv on the whole padded grid is one shift_matmul. The rows that
+    land on the last kh-1 rows or kw-1 columns of an image read across its edge (or past the
+    end, as zeros) and are garbage, cropped here, so their gradient is zero. The valid rows are
+    exact: for output (h, w) with h + i < Hp and w + j < Wp, row q + d stays inside the same
+    image. The garbage is the padded grid's excess over the output, Hp*Wp / (H'*W') - 1: 4% at
+    96x96 with pad 1.
+    """
+    kh, kw, c, o = kernel.shape
+    b, hp, wp, _ = x.shape
+    n = b * hp * wp
+    offsets = tuple(i * wp + j for i in range(kh) for j in range(kw))  # tap order = kernel's [kh, kw]
+    y = shift_matmul(x.reshape(n, c), kernel.reshape(kh * kw, c, o), offsets)[offsets[-1] :]
+    return y.reshape(b, hp, wp, o)[:, : hp - kh + 1, : wp - kw + 1, :]
+
+
 def conv2d(x: jax.Array, kernel: jax.Array, pad: int, impl: str = "lax") -> jax.Array:
     """Stride-1 convolution of x [B,H,W,C] with kernel [kh,kw,C,O], zero-padded by `pad` on every side.
 
     `impl` (model.conv_impl) only changes how it is computed: "lax" is XLA's convolution,
     "patches" one dot of the im2col matrix [B*H'*W', kh*kw*C] with the kernel as [kh*kw*C, O],
     "taps" kh*kw dots [B*H'*W', C] x [C, O] of shifted views, summed; "auto" patches where O >=
-    AUTO_MIN_OUTPUTS, lax below. The dot forms differentiate into dots (and slice/pad), which
-    XLA:CPU hands to YNNPACK, unlike its convolution backward.
+    AUTO_MIN_OUTPUTS, lax below; "shift" the taps as row offsets of the flattened padded input
+    (conv2d_shift), on the whole padded grid, cropped. The dot forms differentiate into dots (and
+    slice/pad), which XLA:CPU hands to YNNPACK, unlike its convolution backward.
     """
     if impl not in CONV_IMPLS:
         raise ValueError(f"conv impl: expected {'|'.join(CONV_IMPLS)}, found {impl!r}")
@@ -110,6 +186,8 @@ def conv2d(x: jax.Array, kernel: jax.Array, pad: int, impl: str = "lax") -> jax.
         x = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
     if impl == "lax":
         return jax.lax.conv_general_dilated(x, kernel, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    if impl == "shift":
+        return conv2d_shift(x, kernel)
     kh, kw, c, o = kernel.shape
     b, hp, wp, _ = x.shape
     h, w = hp - kh + 1, wp - kw + 1

@@ -160,10 +160,10 @@ def test_matmul_custom_backward_is_the_matmul_gradient():
     np.testing.assert_allclose(gw, x.T @ dy, rtol=1e-5, atol=1e-5)
 
 
-def _tiny_loss_grads(impl: str, upsample_impl: str, f64: bool):
+def _loss_grads(impl: str, overrides: list[str], f64: bool, name: str = "tiny"):
     from iga_jax.train.trainer import loss_fn
 
-    cfg = config.get_config("tiny", [f"model.conv_impl={impl}", f"model.upsample_impl={upsample_impl}"]).model
+    cfg = config.get_config(name, [f"model.conv_impl={impl}", *overrides]).model
     net = cfg.create(0)
     rng = np.random.default_rng(0)
     dt = np.float64 if f64 else np.float32
@@ -176,24 +176,37 @@ def _tiny_loss_grads(impl: str, upsample_impl: str, f64: bool):
     return float(loss), {"/".join(map(str, k)): np.asarray(v[...], np.float64) for k, v in nnx.to_flat_state(grads)}
 
 
-@pytest.mark.parametrize("upsample_impl", ["subpixel", "repeat"])
-def test_conv_impls_train_the_same_model_close_to_float64(upsample_impl):
-    # The shipped speed-ups must not change the numbers: every conv_impl's loss and gradients
-    # against the same model, weights and batch computed in float64 (the XLA-flag check's method).
+def _assert_close_to_float64(impls, overrides, name="tiny"):
+    # Every conv_impl's loss and gradients against the same model, weights and batch computed in
+    # float64 (the XLA-flag check's method).
     with jax.enable_x64(True):
-        ref_loss, ref = _tiny_loss_grads("lax", upsample_impl, f64=True)
+        ref_loss, ref = _loss_grads("lax", overrides, f64=True, name=name)
     top = max(float(np.abs(v).max()) for v in ref.values())
     keys = [k for k, v in ref.items() if float(np.abs(v).max()) > 1e-6 * top]  # not the head bias: its exact gradient is 0
     assert len(keys) == len(ref) - 1
-    for impl in ("lax", "patches", "taps", "auto"):
-        loss, g = _tiny_loss_grads(impl, upsample_impl, f64=False)
+    for impl in impls:
+        loss, g = _loss_grads(impl, overrides, f64=False, name=name)
         assert abs(loss - ref_loss) <= 1e-5 * abs(ref_loss), (impl, loss, ref_loss)
         worst = max(float(np.abs(g[k] - ref[k]).max() / np.abs(ref[k]).max()) for k in keys)
         assert worst < 1e-4, (impl, worst)
 
 
+@pytest.mark.parametrize("upsample_impl", ["subpixel", "repeat"])
+def test_conv_impls_train_the_same_model_close_to_float64(upsample_impl):
+    # The shipped speed-ups must not change the numbers.
+    _assert_close_to_float64(("lax", "patches", "taps", "auto", "shift"), [f"model.upsample_impl={upsample_impl}"])
+
+
+def test_conv_shift_trains_a_b16_shaped_model_close_to_float64():
+    # b16's structure (stem, 3x3 at the feature grid, the folded x2 upsample, two 3x3 convs at the
+    # map's size, 1x1 head) at small widths: conv_impl=shift's padded grids and flat offsets at
+    # every layer kind of the config it was built for.
+    small = ["model.feat_hw=6", "model.feat_dim=16", "model.text_dim=8", "model.stem_width=16", "model.widths=16,8,8,4"]
+    _assert_close_to_float64(("shift",), small, name="b16")
+
+
 def test_conv_impl_is_checked():
     from iga_jax.errors import ConfigError
 
-    with pytest.raises(ConfigError, match=r"model.conv_impl: expected lax\|patches\|taps\|auto, found 'im2col'"):
+    with pytest.raises(ConfigError, match=r"model.conv_impl: expected lax\|patches\|taps\|auto\|shift, found 'im2col'"):
         config.get_config("tiny", ["model.conv_impl=im2col"])
