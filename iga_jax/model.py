@@ -93,6 +93,31 @@ def _matmul_bwd(res, dy):
 matmul.defvjp(_matmul_fwd, _matmul_bwd)
 
 
+@jax.custom_vjp
+def bias_add(y: jax.Array, b: jax.Array) -> jax.Array:
+    """y [..., O] + b [O], with the bias gradient (dy summed over every leading axis) as one dot.
+
+    Autodiff's reduce_sum of dy [B, H, W, O] over B, H and W is a column reduction, which XLA:CPU
+    splits into reduce-window trees that read dy at about 1 GB/s: three of them took 17 ms each in
+    the b16 step (docs/BENCHMARKS.md, issue 17). ones [1, B*H*W] @ dy [B*H*W, O] is the same sum
+    as one XLA dot: 1.6 ms against 10.8 ms for the reduction on an [8, 96, 96, 64] dy, alone.
+    """
+    return y + b
+
+
+def _bias_add_fwd(y, b):
+    return y + b, None
+
+
+def _bias_add_bwd(_, dy):
+    flat = dy.reshape(-1, dy.shape[-1])
+    db = jnp.dot(jnp.ones((1, flat.shape[0]), flat.dtype), flat, preferred_element_type=jnp.float32)[0]
+    return dy, db.astype(dy.dtype)
+
+
+bias_add.defvjp(_bias_add_fwd, _bias_add_bwd)
+
+
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
 def shift_matmul(x: jax.Array, taps: jax.Array, offsets: tuple[int, ...]) -> jax.Array:
     """y[s] = sum_t x[s - top + d_t] @ taps[t]: x [N, C], taps [T, C, O], d_t = offsets[t], top = max -> y [N + top, O].
@@ -214,7 +239,7 @@ def upsample2_conv3x3(x: jax.Array, kernel: jax.Array, bias: jax.Array, impl: st
     y = conv2d(x, folded, 1, impl)  # [B, h+1, w+1, 4*O]: the 2x2 conv of the once-padded input
     y = y.reshape(b, h + 1, w + 1, 2, 2, o)
     rows = [jnp.stack([y[:, a : a + h, bb : bb + w, a, bb] for bb in range(2)], axis=3) for a in range(2)]
-    return jnp.stack(rows, axis=2).reshape(b, 2 * h, 2 * w, o) + bias.astype(x.dtype)
+    return bias_add(jnp.stack(rows, axis=2).reshape(b, 2 * h, 2 * w, o), bias.astype(x.dtype))
 
 
 def upsample_nearest(x: jax.Array, factor: int) -> jax.Array:
@@ -291,10 +316,10 @@ class IGANet(nnx.Module):
 
     def _conv(self, conv: nnx.Conv, x: jax.Array) -> jax.Array:
         """A SAME, stride-1 nnx.Conv of this model, computed the configured way (same params)."""
-        if self.conv_impl == "lax":
-            return conv(x)  # flax's own call: the lax path is exactly what it always was
+        # Not flax's own call (the same conv and bias): bias_add's backward is a dot, not XLA's
+        # reduce-window tree.
         k = conv.kernel[...]
-        return conv2d(x, k, k.shape[0] // 2, self.conv_impl) + conv.bias[...].astype(x.dtype)
+        return bias_add(conv2d(x, k, k.shape[0] // 2, self.conv_impl), conv.bias[...].astype(x.dtype))
 
 
 def affordance(logits: jax.Array, activation: str = "relu_softmax_fallback") -> jax.Array:

@@ -210,3 +210,29 @@ def test_conv_impl_is_checked():
 
     with pytest.raises(ConfigError, match=r"model.conv_impl: expected lax\|patches\|taps\|auto\|shift, found 'im2col'"):
         config.get_config("tiny", ["model.conv_impl=im2col"])
+
+
+def test_bias_add_gradient_is_the_sum_of_dy_computed_as_a_dot():
+    # bias_add's backward must be exactly autodiff's (dy, dy summed over every leading axis),
+    # and must be a dot in the compiled step, not XLA's reduce-window tree (the point of it).
+    from iga_jax.model import bias_add
+
+    y = jax.random.normal(jax.random.key(0), (3, 5, 7, 6))
+    b = jax.random.normal(jax.random.key(1), (6,))
+    dy = jax.random.normal(jax.random.key(2), y.shape)
+    _, vjp = jax.vjp(bias_add, y, b)
+    dy_got, db_got = vjp(dy)
+    np.testing.assert_array_equal(np.asarray(dy_got), np.asarray(dy))
+    np.testing.assert_allclose(np.asarray(db_got), np.asarray(dy).sum((0, 1, 2)), rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(bias_add(y, b)), np.asarray(y + b))
+
+    # A [2, 96, 96, 64] dy that XLA cannot fold away: the plain add's bias gradient compiles to a
+    # reduce-window tree, bias_add's to one dot and no reduce-window.
+    y, b0 = jnp.ones((2, 96, 96, 64)), jnp.zeros(64)
+
+    def compiled(add):
+        return jax.jit(jax.grad(lambda b, y: (add(y, b) ** 2).sum())).lower(b0, y).compile().as_text()
+
+    ours, plain = compiled(bias_add), compiled(lambda y, b: y + b)
+    assert "reduce-window" in plain and " dot(" not in plain
+    assert "reduce-window" not in ours and " dot(" in ours
