@@ -14,27 +14,33 @@ from __future__ import annotations
 
 import argparse
 import collections
+import functools
 import json
+import os
 import sys
 from pathlib import Path
 
-import cv2
 import numpy as np
 
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # this checkout's iga_jax
 
-def scene_masks(scene_dir: Path) -> tuple[np.ndarray, dict[int, dict]]:
-    """(instance label image, id -> object record) of one evaluation scene."""
-    scene = json.loads((scene_dir / "scene.json").read_text())
-    objects = {o["id"]: o for o in scene["objects"]}
+from iga_jax.data.dataset import Dataset  # noqa: E402
+from iga_jax.data.records import SceneRecord  # noqa: E402
+
+from iga_jax.errors import IgaError  # noqa: E402
+
+
+def instance_labels(scene: SceneRecord) -> np.ndarray:
+    """[H, W] int: the id of the object at each pixel, 0 on the table."""
     labels = None
-    for o in scene["objects"]:
-        m = cv2.imread(str(scene_dir / o["mask"]), cv2.IMREAD_GRAYSCALE) > 0
+    for o in scene.objects:
+        m = scene.load_mask(o.id)
         labels = np.zeros(m.shape, np.int32) if labels is None else labels
-        labels[m] = o["id"]
-    return labels, objects
+        labels[m] = o.id
+    return labels
 
 
-def where(task: dict, labels: np.ndarray, objects: dict[int, dict], scene_dir: Path) -> tuple[str, int]:
+def where(task: dict, scene: SceneRecord, labels: np.ndarray) -> tuple[str, int]:
     """Where the task's acted-on pixel fell, and the object id there (0: table, -1: no pixel)."""
     peak = (task.get("target_chosen") or {}).get("peak_px")
     if peak is None:
@@ -45,8 +51,7 @@ def where(task: dict, labels: np.ndarray, objects: dict[int, dict], scene_dir: P
         return "table", 0
     if hit != task["target"]:
         return "another object", hit
-    part = objects[hit]["parts"].get(task["part"])
-    on_part = part is not None and cv2.imread(str(scene_dir / part), cv2.IMREAD_GRAYSCALE)[y, x] > 0
+    on_part = task["part"] in scene.object(hit).part_paths and scene.load_mask(hit, task["part"])[y, x]
     return ("instructed part" if on_part else "another part of the target"), hit
 
 
@@ -60,21 +65,23 @@ def main() -> None:
         results = json.loads(Path(a.results).read_text())["results"]
     except (OSError, ValueError, KeyError) as e:
         sys.exit(f"closed_loop_failures: {a.results}: expected an 'iga eval sim' results.json with 'results', found {e}")
-    cache: dict[int, tuple] = {}
+    try:
+        data = Dataset(a.eval_data)
+    except IgaError as e:
+        sys.exit(f"closed_loop_failures: {e}")
+    scene = functools.cache(lambda n: data.scene(f"eval-{n}"))
+    labels = functools.cache(lambda n: instance_labels(scene(n)))
     counts: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
     wrong: list[str] = []
     for t in results:
         if a.method and t["method"] != a.method:
             continue
-        scene_dir = Path(a.eval_data) / "scenes" / f"eval-{t['scene']}"
-        if t["scene"] not in cache:
-            cache[t["scene"]] = scene_masks(scene_dir)
-        labels, objects = cache[t["scene"]]
-        place, hit = where(t, labels, objects, scene_dir)
+        sc = scene(t["scene"])
+        place, hit = where(t, sc, labels(t["scene"]))
         counts[t["method"]][(place, bool(t["success"]))] += 1
         if place == "another object":
-            wrong.append(f"{t['method']}: scene {t['scene']}: {objects[t['target']]['category']} -> "
-                         f"{objects[hit]['category']} | {t['instruction']} | {'success' if t['success'] else 'failure'}")
+            wrong.append(f"{t['method']}: scene {t['scene']}: {sc.object(t['target']).category} -> "
+                         f"{sc.object(hit).category} | {t['instruction']} | {'success' if t['success'] else 'failure'}")
     for method, c in counts.items():
         print(f"## {method}\n\n| acted on | tasks | succeeded |\n|---|---|---|")
         for place in ("instructed part", "another part of the target", "another object", "table", "refused (no pixel)"):
