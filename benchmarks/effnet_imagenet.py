@@ -1,6 +1,6 @@
 """ImageNet plausibility of the EfficientNet-Lite0 weights as this project loads them, on rendered objects.
 
-    python benchmarks/effnet_imagenet.py [--views 6] [--size 224]
+    python benchmarks/effnet_imagenet.py [--views 6] [--size 224] [--spec effnet-lite2]
 
 Renders pybullet_data objects whose ImageNet class is unambiguous (soccer ball, teddy bear, mug,
 bicycle, race car, table) from several viewpoints with TinyRenderer, and counts how often an
@@ -58,6 +58,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--views", type=int, default=6, help="viewpoints per object (yaw around it)")
     ap.add_argument("--size", type=int, default=224, help="render and classifier input size in px")
+    ap.add_argument("--spec", default="effnet-lite0", help="vision encoder spec whose weights to classify with (effnet-lite0, effnet-lite2, or KIND:/path/weights)")
     ap.add_argument("--save", default=None, help="write the renders as a contact sheet PNG here")
     args = ap.parse_args()
     import pybullet
@@ -77,9 +78,10 @@ def main() -> None:
     resized = np.stack([preprocess.resize_cv2(im, args.size, args.size) for im in images]).astype(np.float32) / 255
     mean, std = np.array([0.485, 0.456, 0.406], np.float32), np.array([0.229, 0.224, 0.225], np.float32)
     imagenet = torch.from_numpy(((resized - mean) / std).transpose(0, 3, 1, 2).copy())
-    trained = effnet.classifier()
+    kind, _, target = args.spec.partition(":")
+    trained = effnet.classifier(args.spec, target)
     torch.manual_seed(0)
-    random = effnet.build_module(classify=True).eval()
+    random = effnet.build_module(classify=True, variant=effnet.variant_of(kind).name).eval()
     rows = [("ours: (x-127)/128, symmetric k//2 padding", trained, ours), ("ImageNet mean/std", trained, imagenet),
             ("random init", random, ours)]
     print(f"{len(images)} renders ({len(OBJECTS)} objects x {args.views} views, {args.size} px, TinyRenderer)")

@@ -20,7 +20,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "with records.jsonl / the .jsonl file itself (the older flat form, see data/cache_build.py)")
     b.add_argument("--out", required=True, help="cache directory; an existing one with equal fingerprints is resumed/extended")
     b.add_argument("--config", default="demo", help=f"config giving the map size and the default encoders: {', '.join(config_lib.names())} (default: demo)")
-    b.add_argument("--vision", default=None, help="vision encoder spec, e.g. effnet-lite0 (offline, ImageNet), effnet-lite0-s32, owlvit:google/owlvit-base-patch32, owlvit:DIR, owlvit-random:demo (default: the config's encoders.vision)")
+    b.add_argument("--vision", default=None, help="vision encoder spec, e.g. effnet-lite0 (offline, ImageNet), effnet-lite0-s32, effnet-lite2, effnet-lite0-s16 (48x48: with model.upsample=1,2,1,1), owlvit:google/owlvit-base-patch32, owlvit:DIR, owlvit-random:demo (default: the config's encoders.vision)")
     b.add_argument("--text", default=None, help="text encoder spec, e.g. use:https://tfhub.dev/google/universal-sentence-encoder/4, use:DIR, minilm (default: the config's encoders.text)")
     b.add_argument("--batch", type=int, default=None, help="images per vision forward pass (default: the config's encoders.batch)")
     b.add_argument("--shard", default=None, metavar="i/n", help="build only part i of n (by image id); join the parts with 'iga cache merge'")
