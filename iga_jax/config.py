@@ -43,6 +43,7 @@ class ModelConfig:
     fusion: str = "mult"  # language fusion: mult (Hadamard, the paper) | film | add | none
     upsample_impl: str = "subpixel"  # x2 upsample+conv as folded 2x2 convs (subpixel, same function) | repeat
     dtype: str = "float32"  # compute dtype of convs and dense layers: float32 | bfloat16 (params and logits stay float32)
+    pointwise_dot: bool = False  # 1x1 convs (stem, head) as dots (iga_jax.model.pointwise), whose kernel gradient is a YNNPACK dot, not an Eigen convolution: the stem 1.1-1.3x faster, the step within noise (docs/BENCHMARKS.md)
     conv_impl: str = "lax"  # convolutions as lax convs (lax) | patches then one dot (patches) | one dot per tap, summed (taps) | auto (patches where >= 64 outputs, else lax) | one dot per tap over row offsets of the flattened padded map, no copies (shift)
 
     def __post_init__(self):

@@ -94,6 +94,31 @@ matmul.defvjp(_matmul_fwd, _matmul_bwd)
 
 
 @jax.custom_vjp
+def pointwise(x: jax.Array, w: jax.Array) -> jax.Array:
+    """A 1x1 convolution as a dot: x [..., C] @ w [C, O], with matmul's row-major backward.
+
+    XLA:CPU already turns a 1x1 lax convolution's forward and input gradient into dots, but
+    not its kernel gradient, which stays an Eigen convolution at 68-143 GFLOP/s: 53 ms for the
+    b16 stem's at batch 8, against 14 ms in PyTorch (benchmarks/conv_layers.py). As
+    dy^T x (matmul's backward) it is one YNNPACK dot.
+    """
+    return jnp.dot(x, w)
+
+
+def _pointwise_fwd(x, w):
+    return jnp.dot(x, w), (x, w)
+
+
+def _pointwise_bwd(res, dy):
+    x, w = res
+    dx, dw = _matmul_bwd((x.reshape(-1, x.shape[-1]), w), dy.reshape(-1, dy.shape[-1]))
+    return dx.reshape(x.shape), dw
+
+
+pointwise.defvjp(_pointwise_fwd, _pointwise_bwd)
+
+
+@jax.custom_vjp
 def bias_add(y: jax.Array, b: jax.Array) -> jax.Array:
     """y [..., O] + b [O], with the bias gradient (dy summed over every leading axis) as one dot.
 
@@ -190,10 +215,11 @@ def conv2d_shift(x: jax.Array, kernel: jax.Array) -> jax.Array:
     return y.reshape(b, hp, wp, o)[:, : hp - kh + 1, : wp - kw + 1, :]
 
 
-def conv2d(x: jax.Array, kernel: jax.Array, pad: int, impl: str = "lax") -> jax.Array:
+def conv2d(x: jax.Array, kernel: jax.Array, pad: int, impl: str = "lax", pointwise_dot: bool = False) -> jax.Array:
     """Stride-1 convolution of x [B,H,W,C] with kernel [kh,kw,C,O], zero-padded by `pad` on every side.
 
-    `impl` (model.conv_impl) only changes how it is computed: "lax" is XLA's convolution,
+    `impl` (model.conv_impl) only changes how it is computed: "lax" is XLA's convolution (a 1x1
+    one as a dot, `pointwise`, with pointwise_dot: model.pointwise_dot),
     "patches" one dot of the im2col matrix [B*H'*W', kh*kw*C] with the kernel as [kh*kw*C, O],
     "taps" kh*kw dots [B*H'*W', C] x [C, O] of shifted views, summed; "auto" patches where O >=
     AUTO_MIN_OUTPUTS, lax below; "shift" the taps as row offsets of the flattened padded input
@@ -207,6 +233,8 @@ def conv2d(x: jax.Array, kernel: jax.Array, pad: int, impl: str = "lax") -> jax.
         # outputs O the dot is memory-bound on it, and XLA's convolution is left to do the layer.
         impl = "patches" if kernel.shape[-1] >= AUTO_MIN_OUTPUTS else "lax"
     kernel = kernel.astype(x.dtype)
+    if impl == "lax" and pointwise_dot and kernel.shape[:2] == (1, 1) and not pad:
+        return pointwise(x, kernel[0, 0])
     if pad:
         x = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
     if impl == "lax":
@@ -266,10 +294,12 @@ class IGANet(nnx.Module):
         upsample_impl: str = "subpixel",
         dtype: str = "float32",
         conv_impl: str = "lax",
+        pointwise_dot: bool = False,
     ):
         self.upsample = tuple(upsample)
         self.upsample_impl = upsample_impl
         self.conv_impl = conv_impl
+        self.pointwise_dot = pointwise_dot
         # Params stay float32 (the optimiser state and checkpoints do not change); `dtype` is the
         # compute dtype of every conv and dense layer (bfloat16: see docs/BENCHMARKS.md).
         self.dtype = jnp.dtype(dtype)
@@ -298,6 +328,7 @@ class IGANet(nnx.Module):
             upsample_impl=cfg.upsample_impl,
             dtype=cfg.dtype,
             conv_impl=cfg.conv_impl,
+            pointwise_dot=cfg.pointwise_dot,
         )
 
     def __call__(self, vision: jax.Array, text: jax.Array) -> jax.Array:
@@ -319,7 +350,7 @@ class IGANet(nnx.Module):
         # Not flax's own call (the same conv and bias): bias_add's backward is a dot, not XLA's
         # reduce-window tree.
         k = conv.kernel[...]
-        return bias_add(conv2d(x, k, k.shape[0] // 2, self.conv_impl), conv.bias[...].astype(x.dtype))
+        return bias_add(conv2d(x, k, k.shape[0] // 2, self.conv_impl, self.pointwise_dot), conv.bias[...].astype(x.dtype))
 
 
 def affordance(logits: jax.Array, activation: str = "relu_softmax_fallback") -> jax.Array:

@@ -205,6 +205,22 @@ def test_conv_shift_trains_a_b16_shaped_model_close_to_float64():
     _assert_close_to_float64(("shift",), small, name="b16")
 
 
+def test_pointwise_dot_trains_the_same_model_close_to_float64_and_its_kernel_gradient_is_a_dot():
+    from iga_jax.model import conv2d
+
+    _assert_close_to_float64(("lax",), ["model.pointwise_dot=true"])
+    x, w = jnp.ones((2, 12, 12, 48)), jnp.full((1, 1, 48, 16), 0.1)
+    r = jax.random.normal(jax.random.key(0), (2, 12, 12, 16))
+
+    def kernel_grad(pointwise_dot):
+        f = jax.jit(jax.grad(lambda w, x: (conv2d(x, w, 0, "lax", pointwise_dot) * r).sum()))
+        return f(w, x), f.lower(w, x).compile().as_text()
+
+    (g_dot, hlo_dot), (g_conv, hlo_conv) = kernel_grad(True), kernel_grad(False)
+    np.testing.assert_allclose(np.asarray(g_dot), np.asarray(g_conv), rtol=1e-5, atol=1e-4)
+    assert " convolution(" in hlo_conv and " convolution(" not in hlo_dot
+
+
 def test_conv_impl_is_checked():
     from iga_jax.errors import ConfigError
 
