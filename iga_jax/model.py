@@ -100,7 +100,8 @@ def pointwise(x: jax.Array, w: jax.Array) -> jax.Array:
     XLA:CPU already turns a 1x1 lax convolution's forward and input gradient into dots, but
     not its kernel gradient, which stays an Eigen convolution at 68-143 GFLOP/s: 53 ms for the
     b16 stem's at batch 8, against 14 ms in PyTorch (benchmarks/conv_layers.py). As
-    dy^T x (matmul's backward) it is one YNNPACK dot.
+    dy^T x (matmul's backward) it is one YNNPACK dot: the stem 0.98-1.32x faster, the whole step
+    within noise, so it is an option (model.pointwise_dot), not the default (docs/BENCHMARKS.md).
     """
     return jnp.dot(x, w)
 

@@ -205,7 +205,9 @@ def test_conv_shift_trains_a_b16_shaped_model_close_to_float64():
     _assert_close_to_float64(("shift",), small, name="b16")
 
 
-def test_pointwise_dot_trains_the_same_model_close_to_float64_and_its_kernel_gradient_is_a_dot():
+def test_pointwise_dot_trains_the_same_model_close_to_float64_and_its_kernel_gradient_is_a_dot(tmp_path):
+    from iga_jax.export.decoder import export_decoder
+
     from iga_jax.model import conv2d
 
     _assert_close_to_float64(("lax",), ["model.pointwise_dot=true"])
@@ -219,6 +221,10 @@ def test_pointwise_dot_trains_the_same_model_close_to_float64_and_its_kernel_gra
     (g_dot, hlo_dot), (g_conv, hlo_conv) = kernel_grad(True), kernel_grad(False)
     np.testing.assert_allclose(np.asarray(g_dot), np.asarray(g_conv), rtol=1e-5, atol=1e-4)
     assert " convolution(" in hlo_conv and " convolution(" not in hlo_dot
+    # A run trained with it exports like any other (the custom VJP's forward is a plain dot).
+    cfg = config.get_config("tiny", ["model.pointwise_dot=true"])
+    parity = export_decoder(cfg.model.create(), cfg.model, tmp_path / "decoder.onnx")["parity"]
+    assert parity["batch1"] <= parity["tolerance"] and parity["batch4"] <= parity["tolerance"]
 
 
 def test_conv_impl_is_checked():

@@ -24,8 +24,8 @@ Trust: the only file ever read with torch.load is a state dict whose bytes were 
 safetensors under $IGA_HOME/encoders/ and every later load reads that file (safetensors holds
 raw tensors only), after checking its sha256 against the sidecar written at conversion.
 
-The architecture is EfficientNet-B0's block table (Lite0; Lite2's is wider and deeper) without squeeze-excite, with ReLU6 and
-BatchNorm eps 1e-3 (EfficientNet-Lite), padded symmetrically with k//2 and fed (x - 127) / 128:
+The architecture is EfficientNet-B0's block table (Lite0; Lite2's is wider and deeper) without
+squeeze-excite, with ReLU6 and BatchNorm eps 1e-3 (EfficientNet-Lite), padded symmetrically with k//2 and fed (x - 127) / 128:
 the combination that agreed best with ImageNet labels (docs/BENCHMARKS.md). It loads the state
 dict with strict=True, so a missing or extra tensor is an error, not a silently random layer.
 The cache builder runs the tower on onnxruntime by default: exported once per (weights, dense
@@ -63,9 +63,9 @@ class Variant:
     file_class: str  # its class whose get_model_file_path() gives the file
     file: str
     sha256: str
-    # (kernel, stride, expand ratio, output channels, repeats) per stage: B0's table for Lite0,
-    # widths x1.1 and depths x1.2 (rounded up) for Lite2, whose first and last stages keep one block; stem 32 and head
-    # 1280 in every Lite size.
+    # (kernel, stride, expand ratio, output channels, repeats) per stage: B0's table for Lite0;
+    # widths x1.1 and depths x1.2 (rounded up) for Lite2, whose first and last stages keep one
+    # block; stem 32 and head 1280 in every Lite size.
     blocks: tuple[tuple[int, int, int, int, int], ...]
 
     @property
