@@ -22,9 +22,7 @@ and checks each against lax's to 1e-4 (relative). docs/BENCHMARKS.md (issue 17) 
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's iga_jax, not an installed one
@@ -105,6 +103,7 @@ def main() -> None:
     import jax
     import jax.numpy as jnp
     import numpy as np
+    from conv_layers import median_ms  # this script's folder is on sys.path
 
     rng = np.random.default_rng(0)
     print("| layer (B, Hp, Wp, C, k, O) | GFLOP | " + " | ".join(["variant ms (GFLOP/s, speed vs lax)"]) + " |")
@@ -122,12 +121,7 @@ def main() -> None:
             err = float(jnp.abs(got - ref).max() / jnp.abs(ref).max())
             if not err < 1e-4:
                 raise SystemExit(f"conv_dw_alternatives: {name} on {shape} differs from lax's gradient by {err:.2g}")
-            ts = []
-            for _ in range(args.steps):
-                t = time.perf_counter()
-                jax.block_until_ready(f(xp, dy))
-                ts.append(time.perf_counter() - t)
-            ms[name] = statistics.median(ts) * 1e3
+            ms[name] = median_ms(lambda f=f, xp=xp, dy=dy: jax.block_until_ready(f(xp, dy)), args.steps)
         cells = ", ".join(f"{n} {v:.1f} ({g / v * 1e3:.0f}, {ms['lax'] / v:.2f}x)" for n, v in ms.items())
         print(f"| {shape} | {g:.2f} | {cells} |", flush=True)
 

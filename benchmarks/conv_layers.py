@@ -61,7 +61,8 @@ def gflop(layer: dict) -> float:
     return 2 * b * (hp - k + 1) * (wp - k + 1) * c * o * k * k / 1e9
 
 
-def _median_ms(fn, steps: int) -> float:
+def median_ms(fn, steps: int) -> float:
+    """Median wall time of `steps` calls of fn() in ms, after one untimed call (the conv benchmarks' one timer)."""
     fn()
     ts = []
     for _ in range(steps):
@@ -69,6 +70,13 @@ def _median_ms(fn, steps: int) -> float:
         fn()
         ts.append(time.perf_counter() - t)
     return statistics.median(ts) * 1e3
+
+
+def xla_runtime(hlo: str) -> str:
+    """What runs a compiled convolution pass: a oneDNN call, a YNNPACK fusion, an Eigen convolution thunk, or a dot."""
+    if "onednn" in hlo.lower():
+        return "onednn"
+    return "ynnpack" if "__ynn_fusion" in hlo else ("eigen" if re.search(r"\bconvolution\(", hlo) else "dot")
 
 
 def jax_passes(layer: dict):
@@ -93,9 +101,7 @@ def jax_passes(layer: dict):
     }
     out = {}
     for name, (f, args) in fns.items():
-        hlo = f.lower(*args).compile().as_text()
-        runtime = "ynnpack" if "__ynn_fusion" in hlo else ("eigen" if re.search(r"\bconvolution\(", hlo) else "dot")
-        out[name] = ((lambda f=f, args=args: jax.block_until_ready(f(*args))), runtime)
+        out[name] = ((lambda f=f, args=args: jax.block_until_ready(f(*args))), xla_runtime(f.lower(*args).compile().as_text()))
     return out
 
 
@@ -150,7 +156,7 @@ def main() -> None:
         for row in rows:
             for impl, passes in row["_fns"].items():
                 for p, fn in passes.items():
-                    row["impls"].setdefault(impl, {}).setdefault(p, []).append(_median_ms(fn, args.steps))
+                    row["impls"].setdefault(impl, {}).setdefault(p, []).append(median_ms(fn, args.steps))
     print("| config | layer | padded input | k, out | GFLOP | pass | XLA runtime | JAX ms | torch NCHW ms | torch CL ms | JAX GFLOP/s | best torch GFLOP/s | JAX / best torch speed |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     totals: dict[str, dict[str, float]] = {}

@@ -14,11 +14,8 @@ docs/BENCHMARKS.md (issue 17) has the run.
 from __future__ import annotations
 
 import os
-import re
-import statistics
 import subprocess
 import sys
-import time
 
 FLAG_SETS = [
     "",
@@ -35,21 +32,13 @@ def child() -> None:
     import jax
     import jax.numpy as jnp
     import numpy as np
+    from conv_layers import median_ms, xla_runtime  # this script's folder is on sys.path
 
     def ms(f, *a):
-        jax.block_until_ready(f(*a))
-        ts = []
-        for _ in range(9):
-            t = time.perf_counter()
-            jax.block_until_ready(f(*a))
-            ts.append(time.perf_counter() - t)
-        return statistics.median(ts) * 1e3
+        return median_ms(lambda: jax.block_until_ready(f(*a)), 9)
 
     def runtime(f, *a):
-        hlo = f.lower(*a).compile().as_text()
-        if "onednn" in hlo.lower():
-            return "onednn"
-        return "ynnpack" if "__ynn_fusion" in hlo else ("eigen" if re.search(r"\bconvolution\(", hlo) else "dot")
+        return xla_runtime(f.lower(*a).compile().as_text())
 
     conv = lambda x, w: jax.lax.conv_general_dilated(x, w, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))  # noqa: E731
     rng = np.random.default_rng(0)

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's iga_jax, not an installed one
@@ -29,17 +28,12 @@ def main() -> None:
     import jax
     import jax.numpy as jnp
     import numpy as np
+    from conv_layers import median_ms  # this script's folder is on sys.path
 
     from iga_jax.model import conv2d
 
     def ms(f, *a):
-        jax.block_until_ready(f(*a))
-        ts = []
-        for _ in range(9):
-            t = time.perf_counter()
-            jax.block_until_ready(f(*a))
-            ts.append(time.perf_counter() - t)
-        return statistics.median(ts) * 1e3
+        return median_ms(lambda: jax.block_until_ready(f(*a)), 9)
 
     rng = np.random.default_rng(0)
     print("| stem (B, side, C, O) | as a dot, ms | as a 1x1 convolution, ms | dot speed |")
