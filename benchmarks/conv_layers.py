@@ -11,7 +11,8 @@ and batch, this times the three passes separately:
   dw   the kernel gradient (what the optimiser receives)
 
 in JAX (jitted, the project's XLA flags from `import iga_jax`; `iga_jax.model.conv2d`'s lax path,
-the shipped one) and in PyTorch 2.13 eager (`aten.convolution_backward`, oneDNN), NCHW and
+XLA's own convolution, and its onednn path, the default since session 8: oneDNN called through
+XLA FFI, iga_jax/onednn.py) and in PyTorch 2.13 eager (`aten.convolution_backward`, oneDNN), NCHW and
 channels_last, denormals flushed as XLA does. Interleaved: each repetition times every layer and
 pass in both frameworks back to back; medians of `--reps`. It also says which XLA:CPU runtime
 runs each pass (an Eigen convolution thunk, or a YNNPACK fusion), read from the compiled HLO.
@@ -79,8 +80,11 @@ def xla_runtime(hlo: str) -> str:
     return "ynnpack" if "__ynn_fusion" in hlo else ("eigen" if re.search(r"\bconvolution\(", hlo) else "dot")
 
 
-def jax_passes(layer: dict):
-    """Three zero-argument callables (fwd, dx, dw) that block until done, and the XLA runtime of each."""
+def jax_passes(layer: dict, impl: str = "lax"):
+    """Three zero-argument callables (fwd, dx, dw) that block until done, and the XLA runtime of each.
+
+    impl "lax" is XLA's own convolution; "onednn" the model's default, oneDNN through XLA FFI
+    (iga_jax/onednn.py), whose HLO is a custom call."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -93,7 +97,7 @@ def jax_passes(layer: dict):
     x = jnp.asarray(rng.standard_normal((b, hp, wp, c), np.float32))
     w = jnp.asarray(rng.standard_normal((k, k, c, o), np.float32) * 0.05)
     dy = jnp.asarray(rng.standard_normal((b, hp - k + 1, wp - k + 1, o), np.float32))
-    conv = lambda x, w: conv2d(x, w, 0, "lax")  # noqa: E731  (the shipped path; x is already padded)
+    conv = lambda x, w: conv2d(x, w, 0, impl)  # noqa: E731  (x is already padded)
     fns = {
         "fwd": (jax.jit(conv), (x, w)),
         "dx": (jax.jit(lambda x, w, dy: jax.vjp(lambda x: conv(x, w), x)[1](dy)[0]), (x, w, dy)),
@@ -149,7 +153,8 @@ def main() -> None:
             row = {"config": name, **layer, "gflop": gflop(layer), "impls": {}}
             jp = jax_passes(layer)
             row["xla_runtime"] = {p: r for p, (_, r) in jp.items()}
-            impls = {"jax": {p: f for p, (f, _) in jp.items()}, "torch NCHW": torch_passes(layer, False), "torch channels_last": torch_passes(layer, True)}
+            impls = {"jax": {p: f for p, (f, _) in jp.items()}, "jax onednn": {p: f for p, (f, _) in jax_passes(layer, "onednn").items()},
+                     "torch NCHW": torch_passes(layer, False), "torch channels_last": torch_passes(layer, True)}
             row["_fns"] = impls
             rows.append(row)
     for _ in range(args.reps):
@@ -157,27 +162,28 @@ def main() -> None:
             for impl, passes in row["_fns"].items():
                 for p, fn in passes.items():
                     row["impls"].setdefault(impl, {}).setdefault(p, []).append(median_ms(fn, args.steps))
-    print("| config | layer | padded input | k, out | GFLOP | pass | XLA runtime | JAX ms | torch NCHW ms | torch CL ms | JAX GFLOP/s | best torch GFLOP/s | JAX / best torch speed |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| config | layer | padded input | k, out | GFLOP | pass | XLA runtime | JAX lax ms | JAX onednn ms | torch NCHW ms | torch CL ms | JAX lax GFLOP/s | best torch GFLOP/s | lax / best torch speed | onednn / best torch speed |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     totals: dict[str, dict[str, float]] = {}
     for row in rows:
         for p in ("fwd", "dx", "dw"):
             ms = {impl: statistics.median(row["impls"][impl][p]) for impl in row["impls"]}
             best = min(ms["torch NCHW"], ms["torch channels_last"])
-            t = totals.setdefault(row["config"], {"jax": 0.0, "torch": 0.0, **{f"jax {q}": 0.0 for q in ("fwd", "dx", "dw")}, **{f"torch {q}": 0.0 for q in ("fwd", "dx", "dw")}})
-            t["jax"] += ms["jax"]
-            t["torch"] += best
-            t[f"jax {p}"] += ms["jax"]
-            t[f"torch {p}"] += best
+            t = totals.setdefault(row["config"], {})
+            for key, v in (("jax", ms["jax"]), ("onednn", ms["jax onednn"]), ("torch", best)):
+                t[key] = t.get(key, 0.0) + v
+                t[f"{key} {p}"] = t.get(f"{key} {p}", 0.0) + v
             g = row["gflop"]
             print(f"| {row['config']} | {row['name']} | {'x'.join(map(str, row['x']))} | {row['k']}, {row['o']} | {g:.2f} | {p} | {row['xla_runtime'][p]} | "
-                  f"{ms['jax']:.1f} | {ms['torch NCHW']:.1f} | {ms['torch channels_last']:.1f} | {g / ms['jax'] * 1e3:.0f} | {g / best * 1e3:.0f} | {best / ms['jax']:.2f}x |")
+                  f"{ms['jax']:.1f} | {ms['jax onednn']:.1f} | {ms['torch NCHW']:.1f} | {ms['torch channels_last']:.1f} | {g / ms['jax'] * 1e3:.0f} | "
+                  f"{g / best * 1e3:.0f} | {best / ms['jax']:.2f}x | {best / ms['jax onednn']:.2f}x |")
     print()
-    print("| config | all convs, JAX ms | best torch ms | JAX / torch speed | fwd | dx | dw |")
-    print("|---|---|---|---|---|---|---|")
+    print("| config | JAX | all convs, JAX ms | best torch ms | JAX / torch speed | fwd | dx | dw |")
+    print("|---|---|---|---|---|---|---|---|")
     for name, t in totals.items():
-        per = " | ".join(f"{t[f'torch {q}'] / t[f'jax {q}']:.2f}x" for q in ("fwd", "dx", "dw"))
-        print(f"| {name} | {t['jax']:.1f} | {t['torch']:.1f} | {t['torch'] / t['jax']:.2f}x | {per} |")
+        for key in ("jax", "onednn"):
+            per = " | ".join(f"{t[f'torch {q}'] / t[f'{key} {q}']:.2f}x" for q in ("fwd", "dx", "dw"))
+            print(f"| {name} | {'lax' if key == 'jax' else 'onednn'} | {t[key]:.1f} | {t['torch']:.1f} | {t['torch'] / t[key]:.2f}x | {per} |")
     if args.json:
         print(json.dumps([{k: v for k, v in r.items() if k != "_fns"} for r in rows], indent=1))
 

@@ -91,6 +91,9 @@ def inputs(m: config_lib.ModelConfig, batch: int) -> dict[str, np.ndarray]:
 
 
 def step_flops(cfg: config_lib.Config, data: dict[str, np.ndarray]) -> float:
+    """XLA's FLOP count of cfg's train step. Counted on its lax twin: XLA's cost analysis does not see
+    into custom calls (conv_impl onednn's convolutions), and conv_impl never changes the function."""
+    cfg = config_lib.apply_overrides(cfg, ["model.conv_impl=lax"])
     model = cfg.model.create(0)
     optimizer = nnx.Optimizer(model, make_optimizer(cfg.train)[0], wrt=nnx.Param)
     return float(train_step.lower(model, optimizer, data).compile().cost_analysis().get("flops", float("nan")))
@@ -108,6 +111,8 @@ def setup_jax(cfg: config_lib.Config, batch: int, warmup: int) -> dict:
     compiled = train_step.lower(model, optimizer, data).compile()
     compile_s = time.perf_counter() - t
     flops = float(compiled.cost_analysis().get("flops", float("nan")))
+    if model.conv_impl == "onednn":  # custom calls, which XLA cannot count
+        flops = step_flops(cfg, inputs(cfg.model, batch))
 
     def step() -> float:
         return float(train_step(model, optimizer, data)[0])  # the trainer syncs on the loss every step too

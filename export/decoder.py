@@ -49,8 +49,14 @@ def export_decoder(
     spec = dataclasses.replace(cfg, feat_hw=hw)
     # jax2onnx logs harmless serde warnings about shape values of constants; keep the CLI quiet.
     logging.getLogger("onnx_ir.serde").setLevel(logging.ERROR)
+    # ONNX has no oneDNN custom call: trace the same function through lax (conv_impl "onednn"
+    # computes what lax does; the parity gate below checks the file against `model` itself).
+    traced = model
+    if getattr(model, "conv_impl", "lax") == "onednn":
+        traced = nnx.clone(model)
+        traced.conv_impl = "lax"
     proto = jax2onnx.to_onnx(
-        model,
+        traced,
         [("B", hw, hw, cfg.feat_dim), ("B", cfg.text_dim)],
         model_name="iga_decoder",
         opset=opset,

@@ -25,7 +25,7 @@ from typing import Any
 from iga_jax.errors import ConfigError
 
 FUSIONS = ("mult", "film", "add", "none")
-CONV_IMPLS = ("lax", "patches", "taps", "auto", "shift")  # how iga_jax.model computes a convolution (same function, other kernels); shift: flat-offset dots, no im2col (model.conv2d_shift)
+CONV_IMPLS = ("lax", "patches", "taps", "auto", "shift", "onednn")  # how iga_jax.model computes a convolution (same function, other kernels); shift: flat-offset dots, no im2col (model.conv2d_shift); onednn: oneDNN via XLA FFI (iga_jax/onednn.py)
 WIDTHS = ("feat_hw", "feat_dim", "text_dim")  # model widths a feature cache records (0 in a config: take the cache's)
 
 
@@ -44,7 +44,7 @@ class ModelConfig:
     upsample_impl: str = "subpixel"  # x2 upsample+conv as folded 2x2 convs (subpixel, same function) | repeat
     dtype: str = "float32"  # compute dtype of convs and dense layers: float32 | bfloat16 (params and logits stay float32)
     pointwise_dot: bool = False  # 1x1 convs (stem, head) as dots (iga_jax.model.pointwise), whose kernel gradient is a YNNPACK dot, not an Eigen convolution: the stem 1.1-1.3x faster, the step within noise (docs/BENCHMARKS.md)
-    conv_impl: str = "lax"  # convolutions as lax convs (lax) | patches then one dot (patches) | one dot per tap, summed (taps) | auto (patches where >= 64 outputs, else lax) | one dot per tap over row offsets of the flattened padded map, no copies (shift)
+    conv_impl: str = "onednn"  # convolutions as XLA FFI calls into oneDNN, forward and backward (onednn: iga_jax/onednn.py; lax where it cannot load, or with bfloat16) | lax convs (lax) | patches then one dot (patches) | one dot per tap, summed (taps) | auto (patches where >= 64 outputs, else lax) | one dot per tap over row offsets of the flattened padded map, no copies (shift)
 
     def __post_init__(self):
         if self.fusion not in FUSIONS:

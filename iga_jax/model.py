@@ -27,6 +27,7 @@ YNNPACK dot fusion (iga_jax/__init__.py) accelerates; docs/BENCHMARKS.md, issue 
 from __future__ import annotations
 
 import functools
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -229,6 +230,8 @@ def conv2d(x: jax.Array, kernel: jax.Array, pad: int, impl: str = "lax", pointwi
     """
     if impl not in CONV_IMPLS:
         raise ValueError(f"conv impl: expected {'|'.join(CONV_IMPLS)}, found {impl!r}")
+    if impl == "onednn" and x.dtype != jnp.float32:
+        impl = "lax"  # the oneDNN kernel is float32 only (resolve_conv_impl)
     if impl == "auto":
         # The im2col matrix costs kh*kw*C floats per output pixel for 2*kh*kw*C*O FLOPs: with few
         # outputs O the dot is memory-bound on it, and XLA's convolution is left to do the layer.
@@ -236,6 +239,10 @@ def conv2d(x: jax.Array, kernel: jax.Array, pad: int, impl: str = "lax", pointwi
     kernel = kernel.astype(x.dtype)
     if impl == "lax" and pointwise_dot and kernel.shape[:2] == (1, 1) and not pad:
         return pointwise(x, kernel[0, 0])
+    if impl == "onednn":
+        from iga_jax import onednn  # the compiled kernel loads on first use, not at import
+
+        return onednn.conv(x, kernel, pad)
     if pad:
         x = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
     if impl == "lax":
@@ -252,6 +259,27 @@ def conv2d(x: jax.Array, kernel: jax.Array, pad: int, impl: str = "lax", pointwi
     taps = kernel.reshape(kh * kw, c, o)
     y = sum(matmul(v.reshape(b * h * w, c), taps[t]) for t, v in enumerate(views))
     return y.reshape(b, h, w, o)
+
+
+def resolve_conv_impl(impl: str, dtype) -> str:
+    """The conv_impl a model built with `impl` and compute dtype `dtype` runs.
+
+    "onednn" (the default) becomes "lax", the same function, where its kernel cannot be built
+    or loaded here (one warning says why: iga_jax.onednn.available), and for a bfloat16 model
+    (the kernel is float32 only; bfloat16 convolutions measured slower on this CPU anyway,
+    docs/BENCHMARKS.md).
+    """
+    if impl != "onednn":
+        return impl
+    if jnp.dtype(dtype) != jnp.float32:
+        return "lax"
+    from iga_jax import onednn
+
+    reason = onednn.available()
+    if reason is None:
+        return "onednn"
+    warnings.warn(f"model.conv_impl=onednn is unavailable here ({reason}); using lax, the same function, slower", RuntimeWarning, stacklevel=3)
+    return "lax"
 
 
 def upsample2_conv3x3(x: jax.Array, kernel: jax.Array, bias: jax.Array, impl: str = "lax") -> jax.Array:
@@ -299,7 +327,7 @@ class IGANet(nnx.Module):
     ):
         self.upsample = tuple(upsample)
         self.upsample_impl = upsample_impl
-        self.conv_impl = conv_impl
+        self.conv_impl = resolve_conv_impl(conv_impl, dtype)
         self.pointwise_dot = pointwise_dot
         # Params stay float32 (the optimiser state and checkpoints do not change); `dtype` is the
         # compute dtype of every conv and dense layer (bfloat16: see docs/BENCHMARKS.md).

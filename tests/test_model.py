@@ -133,7 +133,7 @@ def test_unknown_dtype_is_a_config_error():
         config.get_config("tiny", ["model.dtype=float16"])
 
 
-@pytest.mark.parametrize("impl", ["patches", "taps"])
+@pytest.mark.parametrize("impl", ["patches", "taps", "onednn"])
 @pytest.mark.parametrize("ksize,pad", [(3, 1), (2, 1), (1, 0), (3, 0)])
 def test_conv_as_dots_equals_lax_conv_and_its_gradients(impl, ksize, pad):
     x = jax.random.normal(jax.random.key(0), (2, 6, 5, 3))
@@ -194,15 +194,16 @@ def _assert_close_to_float64(impls, overrides, name="tiny"):
 @pytest.mark.parametrize("upsample_impl", ["subpixel", "repeat"])
 def test_conv_impls_train_the_same_model_close_to_float64(upsample_impl):
     # The shipped speed-ups must not change the numbers.
-    _assert_close_to_float64(("lax", "patches", "taps", "auto", "shift"), [f"model.upsample_impl={upsample_impl}"])
+    _assert_close_to_float64(("lax", "patches", "taps", "auto", "shift", "onednn"), [f"model.upsample_impl={upsample_impl}"])
 
 
-def test_conv_shift_trains_a_b16_shaped_model_close_to_float64():
+@pytest.mark.parametrize("impl", ["shift", "onednn"])
+def test_conv_impl_trains_a_b16_shaped_model_close_to_float64(impl):
     # b16's structure (stem, 3x3 at the feature grid, the folded x2 upsample, two 3x3 convs at the
-    # map's size, 1x1 head) at small widths: conv_impl=shift's padded grids and flat offsets at
-    # every layer kind of the config it was built for.
+    # map's size, 1x1 head) at small widths: conv_impl=shift's padded grids and flat offsets, and
+    # oneDNN's primitives, at every layer kind of the config they were built for.
     small = ["model.feat_hw=6", "model.feat_dim=16", "model.text_dim=8", "model.stem_width=16", "model.widths=16,8,8,4"]
-    _assert_close_to_float64(("shift",), small, name="b16")
+    _assert_close_to_float64((impl,), small, name="b16")
 
 
 def test_pointwise_dot_trains_the_same_model_close_to_float64_and_its_kernel_gradient_is_a_dot(tmp_path):
@@ -230,7 +231,7 @@ def test_pointwise_dot_trains_the_same_model_close_to_float64_and_its_kernel_gra
 def test_conv_impl_is_checked():
     from iga_jax.errors import ConfigError
 
-    with pytest.raises(ConfigError, match=r"model.conv_impl: expected lax\|patches\|taps\|auto\|shift, found 'im2col'"):
+    with pytest.raises(ConfigError, match=r"model.conv_impl: expected lax\|patches\|taps\|auto\|shift\|onednn, found 'im2col'"):
         config.get_config("tiny", ["model.conv_impl=im2col"])
 
 

@@ -1,0 +1,204 @@
+// The decoder's convolutions as XLA FFI custom calls into oneDNN (model.conv_impl "onednn").
+//
+// Why: XLA:CPU (jaxlib 0.10.2) runs convolutions in Eigen, whose kernel gradient on the narrow
+// 96x96 layers reaches 0.25-0.45x of oneDNN's (benchmarks/conv_layers.py, docs/BENCHMARKS.md,
+// issue 17), and no flag routes a convolution to oneDNN. PyTorch's CPU convolutions are oneDNN's;
+// these three handlers call the same library straight from the compiled step, with no Python and
+// no copies: the XLA buffers are wrapped as oneDNN memories in place.
+//
+// Layouts are the model's: x [N, H, W, C] (oneDNN "nhwc"), kernel [kh, kw, C, O] ("hwio"),
+// y [N, H', W', O], stride 1, `pad` zeros on every side (H' = H + 2 pad - kh + 1). Activations stay
+// in that layout (a blocked layout would cost a reorder of every activation); only the small
+// kernel is reordered into whatever layout the chosen implementation wants, and back for dw.
+//
+//   iga_conv_fwd(x, w)  -> y    forward
+//   iga_conv_dx(dy, w)  -> dx   gradient with respect to x
+//   iga_conv_dw(x, dy)  -> dw   gradient with respect to the kernel
+//
+// Primitives are created once per shape and kept (creation costs ~0.1-1 ms; a train step
+// calls ~20 of them). The threads are oneDNN's OpenMP team (OMP_NUM_THREADS, else every core).
+
+#include <cstdint>
+#include <cstring>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <unordered_map>
+
+#include "oneapi/dnnl/dnnl.hpp"
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+using dnnl::memory;
+
+namespace {
+
+enum Pass : int64_t { kFwd = 0, kDx = 1, kDw = 2 };
+
+struct Shape {
+  int64_t n, h, w, c, o, kh, kw, pad;
+  int64_t oh() const { return h + 2 * pad - kh + 1; }
+  int64_t ow() const { return w + 2 * pad - kw + 1; }
+};
+
+std::string KeyOf(Pass pass, const Shape& s) {
+  char buf[256];
+  std::snprintf(buf, sizeof buf, "%ld/%ld,%ld,%ld,%ld/%ld,%ld,%ld/%ld", (long)pass, (long)s.n, (long)s.h,
+                (long)s.w, (long)s.c, (long)s.o, (long)s.kh, (long)s.kw, (long)s.pad);
+  return buf;
+}
+
+dnnl::engine& Engine() {
+  static dnnl::engine engine(dnnl::engine::kind::cpu, 0);
+  return engine;
+}
+
+// One pass at one shape: the primitive, and the kernel layout it wants against the model's hwio.
+struct Plan {
+  dnnl::primitive prim;
+  memory::desc wei_impl;  // the implementation's kernel (or kernel-gradient) layout
+  memory::desc wei_user;  // hwio
+  bool reorder;           // wei_impl != wei_user
+  dnnl::reorder wei_reorder;  // hwio -> impl (fwd, dx) or impl -> hwio (dw)
+  std::string impl;       // oneDNN's implementation name, for the benchmark's report
+};
+
+struct Descs {
+  memory::desc src, wei_any, wei_user, dst;
+  memory::dims strides, pad;
+};
+
+Descs DescsOf(const Shape& s) {
+  using tag = memory::format_tag;
+  const auto f32 = memory::data_type::f32;
+  return {memory::desc({s.n, s.c, s.h, s.w}, f32, tag::nhwc), memory::desc({s.o, s.c, s.kh, s.kw}, f32, tag::any),
+          memory::desc({s.o, s.c, s.kh, s.kw}, f32, tag::hwio), memory::desc({s.n, s.o, s.oh(), s.ow()}, f32, tag::nhwc),
+          {1, 1}, {s.pad, s.pad}};
+}
+
+dnnl::convolution_forward::primitive_desc FwdDesc(const Descs& d) {
+  return dnnl::convolution_forward::primitive_desc(Engine(), dnnl::prop_kind::forward_training,
+                                                   dnnl::algorithm::convolution_direct, d.src, d.wei_any, d.dst,
+                                                   d.strides, d.pad, d.pad);
+}
+
+std::unique_ptr<Plan> MakePlan(Pass pass, const Shape& s) {
+  Descs d = DescsOf(s);
+  auto plan = std::make_unique<Plan>();
+  plan->wei_user = d.wei_user;
+  auto fwd = FwdDesc(d);
+  if (pass == kFwd) {
+    plan->wei_impl = fwd.weights_desc();
+    plan->impl = fwd.impl_info_str();
+    plan->prim = dnnl::convolution_forward(fwd);
+  } else if (pass == kDx) {
+    dnnl::convolution_backward_data::primitive_desc bwd(Engine(), dnnl::algorithm::convolution_direct, d.src,
+                                                        d.wei_any, d.dst, d.strides, d.pad, d.pad, fwd);
+    plan->wei_impl = bwd.weights_desc();
+    plan->impl = bwd.impl_info_str();
+    plan->prim = dnnl::convolution_backward_data(bwd);
+  } else {
+    dnnl::convolution_backward_weights::primitive_desc bwd(Engine(), dnnl::algorithm::convolution_direct, d.src,
+                                                           d.wei_any, d.dst, d.strides, d.pad, d.pad, fwd);
+    plan->wei_impl = bwd.diff_weights_desc();
+    plan->impl = bwd.impl_info_str();
+    plan->prim = dnnl::convolution_backward_weights(bwd);
+  }
+  plan->reorder = plan->wei_impl != plan->wei_user;
+  if (plan->reorder) {
+    plan->wei_reorder = pass == kDw ? dnnl::reorder(dnnl::reorder::primitive_desc(Engine(), plan->wei_impl, Engine(), plan->wei_user))
+                                    : dnnl::reorder(dnnl::reorder::primitive_desc(Engine(), plan->wei_user, Engine(), plan->wei_impl));
+  }
+  return plan;
+}
+
+const Plan& GetPlan(Pass pass, const Shape& s) {
+  static std::mutex mu;
+  static std::unordered_map<std::string, std::unique_ptr<Plan>> plans;
+  const std::string key = KeyOf(pass, s);
+  std::lock_guard<std::mutex> lock(mu);
+  auto it = plans.find(key);
+  if (it == plans.end()) it = plans.emplace(key, MakePlan(pass, s)).first;
+  return *it->second;
+}
+
+// Runs `pass` on raw buffers. x/dy/w/y are the model-layout buffers; which are inputs depends on the pass.
+void Run(Pass pass, const Shape& s, float* x, float* w, float* y) {
+  const Plan& plan = GetPlan(pass, s);
+  // One convolution at a time in this process. Each already runs on every core (its OpenMP
+  // team), and XLA may call handlers from several threads at once: independent passes of one
+  // step, or the devices of a data-parallel step (--cpu-devices 2). Two OpenMP teams side by side
+  // only oversubscribe the cores, and with two JAX devices they hung the step's all-gather
+  // (tests/test_scaling.py); serialised, each device's convolution waits for the other's, never
+  // for a collective, so nothing can wait in a cycle.
+  static std::mutex exec_mu;
+  std::lock_guard<std::mutex> lock(exec_mu);
+  Descs d = DescsOf(s);
+  dnnl::stream stream(Engine());
+  memory src(d.src, Engine(), x), dst(d.dst, Engine(), y), wei_user(plan.wei_user, Engine(), w);
+  memory wei = plan.reorder ? memory(plan.wei_impl, Engine()) : wei_user;
+  if (plan.reorder && pass != kDw) plan.wei_reorder.execute(stream, wei_user, wei);
+  if (pass == kFwd) {
+    plan.prim.execute(stream, {{DNNL_ARG_SRC, src}, {DNNL_ARG_WEIGHTS, wei}, {DNNL_ARG_DST, dst}});
+  } else if (pass == kDx) {
+    plan.prim.execute(stream, {{DNNL_ARG_DIFF_SRC, src}, {DNNL_ARG_WEIGHTS, wei}, {DNNL_ARG_DIFF_DST, dst}});
+  } else {
+    plan.prim.execute(stream, {{DNNL_ARG_SRC, src}, {DNNL_ARG_DIFF_WEIGHTS, wei}, {DNNL_ARG_DIFF_DST, dst}});
+    if (plan.reorder) plan.wei_reorder.execute(stream, wei, wei_user);
+  }
+  stream.wait();
+}
+
+ffi::Error Guard(Pass pass, const Shape& s, float* x, float* w, float* y) {
+  if (s.pad < 0 || s.oh() < 1 || s.ow() < 1) return ffi::Error::InvalidArgument("iga onednn conv: empty output");
+  try {
+    Run(pass, s, x, w, y);
+  } catch (const dnnl::error& e) {
+    return ffi::Error::Internal(std::string("iga onednn conv: ") + e.what());
+  }
+  return ffi::Error::Success();
+}
+
+// Rank 4 is checked by the FFI's decoding (a rank mismatch is an error, not a crash).
+using F32 = ffi::Buffer<ffi::F32, 4>;
+using F32Out = ffi::Result<ffi::Buffer<ffi::F32, 4>>;
+
+ffi::Error ConvFwd(F32 x, F32 w, F32Out y, int64_t pad) {
+  auto xd = x.dimensions(), wd = w.dimensions();
+  Shape s{xd[0], xd[1], xd[2], xd[3], wd[3], wd[0], wd[1], pad};
+  return Guard(kFwd, s, x.typed_data(), w.typed_data(), y->typed_data());
+}
+
+ffi::Error ConvDx(F32 dy, F32 w, F32Out dx, int64_t pad) {
+  auto xd = dx->dimensions(), wd = w.dimensions();
+  Shape s{xd[0], xd[1], xd[2], xd[3], wd[3], wd[0], wd[1], pad};
+  return Guard(kDx, s, dx->typed_data(), w.typed_data(), dy.typed_data());
+}
+
+ffi::Error ConvDw(F32 x, F32 dy, F32Out dw, int64_t pad) {
+  auto xd = x.dimensions(), wd = dw->dimensions();
+  Shape s{xd[0], xd[1], xd[2], xd[3], wd[3], wd[0], wd[1], pad};
+  return Guard(kDw, s, x.typed_data(), dw->typed_data(), dy.typed_data());
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(IgaConvFwd, ConvFwd,
+                              ffi::Ffi::Bind().Arg<F32>().Arg<F32>().Ret<F32>().Attr<int64_t>("pad"));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(IgaConvDx, ConvDx,
+                              ffi::Ffi::Bind().Arg<F32>().Arg<F32>().Ret<F32>().Attr<int64_t>("pad"));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(IgaConvDw, ConvDw,
+                              ffi::Ffi::Bind().Arg<F32>().Arg<F32>().Ret<F32>().Attr<int64_t>("pad"));
+
+// The implementation oneDNN picked for a pass at a shape ("" if it cannot make one): for the benchmark.
+extern "C" int iga_onednn_impl(int64_t pass, int64_t n, int64_t h, int64_t w, int64_t c, int64_t o, int64_t kh,
+                               int64_t kw, int64_t pad, char* out, int64_t out_len) {
+  try {
+    const Plan& plan = GetPlan(static_cast<Pass>(pass), Shape{n, h, w, c, o, kh, kw, pad});
+    std::snprintf(out, out_len, "%s", plan.impl.c_str());
+    return 0;
+  } catch (const dnnl::error& e) {
+    std::snprintf(out, out_len, "%s", e.what());
+    return 1;
+  }
+}

@@ -1,0 +1,242 @@
+"""oneDNN convolutions inside the jitted train step: model.conv_impl "onednn" (the default).
+
+XLA:CPU in the pinned jaxlib runs convolutions in Eigen (or, without our flag, YNNPACK), and
+their backward passes are where JAX lost to PyTorch on this CPU: the kernel gradient of the
+narrow 96x96 layers ran at 0.25-0.45x of oneDNN's (benchmarks/conv_layers.py). No XLA flag
+routes a convolution to oneDNN, so `iga_jax/csrc/onednn_conv.cc` does: three XLA FFI handlers
+(forward, input gradient, kernel gradient) that call oneDNN (the library PyTorch's CPU
+convolutions use) on the XLA buffers in place. `conv` is the same function as
+`jax.lax.conv_general_dilated` (tests/test_onednn.py checks values and gradients against it and
+against float64), with a custom VJP whose two backward passes are those handlers.
+
+The handler library is compiled once per environment, on first use, with the C++ compiler
+(`$CXX`, else `c++`) against the headers of `onednn-devel-cpu-gomp` and the XLA FFI headers of the
+installed jaxlib, and kept under `kernel_dir()` with a name that hashes all of those, so a new
+jaxlib or oneDNN builds a new one. `python -m iga_jax.onednn build` does it ahead of time
+(`make venv` runs it); `python -m iga_jax.onednn check` says what is missing where it cannot.
+Where it cannot be built (no compiler, no oneDNN wheel, not x86-64 Linux), `available()` says
+why and the model falls back to lax with one warning (iga_jax.model.resolve_conv_impl): the same
+function, slower.
+
+Threads: oneDNN's OpenMP team, OMP_NUM_THREADS if set, else every core.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import importlib.metadata
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from iga_jax.errors import IgaError
+
+SOURCE = Path(__file__).with_name("csrc") / "onednn_conv.cc"
+DIST, DEVEL = "onednn-cpu-gomp", "onednn-devel-cpu-gomp"  # the runtime and the headers (same version)
+FLAGS = ("-O2", "-std=c++17", "-shared", "-fPIC")
+TARGETS = {"iga_conv_fwd": "IgaConvFwd", "iga_conv_dx": "IgaConvDx", "iga_conv_dw": "IgaConvDw"}
+
+
+class OneDNNUnavailable(IgaError):
+    """The oneDNN convolution kernel cannot be built or loaded here (the message says why)."""
+
+    exit_code = 2
+
+
+def kernel_dir() -> Path:
+    """Where compiled kernels are kept: $IGA_KERNEL_DIR, else this environment's share/iga-jax/kernels
+    (it depends on this environment's jaxlib and oneDNN), else ~/.cache/iga-jax/kernels if that is not writable."""
+    if os.environ.get("IGA_KERNEL_DIR"):
+        return Path(os.environ["IGA_KERNEL_DIR"])
+    env = Path(sys.prefix) / "share" / "iga-jax" / "kernels"
+    try:
+        env.mkdir(parents=True, exist_ok=True)
+        if os.access(env, os.W_OK):
+            return env
+    except OSError:
+        pass
+    return Path.home() / ".cache" / "iga-jax" / "kernels"
+
+
+def _dist_file(dist: str, suffix: str) -> Path:
+    try:
+        files = importlib.metadata.files(dist) or []
+    except importlib.metadata.PackageNotFoundError:
+        raise OneDNNUnavailable(
+            f"the Python package {dist!r} is not installed (pip install '.[train]' brings it on x86-64 Linux)"
+        ) from None
+    for f in files:
+        if ("/" + str(f).replace("\\", "/")).endswith("/" + suffix):
+            return Path(f.locate()).resolve()
+    raise OneDNNUnavailable(f"package {dist!r} has no file ending in {suffix!r}")
+
+
+def _paths() -> tuple[Path, Path, Path]:
+    """(oneDNN include dir, libdnnl.so.3, XLA FFI include dir) of this environment."""
+    if sys.platform != "linux" or platform.machine() not in ("x86_64", "AMD64"):
+        raise OneDNNUnavailable(f"the {DIST} wheel is x86-64 Linux only, this is {sys.platform}/{platform.machine()}")
+    header = _dist_file(DEVEL, "include/oneapi/dnnl/dnnl.hpp")
+    lib = _dist_file(DIST, "libdnnl.so.3")
+    return header.parents[2], lib, Path(jax.ffi.include_dir())
+
+
+def _compiler() -> str:
+    cxx = os.environ.get("CXX") or "c++"
+    path = shutil.which(cxx)
+    if path is None:
+        raise OneDNNUnavailable(f"no C++ compiler: {cxx!r} is not on PATH (install g++, or set CXX)")
+    return path
+
+
+def library_path() -> Path:
+    """The compiled kernel for this source, jaxlib, oneDNN and compiler (built or not)."""
+    include, lib, ffi_include = _paths()
+    import jaxlib
+
+    h = hashlib.sha256(SOURCE.read_bytes())
+    for part in (jaxlib.__version__, importlib.metadata.version(DIST), str(lib), str(ffi_include), _compiler(), *FLAGS):
+        h.update(part.encode())
+    return kernel_dir() / f"libiga_onednn_conv-{h.hexdigest()[:16]}.so"
+
+
+def build(force: bool = False) -> Path:
+    """Compile the kernel if it is not there yet (atomic: a temporary file, then rename); returns its path."""
+    out = library_path()
+    if out.is_file() and not force:
+        return out
+    include, lib, ffi_include = _paths()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=out.parent)
+    os.close(fd)
+    cmd = [_compiler(), *FLAGS, f"-I{include}", f"-I{ffi_include}", str(SOURCE), str(lib), f"-Wl,-rpath,{lib.parent}", "-o", tmp]
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            last = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
+            raise OneDNNUnavailable(f"compiling {SOURCE.name} failed ({cmd[0]} exit {proc.returncode}): {last}")
+        os.replace(tmp, out)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return out
+
+
+@functools.cache
+def _load() -> ctypes.CDLL:
+    """Builds (if needed) and loads the kernel, and registers its three FFI targets with jax (once)."""
+    lib = ctypes.CDLL(str(build()))
+    for target, symbol in TARGETS.items():
+        jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
+    return lib
+
+
+@functools.cache
+def available() -> str | None:
+    """None if the kernel loads here, else why not (one line)."""
+    try:
+        _load()
+    except (IgaError, OSError, AttributeError) as e:
+        return str(e)
+    return None
+
+
+def require() -> None:
+    reason = available()
+    if reason is not None:
+        raise OneDNNUnavailable(f"model.conv_impl=onednn: {reason}")
+
+
+def implementation(pass_: str, x_shape, k_shape, pad: int) -> str:
+    """The oneDNN implementation chosen for one pass ("fwd", "dx", "dw") at one shape, e.g. "brg:avx512_core"."""
+    lib = _load()
+    n, h, w, c = x_shape
+    kh, kw, _, o = k_shape
+    buf = ctypes.create_string_buffer(256)
+    args = [ctypes.c_int64(v) for v in (("fwd", "dx", "dw").index(pass_), n, h, w, c, o, kh, kw, pad)]
+    rc = lib.iga_onednn_impl(*args, buf, ctypes.c_int64(len(buf)))
+    if rc != 0:
+        raise OneDNNUnavailable(f"oneDNN has no {pass_} convolution for x {tuple(x_shape)}, kernel {tuple(k_shape)}: {buf.value.decode()}")
+    return buf.value.decode()
+
+
+def _out_shape(x_shape, k_shape, pad: int) -> tuple[int, int, int, int]:
+    n, h, w, _ = x_shape
+    kh, kw, _, o = k_shape
+    return (n, h + 2 * pad - kh + 1, w + 2 * pad - kw + 1, o)
+
+
+def _call(target: str, shape, *args, pad: int):
+    _load()
+    return jax.ffi.ffi_call(target, jax.ShapeDtypeStruct(tuple(shape), jnp.float32))(*args, pad=np.int64(pad))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _conv(x, kernel, pad):
+    return _call("iga_conv_fwd", _out_shape(x.shape, kernel.shape, pad), x, kernel, pad=pad)
+
+
+def _conv_fwd(x, kernel, pad):
+    return _conv(x, kernel, pad), (x, kernel)
+
+
+def _conv_bwd(pad, res, dy):
+    x, kernel = res
+    dx = _call("iga_conv_dx", x.shape, dy, kernel, pad=pad)
+    dk = _call("iga_conv_dw", kernel.shape, x, dy, pad=pad)
+    return dx, dk
+
+
+_conv.defvjp(_conv_fwd, _conv_bwd)
+
+
+def conv(x: jax.Array, kernel: jax.Array, pad: int) -> jax.Array:
+    """Stride-1 convolution of x [B,H,W,C] (float32) with kernel [kh,kw,C,O], `pad` zeros on every side, by oneDNN.
+
+    The same function as iga_jax.model.conv2d's lax path (without its jnp.pad: oneDNN pads inside
+    the primitive). Differentiable; both backward passes are oneDNN's too. CPU and float32 only.
+    """
+    if x.dtype != jnp.float32 or kernel.dtype != jnp.float32:
+        raise ValueError(f"conv_impl onednn computes in float32, found x {x.dtype}, kernel {kernel.dtype}")
+    return _conv(x, kernel, int(pad))
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(
+        prog="python -m iga_jax.onednn",
+        description="Build or check the oneDNN convolution kernel of model.conv_impl=onednn (iga_jax/csrc/onednn_conv.cc).",
+    )
+    p.add_argument("action", choices=["build", "check", "path"], help="build: compile it now if needed (make venv runs this); "
+                   "check: say whether it loads here and, if not, why (exit 1); path: print where it is or would be")  # fmt: skip
+    p.add_argument("--force", action="store_true", help="with build: recompile even if a kernel for this source, jaxlib and oneDNN exists")
+    args = p.parse_args(argv)
+    try:
+        if args.action == "path":
+            print(library_path())
+        elif args.action == "build":
+            print(build(force=args.force))
+        else:
+            reason = available()
+            if reason is not None:
+                print(f"oneDNN convolutions unavailable: {reason}; model.conv_impl=onednn falls back to lax", file=sys.stderr)
+                return 1
+            print(f"oneDNN convolutions available: {library_path()}")
+    except IgaError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return e.exit_code
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
