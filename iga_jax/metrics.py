@@ -74,6 +74,9 @@ def total_variation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return 0.5 * np.abs(_normalize(a) - _normalize(b)).sum(axis=(-2, -1))
 
 
+PAIR_CHUNK = 128  # instruction_sensitivity's pairs per gather: bounded memory, same sums
+
+
 def instruction_sensitivity(
     pred: np.ndarray, target: np.ndarray, image_ids: Sequence[str]
 ) -> dict[str, float]:
@@ -93,9 +96,16 @@ def instruction_sensitivity(
     if not pairs:
         return {"score": float("nan"), "pred_tv": float("nan"), "gt_tv": float("nan"), "argmax_moves": float("nan"), "pairs": 0}
     ia, ib = np.array(pairs).T
-    pred_tv = float(total_variation(pred[ia], pred[ib]).mean())
-    gt_tv = float(total_variation(target[ia], target[ib]).mean())
-    moves = float((argmax_pixel(pred[ia]) != argmax_pixel(pred[ib])).any(axis=-1).mean())
+    # Summed over chunks of pairs: gathering all pairs at once held 4+ float64 copies of
+    # [pairs, H, W] (1446 pairs of 96x96 maps on the demo's val split: ~0.7 GB at the end of
+    # every training run, its peak anonymous memory; docs/BENCHMARKS.md, session 8).
+    pred_tv = gt_tv = moves = 0.0
+    for s in range(0, len(ia), PAIR_CHUNK):
+        a, b = ia[s : s + PAIR_CHUNK], ib[s : s + PAIR_CHUNK]
+        pred_tv += float(total_variation(pred[a], pred[b]).sum())
+        gt_tv += float(total_variation(target[a], target[b]).sum())
+        moves += float((argmax_pixel(pred[a]) != argmax_pixel(pred[b])).any(axis=-1).sum())
+    pred_tv, gt_tv, moves = pred_tv / len(ia), gt_tv / len(ia), moves / len(ia)
     return {"score": pred_tv / max(gt_tv, EPS), "pred_tv": pred_tv, "gt_tv": gt_tv, "argmax_moves": moves, "pairs": len(pairs)}
 
 

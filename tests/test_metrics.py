@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from iga_jax import metrics
 
@@ -41,3 +42,16 @@ def test_instruction_sensitivity():
     ignores = metrics.instruction_sensitivity(np.stack([g1, g1]), targets, ids)
     assert ignores["score"] < 1e-9 and ignores["argmax_moves"] == 0
     assert metrics.instruction_sensitivity(targets, targets, ["a", "b"])["pairs"] == 0
+
+
+def test_instruction_sensitivity_in_chunks_is_the_same_as_at_once(monkeypatch):
+    # Pairs are gathered PAIR_CHUNK at a time (bounded memory); the result must not depend on it.
+    rng = np.random.default_rng(0)
+    ids = [f"img{i % 4}" for i in range(23)]  # 4 images, 5-6 instructions each: 50+ pairs
+    pred, target = rng.random((2, 23, 8, 8))
+    at_once = metrics.instruction_sensitivity(pred, target, ids)
+    monkeypatch.setattr(metrics, "PAIR_CHUNK", 7)
+    chunked = metrics.instruction_sensitivity(pred, target, ids)
+    assert at_once["pairs"] == chunked["pairs"] > 7
+    for k in ("score", "pred_tv", "gt_tv", "argmax_moves"):
+        assert chunked[k] == pytest.approx(at_once[k], rel=1e-12), k
