@@ -150,12 +150,6 @@ def available() -> str | None:
     return None
 
 
-def require() -> None:
-    reason = available()
-    if reason is not None:
-        raise OneDNNUnavailable(f"model.conv_impl=onednn: {reason}")
-
-
 def implementation(pass_: str, x_shape, k_shape, pad: int) -> str:
     """The oneDNN implementation chosen for one pass ("fwd", "dx", "dw") at one shape, e.g. "brg:avx512_core"."""
     lib = _load()

@@ -135,3 +135,18 @@ def test_same_values_as_lax_on_the_demo_layer_shapes():
         ref = model.conv2d(x, w, pad, "lax")
         got = jax.jit(lambda x, w, pad=pad: onednn.conv(x, w, pad))(x, w)
         np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-4, atol=1e-4 * float(jnp.abs(ref).max()))
+
+
+def test_the_handlers_refuse_buffers_that_are_not_one_convolution():
+    # oneDNN would read and write through descriptors built from x and the kernel alone: a wrong
+    # output shape (or a kernel whose input channels are not x's) must fail, not corrupt memory.
+    onednn.available()
+    x, w = jnp.ones((1, 6, 6, 3)), jnp.ones((3, 3, 3, 2))
+    bad_out = jax.ffi.ffi_call("iga_conv_fwd", jax.ShapeDtypeStruct((1, 5, 6, 2), jnp.float32))
+    with pytest.raises(Exception, match="do not make one convolution"):
+        jax.block_until_ready(bad_out(x, w, pad=np.int64(1)))
+    bad_kernel = jax.ffi.ffi_call("iga_conv_fwd", jax.ShapeDtypeStruct((1, 6, 6, 2), jnp.float32))
+    with pytest.raises(Exception, match="do not make one convolution"):
+        jax.block_until_ready(bad_kernel(x, jnp.ones((3, 3, 4, 2)), pad=np.int64(1)))
+    good = jax.ffi.ffi_call("iga_conv_fwd", jax.ShapeDtypeStruct((1, 6, 6, 2), jnp.float32))(x, w, pad=np.int64(1))
+    np.testing.assert_allclose(np.asarray(good), np.asarray(model.conv2d(x, w, 1, "lax")), rtol=1e-5)

@@ -149,6 +149,17 @@ void Run(Pass pass, const Shape& s, float* x, float* w, float* y) {
   stream.wait();
 }
 
+// The three buffers must be x [n, h, w, c], kernel [kh, kw, c, o] and y [n, oh, ow, o] of one
+// convolution: oneDNN reads them through descriptors built from `s` alone, so a mismatch would
+// read or write out of bounds instead of failing.
+template <typename X, typename W, typename Y>
+ffi::Error Check(const Shape& s, const X& xd, const W& wd, const Y& yd) {
+  const bool ok = xd[0] == s.n && xd[1] == s.h && xd[2] == s.w && xd[3] == s.c && wd[0] == s.kh && wd[1] == s.kw &&
+                  wd[2] == s.c && wd[3] == s.o && yd[0] == s.n && yd[1] == s.oh() && yd[2] == s.ow() && yd[3] == s.o;
+  if (!ok) return ffi::Error::InvalidArgument("iga onednn conv: x, kernel and y shapes do not make one convolution");
+  return ffi::Error::Success();
+}
+
 ffi::Error Guard(Pass pass, const Shape& s, float* x, float* w, float* y) {
   if (s.pad < 0 || s.oh() < 1 || s.ow() < 1) return ffi::Error::InvalidArgument("iga onednn conv: empty output");
   try {
@@ -166,18 +177,21 @@ using F32Out = ffi::Result<ffi::Buffer<ffi::F32, 4>>;
 ffi::Error ConvFwd(F32 x, F32 w, F32Out y, int64_t pad) {
   auto xd = x.dimensions(), wd = w.dimensions();
   Shape s{xd[0], xd[1], xd[2], xd[3], wd[3], wd[0], wd[1], pad};
+  if (auto e = Check(s, xd, wd, y->dimensions()); e.failure()) return e;
   return Guard(kFwd, s, x.typed_data(), w.typed_data(), y->typed_data());
 }
 
 ffi::Error ConvDx(F32 dy, F32 w, F32Out dx, int64_t pad) {
   auto xd = dx->dimensions(), wd = w.dimensions();
   Shape s{xd[0], xd[1], xd[2], xd[3], wd[3], wd[0], wd[1], pad};
+  if (auto e = Check(s, xd, wd, dy.dimensions()); e.failure()) return e;
   return Guard(kDx, s, dx->typed_data(), w.typed_data(), dy.typed_data());
 }
 
 ffi::Error ConvDw(F32 x, F32 dy, F32Out dw, int64_t pad) {
   auto xd = x.dimensions(), wd = dw->dimensions();
   Shape s{xd[0], xd[1], xd[2], xd[3], wd[3], wd[0], wd[1], pad};
+  if (auto e = Check(s, xd, wd, dy.dimensions()); e.failure()) return e;
   return Guard(kDw, s, x.typed_data(), dw->typed_data(), dy.typed_data());
 }
 
