@@ -16,7 +16,8 @@ Both export to ONNX with a symbolic batch and have a cheap backward pass on CPU,
 conv-transpose (see docs/DESIGN.md).
 
 `conv_impl` picks how every convolution is computed, the parameters and the function being the
-same: `lax` (XLA's convolution), `patches` (the kh*kw shifted views concatenated along channels,
+same: `onednn` (the default: oneDNN, forward and both backward passes, called from the compiled
+step through XLA FFI, iga_jax/onednn.py; lax where it cannot load), `lax` (XLA's convolution), `patches` (the kh*kw shifted views concatenated along channels,
 then one dot with the [kh*kw*C, O] kernel), `taps` (one [C, O] dot per tap, summed), `auto`
 (patches for the wide layers, lax for the narrow ones) or `shift` (taps over the padded map
 flattened to rows, where a tap is a row offset: no im2col and no strided copies; conv2d_shift). The dot
@@ -220,7 +221,8 @@ def conv2d_shift(x: jax.Array, kernel: jax.Array) -> jax.Array:
 def conv2d(x: jax.Array, kernel: jax.Array, pad: int, impl: str = "lax", pointwise_dot: bool = False) -> jax.Array:
     """Stride-1 convolution of x [B,H,W,C] with kernel [kh,kw,C,O], zero-padded by `pad` on every side.
 
-    `impl` (model.conv_impl) only changes how it is computed: "lax" is XLA's convolution (a 1x1
+    `impl` (model.conv_impl) only changes how it is computed: "onednn" is oneDNN's (iga_jax.onednn.conv,
+    float32; other dtypes take lax), "lax" is XLA's convolution (a 1x1
     one as a dot, `pointwise`, with pointwise_dot: model.pointwise_dot),
     "patches" one dot of the im2col matrix [B*H'*W', kh*kw*C] with the kernel as [kh*kw*C, O],
     "taps" kh*kw dots [B*H'*W', C] x [C, O] of shifted views, summed; "auto" patches where O >=
