@@ -15,8 +15,8 @@
 //   iga_conv_dx(dy, w)  -> dx   gradient with respect to x
 //   iga_conv_dw(x, dy)  -> dw   gradient with respect to the kernel
 //
-// Primitives are created once per shape and kept (creation costs ~0.1-1 ms; a train step
-// calls ~20 of them). The threads are oneDNN's OpenMP team (OMP_NUM_THREADS, else every core).
+// Primitives are created once per shape and kept (creation JIT-compiles the kernel; a train
+// step calls ~20 of them). The threads are oneDNN's OpenMP team (OMP_NUM_THREADS, else every core).
 
 #include <cstdint>
 #include <cstring>
