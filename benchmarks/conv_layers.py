@@ -170,7 +170,7 @@ def main() -> None:
             ms = {impl: statistics.median(row["impls"][impl][p]) for impl in row["impls"]}
             best = min(ms["torch NCHW"], ms["torch channels_last"])
             t = totals.setdefault(row["config"], {})
-            for key, v in (("jax", ms["jax"]), ("onednn", ms["jax onednn"]), ("torch", best)):
+            for key, v in (("lax", ms["jax"]), ("onednn", ms["jax onednn"]), ("torch", best)):
                 t[key] = t.get(key, 0.0) + v
                 t[f"{key} {p}"] = t.get(f"{key} {p}", 0.0) + v
             g = row["gflop"]
@@ -181,9 +181,9 @@ def main() -> None:
     print("| config | JAX | all convs, JAX ms | best torch ms | JAX / torch speed | fwd | dx | dw |")
     print("|---|---|---|---|---|---|---|---|")
     for name, t in totals.items():
-        for key in ("jax", "onednn"):
+        for key in ("lax", "onednn"):
             per = " | ".join(f"{t[f'torch {q}'] / t[f'{key} {q}']:.2f}x" for q in ("fwd", "dx", "dw"))
-            print(f"| {name} | {'lax' if key == 'jax' else 'onednn'} | {t[key]:.1f} | {t['torch']:.1f} | {t['torch'] / t[key]:.2f}x | {per} |")
+            print(f"| {name} | {key} | {t[key]:.1f} | {t['torch']:.1f} | {t['torch'] / t[key]:.2f}x | {per} |")
     if args.json:
         print(json.dumps([{k: v for k, v in r.items() if k != "_fns"} for r in rows], indent=1))
 

@@ -222,7 +222,7 @@ def conv2d(x: jax.Array, kernel: jax.Array, pad: int, impl: str = "lax", pointwi
     """Stride-1 convolution of x [B,H,W,C] with kernel [kh,kw,C,O], zero-padded by `pad` on every side.
 
     `impl` (model.conv_impl) only changes how it is computed: "onednn" is oneDNN's (iga_jax.onednn.conv,
-    float32; other dtypes take lax), "lax" is XLA's convolution (a 1x1
+    float32 only: resolve_conv_impl gives a bfloat16 model lax), "lax" is XLA's convolution (a 1x1
     one as a dot, `pointwise`, with pointwise_dot: model.pointwise_dot),
     "patches" one dot of the im2col matrix [B*H'*W', kh*kw*C] with the kernel as [kh*kw*C, O],
     "taps" kh*kw dots [B*H'*W', C] x [C, O] of shifted views, summed; "auto" patches where O >=
@@ -232,8 +232,6 @@ def conv2d(x: jax.Array, kernel: jax.Array, pad: int, impl: str = "lax", pointwi
     """
     if impl not in CONV_IMPLS:
         raise ValueError(f"conv impl: expected {'|'.join(CONV_IMPLS)}, found {impl!r}")
-    if impl == "onednn" and x.dtype != jnp.float32:
-        impl = "lax"  # the oneDNN kernel is float32 only (resolve_conv_impl)
     if impl == "auto":
         # The im2col matrix costs kh*kw*C floats per output pixel for 2*kh*kw*C*O FLOPs: with few
         # outputs O the dot is memory-bound on it, and XLA's convolution is left to do the layer.

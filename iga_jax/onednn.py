@@ -98,27 +98,36 @@ def _compiler() -> str:
     return path
 
 
-def library_path() -> Path:
-    """The compiled kernel for this source, jaxlib, oneDNN and compiler (built or not)."""
-    include, lib, ffi_include = _paths()
+def _toolchain() -> tuple[str, Path, Path, Path]:
+    """(C++ compiler, oneDNN include dir, libdnnl.so.3, XLA FFI include dir): what a build uses, and what its name hashes."""
+    return (_compiler(), *_paths())
+
+
+def _library_path(toolchain: tuple[str, Path, Path, Path]) -> Path:
     import jaxlib
 
     h = hashlib.sha256(SOURCE.read_bytes())
-    for part in (jaxlib.__version__, importlib.metadata.version(DIST), str(lib), str(ffi_include), _compiler(), *FLAGS):
+    for part in (jaxlib.__version__, importlib.metadata.version(DIST), *map(str, toolchain), *FLAGS):
         h.update(part.encode())
     return kernel_dir() / f"libiga_onednn_conv-{h.hexdigest()[:16]}.so"
 
 
+def library_path() -> Path:
+    """The compiled kernel for this source, jaxlib, oneDNN and compiler (built or not)."""
+    return _library_path(_toolchain())
+
+
 def build(force: bool = False) -> Path:
     """Compile the kernel if it is not there yet (atomic: a temporary file, then rename); returns its path."""
-    out = library_path()
+    toolchain = _toolchain()
+    out = _library_path(toolchain)
     if out.is_file() and not force:
         return out
-    include, lib, ffi_include = _paths()
+    cxx, include, lib, ffi_include = toolchain
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=out.parent)
     os.close(fd)
-    cmd = [_compiler(), *FLAGS, f"-I{include}", f"-I{ffi_include}", str(SOURCE), str(lib), f"-Wl,-rpath,{lib.parent}", "-o", tmp]
+    cmd = [cxx, *FLAGS, f"-I{include}", f"-I{ffi_include}", str(SOURCE), str(lib), f"-Wl,-rpath,{lib.parent}", "-o", tmp]
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:

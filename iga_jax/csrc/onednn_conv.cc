@@ -19,7 +19,7 @@
 // step calls ~20 of them). The threads are oneDNN's OpenMP team (OMP_NUM_THREADS, else every core).
 
 #include <cstdint>
-#include <cstring>
+#include <cstdio>
 #include <memory>
 #include <mutex>
 #include <string>
@@ -56,6 +56,7 @@ dnnl::engine& Engine() {
 // One pass at one shape: the primitive, and the kernel layout it wants against the model's hwio.
 struct Plan {
   dnnl::primitive prim;
+  memory::desc src, dst;  // x and y (or dx, dy): the model's nhwc
   memory::desc wei_impl;  // the implementation's kernel (or kernel-gradient) layout
   memory::desc wei_user;  // hwio
   bool reorder;           // wei_impl != wei_user
@@ -85,6 +86,8 @@ dnnl::convolution_forward::primitive_desc FwdDesc(const Descs& d) {
 std::unique_ptr<Plan> MakePlan(Pass pass, const Shape& s) {
   Descs d = DescsOf(s);
   auto plan = std::make_unique<Plan>();
+  plan->src = d.src;
+  plan->dst = d.dst;
   plan->wei_user = d.wei_user;
   auto fwd = FwdDesc(d);
   if (pass == kFwd) {
@@ -133,9 +136,8 @@ void Run(Pass pass, const Shape& s, float* x, float* w, float* y) {
   // for a collective, so nothing can wait in a cycle.
   static std::mutex exec_mu;
   std::lock_guard<std::mutex> lock(exec_mu);
-  Descs d = DescsOf(s);
   dnnl::stream stream(Engine());
-  memory src(d.src, Engine(), x), dst(d.dst, Engine(), y), wei_user(plan.wei_user, Engine(), w);
+  memory src(plan.src, Engine(), x), dst(plan.dst, Engine(), y), wei_user(plan.wei_user, Engine(), w);
   memory wei = plan.reorder ? memory(plan.wei_impl, Engine()) : wei_user;
   if (plan.reorder && pass != kDw) plan.wei_reorder.execute(stream, wei_user, wei);
   if (pass == kFwd) {
@@ -156,12 +158,12 @@ template <typename X, typename W, typename Y>
 ffi::Error Check(const Shape& s, const X& xd, const W& wd, const Y& yd) {
   const bool ok = xd[0] == s.n && xd[1] == s.h && xd[2] == s.w && xd[3] == s.c && wd[0] == s.kh && wd[1] == s.kw &&
                   wd[2] == s.c && wd[3] == s.o && yd[0] == s.n && yd[1] == s.oh() && yd[2] == s.ow() && yd[3] == s.o;
+  if (s.pad < 0 || s.oh() < 1 || s.ow() < 1) return ffi::Error::InvalidArgument("iga onednn conv: empty output");
   if (!ok) return ffi::Error::InvalidArgument("iga onednn conv: x, kernel and y shapes do not make one convolution");
   return ffi::Error::Success();
 }
 
 ffi::Error Guard(Pass pass, const Shape& s, float* x, float* w, float* y) {
-  if (s.pad < 0 || s.oh() < 1 || s.ow() < 1) return ffi::Error::InvalidArgument("iga onednn conv: empty output");
   try {
     Run(pass, s, x, w, y);
   } catch (const dnnl::error& e) {
