@@ -70,7 +70,7 @@ def _build(args: argparse.Namespace) -> int:
     threads = args.threads or e.threads
     size = e.image_size if args.image_size is None else args.image_size
     vision = encoders.load_vision(args.vision or e.vision, image_size=size, threads=threads)
-    text = encoders.load_text(args.text or e.text, threads=threads)
+    text = encoders.load_text(args.text or e.text, threads=threads, push_goal=e.push_goal)
     have = (tuple(vision.grid), text.dim)
     # Widths the config leaves to the cache (0) are these encoders'; the map size follows from them.
     m = cfg.model.with_widths(vision.grid[0], vision.grid[2], text.dim)

@@ -21,7 +21,6 @@ import hashlib
 import json
 import logging
 import os
-import re
 import time
 import urllib.error
 import urllib.request
@@ -32,30 +31,12 @@ from typing import Any
 import numpy as np
 
 from iga_jax.errors import ConfigError, PlannerError
+from iga_jax.instructions import DIRECTIONS, GRASP_VERBS, PUSH_VERBS, goal_clause, plain_text, plain_words
 
 log = logging.getLogger("iga.planner")
 
-PUSH_VERBS = ("push", "pushing", "slide", "shove", "nudge", "move", "shift")
-GRASP_VERBS = ("pick", "grab", "grasp", "take", "lift", "hold", "get", "pass", "hand", "fetch", "carry")
-DIRECTIONS: dict[str, tuple[float, float]] = {
-    "left": (-1.0, 0.0),
-    "leftwards": (-1.0, 0.0),
-    "right": (1.0, 0.0),
-    "rightwards": (1.0, 0.0),
-    "up": (0.0, -1.0),
-    "forward": (0.0, -1.0),
-    "forwards": (0.0, -1.0),
-    "away": (0.0, -1.0),
-    "ahead": (0.0, -1.0),
-    "down": (0.0, 1.0),
-    "back": (0.0, 1.0),
-    "backward": (0.0, 1.0),
-    "backwards": (0.0, 1.0),
-    "closer": (0.0, 1.0),
-}
-_TOWARD = re.compile(r"\b(?:toward|towards|to|next to|near|at|into|against|by)\s+(?:the\s+|a\s+|an\s+)?(.+)$")
-# "toward me", "closer to me": the speaker stands at the camera, so it is the direction word "closer".
-_TO_ME = re.compile(r"\b(?:closer\s+)?(?:toward|towards|to)\s+me\b")
+# The grammar's words and the goal clause are iga_jax.instructions', shared with the text the
+# decoder reads (instructions.affordance_text drops the goal clause this planner reads).
 
 
 @dataclasses.dataclass
@@ -87,8 +68,7 @@ class SceneSummary:
     image_size: tuple[int, int]  # (width, height)
 
 
-def _words(text: str) -> list[str]:
-    return re.findall(r"[a-z]+", text.lower())
+_words = plain_words
 
 
 def _find_category(phrase: str, categories: Sequence[str]) -> int | None:
@@ -119,9 +99,9 @@ def rules_plan(instruction: str, scene: SceneSummary, start: tuple[float, float]
         verb = next((w for w in words if w in GRASP_VERBS), None)
         target = _find_category(instruction, scene.categories)
         return Decision("grasp", target=target, reason=f"grasp verb {verb!r}" if verb else "no push verb: grasp by default")
-    low = _TO_ME.sub("closer", " ".join(words))
+    low = plain_text(instruction)
     words = low.split()
-    m = _TOWARD.search(low)
+    m = goal_clause(low)
     verb_pos = next(i for i, w in enumerate(words) if w in PUSH_VERBS)
     subject = " ".join(words[verb_pos + 1 :])
     goal_phrase = m.group(1) if m else ""

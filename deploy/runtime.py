@@ -18,7 +18,7 @@ import numpy as np
 
 from iga_jax import bundle as bundle_fmt
 from iga_jax.errors import BundleError, ConfigError, InstructionError
-from iga_jax.instructions import instruction_key
+from iga_jax.instructions import decoder_text, instruction_key
 
 OPT_LEVELS = ("disable", "basic", "extended", "all")
 SPINNING_KEY = "session.intra_op.allow_spinning"
@@ -97,7 +97,7 @@ def _check_io(sess, path: Path, inputs: dict[str, list], outputs: dict[str, list
 class TextTable:
     """instructions.npz: exact (case- and whitespace-insensitive) lookup, nearest names on a miss."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, push_goal: str = "keep"):
         with np.load(path, allow_pickle=False) as z:
             self.instructions = [str(s) for s in z["instructions"]]
             self.embeddings = np.asarray(z["embeddings"], np.float32)
@@ -106,9 +106,19 @@ class TextTable:
             j = self._rows.setdefault(instruction_key(s), i)
             if j != i:  # export refuses this; a hand-made table must not pick a row silently
                 raise BundleError(f"{path}: rows {j} {self.instructions[j]!r} and {i} {s!r} are the same instruction (key {instruction_key(s)!r})")
+        # A table embedded without push goals (text.push_goal=drop) holds one vector for every goal
+        # of "move the mug toward ...": an instruction with a goal the table never saw finds its row
+        # by what the decoder reads of it.
+        self.push_goal = push_goal
+        self._read_as: dict[str, int] = {}
+        if push_goal == "drop":
+            for i, s in enumerate(self.instructions):
+                self._read_as.setdefault(instruction_key(decoder_text(s, "drop")), i)
 
     def __call__(self, instruction: str) -> np.ndarray:
         row = self._rows.get(instruction_key(instruction))
+        if row is None and self._read_as:
+            row = self._read_as.get(instruction_key(decoder_text(instruction, "drop")))
         if row is None:
             near = difflib.get_close_matches(instruction_key(instruction), list(self._rows), n=3, cutoff=0.0)
             names = [self.instructions[self._rows[k]] for k in near]
@@ -131,9 +141,11 @@ class TextOnnx:
         self.sess = _session(root / entry["file"], settings if settings is not None else SessionSettings(threads=threads))
         self.names = list(entry["input_names"])
         self.output = entry["output_name"]
+        self.push_goal = bundle_fmt.text_push_goal(entry)
 
     def __call__(self, instruction: str) -> np.ndarray:
-        enc = self.tok.encode(instruction)
+        # The decoder was trained on what this reads of the instruction (a push's goal clause dropped or kept).
+        enc = self.tok.encode(decoder_text(instruction, self.push_goal))
         feeds = {
             "input_ids": np.asarray([enc.ids], np.int64),
             "attention_mask": np.asarray([enc.attention_mask], np.int64),
@@ -168,7 +180,7 @@ class Perception:
         _check_io(self.decoder, self.root / d["file"], d["inputs"], d["outputs"])
         text = c["text"]
         self.text_kind = text["kind"]
-        self.text = TextTable(self.root / text["file"]) if text["kind"] == "table" else TextOnnx(self.root, text, settings=self.settings)
+        self.text = TextTable(self.root / text["file"], bundle_fmt.text_push_goal(text)) if text["kind"] == "table" else TextOnnx(self.root, text, settings=self.settings)
 
     def _preprocessing(self, pp: dict[str, Any]) -> str:
         """The iga_jax.preprocess function the card names, refused when its constants differ from this iga-jax's.

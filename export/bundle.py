@@ -28,7 +28,7 @@ from iga_jax import io
 from iga_jax.cache import fingerprint
 from iga_jax.errors import BundleError, ExportError, RunDirError
 from iga_jax.fingerprints import same_weights
-from iga_jax.instructions import unique_instructions
+from iga_jax.instructions import push_goal_mode, unique_instructions
 from iga_jax.progress import progress_bar
 
 
@@ -198,11 +198,15 @@ def _export_text(run: Path, cfg, cache_info: dict[str, Any], t_fp_train: dict[st
     from iga_jax import encoders
 
     t_spec = _spec(text_encoder, "minilm") or (t_fp_train.get("name") if _is_spec(t_fp_train.get("name"), "text") else None)
+    # The run's decoder read each instruction as its cache's text encoder embedded it: with a
+    # push's goal clause dropped or kept (encoders.push_goal). Instructions embedded now are
+    # embedded the same way, and the robot is told which (text.push_goal) for its own tower.
+    goal = push_goal_mode(t_fp_train)
     if t_spec and t_spec.split(":")[0] == "minilm":
         if instructions:
             raise ExportError("--instructions is for table bundles (USE); MiniLM runs on the robot and embeds any instruction")
         text = export_minilm(_minilm_dir(t_spec), tmp)
-        t_fp = encoders.load_text(t_spec).fingerprint
+        t_fp = encoders.load_text(t_spec, push_goal=goal).fingerprint
         _same_weights(t_fp, t_fp_train, "text")
     elif instructions:
         if not t_spec:
@@ -210,7 +214,7 @@ def _export_text(run: Path, cfg, cache_info: dict[str, Any], t_fp_train: dict[st
                 f"--instructions needs the run's text encoder to embed them, but the run was trained on "
                 f"{t_fp_train.get('name')!r} embeddings; omit --instructions to ship its own instruction table"
             )
-        t_enc = encoders.load_text(t_spec)
+        t_enc = encoders.load_text(t_spec, push_goal=goal)
         _same_weights(t_enc.fingerprint, t_fp_train, "text")
         text = export_table(instructions, t_enc.encode(list(instructions)), tmp)
         t_fp = t_enc.fingerprint
@@ -223,6 +227,8 @@ def _export_text(run: Path, cfg, cache_info: dict[str, Any], t_fp_train: dict[st
         t_fp = dict(t_fp_train) if t_fp_train else fingerprint(
             "table", weights_id="", weights_sha256="", input_size=None, preprocessing={}, output_shape=[table.shape[1]], output_dtype="float32"
         )
+    # A table's rows are keyed by the instruction as given and hold what the decoder read of it.
+    text["push_goal"] = goal
     if int(text["dim"]) != cfg.model.text_dim:
         raise ExportError(f"text encoder gives {text['dim']}-d embeddings, the decoder was trained on {cfg.model.text_dim} (model.text_dim)")
     return text, t_fp

@@ -158,6 +158,17 @@ def map_activation(card: dict[str, Any]) -> str:
     return (card.get("map") or {}).get("activation", "relu")
 
 
+def text_push_goal(text_entry: dict[str, Any]) -> str:
+    """The card's text.push_goal: what the decoder read of a push's goal clause (drop | keep).
+    Cards that predate the field were trained on whole instructions: keep."""
+    from iga_jax.instructions import PUSH_GOAL_MODES
+
+    mode = text_entry.get("push_goal", "keep")
+    if mode not in PUSH_GOAL_MODES:
+        raise BundleError(f"text.push_goal: expected one of {'|'.join(PUSH_GOAL_MODES)}, found {mode!r}")
+    return mode
+
+
 def check_consistency(card: dict[str, Any], where: str = "bundle") -> None:
     """The parts fit together: vision output = decoder vision input, text size = decoder text input."""
     dec_in = card["decoder"]["inputs"]
@@ -177,6 +188,10 @@ def check_consistency(card: dict[str, Any], where: str = "bundle") -> None:
     kind = card["text"].get("kind")
     if kind not in TEXT_KINDS:
         raise BundleError(f"{where}: text.kind: expected one of {TEXT_KINDS}, found {kind!r}")
+    try:
+        text_push_goal(card["text"])
+    except BundleError as e:
+        raise BundleError(f"{where}: {e}") from None
     for role in ("vision", "text"):
         fp = card["encoders"].get(role)
         if not isinstance(fp, dict) or "name" not in fp:

@@ -173,8 +173,11 @@ class EncoderConfig:
     image_size: int = 0  # square input size in px (0: the checkpoint's own, 768 for B/32; 384 gives a 12x12 grid)
     threads: int = 2  # torch CPU threads for the encoders
     batch: int = 4  # images per vision forward pass in `iga cache build`
+    push_goal: str = "drop"  # a push's goal clause ("toward the bowl") in the text the decoder reads: drop (the planner reads it; the decoder is told only what to act on) | keep (the paper's: the whole instruction)
 
     def __post_init__(self):
+        if self.push_goal not in ("drop", "keep"):
+            raise ConfigError(f"encoders.push_goal: expected drop|keep, found {self.push_goal!r}")
         if self.image_size < 0 or self.threads <= 0 or self.batch <= 0:
             raise ConfigError(
                 f"encoders: expected image_size >= 0, threads > 0 and batch > 0, found "

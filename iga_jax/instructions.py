@@ -12,6 +12,37 @@ import re
 
 _WORD = re.compile(r"[a-z0-9']+")
 
+# The intent grammar's words, shared by the rules planner (iga_jax.deploy.planner) and
+# `affordance_text`: one parse of "push X toward Y" for the planner that reads the goal and the
+# decoder that must not.
+PUSH_VERBS = ("push", "pushing", "slide", "shove", "nudge", "move", "shift")
+GRASP_VERBS = ("pick", "grab", "grasp", "take", "lift", "hold", "get", "pass", "hand", "fetch", "carry")
+# Image-frame directions (u right, v down). "Forward" is away from the camera as seen in the image.
+DIRECTIONS: dict[str, tuple[float, float]] = {
+    "left": (-1.0, 0.0),
+    "leftwards": (-1.0, 0.0),
+    "right": (1.0, 0.0),
+    "rightwards": (1.0, 0.0),
+    "up": (0.0, -1.0),
+    "forward": (0.0, -1.0),
+    "forwards": (0.0, -1.0),
+    "away": (0.0, -1.0),
+    "ahead": (0.0, -1.0),
+    "down": (0.0, 1.0),
+    "back": (0.0, 1.0),
+    "backward": (0.0, 1.0),
+    "backwards": (0.0, 1.0),
+    "closer": (0.0, 1.0),
+}
+# A push's goal clause: "toward the bowl", "next to the pan", "over by the mug" (group 1: the goal).
+GOAL_CLAUSE = re.compile(
+    r"\b(?:toward|towards|to|(?:right )?next to|near|at|into|against|by|beside|alongside|in the direction of)\s+(?:the\s+|a\s+|an\s+)?(.+)$"
+)
+# "toward me", "closer to me": the speaker stands at the camera, so it is the direction word "closer".
+TO_ME = re.compile(r"\b(?:closer\s+)?(?:toward|towards|to)\s+me\b")
+# "... closer to the bowl by pushing": the manner after the goal names the push, not a place.
+_BY_PUSHING = re.compile(r"\s+by\s+(?:" + "|".join(PUSH_VERBS) + r")\b.*$")
+
 
 def instruction_key(text: str) -> str:
     """The identity of an instruction: lower case, runs of white space collapsed to one space."""
@@ -24,6 +55,70 @@ def instruction_words(text: str) -> list[str]:
     For matching phrasings and parsing, not identity: the unseen-split guard compares these so a
     held-out phrasing with a different comma still counts as held out."""
     return _WORD.findall(instruction_key(text))
+
+
+def plain_words(text: str) -> list[str]:
+    """The lower-case letter runs of `text`: the intent grammar's tokens (digits and apostrophes split)."""
+    return re.findall(r"[a-z]+", str(text).lower())
+
+
+def plain_text(text: str) -> str:
+    """`plain_words` joined, with "toward me" / "closer to me" as the direction word "closer"."""
+    return TO_ME.sub("closer", " ".join(plain_words(text)))
+
+
+def goal_clause(low: str) -> re.Match | None:
+    """The goal clause of a push instruction's `plain_text`, looked for after its first push verb
+    ("I'd like you to slide the mug next to the brush": not "to slide ..."), else anywhere (in
+    "bring the mug closer to the bowl by pushing" the verb comes last). None without one."""
+    words = low.split()
+    verb = next((i for i, w in enumerate(words) if w in PUSH_VERBS), None)
+    if verb is None:
+        return None
+    m = GOAL_CLAUSE.search(low, len(" ".join(words[: verb + 1])))
+    return m or GOAL_CLAUSE.search(low)
+
+
+def push_goal(text: str) -> str | None:
+    """The goal phrase of a push instruction ("bowl" in "move the mug toward the bowl"), None when
+    it has none (not a push, a direction word instead, or "toward me")."""
+    m = goal_clause(plain_text(text))
+    if m is None or any(w in DIRECTIONS for w in m.group(1).split()):  # "to the left": a direction, not a place
+        return None
+    return _BY_PUSHING.sub("", m.group(1))
+
+
+def affordance_text(text: str) -> str:
+    """The text the affordance decoder reads: the instruction, without a push's goal clause.
+
+    "move the kettle toward the bowl" and "move the bowl toward the kettle" are one sentence vector
+    to a mean-pooled encoder (MiniLM cosine 0.99), so a decoder conditioned on it cannot tell the
+    object to push from its goal (docs/BENCHMARKS.md: the goal was the commonest wrong object in
+    closed loop). The goal is the planner's to read (it turns it into the push's end point); the
+    decoder is told only what to act on: "move the kettle", "bring the pan closer by pushing".
+    Instructions without a goal clause are returned unchanged.
+    """
+    if push_goal(text) is None:
+        return text
+    low = plain_text(text)
+    m = goal_clause(low)
+    tail = _BY_PUSHING.search(low[m.start() :])
+    return " ".join((low[: m.start()] + (tail.group(0) if tail else "")).split())
+
+
+PUSH_GOAL_MODES = ("drop", "keep")  # encoders.push_goal: what the decoder's text keeps of a push's goal clause
+
+
+def decoder_text(text: str, push_goal_mode: str) -> str:
+    """The text a decoder trained with `push_goal_mode` reads for `text` (drop: `affordance_text`)."""
+    if push_goal_mode not in PUSH_GOAL_MODES:
+        raise ValueError(f"push_goal: expected one of {'|'.join(PUSH_GOAL_MODES)}, found {push_goal_mode!r}")
+    return affordance_text(text) if push_goal_mode == "drop" else text
+
+
+def push_goal_mode(fingerprint: dict | None) -> str:
+    """The push_goal mode a text-encoder fingerprint records (fingerprints that predate it: keep)."""
+    return ((fingerprint or {}).get("preprocessing") or {}).get("push_goal", "keep")
 
 
 def unique_instructions(items: list[str], where: str, error: type[Exception] = ValueError) -> list[str]:

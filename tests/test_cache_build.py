@@ -57,7 +57,8 @@ def encs(env):
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("IGA_HOME", env["IGA_HOME"])
-        yield encoders.load_vision("owlvit-random:tiny"), encoders.load_text("minilm")
+        # push_goal="drop": what `iga cache build` embeds by default (encoders.push_goal)
+        yield encoders.load_vision("owlvit-random:tiny"), encoders.load_text("minilm", push_goal="drop")
 
 
 def _build(dataset, out, encs, **kw):
@@ -126,6 +127,17 @@ def test_rerun_skips_everything(built, dataset, encs, tmp_path):
     r = _build(dataset, out, encs)
     assert r["added"] == 0 and r["skipped"] == 12
     assert json.loads((out / "manifest.json").read_text())["shards"] == before["shards"]
+
+
+def test_a_cache_of_whole_instructions_is_not_appended_to_with_goal_free_ones(built, dataset, encs, tmp_path):
+    """encoders.push_goal changes what each text row means: the writer refuses to mix the two."""
+    from iga_jax import encoders
+    from iga_jax.errors import CacheError
+
+    out = tmp_path / "mixed"
+    shutil.copytree(built, out)
+    with pytest.raises(CacheError, match="text encoder fingerprint differs .*'push_goal': 'drop'"):
+        _build(dataset, out, (encs[0], encoders.load_text("minilm")))
 
 
 def test_sigkill_mid_build_then_rerun(dataset, env, tmp_path):

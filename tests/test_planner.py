@@ -186,7 +186,10 @@ def test_rules_reads_the_scene_generators_phrasings(text, direction):
     assert delta / np.linalg.norm(delta) == pytest.approx(direction)
 
 
-@pytest.mark.parametrize("text", ["bring the mug closer to the bowl by pushing", "shift the mug over by the bowl"])
+@pytest.mark.parametrize("text", ["bring the mug closer to the bowl by pushing", "shift the mug over by the bowl",
+                                  # the offline paraphraser's forms (data/augment): a goal clause after the verb
+                                  "I'd like you to slide the mug right next to the bowl", "can you push the mug in the direction of the bowl?",
+                                  "slide the mug beside the bowl, please"])
 def test_rules_push_toward_with_late_or_rare_verbs(text):
     d = rules_plan(text, SCENE, START, 50)
     assert d.primitive == "push" and d.target == 0 and d.end_point == pytest.approx((230.0, 180.0))

@@ -124,13 +124,40 @@ def load_vision(spec: str, *, image_size: int = 0, threads: int = 2) -> VisionEn
     return loader(target, spec=spec, image_size=image_size, threads=threads)
 
 
-def load_text(spec: str, *, threads: int = 2) -> TextEncoder:
+def load_text(spec: str, *, threads: int = 2, push_goal: str = "keep") -> TextEncoder:
+    """A text encoder from its spec; push_goal="drop" embeds each instruction without a push's goal
+    clause (`DecoderText`), the config's default for caches (encoders.push_goal)."""
+    from iga_jax.instructions import PUSH_GOAL_MODES
+
+    if push_goal not in PUSH_GOAL_MODES:
+        raise EncoderError(f"encoders.push_goal: expected one of {'|'.join(PUSH_GOAL_MODES)}, found {push_goal!r}")
     kind, target = parse_spec(spec, "text")
     from iga_jax.encoders import text
 
     if kind == "use":
-        return text.USEEncoder.load(target, spec=spec, threads=threads)
-    return text.MiniLMEncoder.load(target or None, spec=spec, threads=threads)
+        enc = text.USEEncoder.load(target, spec=spec, threads=threads)
+    else:
+        enc = text.MiniLMEncoder.load(target or None, spec=spec, threads=threads)
+    return DecoderText(enc) if push_goal == "drop" else enc
+
+
+class DecoderText:
+    """A text encoder that embeds what the decoder reads of each instruction
+    (`iga_jax.instructions.affordance_text`: a push's goal clause left out; the planner reads it).
+
+    Its fingerprint records preprocessing.push_goal = "drop", so a cache, run or bundle made the
+    other way is refused as another encoder, and `iga export` tells the robot to do the same."""
+
+    def __init__(self, inner: TextEncoder):
+        self.inner, self.spec, self.dim = inner, inner.spec, inner.dim
+        fp = dict(inner.fingerprint)
+        fp["preprocessing"] = {**(fp.get("preprocessing") or {}), "push_goal": "drop"}
+        self.fingerprint = fp
+
+    def encode(self, texts: list[str]) -> np.ndarray:
+        from iga_jax.instructions import affordance_text
+
+        return self.inner.encode([affordance_text(t) for t in texts])
 
 
 def unique_rows(texts: list[str]) -> tuple[list[str], np.ndarray]:
