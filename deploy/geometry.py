@@ -429,13 +429,22 @@ def _cells_at(hm: HeightMap, mask: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return out
 
 
+GRASP_REGION_REACH_M = 0.005  # a pad's first touch this close to the region counts as on it (fit_jaws) ...
+GRASP_REGION_STEP_M = 0.002  # ... on a surface at most this much above the part's local top
+
+
+def _grown(mask: np.ndarray, reach: float = GRASP_REGION_REACH_M, res: float = HEIGHT_MAP_RES_M) -> np.ndarray:
+    r = int(round(reach / res))
+    return cv2.dilate(mask.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
+
+
 def fit_jaws(hm: HeightMap, point_xy, z_tip: float, angle_deg: float, gripper, part_top: float | None = None, region_top: np.ndarray | None = None) -> JawFit:
     """Measure a top-down grasp at `point_xy` with the jaw axis at `angle_deg`, fingertips at `z_tip`.
 
     Along the axis, everything taller than the fingertips that touches the point is what the jaws
     must enclose; its extent is the part's local width there, and with `region_top` both of its
     ends must be the region's surface (the pads touch the instructed part first, not a cap over a
-    neck). The opening is that width plus the widest margin of GRASP_MARGINS_M that fits the
+    neck), or within GRASP_REGION_REACH_M of it no higher than `part_top`. The opening is that width plus the widest margin of GRASP_MARGINS_M that fits the
     stroke; each finger's landing spot (finger thickness along the axis, finger width across it)
     must be lower than the fingertips, or the finger would land on it.
     """
@@ -463,7 +472,15 @@ def fit_jaws(hm: HeightMap, point_xy, z_tip: float, angle_deg: float, gripper, p
                       f"{width * 100:.1f} cm wide at the fingertips' height, more than the {gripper.stroke_m * 100:.1f} cm stroke less margins")
     if region_top is not None:
         k = 3  # samples (3.75 mm) in from each end: the pads' first touch, past a filled edge cell
-        on = _cells_at(hm, region_top, line[i_lo : i_hi + 1])
+        run = line[i_lo : i_hi + 1]
+        on = _cells_at(hm, region_top, run)
+        if part_top is not None:
+            # A map's region is never exactly the part: a blob narrower than a bowl's 1.2 cm wall or a
+            # handle's bar leaves the edges the pads touch just outside it, on the same surface. So
+            # within GRASP_REGION_REACH_M of the region a touch counts as on it where the surface is
+            # no higher than the part's own top: never a cap standing over the shoulder it covers.
+            near = _cells_at(hm, _grown(region_top, res=hm.res), run) & (profile[i_lo : i_hi + 1] <= part_top + GRASP_REGION_STEP_M)
+            on = on | near
         if not on[:k].any() or not on[-k:].any():
             return JawFit(ang, z_tip, width, centre, 0.0, (math.nan, math.nan), False, "the pads would touch another part first")
     half_w = gripper.finger_width_m / 2

@@ -597,3 +597,37 @@ def test_push_toward_a_place_aims_at_it_in_3d_not_at_the_start_depth():
     ray = geometry.push_3d(start, tuple(b), depth, K, T, **kw)
     off = math.degrees(math.acos(float(np.clip(np.dot(ray["direction"][:2], place["direction"][:2]), -1, 1))))
     assert off > 5.0
+
+
+def test_a_region_narrower_than_the_wall_still_holds_the_wall():
+    """A model's blob on a bowl's 1.2 cm wall (here 4 mm across, in its middle) leaves the wall's
+    edges, where the pads first touch, outside the region: they are the same surface, within
+    GRASP_REGION_REACH_M, and no higher than the wall's top, so the grasp is the wall's."""
+    hm = _hm(lambda X, Y: np.where((np.hypot(X, Y) <= 0.06) & (np.hypot(X, Y) >= 0.048), 0.05, 0.0))
+    n = hm.height.shape[0]
+    c = hm.x0 + (np.arange(n) + 0.5) * RES
+    X, Y = np.meshgrid(c, c)
+    blob = (np.abs(np.hypot(X, Y) - 0.054) <= 0.002) & (np.abs(Y) <= 0.004)
+    fit = geometry.fit_jaws(hm, (0.054, 0.0), 0.03, 0.0, Gripper(), 0.05, blob)
+    assert fit.ok and fit.width_m == pytest.approx(0.012, abs=RES)
+    # Without the part's top the reach does not apply: the old rule refuses the same blob.
+    old = geometry.fit_jaws(hm, (0.054, 0.0), 0.03, 0.0, Gripper(), None, blob)
+    assert not old.ok and old.why == "the pads would touch another part first"
+    # Farther than the reach, an edge is no longer the region's: a 3 cm wall (4 to 7 cm) with the same
+    # blob at 5.5 cm leaves both edges 1.3 cm away, beyond the 5 mm reach plus the pads' 3.75 mm.
+    wide = _hm(lambda X, Y: np.where((np.hypot(X, Y) <= 0.07) & (np.hypot(X, Y) >= 0.04), 0.05, 0.0))
+    mid = (np.abs(np.hypot(X, Y) - 0.055) <= 0.002) & (np.abs(Y) <= 0.004)
+    far = geometry.fit_jaws(wide, (0.055, 0.0), 0.03, 0.0, Gripper(), 0.05, mid)
+    assert not far.ok and far.why == "the pads would touch another part first"
+
+
+def test_the_reach_never_takes_a_cap_over_the_shoulder_it_covers():
+    """Region: a bottle's shoulder (10 cm); a 3 cm cap stands 3 cm over it. Above the shoulder the
+    jaws would close on the cap, whose edge is within the reach of the shoulder's cells but higher
+    than the part's top: the pads would touch another part first, as before."""
+    hm = _hm(lambda X, Y: np.where(np.hypot(X, Y) <= 0.015, 0.13, np.where(np.hypot(X, Y) <= 0.035, 0.10, 0.0)))
+    shoulder = np.isclose(hm.height, 0.10)
+    fit = geometry.fit_jaws(hm, (0.0, 0.0), 0.11, 0.0, Gripper(), 0.10, shoulder)
+    assert not fit.ok and fit.why == "the pads would touch another part first"
+    body = geometry.fit_jaws(hm, (0.0, 0.0), 0.08, 0.0, Gripper(), 0.10, shoulder)  # below the shoulder: the body's 7 cm
+    assert body.width_m == pytest.approx(0.07, abs=2 * RES) and body.why != "the pads would touch another part first"
