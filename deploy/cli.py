@@ -38,7 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--safety", default=None, help="safety JSON: workspace bounds, max depth, offsets, the gripper (see deploy/default_safety.json)")
     flags.add_grasp_rule(p)
     p.add_argument("--out", required=True, help="action.json to write (also written, with the reason, when refused)")
-    p.add_argument("--overlay", default=None, help="PNG: affordance heatmap over the RGB with the grasp or push drawn")
+    p.add_argument("--overlay", default=None, help="PNG: affordance heatmap over the RGB with the grasp or push drawn (refused: the heatmap, its peak and the reason)")
     p.add_argument("--timing", action="store_true", help="print per-stage latency (ms) to stderr")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: all cores)")
     add_session_arguments(p)
@@ -106,6 +106,13 @@ def run(args: argparse.Namespace) -> int:
                        grasp_rule=args.grasp_rule)
     except SafetyRefusal as e:
         _write(args.out, refusal_record(e, instruction=instruction, bundle=bundle_info, safety=safety.to_dict(), grasp_rule=args.grasp_rule))
+        if args.overlay and getattr(e, "affordance", None) is not None:
+            from iga_jax.deploy.overlay import render_refusal
+
+            from iga_jax import io
+
+            ok, buf = cv2.imencode(".png", render_refusal(rgb, e.affordance, instruction, str(e)))
+            io.atomic_write_bytes(args.overlay, buf.tobytes())
         raise
     result, aff = step.record, step.affordance
     result["timings_ms"] = {"inputs": round(t_inputs, 3), "bundle_load": round(t_load, 3), **result["timings_ms"]}

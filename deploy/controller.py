@@ -163,75 +163,79 @@ def control(
         raise SafetyRefusal("the affordance map has non-finite values (a corrupt model or input)")
     timer.lap("decoder")
 
-    gv, gu = np.unravel_index(int(np.argmax(aff)), aff.shape)
-    summary = _scene_summary(scene, (w, h))
-    # For 2-D the push length in pixels is the configured scale; in 3-D only the direction of
-    # the planner's end point matters, so any length on screen will do.
-    push_len_px = safety.push_length_m * safety.pixels_per_metre if not three_d else 0.25 * min(w, h)
-    if planner is None:
-        decision = rules_plan(instruction, summary, (float(gu), float(gv)), push_len_px)
-    else:
-        decision = planner.plan(instruction, summary, rgb, (float(gu), float(gv)), push_len_px)
-    timer.lap("plan")
-
-    index, mask, how = select_target(aff, scene, decision)
-    u, v = peak_in(aff, mask)
-    box = geometry.rotated_box(mask)
-    target = {
-        "source": "scene" if scene else "affordance",
-        "index": index,
-        "category": scene[index].category if index is not None else None,
-        "box": [float(x) for x in scene[index].box] if index is not None else [float(x) for x in box_from_mask(mask)],
-        "chosen_by": how,
-        "mask_area_px": int(mask.sum()),
-        "peak_px": [u, v],
-        "peak_value": float(aff[v, u]),
-        "rotated_box_px": box.corners.round(2).tolist(),
-    }
-    timer.lap("target")
-
-    end_hint = None
-    end_is_place = False  # the end pixel is a place in the scene (a goal object, an LLM's point), not a direction
-    if decision.primitive == "push":
-        end_hint = decision.end_point
-        end_is_place = not decision.end_relative
-        if decision.end_relative:  # a direction word: re-anchor at the target's own affordance peak
-            end_hint = (u + end_hint[0] - gu, v + end_hint[1] - gv)
-    if three_d:
-        K, T = camera.intrinsics, camera.T_base_camera
-        common = dict(radius=safety.depth_window_px, max_depth=safety.max_depth_m, min_valid=safety.min_valid_depth_pixels)
-        if decision.primitive == "grasp" and grasp_rule == "map":
-            action = geometry.grasp_3d_map(aff, mask, (u, v), depth, K, T, safety.gripper, z_offset=safety.grasp_z_offset_m, **common)
-        elif decision.primitive == "grasp":
-            action = geometry.grasp_3d(box, (u, v), depth, K, T, z_offset=safety.grasp_z_offset_m, **common)
-            # The paper sets no opening: the gripper opens fully, as it did on the paper's robot.
-            action.update(rule="paper", opening_m=safety.gripper.stroke_m)
+    try:
+        gv, gu = np.unravel_index(int(np.argmax(aff)), aff.shape)
+        summary = _scene_summary(scene, (w, h))
+        # For 2-D the push length in pixels is the configured scale; in 3-D only the direction of
+        # the planner's end point matters, so any length on screen will do.
+        push_len_px = safety.push_length_m * safety.pixels_per_metre if not three_d else 0.25 * min(w, h)
+        if planner is None:
+            decision = rules_plan(instruction, summary, (float(gu), float(gv)), push_len_px)
         else:
-            action = geometry.push_3d_planned((u, v), end_hint, depth, K, T, safety.gripper, length_m=safety.push_length_m, end_is_place=end_is_place, **common)
-    else:
-        if decision.primitive == "grasp":
-            action = geometry.grasp_2d(box, (u, v), safety.pixels_per_metre)
-            action["rule"] = "paper"  # without depth only the image's rotated box is known
+            decision = planner.plan(instruction, summary, rgb, (float(gu), float(gv)), push_len_px)
+        timer.lap("plan")
+
+        index, mask, how = select_target(aff, scene, decision)
+        u, v = peak_in(aff, mask)
+        box = geometry.rotated_box(mask)
+        target = {
+            "source": "scene" if scene else "affordance",
+            "index": index,
+            "category": scene[index].category if index is not None else None,
+            "box": [float(x) for x in scene[index].box] if index is not None else [float(x) for x in box_from_mask(mask)],
+            "chosen_by": how,
+            "mask_area_px": int(mask.sum()),
+            "peak_px": [u, v],
+            "peak_value": float(aff[v, u]),
+            "rotated_box_px": box.corners.round(2).tolist(),
+        }
+        timer.lap("target")
+
+        end_hint = None
+        end_is_place = False  # the end pixel is a place in the scene (a goal object, an LLM's point), not a direction
+        if decision.primitive == "push":
+            end_hint = decision.end_point
+            end_is_place = not decision.end_relative
+            if decision.end_relative:  # a direction word: re-anchor at the target's own affordance peak
+                end_hint = (u + end_hint[0] - gu, v + end_hint[1] - gv)
+        if three_d:
+            K, T = camera.intrinsics, camera.T_base_camera
+            common = dict(radius=safety.depth_window_px, max_depth=safety.max_depth_m, min_valid=safety.min_valid_depth_pixels)
+            if decision.primitive == "grasp" and grasp_rule == "map":
+                action = geometry.grasp_3d_map(aff, mask, (u, v), depth, K, T, safety.gripper, z_offset=safety.grasp_z_offset_m, **common)
+            elif decision.primitive == "grasp":
+                action = geometry.grasp_3d(box, (u, v), depth, K, T, z_offset=safety.grasp_z_offset_m, **common)
+                # The paper sets no opening: the gripper opens fully, as it did on the paper's robot.
+                action.update(rule="paper", opening_m=safety.gripper.stroke_m)
+            else:
+                action = geometry.push_3d_planned((u, v), end_hint, depth, K, T, safety.gripper, length_m=safety.push_length_m, end_is_place=end_is_place, **common)
         else:
-            action = geometry.push_2d((float(u), float(v)), end_hint, safety.push_length_m, safety.pixels_per_metre)
-    timer.lap("action")
-    check_action(action, safety, (w, h), target=target, intrinsics=camera.intrinsics if three_d else None)
-    timer.lap("safety")
-    timings = dict(timer.ms)
-    timings["total"] = round(sum(timings.values()), 3)
-    record = action_record(
-        mode="3d" if three_d else "2d",
-        instruction=instruction,
-        action=action,
-        target=target,
-        planner=decision.to_dict(),
-        grasp_rule=grasp_rule if three_d else "paper",
-        fallback=bool(decision.fallback),
-        image_size=[w, h],
-        overlay=_overlay_geometry(action, box, (u, v), end_hint, camera if three_d else None),
-        timings_ms=timings,
-    )
-    return ControlResult(record, aff)
+            if decision.primitive == "grasp":
+                action = geometry.grasp_2d(box, (u, v), safety.pixels_per_metre)
+                action["rule"] = "paper"  # without depth only the image's rotated box is known
+            else:
+                action = geometry.push_2d((float(u), float(v)), end_hint, safety.push_length_m, safety.pixels_per_metre)
+        timer.lap("action")
+        check_action(action, safety, (w, h), target=target, intrinsics=camera.intrinsics if three_d else None)
+        timer.lap("safety")
+        timings = dict(timer.ms)
+        timings["total"] = round(sum(timings.values()), 3)
+        record = action_record(
+            mode="3d" if three_d else "2d",
+            instruction=instruction,
+            action=action,
+            target=target,
+            planner=decision.to_dict(),
+            grasp_rule=grasp_rule if three_d else "paper",
+            fallback=bool(decision.fallback),
+            image_size=[w, h],
+            overlay=_overlay_geometry(action, box, (u, v), end_hint, camera if three_d else None),
+            timings_ms=timings,
+        )
+        return ControlResult(record, aff)
+    except SafetyRefusal as e:
+        e.affordance = aff  # what the model saw: `iga control --overlay` draws it beside the reason
+        raise
 
 
 def _overlay_geometry(action, box, peak, end_hint, camera) -> dict[str, Any]:

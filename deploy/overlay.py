@@ -1,4 +1,5 @@
-"""--overlay: the affordance heatmap over the RGB, with the grasp's jaw axis or the push arrow."""
+"""--overlay: the affordance heatmap over the RGB, with the grasp's jaw axis or the push arrow;
+for a refused action, the heatmap with the map's peak and the reason (`render_refusal`)."""
 
 from __future__ import annotations
 
@@ -10,13 +11,7 @@ import numpy as np
 
 def render(rgb: np.ndarray, aff: np.ndarray, result: dict[str, Any]) -> np.ndarray:
     """BGR uint8 image (for cv2.imwrite) of the same size as `rgb`."""
-    bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
-    top = float(aff.max())
-    norm = (aff / top * 255.0).clip(0, 255).astype(np.uint8) if top > 0 else np.zeros(aff.shape, np.uint8)
-    heat = cv2.applyColorMap(norm, cv2.COLORMAP_JET)
-    # Blend only where there is affordance, so the scene stays visible elsewhere.
-    alpha = (norm.astype(np.float32) / 255.0 * 0.6)[..., None]
-    out = (bgr * (1 - alpha) + heat * alpha).astype(np.uint8)
+    out = _heat(rgb, aff)
     h, w = rgb.shape[:2]
     thick = max(2, round(min(h, w) / 160))
     box = np.asarray(result["target"]["rotated_box_px"], np.float32)
@@ -38,14 +33,48 @@ def render(rgb: np.ndarray, aff: np.ndarray, result: dict[str, Any]) -> np.ndarr
         cv2.circle(out, _pt(g["start"]), thick + 2, (0, 0, 255), -1, cv2.LINE_AA)  # where the fingers come down
         if "contact" in g:  # where they are expected to meet the object
             cv2.circle(out, _pt(g["contact"]), thick + 2, (255, 255, 255), max(1, thick // 2), cv2.LINE_AA)
-    label = f"{result['action']['primitive']} | {result['instruction'][:60]}"
-    scale = min(max(min(h, w) / 800.0, 0.3), 1.0)
-    org = (4, int(8 + 22 * scale))
-    # White text on a dark band: a thick black outline smears small Hershey glyphs into each other.
-    (tw, th), base = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
-    cv2.rectangle(out, (0, 0), (min(w - 1, org[0] + tw + 4), min(h - 1, org[1] + base + 2)), (0, 0, 0), -1)
-    cv2.putText(out, label, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
+    _label(out, [f"{result['action']['primitive']} | {result['instruction'][:60]}"])
     return out
+
+
+def render_refusal(rgb: np.ndarray, aff: np.ndarray, instruction: str, reason: str) -> np.ndarray:
+    """BGR uint8: the map the refused action came from, its peak ringed, and the reason in red: why
+    the robot did not move is mostly visible in where the model looked."""
+    out = _heat(rgb, aff)
+    h, w = rgb.shape[:2]
+    thick = max(2, round(min(h, w) / 160))
+    if float(aff.max()) > 0:
+        v, u = np.unravel_index(int(np.argmax(aff)), aff.shape)
+        cv2.circle(out, (int(u), int(v)), 3 * thick, (255, 255, 255), max(1, thick // 2), cv2.LINE_AA)
+    words, lines = f"refused: {reason}".split(), [""]
+    for word in words:  # wrap at ~70 characters so the reason stays on the image
+        lines[-1:] = [f"{lines[-1]} {word}".strip()] if len(lines[-1]) + len(word) < 70 else [lines[-1], word]
+    _label(out, [f"{instruction[:60]}", *lines[:4]], colours=[(255, 255, 255)] + [(80, 80, 255)] * 4)
+    return out
+
+
+def _heat(rgb: np.ndarray, aff: np.ndarray) -> np.ndarray:
+    bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    top = float(aff.max())
+    norm = (aff / top * 255.0).clip(0, 255).astype(np.uint8) if top > 0 else np.zeros(aff.shape, np.uint8)
+    heat = cv2.applyColorMap(norm, cv2.COLORMAP_JET)
+    # Blend only where there is affordance, so the scene stays visible elsewhere.
+    alpha = (norm.astype(np.float32) / 255.0 * 0.6)[..., None]
+    return (bgr * (1 - alpha) + heat * alpha).astype(np.uint8)
+
+
+def _label(out: np.ndarray, lines: list[str], colours: list[tuple[int, int, int]] | None = None) -> None:
+    h, w = out.shape[:2]
+    scale = min(max(min(h, w) / 800.0, 0.3), 1.0)
+    step = int(8 + 22 * scale)
+    # White text on a dark band: a thick black outline smears small Hershey glyphs into each other.
+    sizes = [cv2.getTextSize(t, cv2.FONT_HERSHEY_SIMPLEX, scale, 1) for t in lines]
+    width = max(tw for (tw, _), _ in sizes)
+    bottom = step * len(lines) + sizes[-1][1] + 2
+    cv2.rectangle(out, (0, 0), (min(w - 1, width + 8), min(h - 1, bottom)), (0, 0, 0), -1)
+    for k, text in enumerate(lines):
+        colour = colours[k] if colours else (255, 255, 255)
+        cv2.putText(out, text, (4, step * (k + 1)), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
 
 
 def _pt(p) -> tuple[int, int]:

@@ -127,10 +127,17 @@ def test_3d_grasp_in_base_frame_z_is_h_minus_2cm(table_bundle, frame, tmp_path, 
 def test_3d_map_rule_refuses_a_flat_frame_and_says_why(table_bundle, frame, tmp_path):
     # The frame's depth is one flat plane: nothing stands above the table for the fingers to close on.
     # The default rule (map) measures that from the depth and refuses; the rule is in action.json.
-    r = control(table_bundle, frame, tmp_path / "a.json", "--scene", frame["scene"], three_d=True)
+    r = control(table_bundle, frame, tmp_path / "a.json", "--scene", frame["scene"], "--overlay", str(tmp_path / "o.png"), three_d=True)
     assert "rises above the fingertips" in one_line_error(r, 3)
     a = json.loads((tmp_path / "a.json").read_text())
     assert a["refused"] and a["grasp_rule"] == "map" and "rises above" in a["reason"]
+    # The overlay of a refusal: the model's map over the frame and the reason band in red.
+    o = cv2.imread(str(tmp_path / "o.png"))
+    rgb = cv2.imread(frame["rgb"])
+    assert o.shape == rgb.shape
+    band = o[: o.shape[0] // 4]
+    assert ((band[..., 2] > 150) & (band[..., 0] < 150)).any()  # red text of the reason
+    assert np.abs(o[o.shape[0] // 2 :].astype(int) - rgb[rgb.shape[0] // 2 :]).max() > 30  # the heatmap is drawn
     r = control(table_bundle, frame, tmp_path / "b.json", "--grasp-rule", "nope", three_d=True)
     assert r.returncode == 2 and "--grasp-rule" in r.stderr
 
