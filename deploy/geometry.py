@@ -474,11 +474,12 @@ def fit_jaws(hm: HeightMap, point_xy, z_tip: float, angle_deg: float, gripper, p
         k = 3  # samples (3.75 mm) in from each end: the pads' first touch, past a filled edge cell
         run = line[i_lo : i_hi + 1]
         on = _cells_at(hm, region_top, run)
-        if part_top is not None:
+        if part_top is not None and not (on[:k].any() and on[-k:].any()):
             # A map's region is never exactly the part: a blob narrower than a bowl's 1.2 cm wall or a
             # handle's bar leaves the edges the pads touch just outside it, on the same surface. So
             # within GRASP_REGION_REACH_M of the region a touch counts as on it where the surface is
             # no higher than the part's own top: never a cap standing over the shoulder it covers.
+            # (Only when the region alone fails: the dilation is the only cost here.)
             near = _cells_at(hm, _grown(region_top, res=hm.res), run) & (profile[i_lo : i_hi + 1] <= part_top + GRASP_REGION_STEP_M)
             on = on | near
         if not on[:k].any() or not on[-k:].any():
