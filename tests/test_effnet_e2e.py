@@ -122,3 +122,20 @@ def test_the_robot_reads_what_the_cache_read_of_a_push_instruction(effnet_built)
     assert np.abs(got - ref.encode([push])[0]).max() < 1e-5
     assert np.abs(got - p.text_embedding("push the blue mug")[0]).max() < 1e-6  # the goal is the planner's
     assert float(got @ p.text_embedding(swapped)[0]) < 0.9  # the roles are two vectors (whole sentences: 0.99)
+
+
+def test_eval_refuses_a_cache_of_whole_instructions_for_a_goal_free_run(effnet_built, tmp_path):
+    """Same text weights, other text: a cache built with encoders.push_goal=keep is another encoder."""
+    from iga_jax.cache import CacheWriter, FeatureCache
+
+    src = FeatureCache(effnet_built["cache"])
+    keep_fp = {**src.encoders["text"], "preprocessing": {k: v for k, v in src.encoders["text"]["preprocessing"].items() if k != "push_goal"}}
+    with CacheWriter(tmp_path / "keep", encoders={"vision": src.encoders["vision"], "text": keep_fp}, shapes=src.shapes) as w:
+        for g in src.indices("val"):
+            s = src[int(g)]
+            w.add(vision=s["vision"], instruction=src.instructions[0], text_embedding=src.text_table[0], target=s["target"],
+                  region=s["region"], sample_id=f"k{g}", image_id=f"k{g}", split="val")
+    r = iga("eval", "--run", str(effnet_built["run"]), "--cache", str(tmp_path / "keep"))
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
+    assert r.returncode != 0 and "Traceback" not in r.stderr and len(lines) == 1, r.stderr
+    assert "its text encoder is 'minilm" in lines[0] and "push_goal keep), the run" in lines[0] and "push_goal drop)" in lines[0]

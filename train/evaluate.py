@@ -25,6 +25,7 @@ from iga_jax import io, metrics
 from iga_jax.cache import TAGS, UNKNOWN, FeatureCache, group_name
 from iga_jax.errors import CacheError, RunDirError
 from iga_jax.fingerprints import encoders_differ
+from iga_jax.instructions import push_goal_mode
 
 # Group rows in reading order: the 2x2 seen/unseen table first, partial tags after.
 GROUPS = [group_name(o, i) for o in TAGS for i in TAGS if (o, i) != (UNKNOWN, UNKNOWN)]
@@ -97,14 +98,16 @@ def check_encoders(run: str | Path, cache: FeatureCache) -> None:
     if bad := encoders_differ(trained, cache.encoders, ("vision", "text")):
         role, diff = bad
         raise CacheError(
-            f"{cache.root}: its {role} encoder is {_fp_name(cache.encoders.get(role) or {})}, the run {run} was trained on "
-            f"{_fp_name(trained.get(role) or {})} (fingerprints differ: {diff[:300]})"
+            f"{cache.root}: its {role} encoder is {_fp_name(cache.encoders.get(role) or {}, role)}, the run {run} was trained on "
+            f"{_fp_name(trained.get(role) or {}, role)} (fingerprints differ: {diff[:300]})"
         )
 
 
-def _fp_name(fp: dict[str, Any]) -> str:
+def _fp_name(fp: dict[str, Any], role: str) -> str:
     sha = str(fp.get("weights_sha256") or "")[:12]
-    return f"{fp.get('name')!r} (weights sha256 {sha or '-'}, output {fp.get('output_shape')})"
+    # Two text caches of the same weights differ in what they embedded (encoders.push_goal).
+    goal = f", push_goal {push_goal_mode(fp)}" if role == "text" else ""
+    return f"{fp.get('name')!r} (weights sha256 {sha or '-'}, output {fp.get('output_shape')}{goal})"
 
 
 def _open(run: str | Path, cache_dir: str | Path, splits: list[str] | None) -> tuple[config_lib.Config, nnx.Module, int, FeatureCache, list[str]]:
