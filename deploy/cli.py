@@ -68,10 +68,18 @@ def _write(path: str, obj: dict) -> None:
     io.atomic_write_json(path, obj)
 
 
+def _write_png(path: str, bgr) -> None:
+    import cv2
+
+    from iga_jax import io
+
+    _, buf = cv2.imencode(".png", bgr)
+    io.atomic_write_bytes(path, buf.tobytes())
+
+
 def run(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     logging.basicConfig(level=logging.WARNING, format="iga control: %(message)s", stream=sys.stderr)
-    import cv2
     from iga_jax.deploy import inputs
     from iga_jax.deploy.controller import control, refusal_record
     from iga_jax.deploy.planner import make_planner
@@ -109,10 +117,7 @@ def run(args: argparse.Namespace) -> int:
         if args.overlay and getattr(e, "affordance", None) is not None:
             from iga_jax.deploy.overlay import render_refusal
 
-            from iga_jax import io
-
-            ok, buf = cv2.imencode(".png", render_refusal(rgb, e.affordance, instruction, str(e)))
-            io.atomic_write_bytes(args.overlay, buf.tobytes())
+            _write_png(args.overlay, render_refusal(rgb, e.affordance, instruction, str(e)))
         raise
     result, aff = step.record, step.affordance
     result["timings_ms"] = {"inputs": round(t_inputs, 3), "bundle_load": round(t_load, 3), **result["timings_ms"]}
@@ -123,10 +128,7 @@ def run(args: argparse.Namespace) -> int:
     if args.overlay:
         from iga_jax.deploy.overlay import render
 
-        ok, buf = cv2.imencode(".png", render(rgb, aff, result))
-        from iga_jax import io
-
-        io.atomic_write_bytes(args.overlay, buf.tobytes())
+        _write_png(args.overlay, render(rgb, aff, result))
     if args.robot:
         from iga_jax.deploy.robots import make_robot, waypoints
 

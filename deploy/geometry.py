@@ -433,8 +433,9 @@ GRASP_REGION_REACH_M = 0.005  # a pad's first touch this close to the region cou
 GRASP_REGION_STEP_M = 0.002  # ... on a surface at most this much above the part's local top
 
 
-def _grown(mask: np.ndarray, reach: float = GRASP_REGION_REACH_M, res: float = HEIGHT_MAP_RES_M) -> np.ndarray:
-    r = int(round(reach / res))
+def _grown(mask: np.ndarray, res: float) -> np.ndarray:
+    """`mask` grown by GRASP_REGION_REACH_M on a map of cell size `res`."""
+    r = int(round(GRASP_REGION_REACH_M / res))
     return cv2.dilate(mask.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
 
 
@@ -480,7 +481,7 @@ def fit_jaws(hm: HeightMap, point_xy, z_tip: float, angle_deg: float, gripper, p
             # within GRASP_REGION_REACH_M of the region a touch counts as on it where the surface is
             # no higher than the part's own top: never a cap standing over the shoulder it covers.
             # (Only when the region alone fails: the dilation is the only cost here.)
-            near = _cells_at(hm, _grown(region_top, res=hm.res), run) & (profile[i_lo : i_hi + 1] <= part_top + GRASP_REGION_STEP_M)
+            near = _cells_at(hm, _grown(region_top, hm.res), run) & (profile[i_lo : i_hi + 1] <= part_top + GRASP_REGION_STEP_M)
             on = on | near
         if not on[:k].any() or not on[-k:].any():
             return JawFit(ang, z_tip, width, centre, 0.0, (math.nan, math.nan), False, "the pads would touch another part first")

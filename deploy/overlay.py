@@ -3,6 +3,7 @@ for a refused action, the heatmap with the map's peak and the reason (`render_re
 
 from __future__ import annotations
 
+import textwrap
 from typing import Any
 
 import cv2
@@ -46,10 +47,8 @@ def render_refusal(rgb: np.ndarray, aff: np.ndarray, instruction: str, reason: s
     if float(aff.max()) > 0:
         v, u = np.unravel_index(int(np.argmax(aff)), aff.shape)
         cv2.circle(out, (int(u), int(v)), 3 * thick, (255, 255, 255), max(1, thick // 2), cv2.LINE_AA)
-    words, lines = f"refused: {reason}".split(), [""]
-    for word in words:  # wrap at ~70 characters so the reason stays on the image
-        lines[-1:] = [f"{lines[-1]} {word}".strip()] if len(lines[-1]) + len(word) < 70 else [lines[-1], word]
-    _label(out, [f"{instruction[:60]}", *lines[:4]], colours=[(255, 255, 255)] + [(80, 80, 255)] * 4)
+    lines = textwrap.wrap(f"refused: {reason}", 70)[:4]  # wrapped so the reason stays on the image
+    _label(out, [instruction[:60], *lines], colours=[(255, 255, 255)] + [(80, 80, 255)] * len(lines))
     return out
 
 

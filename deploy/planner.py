@@ -68,22 +68,19 @@ class SceneSummary:
     image_size: tuple[int, int]  # (width, height)
 
 
-_words = plain_words
-
-
 def _find_category(phrase: str, categories: Sequence[str]) -> int | None:
     """The scene object whose category (or its last word, e.g. 'cup' for 'coffee cup') is in `phrase`."""
-    low = f" {' '.join(_words(phrase))} "
+    low = f" {' '.join(plain_words(phrase))} "
     best = None
     for i, c in enumerate(categories):
-        full = " ".join(_words(c))
+        full = " ".join(plain_words(c))
         if full and f" {full} " in low:
             pos = low.index(f" {full} ")
             if best is None or pos < best[0]:
                 best = (pos, i)
     if best is None:
         for i, c in enumerate(categories):
-            ws = _words(c)
+            ws = plain_words(c)
             if ws and f" {ws[-1]} " in low:
                 pos = low.index(f" {ws[-1]} ")
                 if best is None or pos < best[0]:
@@ -93,7 +90,7 @@ def _find_category(phrase: str, categories: Sequence[str]) -> int | None:
 
 def rules_plan(instruction: str, scene: SceneSummary, start: tuple[float, float], push_len_px: float) -> Decision:
     """The offline intent grammar (see the module docstring)."""
-    words = _words(instruction)
+    words = plain_words(instruction)
     is_push = any(w in PUSH_VERBS for w in words)
     if not is_push:
         verb = next((w for w in words if w in GRASP_VERBS), None)

@@ -109,7 +109,6 @@ class TextTable:
         # A table embedded without push goals (text.push_goal=drop) holds one vector for every goal
         # of "move the mug toward ...": an instruction with a goal the table never saw finds its row
         # by what the decoder reads of it.
-        self.push_goal = push_goal
         self._read_as: dict[str, int] = {}
         if push_goal == "drop":
             for i, s in enumerate(self.instructions):

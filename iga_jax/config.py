@@ -23,6 +23,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from iga_jax.errors import ConfigError
+from iga_jax.instructions import PUSH_GOAL_MODES
 
 FUSIONS = ("mult", "film", "add", "none")
 CONV_IMPLS = ("lax", "patches", "taps", "auto", "shift", "onednn")  # how iga_jax.model computes a convolution (same function, other kernels); shift: flat-offset dots, no im2col (model.conv2d_shift); onednn: oneDNN via XLA FFI (iga_jax/onednn.py)
@@ -176,8 +177,8 @@ class EncoderConfig:
     push_goal: str = "drop"  # a push's goal clause ("toward the bowl") in the text the decoder reads: drop (the planner reads it; the decoder is told only what to act on) | keep (the paper's: the whole instruction)
 
     def __post_init__(self):
-        if self.push_goal not in ("drop", "keep"):
-            raise ConfigError(f"encoders.push_goal: expected drop|keep, found {self.push_goal!r}")
+        if self.push_goal not in PUSH_GOAL_MODES:
+            raise ConfigError(f"encoders.push_goal: expected {'|'.join(PUSH_GOAL_MODES)}, found {self.push_goal!r}")
         if self.image_size < 0 or self.threads <= 0 or self.batch <= 0:
             raise ConfigError(
                 f"encoders: expected image_size >= 0, threads > 0 and batch > 0, found "

@@ -79,13 +79,21 @@ def goal_clause(low: str) -> re.Match | None:
     return m or GOAL_CLAUSE.search(low)
 
 
+def _place_goal(text: str) -> tuple[str, re.Match] | None:
+    """(plain_text, its goal clause) when the clause names a place; None for no clause, or a
+    direction ("to the left")."""
+    low = plain_text(text)
+    m = goal_clause(low)
+    if m is None or any(w in DIRECTIONS for w in m.group(1).split()):
+        return None
+    return low, m
+
+
 def push_goal(text: str) -> str | None:
     """The goal phrase of a push instruction ("bowl" in "move the mug toward the bowl"), None when
     it has none (not a push, a direction word instead, or "toward me")."""
-    m = goal_clause(plain_text(text))
-    if m is None or any(w in DIRECTIONS for w in m.group(1).split()):  # "to the left": a direction, not a place
-        return None
-    return _BY_PUSHING.sub("", m.group(1))
+    found = _place_goal(text)
+    return None if found is None else _BY_PUSHING.sub("", found[1].group(1))
 
 
 def affordance_text(text: str) -> str:
@@ -98,10 +106,10 @@ def affordance_text(text: str) -> str:
     decoder is told only what to act on: "move the kettle", "bring the pan closer by pushing".
     Instructions without a goal clause are returned unchanged.
     """
-    if push_goal(text) is None:
+    found = _place_goal(text)
+    if found is None:
         return text
-    low = plain_text(text)
-    m = goal_clause(low)
+    low, m = found
     tail = _BY_PUSHING.search(low[m.start() :])
     return " ".join((low[: m.start()] + (tail.group(0) if tail else "")).split())
 
