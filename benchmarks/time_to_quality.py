@@ -27,6 +27,22 @@ softmax over the map drives ~5% of the backward pass's values into the denormal 
 
 The clock starts before the first batch is read and includes everything after: compilation, data,
 steps, evaluation and checkpoints (evaluation and checkpoint seconds are also reported apart).
+
+Fairness on a shared machine (both are defaults, both can be turned off):
+  - `--schedule lockstep` runs the frameworks side by side, one evaluation interval (`--eval-every`
+    steps with their data and checkpoints, then the evaluation) of each in turn, each on its own
+    clock: a change in the machine's speed during the run (this VM's step time moves 230-370 ms
+    within minutes) then falls on both alike, as in train_throughput.py's interleaving. Turns are
+    whole intervals, not single steps, so that switches are rare: in the one run tried with
+    single-step turns both frameworks stepped 1.4-1.8x slower than alone (the cause was not
+    isolated; each runtime's idle worker threads spinning into the other's step is a candidate).
+    `sequential` trains one to the end, then the next.
+  - Both caches' files are read once before any clock starts (`--no-warm-pages` skips it), so the
+    first framework does not pay for reading cold pages from disk that the second then finds in
+    the page cache.
+`--compile-cache DIR` gives the JAX run `iga train`'s persistent compilation cache (the trainer's
+default is on, ~/.cache/iga-jax/xla): the first run with an empty DIR is a cold compile, every later
+one a warm start. Without it every run compiles cold.
 Prints one JSON line per framework and a markdown table; `--out FILE` appends the JSON rows.
 Record the load average (printed) beside any number: on a shared machine it moves the wall time.
 """
@@ -78,8 +94,24 @@ def eval_top1(forward, cache, batch: int) -> float:
     return float(s["top1_hit"])
 
 
+def warm_pages(*dirs: str) -> tuple[float, int]:
+    """Reads every file under `dirs` once (into the page cache); returns (seconds, bytes)."""
+    t, n = time.perf_counter(), 0
+    for d in dirs:
+        for f in sorted(Path(d).rglob("*")):
+            if f.is_file():
+                with open(f, "rb") as fh:
+                    while chunk := fh.read(1 << 24):
+                        n += len(chunk)
+    return time.perf_counter() - t, n
+
+
 class Loop:
-    """The shared driver: steps, evaluation every K, checkpoints, the clock."""
+    """One framework's training, evaluation every K and checkpoints, on its own clock.
+
+    `tick()` runs one step (with its batch, checkpoint and evaluation) and adds its seconds to this
+    run's clock, so runs can go one after the other (`finish`) or side by side, a step of each in
+    turn (the lockstep schedule), each charged only its own time."""
 
     def __init__(self, name: str, args: argparse.Namespace, cfg, train_cache, eval_cache, ckpt_dir: Path):
         self.name, self.args, self.cfg = name, args, cfg
@@ -94,49 +126,69 @@ class Loop:
             secs.append(round(time.perf_counter() - t, 2))
         return {"framework": self.name, "eval_seconds": secs, "eval_samples": self.eval_cache.count, "load": _load()}
 
-    def run(self, step_fn, forward, save) -> dict[str, Any]:
+    def start(self, step_fn, forward, save) -> None:
         from iga_jax.data.loader import train_dataset
 
+        self.step_fn, self.forward, self.save = step_fn, forward, save
         tc = self.cfg.train
-        it = iter(train_dataset(self.train_cache, "train", tc.batch_size, tc.seed))
-        evals, eval_s, ckpt_s, reached = [], 0.0, 0.0, None
-        load0 = _load()
+        t = time.perf_counter()
+        self.it = iter(train_dataset(self.train_cache, "train", tc.batch_size, tc.seed))
+        self.clock = time.perf_counter() - t  # the loader's setup counts too
+        self.evals, self.eval_s, self.ckpt_s, self.reached, self.step = [], 0.0, 0.0, None, 0
+        self.done = False
+        self.load0 = _load()
+
+    def tick(self) -> None:
+        """One step, its checkpoint and its evaluation, timed onto this run's clock (nothing once done)."""
+        if self.done:
+            return
+        tc = self.cfg.train
         t0 = time.perf_counter()
-        step = 0
-        for step in range(1, tc.steps + 1):
-            batch = next(it)
-            loss = step_fn(batch, step)
-            if not np.isfinite(loss):
-                raise RuntimeError(f"{self.name}: non-finite loss {loss} at step {step}")
-            if step % tc.ckpt_every == 0:
-                t = time.perf_counter()
-                save(step, it.get_state())
-                ckpt_s += time.perf_counter() - t
-            if step % self.args.eval_every == 0 or step == tc.steps:
-                t = time.perf_counter()
-                top1 = eval_top1(forward, self.eval_cache, tc.eval_batch)
-                dt = time.perf_counter() - t
-                eval_s += dt
-                evals.append({"step": step, "top1": round(top1, 4), "wall_s": round(time.perf_counter() - t0, 1),
-                              "eval_s": round(dt, 1), "loss": round(loss, 4)})
-                print(f"{self.name}: step {step} top-1 {top1:.3f} loss {loss:.4f} at {time.perf_counter() - t0:.0f} s", file=sys.stderr)
-                if top1 >= self.args.threshold:
-                    reached = step
-                    break
-        wall = time.perf_counter() - t0
-        return {"framework": self.name, "threshold": self.args.threshold, "reached_at_step": reached,
-                "steps_run": step, "wall_s": round(wall, 1), "eval_s": round(eval_s, 1), "ckpt_s": round(ckpt_s, 1),
-                "final_top1": evals[-1]["top1"] if evals else None, "evals": evals,
-                "load_before": load0, "load_after": _load()}
+        self.step += 1
+        step = self.step
+        loss = self.step_fn(next(self.it), step)
+        if not np.isfinite(loss):
+            raise RuntimeError(f"{self.name}: non-finite loss {loss} at step {step}")
+        if step % tc.ckpt_every == 0:
+            t = time.perf_counter()
+            self.save(step, self.it.get_state())
+            self.ckpt_s += time.perf_counter() - t
+        if step % self.args.eval_every == 0 or step == tc.steps:
+            t = time.perf_counter()
+            top1 = eval_top1(self.forward, self.eval_cache, tc.eval_batch)
+            dt = time.perf_counter() - t
+            self.eval_s += dt
+            wall = self.clock + time.perf_counter() - t0
+            self.evals.append({"step": step, "top1": round(top1, 4), "wall_s": round(wall, 1), "eval_s": round(dt, 1), "loss": round(loss, 4)})
+            print(f"{self.name}: step {step} top-1 {top1:.3f} loss {loss:.4f} at {wall:.0f} s", file=sys.stderr)
+            if top1 >= self.args.threshold:
+                self.reached, self.done = step, True
+        self.clock += time.perf_counter() - t0
+        self.done = self.done or step == tc.steps
+
+    def finish(self) -> None:
+        while not self.done:
+            self.tick()
+
+    def result(self) -> dict[str, Any]:
+        return {"framework": self.name, "threshold": self.args.threshold, "reached_at_step": self.reached,
+                "steps_run": self.step, "wall_s": round(self.clock, 1), "eval_s": round(self.eval_s, 1), "ckpt_s": round(self.ckpt_s, 1),
+                "final_top1": self.evals[-1]["top1"] if self.evals else None, "evals": self.evals,
+                "load_before": self.load0, "load_after": _load()}
 
 
-def run_jax(loop: Loop) -> dict[str, Any]:
+def setup_jax(loop: Loop):
+    """Starts `loop` on the shipped JAX step; returns (close, impl). The model and optimiser are built
+    off the clock (as the twin's are); the first step's compile is on it."""
     import jax
     from flax import nnx
     from iga_jax.train.checkpoint import Checkpointer
     from iga_jax.train.evaluate import _forward
     from iga_jax.train.trainer import make_optimizer, train_step
 
+    if loop.args.compile_cache:
+        jax.config.update("jax_compilation_cache_dir", loop.args.compile_cache)  # as iga train sets it
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     cfg = loop.cfg
     model = cfg.model.create(cfg.train.seed)
     optimizer = nnx.Optimizer(model, make_optimizer(cfg.train)[0], wrt=nnx.Param)
@@ -150,18 +202,25 @@ def run_jax(loop: Loop) -> dict[str, Any]:
         ckpt.save(step, params=nnx.to_pure_dict(nnx.state(model, nnx.Param)), opt=nnx.to_pure_dict(nnx.state(optimizer)),
                   data=data_state, meta={"step": step})
 
+    def forward(v, t):
+        return _forward(model, v, t)
+
+    def close():
+        try:
+            ckpt.wait()
+        finally:
+            ckpt.close()
+
     if loop.args.time_eval:
         ckpt.close()
-        return loop.time_eval(lambda v, t: _forward(model, v, t), loop.args.time_eval)
-    try:
-        out = loop.run(step_fn, lambda v, t: _forward(model, v, t), save)
-        ckpt.wait()
-    finally:
-        ckpt.close()
-    return {**out, "impl": f"jax {jax.__version__} (train/trainer.py train_step)"}
+        return loop.time_eval(forward, loop.args.time_eval)
+    loop.start(step_fn, forward, save)
+    cache = f", compilation cache {loop.args.compile_cache}" if loop.args.compile_cache else ", no compilation cache"
+    return close, f"jax {jax.__version__} (train/trainer.py train_step{cache})"
 
 
-def run_torch(loop: Loop, threads: int) -> dict[str, Any]:
+def setup_torch(loop: Loop, threads: int):
+    """Starts `loop` on the PyTorch twin (eager); returns (close, impl)."""
     import torch
     import torch_reference as tr
 
@@ -188,7 +247,9 @@ def run_torch(loop: Loop, threads: int) -> dict[str, Any]:
 
     if loop.args.time_eval:
         return loop.time_eval(forward, loop.args.time_eval)
-    return {**loop.run(step_fn, forward, save), "impl": f"torch {torch.__version__} eager, {threads} threads, denormals {loop.args.torch_denormals} (benchmarks/torch_reference.py)"}
+    loop.start(step_fn, forward, save)
+    impl = f"torch {torch.__version__} eager, {threads} threads, denormals {loop.args.torch_denormals} (benchmarks/torch_reference.py)"
+    return (lambda: None), impl
 
 
 def main() -> None:
@@ -205,6 +266,12 @@ def main() -> None:
                    help="torch.set_flush_denormal for the twin: flush (default) as XLA:CPU does, or keep (PyTorch's default)")
     p.add_argument("--time-eval", type=int, default=0, metavar="N",
                    help="instead of training, time N evaluations of the untrained model per framework (the first includes JAX's compile)")
+    p.add_argument("--schedule", choices=["lockstep", "sequential"], default="lockstep",
+                   help="lockstep (default): one step of each framework in turn, each on its own clock, so a drift in the "
+                        "machine's speed falls on both; sequential: one framework to the end, then the next")
+    p.add_argument("--no-warm-pages", action="store_true", help="do not read the caches' files into the page cache before the clocks start")
+    p.add_argument("--compile-cache", default="", metavar="DIR",
+                   help="persistent XLA compilation cache for the JAX run, as iga train's --compile-cache (default: none, a cold compile)")
     p.add_argument("--out", default=None, help="append the JSON rows to this file")
     p.add_argument("--workdir", default=None, help="where checkpoints go (default: a temporary directory, removed after)")
     p.add_argument("overrides", nargs="*", metavar="OVERRIDE", help="config overrides section.field=value, e.g. train.lr=3e-3 train.ckpt_every=100")
@@ -223,17 +290,36 @@ def main() -> None:
     m = cfg.model
     for c in (train_cache, eval_cache):
         c.check_model(m.feat_hw, m.feat_dim, m.text_dim, m.map_hw, where=f"config {cfg.name!r}")
+    if not args.no_warm_pages:
+        secs, nbytes = warm_pages(args.train_cache, args.eval_cache)
+        print(f"read both caches into the page cache first: {nbytes / 1e6:.0f} MB in {secs:.1f} s", file=sys.stderr)
     work = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="ttq-"))
     rows = []
     try:
+        loops, closers, impls = [], [], []
         for fw in args.frameworks:
             d = work / fw
             shutil.rmtree(d, ignore_errors=True)
             loop = Loop(fw, args, cfg, train_cache, eval_cache, d)
-            row = run_jax(loop) if fw == "jax" else run_torch(loop, args.torch_threads)
+            out = setup_jax(loop) if fw == "jax" else setup_torch(loop, args.torch_threads)
             if args.time_eval:
-                print(json.dumps(row))
+                print(json.dumps(out))
                 continue
+            close, impl = out
+            if args.schedule == "sequential":
+                loop.finish()
+            loops.append(loop)
+            closers.append(close)
+            impls.append(impl)
+        while any(not lp.done for lp in loops):  # lockstep: an evaluation interval of each unfinished run in turn
+            for lp in loops:
+                lp.tick()
+                while not lp.done and lp.step % args.eval_every:
+                    lp.tick()
+        for close in closers:
+            close()
+        for loop, impl in zip(loops, impls, strict=True):
+            row = {**loop.result(), "impl": impl, "schedule": args.schedule, "warm_pages": not args.no_warm_pages}
             row.update(config=cfg.name, overrides=args.overrides, train_cache=str(Path(args.train_cache).resolve()),
                        eval_cache=str(Path(args.eval_cache).resolve()), eval_every=args.eval_every, max_steps=args.max_steps,
                        machine=f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs")

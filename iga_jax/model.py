@@ -55,12 +55,42 @@ class Fusion(nnx.Module):
             self.shift = nnx.Linear(text_dim, width, dtype=dtype, rngs=rngs)
 
     def __call__(self, x: jax.Array, g: jax.Array) -> jax.Array:
-        # [B, C] -> [B, 1, 1, C]: broadcasting is the "tile to the spatial size" of the paper.
+        # [B, C] -> [B, H, W, C]: the "tile to the spatial size" of the paper (tile_hw: a broadcast
+        # whose gradient is a dot, not XLA's reduction).
+        h, w = x.shape[1], x.shape[2]
         if self.kind == "mult":
-            return x * self.gate(g)[:, None, None, :]
+            return x * tile_hw(self.gate(g), h, w)
         if self.kind == "film":
-            return x * self.gamma(g)[:, None, None, :] + self.beta(g)[:, None, None, :]
-        return x + self.shift(g)[:, None, None, :]
+            return x * tile_hw(self.gamma(g), h, w) + tile_hw(self.beta(g), h, w)
+        return x + tile_hw(self.shift(g), h, w)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2))
+def tile_hw(v: jax.Array, h: int, w: int) -> jax.Array:
+    """v [B, C] broadcast over space to [B, h, w, C], with the gradient (dy summed over h and w) as one batched dot.
+
+    Autodiff's transpose of the broadcast is a reduce_sum of dy [B, h, w, C] over h and w, a column
+    reduction that XLA:CPU runs as reduce-window trees; and because the gate's Dense bias sums that
+    result once more over B, XLA fused the product dy * x into two reductions that each read both
+    big tensors. ones [B, 1, h*w] @ dy [B, h*w, C] is the same sum as one batched dot, and the bias
+    then sums only the small [B, C]: on the demo's three gated layers at batch 16, 6.6 ms against
+    31 ms, alone, and the train step 0.87-0.90x (docs/BENCHMARKS.md, issue 17, session 10).
+    """
+    return jnp.broadcast_to(v[:, None, None, :], (v.shape[0], h, w, v.shape[1]))
+
+
+def _tile_hw_fwd(v, h, w):
+    return tile_hw(v, h, w), None
+
+
+def _tile_hw_bwd(h, w, _, dy):
+    b, c = dy.shape[0], dy.shape[-1]
+    ones = jnp.ones((b, 1, h * w), dy.dtype)
+    dv = jax.lax.dot_general(ones, dy.reshape(b, h * w, c), (((2,), (1,)), ((0,), (0,))), preferred_element_type=jnp.float32)
+    return (dv[:, 0].astype(dy.dtype),)
+
+
+tile_hw.defvjp(_tile_hw_fwd, _tile_hw_bwd)
 
 
 # Row (and column) tap weights of "nearest x2 upsample, then 3x3 conv" seen from the low-resolution
@@ -282,8 +312,8 @@ def resolve_conv_impl(impl: str, dtype) -> str:
     return "lax"
 
 
-def upsample2_conv3x3(x: jax.Array, kernel: jax.Array, bias: jax.Array, impl: str = "lax") -> jax.Array:
-    """conv3x3_SAME(upsample_nearest(x, 2)) without materialising the upsampled input.
+def upsample2_conv3x3(x: jax.Array, kernel: jax.Array, bias: jax.Array, impl: str = "lax", relu: bool = False) -> jax.Array:
+    """conv3x3_SAME(upsample_nearest(x, 2)) + bias without materialising the upsampled input (then ReLU if `relu`).
 
     Each of the 4 output phases (a, b) is a 2x2 conv of x with a kernel folded from the 3x3 one,
     so the layer costs 4 taps per output pixel instead of 9 (2.25x fewer FLOPs, forward and
@@ -293,10 +323,24 @@ def upsample2_conv3x3(x: jax.Array, kernel: jax.Array, bias: jax.Array, impl: st
     o = kernel.shape[-1]
     # Fold in float32 (the params' dtype), then compute in x's dtype (bfloat16 with model.dtype).
     folded = jnp.einsum("ati,bsj,ijco->tscabo", _PHASE_TAPS, _PHASE_TAPS, kernel).reshape(2, 2, c, 4 * o).astype(x.dtype)
+    if impl == "onednn":
+        # The bias and ReLU go into the convolution (oneDNN applies them per output channel, and
+        # each phase's channels carry the same bias): the phase interleave commutes with both.
+        from iga_jax import onednn
+
+        y = onednn.conv_bias(x, folded, jnp.tile(bias.astype(x.dtype), 4), 1, relu)
+        return onednn.interleave_phases(y, h, w)  # _interleave_phases as row copies
     y = conv2d(x, folded, 1, impl)  # [B, h+1, w+1, 4*O]: the 2x2 conv of the once-padded input
+    y = bias_add(_interleave_phases(y, h, w, o), bias.astype(x.dtype))
+    return jax.nn.relu(y) if relu else y
+
+
+def _interleave_phases(y: jax.Array, h: int, w: int, o: int) -> jax.Array:
+    """[B, h+1, w+1, 4*O], the folded 2x2 conv's 4 phases, -> [B, 2h, 2w, O]: output (2i+a, 2j+b) is phase (a, b) at (i+a, j+b)."""
+    b = y.shape[0]
     y = y.reshape(b, h + 1, w + 1, 2, 2, o)
     rows = [jnp.stack([y[:, a : a + h, bb : bb + w, a, bb] for bb in range(2)], axis=3) for a in range(2)]
-    return bias_add(jnp.stack(rows, axis=2).reshape(b, 2 * h, 2 * w, o), bias.astype(x.dtype))
+    return jnp.stack(rows, axis=2).reshape(b, 2 * h, 2 * w, o)
 
 
 def upsample_nearest(x: jax.Array, factor: int) -> jax.Array:
@@ -362,24 +406,29 @@ class IGANet(nnx.Module):
 
     def __call__(self, vision: jax.Array, text: jax.Array) -> jax.Array:
         """vision [B, h, w, Dv], text [B, Dt] -> logits [B, H, W] (H = h * prod(upsample))."""
-        x = jax.nn.relu(self._conv(self.stem, vision.astype(self.dtype)))
+        x = self._conv(self.stem, vision.astype(self.dtype), relu=True)
         for i, (conv, factor) in enumerate(zip(self.blocks, self.upsample, strict=True)):
             if factor == 2 and self.upsample_impl == "subpixel":
-                x = jax.nn.relu(upsample2_conv3x3(x, conv.kernel[...], conv.bias[...], self.conv_impl))
+                x = upsample2_conv3x3(x, conv.kernel[...], conv.bias[...], self.conv_impl, relu=True)
             else:
-                x = jax.nn.relu(self._conv(conv, upsample_nearest(x, factor)))
+                x = self._conv(conv, upsample_nearest(x, factor), relu=True)
             if i in self.fused:
                 x = self.fusers[self.fused.index(i)](x, text)
         # Logits in float32 whatever the compute dtype: the softmax cross-entropy over ~9k pixels
         # needs float32's range and precision.
         return self._conv(self.head, x)[..., 0].astype(jnp.float32)
 
-    def _conv(self, conv: nnx.Conv, x: jax.Array) -> jax.Array:
-        """A SAME, stride-1 nnx.Conv of this model, computed the configured way (same params)."""
+    def _conv(self, conv: nnx.Conv, x: jax.Array, relu: bool = False) -> jax.Array:
+        """A SAME, stride-1 nnx.Conv of this model (then ReLU if `relu`), computed the configured way (same params)."""
+        k, bias = conv.kernel[...], conv.bias[...].astype(x.dtype)
+        if self.conv_impl == "onednn":  # bias and ReLU inside the convolution, the bias gradient in its kernel gradient
+            from iga_jax import onednn
+
+            return onednn.conv_bias(x, k.astype(x.dtype), bias, k.shape[0] // 2, relu)
         # Not flax's own call (the same conv and bias): bias_add's backward is a dot, not XLA's
         # reduce-window tree.
-        k = conv.kernel[...]
-        return bias_add(conv2d(x, k, k.shape[0] // 2, self.conv_impl, self.pointwise_dot), conv.bias[...].astype(x.dtype))
+        y = bias_add(conv2d(x, k, k.shape[0] // 2, self.conv_impl, self.pointwise_dot), bias)
+        return jax.nn.relu(y) if relu else y
 
 
 def affordance(logits: jax.Array, activation: str = "relu_softmax_fallback") -> jax.Array:

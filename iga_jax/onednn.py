@@ -43,8 +43,9 @@ from iga_jax.errors import IgaError
 
 SOURCE = Path(__file__).with_name("csrc") / "onednn_conv.cc"
 DIST, DEVEL = "onednn-cpu-gomp", "onednn-devel-cpu-gomp"  # the runtime and the headers (same version)
-FLAGS = ("-O2", "-std=c++17", "-shared", "-fPIC")
-TARGETS = {"iga_conv_fwd": "IgaConvFwd", "iga_conv_dx": "IgaConvDx", "iga_conv_dw": "IgaConvDw"}
+FLAGS = ("-O2", "-std=c++17", "-shared", "-fPIC", "-fopenmp")  # OpenMP: the phase copies run on oneDNN's GNU OpenMP runtime
+TARGETS = {"iga_conv_fwd": "IgaConvFwd", "iga_conv_dx": "IgaConvDx", "iga_conv_dw": "IgaConvDw",
+           "iga_phase_interleave": "IgaPhaseInterleave", "iga_phase_deinterleave": "IgaPhaseDeinterleave"}
 
 
 class OneDNNUnavailable(IgaError):
@@ -178,28 +179,39 @@ def _out_shape(x_shape, k_shape, pad: int) -> tuple[int, int, int, int]:
     return (n, h + 2 * pad - kh + 1, w + 2 * pad - kw + 1, o)
 
 
-def _call(target: str, shape, *args, pad: int):
+def _call(target: str, shapes, *args, **attrs):
     _load()
-    return jax.ffi.ffi_call(target, jax.ShapeDtypeStruct(tuple(shape), jnp.float32))(*args, pad=np.int64(pad))
+    out = [jax.ShapeDtypeStruct(tuple(sh), jnp.float32) for sh in shapes]
+    res = jax.ffi.ffi_call(target, out)(*args, **{k: np.int64(v) for k, v in attrs.items()})
+    return res if len(shapes) > 1 else res[0]
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
-def _conv(x, kernel, pad):
-    return _call("iga_conv_fwd", _out_shape(x.shape, kernel.shape, pad), x, kernel, pad=pad)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def _conv(x, kernel, bias, pad, relu):
+    return _call("iga_conv_fwd", [_out_shape(x.shape, kernel.shape, pad)], x, kernel, bias, pad=pad, relu=int(relu))
 
 
-def _conv_fwd(x, kernel, pad):
-    return _conv(x, kernel, pad), (x, kernel)
+def _conv_fwd(x, kernel, bias, pad, relu):
+    y = _conv(x, kernel, bias, pad, relu)
+    return y, (x, kernel, y if relu else None)
 
 
-def _conv_bwd(pad, res, dy):
-    x, kernel = res
-    dx = _call("iga_conv_dx", x.shape, dy, kernel, pad=pad)
-    dk = _call("iga_conv_dw", kernel.shape, x, dy, pad=pad)
-    return dx, dk
+def _conv_bwd(pad, relu, res, dy):
+    x, kernel, y = res
+    if relu:  # the ReLU's mask; XLA fuses it into whatever computed dy
+        dy = jnp.where(y > 0, dy, jnp.zeros_like(dy))
+    dx = _call("iga_conv_dx", [x.shape], dy, kernel, pad=pad)
+    dk, db = _call("iga_conv_dw", [kernel.shape, kernel.shape[-1:]], x, dy, pad=pad)
+    return dx, dk, db
 
 
 _conv.defvjp(_conv_fwd, _conv_bwd)
+
+
+def _check(x, kernel, bias=None):
+    if x.dtype != jnp.float32 or kernel.dtype != jnp.float32 or (bias is not None and bias.dtype != jnp.float32):
+        raise ValueError(f"conv_impl onednn computes in float32, found x {x.dtype}, kernel {kernel.dtype}"
+                         + (f", bias {bias.dtype}" if bias is not None else ""))
 
 
 def conv(x: jax.Array, kernel: jax.Array, pad: int) -> jax.Array:
@@ -208,9 +220,46 @@ def conv(x: jax.Array, kernel: jax.Array, pad: int) -> jax.Array:
     The same function as iga_jax.model.conv2d's lax path (without its jnp.pad: oneDNN pads inside
     the primitive). Differentiable; both backward passes are oneDNN's too. CPU and float32 only.
     """
-    if x.dtype != jnp.float32 or kernel.dtype != jnp.float32:
-        raise ValueError(f"conv_impl onednn computes in float32, found x {x.dtype}, kernel {kernel.dtype}")
-    return _conv(x, kernel, int(pad))
+    _check(x, kernel)
+    return _conv(x, kernel, jnp.zeros(kernel.shape[-1:], jnp.float32), int(pad), False)
+
+
+def conv_bias(x: jax.Array, kernel: jax.Array, bias: jax.Array, pad: int, relu: bool = False) -> jax.Array:
+    """conv(x, kernel, pad) + bias [O], then max(., 0) if `relu`: one oneDNN call each way.
+
+    The bias and ReLU are applied by the convolution itself (a post-op) and the bias gradient is
+    summed by the kernel-gradient pass, instead of each being an XLA pass over the activation."""
+    _check(x, kernel, bias)
+    return _conv(x, kernel, bias, int(pad), bool(relu))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2))
+def _interleave(y, h, w):
+    b, _, _, o4 = y.shape
+    return _call("iga_phase_interleave", [(b, 2 * h, 2 * w, o4 // 4)], y)
+
+
+def _interleave_fwd(y, h, w):
+    return _interleave(y, h, w), None
+
+
+def _interleave_bwd(h, w, _, d):
+    b, _, _, o = d.shape
+    return (_call("iga_phase_deinterleave", [(b, h + 1, w + 1, 4 * o)], d),)
+
+
+_interleave.defvjp(_interleave_fwd, _interleave_bwd)
+
+
+def interleave_phases(y: jax.Array, h: int, w: int) -> jax.Array:
+    """iga_jax.model._interleave_phases (the folded x2 conv's [B, h+1, w+1, 4*O] -> [B, 2h, 2w, O]) as row copies in C++.
+
+    The same function, and its gradient the transpose (a copy back, zeros where no output reads)."""
+    if y.dtype != jnp.float32:
+        raise ValueError(f"the phase interleave copies float32, found {y.dtype}")
+    if y.ndim != 4 or y.shape[1] != h + 1 or y.shape[2] != w + 1 or y.shape[3] % 4:
+        raise ValueError(f"phase interleave: expected y [B, {h + 1}, {w + 1}, 4*O], found {tuple(y.shape)}")
+    return _interleave(y, int(h), int(w))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -259,3 +259,41 @@ def test_bias_add_gradient_is_the_sum_of_dy_computed_as_a_dot():
     ours, plain = compiled(bias_add), compiled(lambda y, b: y + b)
     assert "reduce-window" in plain and " dot(" not in plain
     assert "reduce-window" not in ours and " dot(" in ours
+
+
+@pytest.mark.parametrize("kind", ["mult", "film", "add"])
+def test_fusion_gradients_equal_the_plain_broadcasts_and_compile_to_dots(kind):
+    # tile_hw only changes how the broadcast's gradient is computed (a batched dot, not XLA's
+    # reduction): every fusion kind's gradients must equal autodiff's of the plain broadcast,
+    # and the compiled gradient of the gate must hold no reduce-window tree over the big tensor.
+    f = model.Fusion(6, 5, kind, rngs=nnx.Rngs(0))
+    x = jax.random.normal(jax.random.key(0), (3, 9, 7, 5))
+    g = jax.random.normal(jax.random.key(1), (3, 6))
+    r = jax.random.normal(jax.random.key(2), x.shape)
+    params = nnx.state(f, nnx.Param)
+    graph = nnx.graphdef(f)
+
+    def plain(p, x, g):
+        m = nnx.merge(graph, p)
+        lin = {"mult": ("gate",), "film": ("gamma", "beta"), "add": ("shift",)}[kind]
+        v = [getattr(m, n)(g)[:, None, None, :] for n in lin]
+        return x * v[0] if kind == "mult" else (x * v[0] + v[1] if kind == "film" else x + v[0])
+
+    def loss(fn):
+        return jax.jit(jax.grad(lambda p, x: (fn(p, x, g) * r).sum(), argnums=(0, 1)))
+
+    ours = loss(lambda p, x, g: nnx.merge(graph, p)(x, g))
+    (gp, gx), (rp, rx) = ours(params, x), loss(plain)(params, x)
+    np.testing.assert_allclose(np.asarray(gx), np.asarray(rx), rtol=1e-5, atol=1e-5)
+    for a, b in zip(jax.tree.leaves(gp), jax.tree.leaves(rp), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(nnx.merge(graph, params)(x, g)), np.asarray(plain(params, x, g)))
+    if kind == "mult":
+        big = jnp.ones((2, 96, 96, 5))
+
+        def compiled(fn):
+            return jax.jit(jax.grad(lambda p, x: (fn(p, x, g[:2]) ** 2).sum())).lower(params, big).compile().as_text()
+
+        assert "reduce-window" in compiled(plain)
+        hlo = compiled(lambda p, x, g: nnx.merge(graph, p)(x, g))
+        assert "reduce-window" not in hlo and " dot(" in hlo

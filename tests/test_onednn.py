@@ -139,14 +139,97 @@ def test_same_values_as_lax_on_the_demo_layer_shapes():
 
 def test_the_handlers_refuse_buffers_that_are_not_one_convolution():
     # oneDNN would read and write through descriptors built from x and the kernel alone: a wrong
-    # output shape (or a kernel whose input channels are not x's) must fail, not corrupt memory.
+    # output shape (or a kernel whose input channels are not x's, or a bias of another length)
+    # must fail, not corrupt memory.
     onednn.available()
-    x, w = jnp.ones((1, 6, 6, 3)), jnp.ones((3, 3, 3, 2))
+    x, w, b = jnp.ones((1, 6, 6, 3)), jnp.ones((3, 3, 3, 2)), jnp.full((2,), 0.5)
+    attrs = {"pad": np.int64(1), "relu": np.int64(0)}
     bad_out = jax.ffi.ffi_call("iga_conv_fwd", jax.ShapeDtypeStruct((1, 5, 6, 2), jnp.float32))
     with pytest.raises(Exception, match="do not make one convolution"):
-        jax.block_until_ready(bad_out(x, w, pad=np.int64(1)))
+        jax.block_until_ready(bad_out(x, w, b, **attrs))
     bad_kernel = jax.ffi.ffi_call("iga_conv_fwd", jax.ShapeDtypeStruct((1, 6, 6, 2), jnp.float32))
     with pytest.raises(Exception, match="do not make one convolution"):
-        jax.block_until_ready(bad_kernel(x, jnp.ones((3, 3, 4, 2)), pad=np.int64(1)))
-    good = jax.ffi.ffi_call("iga_conv_fwd", jax.ShapeDtypeStruct((1, 6, 6, 2), jnp.float32))(x, w, pad=np.int64(1))
-    np.testing.assert_allclose(np.asarray(good), np.asarray(model.conv2d(x, w, 1, "lax")), rtol=1e-5)
+        jax.block_until_ready(bad_kernel(x, jnp.ones((3, 3, 4, 2)), b, **attrs))
+    with pytest.raises(Exception, match="bias length"):
+        jax.block_until_ready(bad_kernel(x, w, jnp.ones((3,)), **attrs))
+    good = jax.ffi.ffi_call("iga_conv_fwd", jax.ShapeDtypeStruct((1, 6, 6, 2), jnp.float32))(x, w, b, **attrs)
+    np.testing.assert_allclose(np.asarray(good), np.asarray(model.conv2d(x, w, 1, "lax")) + 0.5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("relu", [False, True])
+@pytest.mark.parametrize("k,pad", [(3, 1), (1, 0), (2, 1)])
+def test_conv_bias_is_conv_plus_bias_then_relu_with_autodiffs_gradients(relu, k, pad):
+    # The bias and the ReLU applied inside oneDNN's convolution, and the bias gradient summed by
+    # its kernel-gradient pass: values and all three gradients must be lax's conv + bias (+ relu)
+    # under autodiff, the ReLU's mask included (half the pre-activations are negative here).
+    rng = np.random.default_rng(k)
+    x = jnp.asarray(rng.standard_normal((3, 7, 6, 5), np.float32))
+    w = jnp.asarray(rng.standard_normal((k, k, 5, 4), np.float32) * 0.3)
+    b = jnp.asarray(rng.standard_normal((4,), np.float32))
+    r = jnp.asarray(rng.standard_normal(model.conv2d(x, w, pad, "lax").shape, np.float32))
+
+    def ref(x, w, b):
+        y = model.conv2d(x, w, pad, "lax") + b
+        return jax.nn.relu(y) if relu else y
+
+    def ours(x, w, b):
+        return onednn.conv_bias(x, w, b, pad, relu)
+
+    yr, yo = ref(x, w, b), jax.jit(ours)(x, w, b)
+    if relu:
+        assert 0.2 < float((yr == 0).mean()) < 0.8
+    np.testing.assert_allclose(np.asarray(yo), np.asarray(yr), rtol=1e-5, atol=1e-5)
+    grads = [jax.jit(jax.grad(lambda *a, f=f: (f(*a) * r).sum(), argnums=(0, 1, 2)))(x, w, b) for f in (ref, ours)]
+    for got, want in zip(grads[1], grads[0], strict=True):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-4)
+
+
+def test_the_onednn_model_applies_bias_and_relu_in_the_convolution():
+    # The point of conv_bias: no ReLU (a max over an activation) after a oneDNN convolution, the
+    # folded x2 layers included (their bias is tiled over the 4 phases), and no bias gradient of
+    # its own (bias_add's ones-dot, which the lax model has, as the check that this can fail).
+    import re
+
+    from iga_jax.train.trainer import loss_fn
+
+    def jaxprs(impl):
+        cfg = config.get_config("tiny", ["model.fusion=none", f"model.conv_impl={impl}"]).model
+        batch = {k: jnp.asarray(v) for k, v in cfg.fake_inputs(2, seed=1).items()}
+        batch["target"] = jnp.ones((2, cfg.map_hw, cfg.map_hw)) / cfg.map_hw**2
+        graphdef, state = nnx.split(cfg.create(0))
+
+        def loss(s):
+            return loss_fn(nnx.merge(graphdef, s), batch)
+
+        return str(jax.make_jaxpr(loss)(state)), str(jax.make_jaxpr(jax.grad(loss))(state)), cfg
+
+    relu = re.compile(r"f32\[\d+,\d+,\d+,\d+\] = max")
+    bias_dot = re.compile(r"f32\[1,\d+\] = dot_general")
+    fwd, bwd, cfg = jaxprs("onednn")
+    assert not relu.search(fwd) and not bias_dot.search(bwd)
+    # stem, every block and head: one convolution each, and each x2 block's phase interleave
+    assert fwd.count("ffi_call") == len(cfg.widths) + 2 + sum(f == 2 for f in cfg.upsample)
+    fwd, bwd, _ = jaxprs("lax")
+    assert relu.search(fwd) and bias_dot.search(bwd)
+
+
+@pytest.mark.parametrize("shape", [(2, 4, 3, 5), (1, 7, 7, 32), (3, 1, 2, 1)])
+def test_the_phase_interleave_copies_equal_the_jnp_form_and_its_gradient(shape):
+    # The folded x2 layer's interleave as C++ row copies (and its transpose as the gradient) must
+    # be exactly model._interleave_phases and autodiff's transpose of it: no arithmetic, so equal.
+    b, h, w, o = shape
+    y = jax.random.normal(jax.random.key(0), (b, h + 1, w + 1, 4 * o))
+    d = jax.random.normal(jax.random.key(1), (b, 2 * h, 2 * w, o))
+    ref, ref_vjp = jax.vjp(lambda y: model._interleave_phases(y, h, w, o), y)
+    got, got_vjp = jax.vjp(lambda y: onednn.interleave_phases(y, h, w), y)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
+    np.testing.assert_array_equal(np.asarray(got_vjp(d)[0]), np.asarray(ref_vjp(d)[0]))
+
+
+def test_the_phase_interleave_refuses_shapes_that_are_not_one_layer():
+    with pytest.raises(ValueError, match=r"expected y \[B, 5, 4, 4\*O\], found \(1, 5, 5, 8\)"):
+        onednn.interleave_phases(jnp.ones((1, 5, 5, 8)), 4, 3)
+    onednn.available()
+    bad = jax.ffi.ffi_call("iga_phase_interleave", jax.ShapeDtypeStruct((1, 8, 6, 3), jnp.float32))
+    with pytest.raises(Exception, match="is not"):
+        jax.block_until_ready(bad(jnp.ones((1, 5, 4, 8))))

@@ -11,15 +11,22 @@
 // in that layout (a blocked layout would cost a reorder of every activation); only the small
 // kernel is reordered into whatever layout the chosen implementation wants, and back for dw.
 //
-//   iga_conv_fwd(x, w)  -> y    forward
-//   iga_conv_dx(dy, w)  -> dx   gradient with respect to x
-//   iga_conv_dw(x, dy)  -> dw   gradient with respect to the kernel
+//   iga_conv_fwd(x, w, b)  -> y         forward: y = conv(x, w) + b, then max(y, 0) if attr relu
+//   iga_conv_dx(dy, w)     -> dx        gradient with respect to x
+//   iga_conv_dw(x, dy)     -> dw, db    gradients with respect to the kernel and the bias
+//
+// The bias (and the ReLU, as a oneDNN post-op) are applied while the output tile is still in
+// registers, and the bias gradient is summed in the same pass that computes the kernel
+// gradient: each would otherwise be an XLA pass over the whole activation (docs/BENCHMARKS.md,
+// issue 17, session 10). The ReLU's backward mask is left to XLA (iga_jax/onednn.py), where it
+// fuses into the pass that produces dy.
 //
 // Primitives are created once per shape and kept (creation JIT-compiles the kernel; a train
 // step calls ~20 of them). The threads are oneDNN's OpenMP team (OMP_NUM_THREADS, else every core).
 
 #include <cstdint>
 #include <cstdio>
+#include <cstring>
 #include <memory>
 #include <mutex>
 #include <string>
@@ -37,14 +44,15 @@ enum Pass : int64_t { kFwd = 0, kDx = 1, kDw = 2 };
 
 struct Shape {
   int64_t n, h, w, c, o, kh, kw, pad;
+  int64_t relu = 0;  // forward only: a ReLU post-op
   int64_t oh() const { return h + 2 * pad - kh + 1; }
   int64_t ow() const { return w + 2 * pad - kw + 1; }
 };
 
 std::string KeyOf(Pass pass, const Shape& s) {
   char buf[256];
-  std::snprintf(buf, sizeof buf, "%ld/%ld,%ld,%ld,%ld/%ld,%ld,%ld/%ld", (long)pass, (long)s.n, (long)s.h,
-                (long)s.w, (long)s.c, (long)s.o, (long)s.kh, (long)s.kw, (long)s.pad);
+  std::snprintf(buf, sizeof buf, "%ld/%ld,%ld,%ld,%ld/%ld,%ld,%ld/%ld/%ld", (long)pass, (long)s.n, (long)s.h,
+                (long)s.w, (long)s.c, (long)s.o, (long)s.kh, (long)s.kw, (long)s.pad, (long)s.relu);
   return buf;
 }
 
@@ -57,6 +65,7 @@ dnnl::engine& Engine() {
 struct Plan {
   dnnl::primitive prim;
   memory::desc src, dst;  // x and y (or dx, dy): the model's nhwc
+  memory::desc bias;      // [o]: the bias (fwd) or its gradient (dw)
   memory::desc wei_impl;  // the implementation's kernel (or kernel-gradient) layout
   memory::desc wei_user;  // hwio
   bool reorder;           // wei_impl != wei_user
@@ -65,7 +74,7 @@ struct Plan {
 };
 
 struct Descs {
-  memory::desc src, wei_any, wei_user, dst;
+  memory::desc src, wei_any, wei_user, dst, bias;
   memory::dims strides, pad;
 };
 
@@ -74,13 +83,19 @@ Descs DescsOf(const Shape& s) {
   const auto f32 = memory::data_type::f32;
   return {memory::desc({s.n, s.c, s.h, s.w}, f32, tag::nhwc), memory::desc({s.o, s.c, s.kh, s.kw}, f32, tag::any),
           memory::desc({s.o, s.c, s.kh, s.kw}, f32, tag::hwio), memory::desc({s.n, s.o, s.oh(), s.ow()}, f32, tag::nhwc),
-          {1, 1}, {s.pad, s.pad}};
+          memory::desc({s.o}, f32, tag::a), {1, 1}, {s.pad, s.pad}};
 }
 
-dnnl::convolution_forward::primitive_desc FwdDesc(const Descs& d) {
+dnnl::convolution_forward::primitive_desc FwdDesc(const Descs& d, bool relu) {
+  dnnl::primitive_attr attr;
+  if (relu) {
+    dnnl::post_ops ops;
+    ops.append_eltwise(dnnl::algorithm::eltwise_relu, 0.f, 0.f);
+    attr.set_post_ops(ops);
+  }
   return dnnl::convolution_forward::primitive_desc(Engine(), dnnl::prop_kind::forward_training,
-                                                   dnnl::algorithm::convolution_direct, d.src, d.wei_any, d.dst,
-                                                   d.strides, d.pad, d.pad);
+                                                   dnnl::algorithm::convolution_direct, d.src, d.wei_any, d.bias, d.dst,
+                                                   d.strides, d.pad, d.pad, attr);
 }
 
 std::unique_ptr<Plan> MakePlan(Pass pass, const Shape& s) {
@@ -89,7 +104,8 @@ std::unique_ptr<Plan> MakePlan(Pass pass, const Shape& s) {
   plan->src = d.src;
   plan->dst = d.dst;
   plan->wei_user = d.wei_user;
-  auto fwd = FwdDesc(d);
+  plan->bias = d.bias;
+  auto fwd = FwdDesc(d, s.relu != 0);
   if (pass == kFwd) {
     plan->wei_impl = fwd.weights_desc();
     plan->impl = fwd.impl_info_str();
@@ -102,7 +118,7 @@ std::unique_ptr<Plan> MakePlan(Pass pass, const Shape& s) {
     plan->prim = dnnl::convolution_backward_data(bwd);
   } else {
     dnnl::convolution_backward_weights::primitive_desc bwd(Engine(), dnnl::algorithm::convolution_direct, d.src,
-                                                           d.wei_any, d.dst, d.strides, d.pad, d.pad, fwd);
+                                                           d.wei_any, d.bias, d.dst, d.strides, d.pad, d.pad, fwd);
     plan->wei_impl = bwd.diff_weights_desc();
     plan->impl = bwd.impl_info_str();
     plan->prim = dnnl::convolution_backward_weights(bwd);
@@ -125,8 +141,9 @@ const Plan& GetPlan(Pass pass, const Shape& s) {
   return *it->second;
 }
 
-// Runs `pass` on raw buffers. x/dy/w/y are the model-layout buffers; which are inputs depends on the pass.
-void Run(Pass pass, const Shape& s, float* x, float* w, float* y) {
+// Runs `pass` on raw buffers. x/dy/w/y are the model-layout buffers and b the bias (fwd: input;
+// dw: the bias gradient, output; dx: unused); which are inputs depends on the pass.
+void Run(Pass pass, const Shape& s, float* x, float* w, float* y, float* b) {
   const Plan& plan = GetPlan(pass, s);
   // One convolution at a time in this process. Each already runs on every core (its OpenMP
   // team), and XLA may call handlers from several threads at once: independent passes of one
@@ -141,11 +158,13 @@ void Run(Pass pass, const Shape& s, float* x, float* w, float* y) {
   memory wei = plan.reorder ? memory(plan.wei_impl, Engine()) : wei_user;
   if (plan.reorder && pass != kDw) plan.wei_reorder.execute(stream, wei_user, wei);
   if (pass == kFwd) {
-    plan.prim.execute(stream, {{DNNL_ARG_SRC, src}, {DNNL_ARG_WEIGHTS, wei}, {DNNL_ARG_DST, dst}});
+    memory bias(plan.bias, Engine(), b);
+    plan.prim.execute(stream, {{DNNL_ARG_SRC, src}, {DNNL_ARG_WEIGHTS, wei}, {DNNL_ARG_BIAS, bias}, {DNNL_ARG_DST, dst}});
   } else if (pass == kDx) {
     plan.prim.execute(stream, {{DNNL_ARG_DIFF_SRC, src}, {DNNL_ARG_WEIGHTS, wei}, {DNNL_ARG_DIFF_DST, dst}});
   } else {
-    plan.prim.execute(stream, {{DNNL_ARG_SRC, src}, {DNNL_ARG_DIFF_WEIGHTS, wei}, {DNNL_ARG_DIFF_DST, dst}});
+    memory bias(plan.bias, Engine(), b);
+    plan.prim.execute(stream, {{DNNL_ARG_SRC, src}, {DNNL_ARG_DIFF_WEIGHTS, wei}, {DNNL_ARG_DIFF_BIAS, bias}, {DNNL_ARG_DIFF_DST, dst}});
     if (plan.reorder) plan.wei_reorder.execute(stream, wei, wei_user);
   }
   stream.wait();
@@ -163,48 +182,118 @@ ffi::Error Check(const Shape& s, const X& xd, const W& wd, const Y& yd) {
   return ffi::Error::Success();
 }
 
-ffi::Error Guard(Pass pass, const Shape& s, float* x, float* w, float* y) {
+ffi::Error Guard(Pass pass, const Shape& s, float* x, float* w, float* y, float* b) {
   try {
-    Run(pass, s, x, w, y);
+    Run(pass, s, x, w, y, b);
   } catch (const dnnl::error& e) {
     return ffi::Error::Internal(std::string("iga onednn conv: ") + e.what());
   }
   return ffi::Error::Success();
 }
 
-// Rank 4 is checked by the FFI's decoding (a rank mismatch is an error, not a crash).
+// Rank 4 (rank 1 for the bias) is checked by the FFI's decoding (a rank mismatch is an error, not a crash).
 using F32 = ffi::Buffer<ffi::F32, 4>;
 using F32Out = ffi::Result<ffi::Buffer<ffi::F32, 4>>;
+using Bias = ffi::Buffer<ffi::F32, 1>;
+using BiasOut = ffi::Result<ffi::Buffer<ffi::F32, 1>>;
 
-ffi::Error ConvFwd(F32 x, F32 w, F32Out y, int64_t pad) {
+ffi::Error CheckBias(const Shape& s, int64_t len) {
+  if (len != s.o) return ffi::Error::InvalidArgument("iga onednn conv: the bias length is not the kernel's output channels");
+  return ffi::Error::Success();
+}
+
+ffi::Error ConvFwd(F32 x, F32 w, Bias b, F32Out y, int64_t pad, int64_t relu) {
   auto xd = x.dimensions(), wd = w.dimensions();
-  Shape s{xd[0], xd[1], xd[2], xd[3], wd[3], wd[0], wd[1], pad};
+  Shape s{xd[0], xd[1], xd[2], xd[3], wd[3], wd[0], wd[1], pad, relu != 0};
   if (auto e = Check(s, xd, wd, y->dimensions()); e.failure()) return e;
-  return Guard(kFwd, s, x.typed_data(), w.typed_data(), y->typed_data());
+  if (auto e = CheckBias(s, b.dimensions()[0]); e.failure()) return e;
+  return Guard(kFwd, s, x.typed_data(), w.typed_data(), y->typed_data(), b.typed_data());
 }
 
 ffi::Error ConvDx(F32 dy, F32 w, F32Out dx, int64_t pad) {
   auto xd = dx->dimensions(), wd = w.dimensions();
   Shape s{xd[0], xd[1], xd[2], xd[3], wd[3], wd[0], wd[1], pad};
   if (auto e = Check(s, xd, wd, dy.dimensions()); e.failure()) return e;
-  return Guard(kDx, s, dx->typed_data(), w.typed_data(), dy.typed_data());
+  return Guard(kDx, s, dx->typed_data(), w.typed_data(), dy.typed_data(), nullptr);
 }
 
-ffi::Error ConvDw(F32 x, F32 dy, F32Out dw, int64_t pad) {
+ffi::Error ConvDw(F32 x, F32 dy, F32Out dw, BiasOut db, int64_t pad) {
   auto xd = x.dimensions(), wd = dw->dimensions();
   Shape s{xd[0], xd[1], xd[2], xd[3], wd[3], wd[0], wd[1], pad};
   if (auto e = Check(s, xd, wd, dy.dimensions()); e.failure()) return e;
-  return Guard(kDw, s, x.typed_data(), dw->typed_data(), dy.typed_data());
+  if (auto e = CheckBias(s, db->dimensions()[0]); e.failure()) return e;
+  return Guard(kDw, s, x.typed_data(), dw->typed_data(), dy.typed_data(), db->typed_data());
+}
+
+// The folded x2 layer's phase interleave (iga_jax.model._interleave_phases) and its transpose, as
+// plain copies of O-float rows on the OpenMP team: XLA:CPU emits the interleave as a concatenate of
+// 4 strided slices (and its gradient as 4 pads summed), which computes an index and a select per
+// element instead of copying rows.
+//   iga_phase_interleave(y [n, h+1, w+1, 4 o]) -> out [n, 2h, 2w, o]: out[2i+a, 2j+c] = y[i+a, j+c, phase 2a+c]
+//   iga_phase_deinterleave(d [n, 2h, 2w, o]) -> dy [n, h+1, w+1, 4 o]: the transpose (zeros where no output reads)
+template <typename Y, typename O>
+ffi::Error CheckPhases(const Y& yd, const O& od) {
+  const bool ok = yd[0] == od[0] && od[1] % 2 == 0 && od[2] % 2 == 0 && yd[1] == od[1] / 2 + 1 && yd[2] == od[2] / 2 + 1 &&
+                  yd[3] == 4 * od[3];
+  if (!ok) return ffi::Error::InvalidArgument("iga phase interleave: y is not [n, h+1, w+1, 4o] for an [n, 2h, 2w, o] output");
+  return ffi::Error::Success();
+}
+
+ffi::Error PhaseInterleave(F32 y, F32Out out) {
+  auto yd = y.dimensions(), od = out->dimensions();
+  if (auto e = CheckPhases(yd, od); e.failure()) return e;
+  const int64_t n = od[0], h = od[1] / 2, w = od[2] / 2, o = od[3];
+  const float* src = y.typed_data();
+  float* dst = out->typed_data();
+#pragma omp parallel for schedule(static)
+  for (int64_t row = 0; row < n * 2 * h; ++row) {
+    const int64_t b = row / (2 * h), r = row % (2 * h), a = r % 2, i = r / 2;
+    for (int64_t col = 0; col < 2 * w; ++col) {
+      const int64_t c = col % 2, j = col / 2;
+      std::memcpy(dst + (row * 2 * w + col) * o, src + ((b * (h + 1) + i + a) * (w + 1) + j + c) * 4 * o + (2 * a + c) * o,
+                  sizeof(float) * o);
+    }
+  }
+  return ffi::Error::Success();
+}
+
+ffi::Error PhaseDeinterleave(F32 d, F32Out dy) {
+  auto od = d.dimensions(), yd = dy->dimensions();
+  if (auto e = CheckPhases(yd, od); e.failure()) return e;
+  const int64_t n = od[0], h = od[1] / 2, w = od[2] / 2, o = od[3];
+  const float* src = d.typed_data();
+  float* dst = dy->typed_data();
+#pragma omp parallel for schedule(static)
+  for (int64_t row = 0; row < n * (h + 1); ++row) {
+    const int64_t b = row / (h + 1), p = row % (h + 1);
+    for (int64_t q = 0; q < w + 1; ++q) {
+      for (int64_t a = 0; a < 2; ++a) {
+        for (int64_t c = 0; c < 2; ++c) {
+          float* to = dst + (row * (w + 1) + q) * 4 * o + (2 * a + c) * o;
+          const int64_t i = p - a, j = q - c;
+          if (i < 0 || i >= h || j < 0 || j >= w) {
+            std::memset(to, 0, sizeof(float) * o);
+          } else {
+            std::memcpy(to, src + ((b * 2 * h + 2 * i + a) * 2 * w + 2 * j + c) * o, sizeof(float) * o);
+          }
+        }
+      }
+    }
+  }
+  return ffi::Error::Success();
 }
 
 }  // namespace
 
+XLA_FFI_DEFINE_HANDLER_SYMBOL(IgaPhaseInterleave, PhaseInterleave, ffi::Ffi::Bind().Arg<F32>().Ret<F32>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(IgaPhaseDeinterleave, PhaseDeinterleave, ffi::Ffi::Bind().Arg<F32>().Ret<F32>());
+
 XLA_FFI_DEFINE_HANDLER_SYMBOL(IgaConvFwd, ConvFwd,
-                              ffi::Ffi::Bind().Arg<F32>().Arg<F32>().Ret<F32>().Attr<int64_t>("pad"));
+                              ffi::Ffi::Bind().Arg<F32>().Arg<F32>().Arg<Bias>().Ret<F32>().Attr<int64_t>("pad").Attr<int64_t>("relu"));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(IgaConvDx, ConvDx,
                               ffi::Ffi::Bind().Arg<F32>().Arg<F32>().Ret<F32>().Attr<int64_t>("pad"));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(IgaConvDw, ConvDw,
-                              ffi::Ffi::Bind().Arg<F32>().Arg<F32>().Ret<F32>().Attr<int64_t>("pad"));
+                              ffi::Ffi::Bind().Arg<F32>().Arg<F32>().Ret<F32>().Ret<Bias>().Attr<int64_t>("pad"));
 
 // The implementation oneDNN picked for a pass at a shape ("" if it cannot make one): for the benchmark.
 extern "C" int iga_onednn_impl(int64_t pass, int64_t n, int64_t h, int64_t w, int64_t c, int64_t o, int64_t kh,
