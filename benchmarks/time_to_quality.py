@@ -29,14 +29,12 @@ The clock starts before the first batch is read and includes everything after: c
 steps, evaluation and checkpoints (evaluation and checkpoint seconds are also reported apart).
 
 Fairness on a shared machine (both are defaults, both can be turned off):
-  - `--schedule lockstep` runs the frameworks side by side, one evaluation interval (`--eval-every`
-    steps with their data and checkpoints, then the evaluation) of each in turn, each on its own
-    clock: a change in the machine's speed during the run (this VM's step time moves 230-370 ms
-    within minutes) then falls on both alike, as in train_throughput.py's interleaving. Turns are
-    whole intervals, not single steps, so that switches are rare: in the one run tried with
-    single-step turns both frameworks stepped 1.4-1.8x slower than alone (the cause was not
-    isolated; each runtime's idle worker threads spinning into the other's step is a candidate).
-    `sequential` trains one to the end, then the next.
+  - `--schedule lockstep` runs the frameworks side by side, `--turn-steps` steps (with their data,
+    checkpoints and evaluations) of each in turn, each on its own clock: a change in the machine's
+    speed during the run (this VM's step time moves 230-370 ms within minutes) then falls on both
+    alike, as in train_throughput.py's interleaving. Turns of whole evaluation intervals (100
+    steps, ~25 s) were tried first and still let the two see different stretches of it: in three
+    runs of one code the ratio spread 0.73-0.87x. `sequential` trains one to the end, then the next.
   - Both caches' files are read once before any clock starts (`--no-warm-pages` skips it), so the
     first framework does not pay for reading cold pages from disk that the second then finds in
     the page cache.
@@ -269,6 +267,7 @@ def main() -> None:
     p.add_argument("--schedule", choices=["lockstep", "sequential"], default="lockstep",
                    help="lockstep (default): one step of each framework in turn, each on its own clock, so a drift in the "
                         "machine's speed falls on both; sequential: one framework to the end, then the next")
+    p.add_argument("--turn-steps", type=int, default=10, help="lockstep: steps of one framework before the other's turn (default 10, a few seconds)")
     p.add_argument("--no-warm-pages", action="store_true", help="do not read the caches' files into the page cache before the clocks start")
     p.add_argument("--compile-cache", default="", metavar="DIR",
                    help="persistent XLA compilation cache for the JAX run, as iga train's --compile-cache (default: none, a cold compile)")
@@ -276,8 +275,8 @@ def main() -> None:
     p.add_argument("--workdir", default=None, help="where checkpoints go (default: a temporary directory, removed after)")
     p.add_argument("overrides", nargs="*", metavar="OVERRIDE", help="config overrides section.field=value, e.g. train.lr=3e-3 train.ckpt_every=100")
     args = p.parse_args()
-    if args.eval_every < 1 or args.max_steps < 1:
-        p.error("--eval-every and --max-steps must be >= 1")
+    if args.eval_every < 1 or args.max_steps < 1 or args.turn_steps < 1:
+        p.error("--eval-every, --max-steps and --turn-steps must be >= 1")
 
     from iga_jax.train.trainer import widths_from_cache
 
@@ -311,10 +310,9 @@ def main() -> None:
             loops.append(loop)
             closers.append(close)
             impls.append(impl)
-        while any(not lp.done for lp in loops):  # lockstep: an evaluation interval of each unfinished run in turn
+        while any(not lp.done for lp in loops):  # lockstep: --turn-steps steps of each unfinished run in turn
             for lp in loops:
-                lp.tick()
-                while not lp.done and lp.step % args.eval_every:
+                for _ in range(args.turn_steps):
                     lp.tick()
         for close in closers:
             close()
