@@ -7,7 +7,10 @@ routes a convolution to oneDNN, so `iga_jax/csrc/onednn_conv.cc` does: three XLA
 (forward, input gradient, kernel gradient) that call oneDNN (the library PyTorch's CPU
 convolutions use) on the XLA buffers in place. `conv` is the same function as
 `jax.lax.conv_general_dilated` (tests/test_onednn.py checks values and gradients against it and
-against float64), with a custom VJP whose two backward passes are those handlers.
+against float64), with a custom VJP whose two backward passes are those handlers. `conv_bias`
+adds the bias and ReLU inside the forward call and the bias gradient to the kernel-gradient call,
+and `interleave_phases` is the folded x2 layers' phase interleave as row copies (two more
+handlers in the same library): the model's oneDNN path uses both (docs/BENCHMARKS.md, session 10).
 
 The handler library is compiled once per environment, on first use, with the C++ compiler
 (`$CXX`, else `c++`) against the headers of `onednn-devel-cpu-gomp` and the XLA FFI headers of the
