@@ -1,4 +1,4 @@
-"""The demo's train step with and without this session's two epilogue changes, and the PyTorch twin, interleaved.
+"""The demo's train step with and without its three epilogue changes (issue 17), and the PyTorch twin, interleaved.
 
     .venv/bin/python benchmarks/step_variants.py [--rounds 40] [--batch 16]
 
@@ -57,8 +57,8 @@ def _plain_tile(v, h, w):
     return v[:, None, None, :]  # broadcast by the multiply: autodiff's reduction as the gradient
 
 
-def make_step(cfg, patches: dict):
-    """A jitted train step traced with `patches` (module attribute -> replacement) in place."""
+def make_step(cfg, patches: dict, batch: dict):
+    """A jitted train step on `batch`, traced with `patches` (module attribute -> replacement) in place."""
     tx = make_optimizer(cfg.train)[0]
     net = cfg.model.create(0)
     graphdef, params = nnx.split(net, nnx.Param)[0], nnx.state(net, nnx.Param)
@@ -80,19 +80,15 @@ def make_step(cfg, patches: dict):
     try:
         state = [params, tx.init(params)]
 
-        def run(batch):
+        def run():
             state[0], state[1], value = step(state[0], state[1], batch)
             return float(value)
 
-        step.lower(params, state[1], _BATCH[0]).compile()  # traced now, with the patches in place
-        run(_BATCH[0])
+        run()  # traced now, with the patches in place
     finally:
         for (mod, name), fn in saved.items():
             setattr(mod, name, fn)
     return run
-
-
-_BATCH: list = []
 
 
 def main() -> None:
@@ -109,14 +105,14 @@ def main() -> None:
     batch = {"vision": rng.normal(size=(b, m.feat_hw, m.feat_hw, m.feat_dim)).astype(np.float32),
              "text": rng.normal(size=(b, m.text_dim)).astype(np.float32),
              "target": rng.random((b, m.map_hw, m.map_hw)).astype(np.float32)}
-    _BATCH.append({k: jnp.asarray(v) for k, v in batch.items()})
+    on_device = {k: jnp.asarray(v) for k, v in batch.items()}
     xla = {(onednn, "interleave_phases"): _xla_interleave}
     fused = {**xla, (onednn, "conv_bias"): _unfused_conv_bias}
     steps = {
-        "shipped": make_step(cfg, {}),
-        "xla_interleave": make_step(cfg, xla),
-        "no_fused_bias": make_step(cfg, fused),
-        "neither": make_step(cfg, {**fused, (model_lib, "tile_hw"): _plain_tile}),
+        "shipped": make_step(cfg, {}, on_device),
+        "xla_interleave": make_step(cfg, xla, on_device),
+        "no_fused_bias": make_step(cfg, fused, on_device),
+        "neither": make_step(cfg, {**fused, (model_lib, "tile_hw"): _plain_tile}, on_device),
     }
     import torch
     import torch_reference as tr
@@ -126,14 +122,14 @@ def main() -> None:
     net = tr.from_jax(m, m.create(0))
     _, tstep = tr.make_train_step(net, cfg.train)
     tb = {k: torch.from_numpy(v) for k, v in batch.items()}
-    steps["torch"] = lambda _: tstep(tb["vision"], tb["text"], tb["target"], 100)
-    steps["torch"](None)
+    steps["torch"] = lambda: tstep(tb["vision"], tb["text"], tb["target"], 100)
+    steps["torch"]()
     times = {k: [] for k in steps}
     load0 = open("/proc/loadavg").read().split()[0]
     for _ in range(args.rounds):
         for name, fn in steps.items():
             t = time.perf_counter()
-            fn(_BATCH[0])
+            fn()
             times[name].append(time.perf_counter() - t)
     load1 = open("/proc/loadavg").read().split()[0]
     print(f"demo step, batch {b}, {args.rounds} rounds, load {load0} -> {load1}, jax {jax.__version__}")

@@ -108,8 +108,8 @@ class Loop:
     """One framework's training, evaluation every K and checkpoints, on its own clock.
 
     `tick()` runs one step (with its batch, checkpoint and evaluation) and adds its seconds to this
-    run's clock, so runs can go one after the other (`finish`) or side by side, a step of each in
-    turn (the lockstep schedule), each charged only its own time."""
+    run's clock, so runs can go one after the other (`finish`) or side by side, --turn-steps of
+    each in turn (the lockstep schedule), each charged only its own time."""
 
     def __init__(self, name: str, args: argparse.Namespace, cfg, train_cache, eval_cache, ckpt_dir: Path):
         self.name, self.args, self.cfg = name, args, cfg
@@ -163,6 +163,8 @@ class Loop:
                 self.reached, self.done = step, True
         self.clock += time.perf_counter() - t0
         self.done = self.done or step == tc.steps
+        if self.done:
+            self.load1 = _load()  # when this run ended, not when the last one did
 
     def finish(self) -> None:
         while not self.done:
@@ -172,7 +174,7 @@ class Loop:
         return {"framework": self.name, "threshold": self.args.threshold, "reached_at_step": self.reached,
                 "steps_run": self.step, "wall_s": round(self.clock, 1), "eval_s": round(self.eval_s, 1), "ckpt_s": round(self.ckpt_s, 1),
                 "final_top1": self.evals[-1]["top1"] if self.evals else None, "evals": self.evals,
-                "load_before": self.load0, "load_after": _load()}
+                "load_before": self.load0, "load_after": self.load1}
 
 
 def setup_jax(loop: Loop):
@@ -265,8 +267,8 @@ def main() -> None:
     p.add_argument("--time-eval", type=int, default=0, metavar="N",
                    help="instead of training, time N evaluations of the untrained model per framework (the first includes JAX's compile)")
     p.add_argument("--schedule", choices=["lockstep", "sequential"], default="lockstep",
-                   help="lockstep (default): one step of each framework in turn, each on its own clock, so a drift in the "
-                        "machine's speed falls on both; sequential: one framework to the end, then the next")
+                   help="lockstep (default): --turn-steps steps of each framework in turn, each on its own clock, so a drift in "
+                        "the machine's speed falls on both; sequential: one framework to the end, then the next")
     p.add_argument("--turn-steps", type=int, default=10, help="lockstep: steps of one framework before the other's turn (default 10, a few seconds)")
     p.add_argument("--no-warm-pages", action="store_true", help="do not read the caches' files into the page cache before the clocks start")
     p.add_argument("--compile-cache", default="", metavar="DIR",
