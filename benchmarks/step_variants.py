@@ -1,15 +1,19 @@
-"""The demo's train step with and without its three epilogue changes (issue 17), and the PyTorch twin, interleaved.
+"""The demo's train step with and without its four epilogue changes (issue 17), and the PyTorch twin, interleaved.
 
     .venv/bin/python benchmarks/step_variants.py [--rounds 40] [--batch 16]
 
-Issue 17's lever after the oneDNN convolutions: the memory-bound passes around them. Three changes
+Issue 17's lever after the oneDNN convolutions: the memory-bound passes around them. Four changes
 are shipped, and each can be undone here in the same process, so all variants are timed side by
 side, one step of each in turn (round robin), `--rounds` times:
 
-  shipped        the model as it is: the Hadamard tile's gradient as a batched dot
-                 (model.tile_hw), bias + ReLU inside the oneDNN convolution (onednn.conv_bias),
-                 the x2 layers' phase interleave as C++ row copies (onednn.interleave_phases)
-  xla_interleave the interleave undone: XLA's concatenate of slices (model._interleave_phases)
+  shipped        the model as it is: the Hadamard-gated layers as one C++ pass each way after
+                 their oneDNN convolution, with the ReLU's mask and the x2 interleave
+                 (onednn.conv_relu_gate, session 11), bias + ReLU inside the oneDNN convolution
+                 (onednn.conv_bias), the ungated x2 layers' interleave as C++ row copies
+                 (onednn.interleave_phases)
+  unfused_gate   the gate undone: conv_bias, the C++ interleave, then the gate as XLA multiplies
+                 with the tile's gradient as a batched dot (model.tile_hw): session 10's step
+  xla_interleave that, and the interleave undone: XLA's concatenate of slices (model._interleave_phases)
   no_fused_bias  that, and conv_bias undone: oneDNN's convolution, then bias_add and ReLU as XLA passes
   neither        that, and the tile's gradient as autodiff's reduction (the code before all three)
   torch          the PyTorch twin's eager step (benchmarks/torch_reference.py), 2 threads
@@ -51,6 +55,13 @@ def _unfused_conv_bias(x, kernel, bias, pad, relu=False):
 
 def _xla_interleave(y, h, w):
     return model_lib._interleave_phases(y, h, w, y.shape[-1] // 4)
+
+
+def _unfused_gate(x, kernel, bias, gate, pad, interleave=False):
+    y = onednn.conv_bias(x, kernel, bias, pad, True)
+    if interleave:
+        y = onednn.interleave_phases(y, x.shape[1], x.shape[2])  # patched too in the later variants
+    return y * model_lib.tile_hw(gate, y.shape[1], y.shape[2])
 
 
 def _plain_tile(v, h, w):
@@ -106,10 +117,12 @@ def main() -> None:
              "text": rng.normal(size=(b, m.text_dim)).astype(np.float32),
              "target": rng.random((b, m.map_hw, m.map_hw)).astype(np.float32)}
     on_device = {k: jnp.asarray(v) for k, v in batch.items()}
-    xla = {(onednn, "interleave_phases"): _xla_interleave}
+    gate = {(onednn, "conv_relu_gate"): _unfused_gate}
+    xla = {**gate, (onednn, "interleave_phases"): _xla_interleave}
     fused = {**xla, (onednn, "conv_bias"): _unfused_conv_bias}
     steps = {
         "shipped": make_step(cfg, {}, on_device),
+        "unfused_gate": make_step(cfg, gate, on_device),
         "xla_interleave": make_step(cfg, xla, on_device),
         "no_fused_bias": make_step(cfg, fused, on_device),
         "neither": make_step(cfg, {**fused, (model_lib, "tile_hw"): _plain_tile}, on_device),

@@ -1,7 +1,7 @@
 """Time to quality: wall time and steps until offline top-1 on the evaluation scenes reaches a threshold.
 
     python benchmarks/time_to_quality.py --train-cache D/cache_aug --eval-cache D/cache_eval \
-        --threshold 0.5 --eval-every 50 --max-steps 1000 [--frameworks jax torch] [OVERRIDE ...]
+        --threshold 0.5 --eval-every 50 --max-steps 1000 [--frameworks jax torch] [--seeds 0,1,2] [OVERRIDE ...]
 
 What users wait for is not samples per second but the wall time until the model is good, with the
 data pipeline, evaluation and checkpoints included. For each framework this trains config `demo`
@@ -41,6 +41,11 @@ Fairness on a shared machine (both are defaults, both can be turned off):
 `--compile-cache DIR` gives the JAX run `iga train`'s persistent compilation cache (the trainer's
 default is on, ~/.cache/iga-jax/xla): the first run with an empty DIR is a cold compile, every later
 one a warm start. Without it every run compiles cold.
+`--seeds 0,1,2` runs the whole comparison once per train.seed, each in a fresh process, and prints
+every seed and the median ratio. One seed is not enough: the first evaluation at or above the
+threshold moves with float rounding, and one evaluation interval either way moved a single seed's
+ratio by up to 0.3 (0.50-0.87x for codes whose same-step walls were 0.70-0.82, docs/BENCHMARKS.md,
+issue 17, session 11).
 Prints one JSON line per framework and a markdown table; `--out FILE` appends the JSON rows.
 Record the load average (printed) beside any number: on a shared machine it moves the wall time.
 """
@@ -52,6 +57,7 @@ import json
 import os
 import platform
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -252,6 +258,57 @@ def setup_torch(loop: Loop, threads: int):
     return (lambda: None), impl
 
 
+def _without_seeds(argv: list[str]) -> list[str]:
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == "--seeds":
+            skip = True
+        elif not a.startswith("--seeds="):
+            out.append(a)
+    return out
+
+
+def run_seeds(seeds: list[int], args) -> int:
+    """This script once per seed (train.seed=S), each in a fresh process; prints each seed's row and the median ratio."""
+    import statistics
+
+    base = _without_seeds(sys.argv[1:])
+    if args.out:  # the children append to a file of their own; the rows are copied to --out below
+        i = base.index("--out") if "--out" in base else None
+        base = base[:i] + base[i + 2:] if i is not None else [a for a in base if not a.startswith("--out=")]
+    table = []
+    with tempfile.TemporaryDirectory(prefix="ttq-seeds-") as tmp:
+        for seed in seeds:
+            rows_file = Path(tmp) / f"seed{seed}.jsonl"
+            cmd = [sys.executable, os.path.abspath(__file__), *base, "--out", str(rows_file), f"train.seed={seed}"]
+            print(f"seed {seed}: {' '.join(cmd[1:])}", file=sys.stderr, flush=True)
+            if subprocess.run(cmd).returncode != 0 or not rows_file.exists():
+                print(f"error: the run for train.seed={seed} failed (its output is above)", file=sys.stderr)
+                return 1
+            rows = {r["framework"]: r for r in map(json.loads, rows_file.read_text().splitlines())}
+            if args.out:
+                with open(args.out, "a") as f:
+                    f.writelines(json.dumps(r) + "\n" for r in rows.values())
+            table.append((seed, rows["jax"], rows["torch"]))
+    print("| train.seed | JAX reached at step | JAX wall (s) | torch reached at step | torch wall (s) | JAX / torch | load before→after |")
+    print("|---|---|---|---|---|---|---|")
+    ratios = []
+    for seed, j, t in table:
+        ratio = j["wall_s"] / t["wall_s"] if j["reached_at_step"] and t["reached_at_step"] else None
+        if ratio is not None:
+            ratios.append(ratio)
+        print(f"| {seed} | {j['reached_at_step'] or 'not reached'} | {j['wall_s']} | {t['reached_at_step'] or 'not reached'} | {t['wall_s']} | "
+              f"{f'{ratio:.2f}x' if ratio is not None else '-'} | {j['load_before']}→{t['load_after']} |")
+    if len(ratios) == len(table):
+        print(f"JAX wall / torch wall over {len(table)} seeds: median {statistics.median(ratios):.2f}x "
+              f"(range {min(ratios):.2f}-{max(ratios):.2f}; target <= 0.8x)")
+    else:
+        print(f"JAX wall / torch wall: not every seed reached the threshold in both frameworks ({len(ratios)} of {len(table)})")
+    return 0
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--train-cache", required=True, help="feature cache to train on (its 'train' split), e.g. the demo's cache_aug")
@@ -273,12 +330,26 @@ def main() -> None:
     p.add_argument("--no-warm-pages", action="store_true", help="do not read the caches' files into the page cache before the clocks start")
     p.add_argument("--compile-cache", default="", metavar="DIR",
                    help="persistent XLA compilation cache for the JAX run, as iga train's --compile-cache (default: none, a cold compile)")
+    p.add_argument("--seeds", default="", metavar="S,S,...",
+                   help="run the whole comparison once per train.seed (each in its own process, so each JAX run compiles cold) and "
+                        "report every seed and the median ratio: the step at which a run first reaches --threshold moves with "
+                        "float rounding, so one seed's ratio can be one evaluation interval off (docs/BENCHMARKS.md, session 11)")
     p.add_argument("--out", default=None, help="append the JSON rows to this file")
     p.add_argument("--workdir", default=None, help="where checkpoints go (default: a temporary directory, removed after)")
     p.add_argument("overrides", nargs="*", metavar="OVERRIDE", help="config overrides section.field=value, e.g. train.lr=3e-3 train.ckpt_every=100")
-    args = p.parse_args()
+    args = p.parse_intermixed_args()  # the children of --seeds get train.seed= after any option
     if args.eval_every < 1 or args.max_steps < 1 or args.turn_steps < 1:
         p.error("--eval-every, --max-steps and --turn-steps must be >= 1")
+    if args.seeds:
+        try:
+            seeds = [int(v) for v in args.seeds.split(",")]
+        except ValueError:
+            p.error(f"--seeds: expected comma-separated integers like 0,1,2, found {args.seeds!r}")
+        if any(o.startswith("train.seed=") for o in args.overrides):
+            p.error("--seeds sets train.seed; drop the train.seed= override")
+        if args.time_eval or set(args.frameworks) != {"jax", "torch"}:
+            p.error("--seeds compares the two frameworks: it needs --frameworks jax torch and no --time-eval")
+        sys.exit(run_seeds(seeds, args))
 
     from iga_jax.train.trainer import widths_from_cache
 

@@ -312,12 +312,16 @@ def resolve_conv_impl(impl: str, dtype) -> str:
     return "lax"
 
 
-def upsample2_conv3x3(x: jax.Array, kernel: jax.Array, bias: jax.Array, impl: str = "lax", relu: bool = False) -> jax.Array:
+def upsample2_conv3x3(
+    x: jax.Array, kernel: jax.Array, bias: jax.Array, impl: str = "lax", relu: bool = False, gate: jax.Array | None = None
+) -> jax.Array:
     """conv3x3_SAME(upsample_nearest(x, 2)) + bias without materialising the upsampled input (then ReLU if `relu`).
 
     Each of the 4 output phases (a, b) is a 2x2 conv of x with a kernel folded from the 3x3 one,
     so the layer costs 4 taps per output pixel instead of 9 (2.25x fewer FLOPs, forward and
-    backward) and computes exactly the same function: x [B,h,w,C] -> [B,2h,2w,O].
+    backward) and computes exactly the same function: x [B,h,w,C] -> [B,2h,2w,O]. `gate` [B, O]
+    (impl "onednn" with `relu` only) multiplies the result, tiled over space: the Hadamard fusion,
+    computed with the interleave (onednn.conv_relu_gate).
     """
     b, h, w, c = x.shape
     o = kernel.shape[-1]
@@ -328,8 +332,15 @@ def upsample2_conv3x3(x: jax.Array, kernel: jax.Array, bias: jax.Array, impl: st
         # each phase's channels carry the same bias): the phase interleave commutes with both.
         from iga_jax import onednn
 
-        y = onednn.conv_bias(x, folded, jnp.tile(bias.astype(x.dtype), 4), 1, relu)
+        bias4 = jnp.tile(bias.astype(x.dtype), 4)
+        if gate is not None:
+            if not relu:
+                raise ValueError("upsample2_conv3x3: a gate is fused only after the ReLU")
+            return onednn.conv_relu_gate(x, folded, bias4, gate, 1, interleave=True)
+        y = onednn.conv_bias(x, folded, bias4, 1, relu)
         return onednn.interleave_phases(y, h, w)  # _interleave_phases as row copies
+    if gate is not None:
+        raise ValueError(f"upsample2_conv3x3: a gate is fused only with impl onednn, found {impl!r}")
     y = conv2d(x, folded, 1, impl)  # [B, h+1, w+1, 4*O]: the 2x2 conv of the once-padded input
     y = bias_add(_interleave_phases(y, h, w, o), bias.astype(x.dtype))
     return jax.nn.relu(y) if relu else y
@@ -408,23 +419,33 @@ class IGANet(nnx.Module):
         """vision [B, h, w, Dv], text [B, Dt] -> logits [B, H, W] (H = h * prod(upsample))."""
         x = self._conv(self.stem, vision.astype(self.dtype), relu=True)
         for i, (conv, factor) in enumerate(zip(self.blocks, self.upsample, strict=True)):
+            fuser = self.fusers[self.fused.index(i)] if i in self.fused else None
+            # The Hadamard gate goes into the oneDNN layer itself (one C++ pass each way with the
+            # ReLU's mask and the x2 interleave, onednn.conv_relu_gate): the same function.
+            gate = fuser.gate(text) if fuser is not None and fuser.kind == "mult" and self.conv_impl == "onednn" else None
             if factor == 2 and self.upsample_impl == "subpixel":
-                x = upsample2_conv3x3(x, conv.kernel[...], conv.bias[...], self.conv_impl, relu=True)
+                x = upsample2_conv3x3(x, conv.kernel[...], conv.bias[...], self.conv_impl, relu=True, gate=gate)
             else:
-                x = self._conv(conv, upsample_nearest(x, factor), relu=True)
-            if i in self.fused:
-                x = self.fusers[self.fused.index(i)](x, text)
+                x = self._conv(conv, upsample_nearest(x, factor), relu=True, gate=gate)
+            if fuser is not None and gate is None:
+                x = fuser(x, text)
         # Logits in float32 whatever the compute dtype: the softmax cross-entropy over ~9k pixels
         # needs float32's range and precision.
         return self._conv(self.head, x)[..., 0].astype(jnp.float32)
 
-    def _conv(self, conv: nnx.Conv, x: jax.Array, relu: bool = False) -> jax.Array:
-        """A SAME, stride-1 nnx.Conv of this model (then ReLU if `relu`), computed the configured way (same params)."""
+    def _conv(self, conv: nnx.Conv, x: jax.Array, relu: bool = False, gate: jax.Array | None = None) -> jax.Array:
+        """A SAME, stride-1 nnx.Conv of this model (then ReLU if `relu`, then times `gate` [B, O] if given: onednn only), computed the configured way (same params)."""
         k, bias = conv.kernel[...], conv.bias[...].astype(x.dtype)
         if self.conv_impl == "onednn":  # bias and ReLU inside the convolution, the bias gradient in its kernel gradient
             from iga_jax import onednn
 
+            if gate is not None:
+                if not relu:
+                    raise ValueError("a gate is fused into the convolution only after its ReLU")
+                return onednn.conv_relu_gate(x, k.astype(x.dtype), bias, gate, k.shape[0] // 2)
             return onednn.conv_bias(x, k.astype(x.dtype), bias, k.shape[0] // 2, relu)
+        if gate is not None:
+            raise ValueError(f"a gate is fused into the convolution only with conv_impl onednn, found {self.conv_impl!r}")
         # Not flax's own call (the same conv and bias): bias_add's backward is a dot, not XLA's
         # reduce-window tree.
         y = bias_add(conv2d(x, k, k.shape[0] // 2, self.conv_impl, self.pointwise_dot), bias)

@@ -11,6 +11,9 @@ against float64), with a custom VJP whose two backward passes are those handlers
 adds the bias and ReLU inside the forward call and the bias gradient to the kernel-gradient call,
 and `interleave_phases` is the folded x2 layers' phase interleave as row copies (two more
 handlers in the same library): the model's oneDNN path uses both (docs/BENCHMARKS.md, session 10).
+`conv_relu_gate` is a Hadamard-gated layer: conv_bias's convolution, then the gate (and the
+interleave, for an x2 layer) as one C++ pass forward, and the gate's gradient, the interleave's
+transpose and the ReLU's mask as one pass backward (session 11).
 
 The handler library is compiled once per environment, on first use, with the C++ compiler
 (`$CXX`, else `c++`) against the headers of `onednn-devel-cpu-gomp` and the XLA FFI headers of the
@@ -46,9 +49,12 @@ from iga_jax.errors import IgaError
 
 SOURCE = Path(__file__).with_name("csrc") / "onednn_conv.cc"
 DIST, DEVEL = "onednn-cpu-gomp", "onednn-devel-cpu-gomp"  # the runtime and the headers (same version)
-FLAGS = ("-O2", "-std=c++17", "-shared", "-fPIC", "-fopenmp")  # OpenMP: the phase copies run on oneDNN's GNU OpenMP runtime
+FLAGS = ("-O2", "-fno-trapping-math", "-std=c++17", "-shared", "-fPIC", "-fopenmp")
+# OpenMP: the phase copies and gates run on oneDNN's GNU OpenMP runtime. No trapping math: without it GCC will
+# not vectorise the gate's masked multiply (it may not evaluate s * g where the mask is 0), and no code here traps.
 TARGETS = {"iga_conv_fwd": "IgaConvFwd", "iga_conv_dx": "IgaConvDx", "iga_conv_dw": "IgaConvDw",
-           "iga_phase_interleave": "IgaPhaseInterleave", "iga_phase_deinterleave": "IgaPhaseDeinterleave"}
+           "iga_phase_interleave": "IgaPhaseInterleave", "iga_phase_deinterleave": "IgaPhaseDeinterleave",
+           "iga_gate_fwd": "IgaGateFwd", "iga_gate_bwd": "IgaGateBwd"}
 
 
 class OneDNNUnavailable(IgaError):
@@ -263,6 +269,49 @@ def interleave_phases(y: jax.Array, h: int, w: int) -> jax.Array:
     if y.ndim != 4 or y.shape[1] != h + 1 or y.shape[2] != w + 1 or y.shape[3] % 4:
         raise ValueError(f"phase interleave: expected y [B, {h + 1}, {w + 1}, 4*O], found {tuple(y.shape)}")
     return _interleave(y, int(h), int(w))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5))
+def _conv_relu_gate(x, kernel, bias, gate, pad, phases):
+    return _conv_relu_gate_fwd(x, kernel, bias, gate, pad, phases)[0]
+
+
+def _gate_out_shape(z_shape, phases):
+    n, h, w, o = z_shape
+    return (n, 2 * (h - 1), 2 * (w - 1), o // 4) if phases == 4 else (n, h, w, o)
+
+
+def _conv_relu_gate_fwd(x, kernel, bias, gate, pad, phases):
+    z = _call("iga_conv_fwd", [_out_shape(x.shape, kernel.shape, pad)], x, kernel, bias, pad=pad, relu=1)
+    return _call("iga_gate_fwd", [_gate_out_shape(z.shape, phases)], z, gate, phases=phases), (x, kernel, z, gate)
+
+
+def _conv_relu_gate_bwd(pad, phases, res, d):
+    x, kernel, z, gate = res
+    dz, dgate = _call("iga_gate_bwd", [z.shape, gate.shape], d, z, gate, phases=phases)  # the ReLU's mask included
+    dx = _call("iga_conv_dx", [x.shape], dz, kernel, pad=pad)
+    dk, db = _call("iga_conv_dw", [kernel.shape, kernel.shape[-1:]], x, dz, pad=pad)
+    return dx, dk, db, dgate
+
+
+_conv_relu_gate.defvjp(_conv_relu_gate_fwd, _conv_relu_gate_bwd)
+
+
+def conv_relu_gate(x: jax.Array, kernel: jax.Array, bias: jax.Array, gate: jax.Array, pad: int, interleave: bool = False) -> jax.Array:
+    """A gated decoder layer: max(conv(x, kernel, pad) + bias, 0) * gate [B, O] tiled over space (the Hadamard fusion).
+
+    With `interleave`, the convolution is the folded x2 layer's (kernel [2, 2, C, 4*O], bias [4*O])
+    and its phases are interleaved (interleave_phases) before the gate: the layer's
+    [B, 2h, 2w, O] output. The convolution is conv_bias's; the gate (with the interleave) is one C++
+    pass forward, and its gradient, the interleave's transpose and the ReLU's mask are one pass
+    backward (iga_gate_fwd / iga_gate_bwd), instead of five XLA passes over the activation."""
+    _check(x, kernel, bias)
+    n, o = x.shape[0], kernel.shape[-1] // (4 if interleave else 1)
+    if gate.dtype != jnp.float32 or gate.shape != (n, o):
+        raise ValueError(f"gated layer: expected a float32 gate [{n}, {o}], found {gate.dtype} {tuple(gate.shape)}")
+    if interleave and kernel.shape[-1] % 4:
+        raise ValueError(f"gated x2 layer: expected 4*O kernel outputs (the folded phases), found {kernel.shape[-1]}")
+    return _conv_relu_gate(x, kernel, bias, gate, int(pad), 4 if interleave else 1)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -41,10 +41,10 @@ def test_each_pass_runs_an_optimised_oneDNN_kernel_not_the_reference_one(pass_, 
     assert impl and not impl.startswith("ref"), impl
 
 
-def test_the_compiled_train_step_calls_oneDNN_and_has_no_XLA_convolution():
+def _compiled_step_hlo(overrides=()):
     from iga_jax.train.trainer import loss_fn
 
-    cfg = config.get_config("tiny").model
+    cfg = config.get_config("tiny", list(overrides)).model
     net = cfg.create(0)
     batch = {k: jnp.asarray(v) for k, v in cfg.fake_inputs(2, seed=1).items()}
     batch["target"] = jnp.ones((2, cfg.map_hw, cfg.map_hw)) / cfg.map_hw**2
@@ -53,10 +53,21 @@ def test_the_compiled_train_step_calls_oneDNN_and_has_no_XLA_convolution():
     def step(state, batch):
         return jax.value_and_grad(lambda s: loss_fn(nnx.merge(graphdef, s), batch))(state)
 
-    hlo = jax.jit(step).lower(state, batch).compile().as_text()
-    assert " convolution(" not in hlo
-    for target in onednn.TARGETS:
-        assert f'custom_call_target="{target}"' in hlo, target
+    return jax.jit(step).lower(state, batch).compile().as_text()
+
+
+def test_the_compiled_train_step_calls_oneDNN_and_has_no_XLA_convolution():
+    # tiny gates every block: the x2 block's interleave is inside its gate (iga_gate_*); without
+    # the fusion it is the interleave's own pair of calls.
+    gated, plain = _compiled_step_hlo(), _compiled_step_hlo(["model.fusion=none"])
+    convs = {"iga_conv_fwd", "iga_conv_dx", "iga_conv_dw"}
+    uses = {"gated": (gated, convs | {"iga_gate_fwd", "iga_gate_bwd"}),
+            "plain": (plain, convs | {"iga_phase_interleave", "iga_phase_deinterleave"})}
+    assert set().union(*(want for _, want in uses.values())) == set(onednn.TARGETS)
+    for name, (hlo, want) in uses.items():
+        assert " convolution(" not in hlo, name
+        for target in onednn.TARGETS:
+            assert (f'custom_call_target="{target}"' in hlo) == (target in want), (name, target)
 
 
 def test_a_oneDNN_model_exports_to_onnx_through_lax_and_passes_the_parity_gate(tmp_path):
@@ -233,3 +244,48 @@ def test_the_phase_interleave_refuses_shapes_that_are_not_one_layer():
     bad = jax.ffi.ffi_call("iga_phase_interleave", jax.ShapeDtypeStruct((1, 8, 6, 3), jnp.float32))
     with pytest.raises(Exception, match="is not"):
         jax.block_until_ready(bad(jnp.ones((1, 5, 4, 8))))
+
+
+@pytest.mark.parametrize("interleave,shape", [(True, (3, 5, 4, 6, 8)), (True, (2, 1, 2, 3, 1)), (False, (2, 6, 5, 7, 5)), (False, (1, 3, 3, 4, 16))])
+def test_the_gated_layer_equals_relu_conv_then_interleave_times_the_tiled_gate(interleave, shape):
+    # conv_relu_gate is the Hadamard-gated layer in one forward and one backward C++ pass (with the
+    # ReLU's mask and, for x2 layers, the interleave's transpose): its value and all four gradients
+    # must be those of conv_bias -> interleave_phases -> x * gate under autodiff, which share none
+    # of its gate code. A wrong mask, phase offset or gate sum would differ by O(1).
+    n, h, w, c, o = shape
+    ks = jax.random.split(jax.random.key(3), 5)
+    kernel = jax.random.normal(ks[0], (2, 2, c, 4 * o) if interleave else (3, 3, c, o))
+    x, bias = jax.random.normal(ks[1], (n, h, w, c)), jax.random.normal(ks[2], kernel.shape[-1:])
+    gate = jax.random.normal(ks[3], (n, o))
+
+    def ref(x, k, b, g):
+        z = onednn.conv_bias(x, k, b, 1, True)
+        z = model._interleave_phases(z, h, w, o) if interleave else z
+        return z * g[:, None, None, :]
+
+    def ours(x, k, b, g):
+        return onednn.conv_relu_gate(x, k, b, g, 1, interleave)
+
+    want, want_vjp = jax.vjp(ref, x, kernel, bias, gate)
+    got, got_vjp = jax.vjp(ours, x, kernel, bias, gate)
+    assert got.shape == ((n, 2 * h, 2 * w, o) if interleave else (n, h, w, o))
+    assert 0.2 < float((want == 0).mean()) < 0.8  # the ReLU's mask matters
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6, atol=1e-6)
+    ct = jax.random.normal(ks[4], want.shape)
+    for g_, w_ in zip(got_vjp(ct), want_vjp(ct), strict=True):
+        np.testing.assert_allclose(np.asarray(g_), np.asarray(w_), rtol=1e-5, atol=1e-5)
+
+
+def test_the_gated_layer_refuses_a_gate_that_is_not_one_per_sample_and_channel():
+    x, k, b = jnp.ones((2, 4, 4, 3)), jnp.ones((3, 3, 3, 5)), jnp.ones((5,))
+    with pytest.raises(ValueError, match=r"expected a float32 gate \[2, 5\], found float32 \(2, 4\)"):
+        onednn.conv_relu_gate(x, k, b, jnp.ones((2, 4)), 1)
+    with pytest.raises(ValueError, match=r"expected 4\*O kernel outputs"):
+        onednn.conv_relu_gate(x, jnp.ones((2, 2, 3, 6)), jnp.ones((6,)), jnp.ones((2, 1)), 1, interleave=True)
+    onednn.available()
+    bad = jax.ffi.ffi_call("iga_gate_fwd", jax.ShapeDtypeStruct((2, 4, 4, 5), jnp.float32))
+    with pytest.raises(Exception, match="the gate is not"):
+        jax.block_until_ready(bad(jnp.ones((2, 4, 4, 5)), jnp.ones((2, 4)), phases=np.int64(1)))
+    bad = jax.ffi.ffi_call("iga_gate_fwd", jax.ShapeDtypeStruct((2, 8, 6, 2), jnp.float32))
+    with pytest.raises(Exception, match="phases must be"):
+        jax.block_until_ready(bad(jnp.ones((2, 5, 4, 8)), jnp.ones((2, 2)), phases=np.int64(2)))

@@ -15,11 +15,15 @@
 //   iga_conv_dx(dy, w)     -> dx        gradient with respect to x
 //   iga_conv_dw(x, dy)     -> dw, db    gradients with respect to the kernel and the bias
 //
+// Beside them, plain loops on the same OpenMP team: the folded x2 layer's phase interleave and its
+// transpose (iga_phase_interleave / iga_phase_deinterleave), and a Hadamard-gated layer's gate with
+// its gradient, the ReLU's mask and the interleave fused in (iga_gate_fwd / iga_gate_bwd).
+//
 // The bias (and the ReLU, as a oneDNN post-op) are applied while the output tile is still in
 // registers, and the bias gradient is summed in the same pass that computes the kernel
 // gradient: each would otherwise be an XLA pass over the whole activation (docs/BENCHMARKS.md,
 // issue 17, session 10). The ReLU's backward mask is left to XLA (iga_jax/onednn.py), where it
-// fuses into the pass that produces dy.
+// fuses into the pass that produces dy, except in a gated layer, where iga_gate_bwd applies it.
 //
 // Primitives are created once per shape and kept (creation JIT-compiles the kernel; a train
 // step calls ~20 of them). The threads are oneDNN's OpenMP team (OMP_NUM_THREADS, else every core).
@@ -31,6 +35,7 @@
 #include <mutex>
 #include <string>
 #include <unordered_map>
+#include <vector>
 
 #include "oneapi/dnnl/dnnl.hpp"
 #include "xla/ffi/api/ffi.h"
@@ -283,7 +288,105 @@ ffi::Error PhaseDeinterleave(F32 d, F32Out dy) {
   return ffi::Error::Success();
 }
 
+// The Hadamard gate of a ReLU'd layer, out = P(y) * g[b] per channel, fused with the x2 layer's
+// phase interleave P where it has one (attr phases = 4: y [n, h+1, w+1, 4o] as above; phases = 1:
+// y [n, h, w, o] and P the identity), and its backward pass in one sweep:
+//   iga_gate_fwd(y, g [n, o]) -> out [n, H, W, o]
+//   iga_gate_bwd(d [n, H, W, o], y, g) -> dy, dg [n, o]:  dy = P^T(d * g) masked by y > 0 (y is the
+//       ReLU's output, so this is also the ReLU's backward), dg[b] = sum over pixels of d * P(y)
+// As XLA passes these were a multiply forward and, backward, a multiply (d * g), a product d * P(y)
+// materialised for the gate's dot, the deinterleave and the ReLU's select: about ten reads and writes
+// of an activation against three here (docs/BENCHMARKS.md, issue 17, session 11).
+template <typename Y, typename O>
+ffi::Error CheckGate(int64_t phases, const Y& yd, const O& od, int64_t gn, int64_t go) {
+  if (phases == 4) {
+    if (auto e = CheckPhases(yd, od); e.failure()) return e;
+  } else if (phases != 1 || yd[0] != od[0] || yd[1] != od[1] || yd[2] != od[2] || yd[3] != od[3]) {
+    return ffi::Error::InvalidArgument("iga gate: phases must be 1 (y and out the same shape) or 4 (a phase interleave)");
+  }
+  if (gn != od[0] || go != od[3]) return ffi::Error::InvalidArgument("iga gate: the gate is not [n, o] for the layer's output");
+  return ffi::Error::Success();
+}
+
+using Gate = ffi::Buffer<ffi::F32, 2>;
+using GateOut = ffi::Result<ffi::Buffer<ffi::F32, 2>>;
+
+ffi::Error GateFwd(F32 y, Gate g, F32Out out, int64_t phases) {
+  auto yd = y.dimensions(), od = out->dimensions();
+  if (auto e = CheckGate(phases, yd, od, g.dimensions()[0], g.dimensions()[1]); e.failure()) return e;
+  const int64_t n = od[0], oh = od[1], ow = od[2], o = od[3];
+  const float* src = y.typed_data();
+  const float* gate = g.typed_data();
+  float* dst = out->typed_data();
+#pragma omp parallel for schedule(static)
+  for (int64_t row = 0; row < n * oh; ++row) {
+    const int64_t b = row / oh, r = row % oh;
+    const float* gb = gate + b * o;
+    for (int64_t col = 0; col < ow; ++col) {
+      const float* s = phases == 1 ? src + (row * ow + col) * o
+                                   : src + ((b * (oh / 2 + 1) + r / 2 + r % 2) * (ow / 2 + 1) + col / 2 + col % 2) * 4 * o +
+                                         (2 * (r % 2) + col % 2) * o;
+      float* t = dst + (row * ow + col) * o;
+#pragma omp simd
+      for (int64_t k = 0; k < o; ++k) t[k] = s[k] * gb[k];
+    }
+  }
+  return ffi::Error::Success();
+}
+
+ffi::Error GateBwd(F32 d, F32 y, Gate g, F32Out dy, GateOut dg, int64_t phases) {
+  auto od = d.dimensions(), yd = y.dimensions();
+  if (auto e = CheckGate(phases, yd, od, g.dimensions()[0], g.dimensions()[1]); e.failure()) return e;
+  auto dyd = dy->dimensions();
+  if (dyd[0] != yd[0] || dyd[1] != yd[1] || dyd[2] != yd[2] || dyd[3] != yd[3] || dg->dimensions()[0] != od[0] ||
+      dg->dimensions()[1] != od[3])
+    return ffi::Error::InvalidArgument("iga gate: the gradients' shapes are not y's and the gate's");
+  const int64_t n = od[0], oh = od[1], ow = od[2], o = od[3], yh = yd[1], yw = yd[2];
+  const float* dout = d.typed_data();
+  const float* act = y.typed_data();
+  const float* gate = g.typed_data();
+  float* dact = dy->typed_data();
+  float* dgate = dg->typed_data();
+  // One image per iteration: each image's gate gradient is summed by one thread, in a fixed order:
+  // in float along one row of y (<= 4 (w+1) terms per channel, like a dot's block), rows in double.
+#pragma omp parallel for schedule(static)
+  for (int64_t b = 0; b < n; ++b) {
+    const float* gb = gate + b * o;
+    std::vector<double> total(o, 0.0);
+    std::vector<float> row_sum(o);
+    float* acc = row_sum.data();
+    for (int64_t p = 0; p < yh; ++p) {
+      for (int64_t k = 0; k < o; ++k) acc[k] = 0.f;
+      for (int64_t q = 0; q < yw; ++q) {
+        for (int64_t ph = 0; ph < phases; ++ph) {
+          const int64_t a = ph / 2, c = ph % 2, i = p - (phases == 4 ? a : 0), j = q - (phases == 4 ? c : 0);
+          const int64_t at = ((b * yh + p) * yw + q) * phases * o + ph * o;
+          float* t = dact + at;
+          if (phases == 4 && (i < 0 || i >= oh / 2 || j < 0 || j >= ow / 2)) {  // no output reads this phase here
+            std::memset(t, 0, sizeof(float) * o);
+            continue;
+          }
+          const float* s = phases == 1 ? dout + at : dout + ((b * oh + 2 * i + a) * ow + 2 * j + c) * o;
+          const float* v = act + at;
+#pragma omp simd
+          for (int64_t k = 0; k < o; ++k) {
+            acc[k] += s[k] * v[k];
+            t[k] = s[k] * gb[k] * static_cast<float>(v[k] > 0.f);  // branch-free, so that it vectorises
+          }
+        }
+      }
+      for (int64_t k = 0; k < o; ++k) total[k] += acc[k];
+    }
+    for (int64_t k = 0; k < o; ++k) dgate[b * o + k] = static_cast<float>(total[k]);
+  }
+  return ffi::Error::Success();
+}
+
 }  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(IgaGateFwd, GateFwd, ffi::Ffi::Bind().Arg<F32>().Arg<Gate>().Ret<F32>().Attr<int64_t>("phases"));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(IgaGateBwd, GateBwd,
+                              ffi::Ffi::Bind().Arg<F32>().Arg<F32>().Arg<Gate>().Ret<F32>().Ret<Gate>().Attr<int64_t>("phases"));
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(IgaPhaseInterleave, PhaseInterleave, ffi::Ffi::Bind().Arg<F32>().Ret<F32>());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(IgaPhaseDeinterleave, PhaseDeinterleave, ffi::Ffi::Bind().Arg<F32>().Ret<F32>());
