@@ -146,18 +146,22 @@ const Plan& GetPlan(Pass pass, const Shape& s) {
   return *it->second;
 }
 
+// One OpenMP team at a time in this process. Each handler already runs on every core (oneDNN's
+// team, or the loops below on the same GNU OpenMP runtime), and XLA may call handlers from several
+// threads at once: independent passes of one step, or the devices of a data-parallel step
+// (--cpu-devices 2). Two OpenMP teams side by side only oversubscribe the cores, and with two JAX
+// devices they hung the step's all-gather (tests/test_scaling.py); serialised, each device's call
+// waits for the other's, never for a collective, so nothing can wait in a cycle.
+std::mutex& ExecMutex() {
+  static std::mutex mu;
+  return mu;
+}
+
 // Runs `pass` on raw buffers. x/dy/w/y are the model-layout buffers and b the bias (fwd: input;
 // dw: the bias gradient, output; dx: unused); which are inputs depends on the pass.
 void Run(Pass pass, const Shape& s, float* x, float* w, float* y, float* b) {
   const Plan& plan = GetPlan(pass, s);
-  // One convolution at a time in this process. Each already runs on every core (its OpenMP
-  // team), and XLA may call handlers from several threads at once: independent passes of one
-  // step, or the devices of a data-parallel step (--cpu-devices 2). Two OpenMP teams side by side
-  // only oversubscribe the cores, and with two JAX devices they hung the step's all-gather
-  // (tests/test_scaling.py); serialised, each device's convolution waits for the other's, never
-  // for a collective, so nothing can wait in a cycle.
-  static std::mutex exec_mu;
-  std::lock_guard<std::mutex> lock(exec_mu);
+  std::lock_guard<std::mutex> lock(ExecMutex());
   dnnl::stream stream(Engine());
   memory src(plan.src, Engine(), x), dst(plan.dst, Engine(), y), wei_user(plan.wei_user, Engine(), w);
   memory wei = plan.reorder ? memory(plan.wei_impl, Engine()) : wei_user;
@@ -250,6 +254,7 @@ ffi::Error PhaseInterleave(F32 y, F32Out out) {
   const int64_t n = od[0], h = od[1] / 2, w = od[2] / 2, o = od[3];
   const float* src = y.typed_data();
   float* dst = out->typed_data();
+  std::lock_guard<std::mutex> lock(ExecMutex());  // one OpenMP team at a time (ExecMutex)
 #pragma omp parallel for schedule(static)
   for (int64_t row = 0; row < n * 2 * h; ++row) {
     const int64_t b = row / (2 * h), r = row % (2 * h), a = r % 2, i = r / 2;
@@ -268,6 +273,7 @@ ffi::Error PhaseDeinterleave(F32 d, F32Out dy) {
   const int64_t n = od[0], h = od[1] / 2, w = od[2] / 2, o = od[3];
   const float* src = d.typed_data();
   float* dst = dy->typed_data();
+  std::lock_guard<std::mutex> lock(ExecMutex());  // one OpenMP team at a time (ExecMutex)
 #pragma omp parallel for schedule(static)
   for (int64_t row = 0; row < n * (h + 1); ++row) {
     const int64_t b = row / (h + 1), p = row % (h + 1);
@@ -318,6 +324,7 @@ ffi::Error GateFwd(F32 y, Gate g, F32Out out, int64_t phases) {
   const float* src = y.typed_data();
   const float* gate = g.typed_data();
   float* dst = out->typed_data();
+  std::lock_guard<std::mutex> lock(ExecMutex());  // one OpenMP team at a time (ExecMutex)
 #pragma omp parallel for schedule(static)
   for (int64_t row = 0; row < n * oh; ++row) {
     const int64_t b = row / oh, r = row % oh;
@@ -349,6 +356,7 @@ ffi::Error GateBwd(F32 d, F32 y, Gate g, F32Out dy, GateOut dg, int64_t phases) 
   float* dgate = dg->typed_data();
   // One image per iteration: each image's gate gradient is summed by one thread, in a fixed order:
   // in float along one row of y (<= 4 (w+1) terms per channel, like a dot's block), rows in double.
+  std::lock_guard<std::mutex> lock(ExecMutex());  // one OpenMP team at a time (ExecMutex)
 #pragma omp parallel for schedule(static)
   for (int64_t b = 0; b < n; ++b) {
     const float* gb = gate + b * o;
