@@ -41,23 +41,31 @@ def test_kill_data_synth_then_rerun(tmp_path, report):
     kills = 0
     trials = size(1, 16)
     for t in range(trials):
-        out = tmp_path / f"t{t}"
-        for _ in range(2):  # up to two kills per trial, then a clean rerun
-            p = subprocess.Popen(synth_cmd(out), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-            try:
-                p.wait(rng.uniform(0.3, full_time))
-            except subprocess.TimeoutExpired:
-                p.send_signal(signal.SIGKILL)
-            _, err = p.communicate(timeout=600)
-            assert p.returncode in (0, -signal.SIGKILL), err.decode()[-2000:]
-            kills += p.returncode == -signal.SIGKILL
-        r = subprocess.run(synth_cmd(out), cwd=ROOT, capture_output=True, text=True, timeout=600)
-        assert r.returncode == 0, r.stderr[-2000:]
-        v = subprocess.run([sys.executable, "-m", "iga_jax.cli", "data", "validate", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=600)
-        assert v.returncode == 0, v.stderr[-2000:]
-        got = tree_hashes(out)
-        assert got == expected, sorted(set(got) ^ set(expected))[:10] or [k for k in got if got[k] != expected[k]][:10]
-    assert kills >= 1
+        # The whole run is ~0.6 s, and the reference run (cold caches, a loaded machine) can take
+        # twice as long as the trials: a trial whose runs all finish before their kill time is
+        # redone with the kill times halved, so that each trial kills at least once.
+        for attempt, scale in enumerate((1.0, 0.5, 0.25, 0.125)):
+            out = tmp_path / f"t{t}-{attempt}"
+            trial_kills = 0
+            for _ in range(2):  # up to two kills per trial, then a clean rerun
+                p = subprocess.Popen(synth_cmd(out), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                try:
+                    p.wait(scale * rng.uniform(0.3, full_time))
+                except subprocess.TimeoutExpired:
+                    p.send_signal(signal.SIGKILL)
+                _, err = p.communicate(timeout=600)
+                assert p.returncode in (0, -signal.SIGKILL), err.decode()[-2000:]
+                trial_kills += p.returncode == -signal.SIGKILL
+            r = subprocess.run(synth_cmd(out), cwd=ROOT, capture_output=True, text=True, timeout=600)
+            assert r.returncode == 0, r.stderr[-2000:]
+            v = subprocess.run([sys.executable, "-m", "iga_jax.cli", "data", "validate", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=600)
+            assert v.returncode == 0, v.stderr[-2000:]
+            got = tree_hashes(out)
+            assert got == expected, sorted(set(got) ^ set(expected))[:10] or [k for k in got if got[k] != expected[k]][:10]
+            kills += trial_kills
+            if trial_kills:
+                break
+    assert kills >= trials  # every trial killed at least one run
     report.add(Row(
         key="data-synth-preemption", section="2",
         fault_class=f"dataset generation pre-emption: SIGKILL of `iga data synth` ({SCENES} scenes) at random times, then rerun",
