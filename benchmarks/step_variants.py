@@ -15,7 +15,7 @@ side, one step of each in turn (round robin), `--rounds` times:
                  with the tile's gradient as a batched dot (model.tile_hw): session 10's step
   xla_interleave that, and the interleave undone: XLA's concatenate of slices (model._interleave_phases)
   no_fused_bias  that, and conv_bias undone: oneDNN's convolution, then bias_add and ReLU as XLA passes
-  neither        that, and the tile's gradient as autodiff's reduction (the code before all three)
+  neither        that, and the tile's gradient as autodiff's reduction (session 9's code, before all four)
   torch          the PyTorch twin's eager step (benchmarks/torch_reference.py), 2 threads
 
 Each variant is its own jitted step (value_and_grad + the trainer's optax chain) over the same
