@@ -274,10 +274,7 @@ def run_seeds(seeds: list[int], args) -> int:
     """This script once per seed (train.seed=S), each in a fresh process; prints each seed's row and the median ratio."""
     import statistics
 
-    base = _without_seeds(sys.argv[1:])
-    if args.out:  # the children append to a file of their own; the rows are copied to --out below
-        i = base.index("--out") if "--out" in base else None
-        base = base[:i] + base[i + 2:] if i is not None else [a for a in base if not a.startswith("--out=")]
+    base = _without_seeds(sys.argv[1:])  # each child's own --out comes last and wins; its rows are copied to --out below
     table = []
     with tempfile.TemporaryDirectory(prefix="ttq-seeds-") as tmp:
         for seed in seeds:

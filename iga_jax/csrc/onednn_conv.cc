@@ -240,6 +240,20 @@ ffi::Error ConvDw(F32 x, F32 dy, F32Out dw, BiasOut db, int64_t pad) {
 // element instead of copying rows.
 //   iga_phase_interleave(y [n, h+1, w+1, 4 o]) -> out [n, 2h, 2w, o]: out[2i+a, 2j+c] = y[i+a, j+c, phase 2a+c]
 //   iga_phase_deinterleave(d [n, 2h, 2w, o]) -> dy [n, h+1, w+1, 4 o]: the transpose (zeros where no output reads)
+// Where the two layouts meet, in floats from the buffer's start (h, w: the low-resolution grid):
+// PhaseSource is the o-float row of y that output pixel (b, r, col) reads; PhaseReader is the output
+// pixel that reads phase (a, c) of y at (b, p, q), or -1 where none does (the padded border).
+inline int64_t PhaseSource(int64_t b, int64_t r, int64_t col, int64_t h, int64_t w, int64_t o) {
+  const int64_t a = r % 2, c = col % 2;
+  return ((b * (h + 1) + r / 2 + a) * (w + 1) + col / 2 + c) * 4 * o + (2 * a + c) * o;
+}
+
+inline int64_t PhaseReader(int64_t b, int64_t p, int64_t q, int64_t a, int64_t c, int64_t h, int64_t w, int64_t o) {
+  const int64_t i = p - a, j = q - c;
+  if (i < 0 || i >= h || j < 0 || j >= w) return -1;
+  return ((b * 2 * h + 2 * i + a) * 2 * w + 2 * j + c) * o;
+}
+
 template <typename Y, typename O>
 ffi::Error CheckPhases(const Y& yd, const O& od) {
   const bool ok = yd[0] == od[0] && od[1] % 2 == 0 && od[2] % 2 == 0 && yd[1] == od[1] / 2 + 1 && yd[2] == od[2] / 2 + 1 &&
@@ -257,11 +271,9 @@ ffi::Error PhaseInterleave(F32 y, F32Out out) {
   std::lock_guard<std::mutex> lock(ExecMutex());  // one OpenMP team at a time (ExecMutex)
 #pragma omp parallel for schedule(static)
   for (int64_t row = 0; row < n * 2 * h; ++row) {
-    const int64_t b = row / (2 * h), r = row % (2 * h), a = r % 2, i = r / 2;
+    const int64_t b = row / (2 * h), r = row % (2 * h);
     for (int64_t col = 0; col < 2 * w; ++col) {
-      const int64_t c = col % 2, j = col / 2;
-      std::memcpy(dst + (row * 2 * w + col) * o, src + ((b * (h + 1) + i + a) * (w + 1) + j + c) * 4 * o + (2 * a + c) * o,
-                  sizeof(float) * o);
+      std::memcpy(dst + (row * 2 * w + col) * o, src + PhaseSource(b, r, col, h, w, o), sizeof(float) * o);
     }
   }
   return ffi::Error::Success();
@@ -281,11 +293,11 @@ ffi::Error PhaseDeinterleave(F32 d, F32Out dy) {
       for (int64_t a = 0; a < 2; ++a) {
         for (int64_t c = 0; c < 2; ++c) {
           float* to = dst + (row * (w + 1) + q) * 4 * o + (2 * a + c) * o;
-          const int64_t i = p - a, j = q - c;
-          if (i < 0 || i >= h || j < 0 || j >= w) {
+          const int64_t from = PhaseReader(b, p, q, a, c, h, w, o);
+          if (from < 0) {
             std::memset(to, 0, sizeof(float) * o);
           } else {
-            std::memcpy(to, src + ((b * 2 * h + 2 * i + a) * 2 * w + 2 * j + c) * o, sizeof(float) * o);
+            std::memcpy(to, src + from, sizeof(float) * o);
           }
         }
       }
@@ -330,9 +342,7 @@ ffi::Error GateFwd(F32 y, Gate g, F32Out out, int64_t phases) {
     const int64_t b = row / oh, r = row % oh;
     const float* gb = gate + b * o;
     for (int64_t col = 0; col < ow; ++col) {
-      const float* s = phases == 1 ? src + (row * ow + col) * o
-                                   : src + ((b * (oh / 2 + 1) + r / 2 + r % 2) * (ow / 2 + 1) + col / 2 + col % 2) * 4 * o +
-                                         (2 * (r % 2) + col % 2) * o;
+      const float* s = src + (phases == 1 ? (row * ow + col) * o : PhaseSource(b, r, col, oh / 2, ow / 2, o));
       float* t = dst + (row * ow + col) * o;
 #pragma omp simd
       for (int64_t k = 0; k < o; ++k) t[k] = s[k] * gb[k];
@@ -367,14 +377,14 @@ ffi::Error GateBwd(F32 d, F32 y, Gate g, F32Out dy, GateOut dg, int64_t phases) 
       for (int64_t k = 0; k < o; ++k) acc[k] = 0.f;
       for (int64_t q = 0; q < yw; ++q) {
         for (int64_t ph = 0; ph < phases; ++ph) {
-          const int64_t a = ph / 2, c = ph % 2, i = p - (phases == 4 ? a : 0), j = q - (phases == 4 ? c : 0);
           const int64_t at = ((b * yh + p) * yw + q) * phases * o + ph * o;
+          const int64_t from = phases == 1 ? at : PhaseReader(b, p, q, ph / 2, ph % 2, oh / 2, ow / 2, o);
           float* t = dact + at;
-          if (phases == 4 && (i < 0 || i >= oh / 2 || j < 0 || j >= ow / 2)) {  // no output reads this phase here
+          if (from < 0) {  // no output reads this phase here
             std::memset(t, 0, sizeof(float) * o);
             continue;
           }
-          const float* s = phases == 1 ? dout + at : dout + ((b * oh + 2 * i + a) * ow + 2 * j + c) * o;
+          const float* s = dout + from;
           const float* v = act + at;
 #pragma omp simd
           for (int64_t k = 0; k < o; ++k) {
