@@ -5,12 +5,24 @@ BIN    := $(VENV)/bin
 PIP    := $(BIN)/python -m pip
 # constraints.txt pins the versions CI and the benchmarks were run with.
 INSTALL := $(PIP) install -q --disable-pip-version-check -c constraints.txt
+# Installs pull ~2 GB from PyPI (tensorflow alone is 635 MB), and a CI run once failed when the
+# connection dropped five times at the same byte of that wheel. pip resumes a broken download up to
+# PIP_RESUME_RETRIES times (pip >= 25.1; older pips ignore the variable) and retries a failed
+# connection PIP_RETRIES times; $(call retry,...) reruns the whole install after a pause when that is
+# not enough.
+export PIP_RESUME_RETRIES ?= 20
+export PIP_RETRIES ?= 10
+export PIP_TIMEOUT ?= 60
+SETUPTOOLS := "setuptools>=77.0.3,<81"
+retry = n=1; until $(1); do \
+	  if [ $$n -ge 3 ]; then echo "make: pip install failed $$n times; giving up (network? see above)" >&2; exit 1; fi; \
+	  echo "make: pip install failed (try $$n of 3); retrying in 30 s" >&2; sleep 30; n=$$((n+1)); done
 
 .PHONY: test reliability demo demo-data lint bench venv clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
-	$(PIP) install -q --disable-pip-version-check -U pip "setuptools>=77.0.3,<81" wheel
+	$(call retry,$(PIP) install -q --disable-pip-version-check -U pip $(SETUPTOOLS) wheel)
 
 # One stamp per set of extras: editing pyproject.toml or constraints.txt reinstalls.
 # EXTRAS are what the test suite and the demo need: [encoders] brings torch (CPU), transformers,
@@ -18,7 +30,7 @@ $(BIN)/python:
 # because torch would upgrade it past the version tensorflow-hub can import with.
 EXTRAS := train,export,encoders,sim,augment,dev
 $(VENV)/.stamp-deps: pyproject.toml constraints.txt | $(BIN)/python
-	$(INSTALL) -e ".[$(EXTRAS)]" "setuptools>=77.0.3,<81"
+	$(call retry,$(INSTALL) -e ".[$(EXTRAS)]" $(SETUPTOOLS))
 	@# model.conv_impl=onednn's kernel (iga_jax/onednn.py): compiled now rather than in the first
 	@# training run. Where it cannot be (no C++ compiler, not x86-64 Linux) the model runs lax.
 	$(BIN)/python -m iga_jax.onednn build || echo "note: oneDNN convolutions unavailable (see above); training falls back to conv_impl=lax"
