@@ -6,7 +6,6 @@
       "min_valid_depth_pixels": 15,  a point needs this many valid pixels in its depth window
       "depth_window_px": 5,          the window is (2r+1)^2 around the point
       "grasp_z_offset_m": 0.02,      z_g = h_g - offset (the paper's 2 cm)
-      "push_z_offset_m": 0.02,       the push runs this far below the surface seen at its start
       "push_length_m": 0.13,         fixed straight push length (the paper's 13 cm)
       "pixels_per_metre": 1000,      scale of 2-D actions (no depth or camera)
       "image_margin_px": 0,          2-D actions must stay this far inside the image
@@ -51,7 +50,8 @@ class SafetyConfig:
     workspace: base-frame box {x, y, z: (min, max)} every 3-D point must lie in.
     max_depth_m / min_valid_depth_pixels / depth_window_px: depth readings farther than
       max_depth_m are invalid; a point needs min_valid_depth_pixels valid ones in its window.
-    grasp_z_offset_m / push_z_offset_m / push_length_m: how actions are built (not limits).
+    grasp_z_offset_m / push_length_m: how actions are built (not limits). The push's height is
+      planned from the height map (deploy/geometry.py, plan_push), not configured.
     pixels_per_metre: the scale of 2-D actions. image_margin_px: 2-D points stay this far inside.
     max_target_area_m2: the largest affordance region (no scene masks) an action may target.
     gripper: the two-finger gripper (iga_jax/gripper.py); a grasp wider than gripper.stroke_m is refused.
@@ -64,7 +64,6 @@ class SafetyConfig:
     min_valid_depth_pixels: int = 15
     depth_window_px: int = 5
     grasp_z_offset_m: float = 0.02
-    push_z_offset_m: float = 0.02
     push_length_m: float = 0.13
     pixels_per_metre: float = 1000.0
     image_margin_px: int = 0
@@ -88,6 +87,11 @@ def load_safety(path: str | Path | None) -> SafetyConfig:
     raw = io.read_json(p, ConfigError, name=f"safety config {p}", expect=dict)
     fields = {f.name for f in dataclasses.fields(SafetyConfig)} - {"source"}
     raw = {k: v for k, v in raw.items() if not k.startswith("_")}  # "_doc", "_limits": notes for people
+    if "push_z_offset_m" in raw:  # safety files copied from default_safety.json before it was dropped have it
+        raise ConfigError(
+            f"safety config {p}: push_z_offset_m is no longer a setting (it never changed the push, whose height "
+            "is planned from the depth seen around the object: deploy/geometry.py, plan_push); delete the field"
+        )
     unknown = set(raw) - fields
     if unknown:
         raise ConfigError(f"safety config {p}: unknown field(s) {sorted(unknown)} (known: {sorted(fields)})")

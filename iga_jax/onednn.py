@@ -18,7 +18,7 @@ transpose and the ReLU's mask as one pass backward (session 11).
 The handler library is compiled once per environment, on first use, with the C++ compiler
 (`$CXX`, else `c++`) against the headers of `onednn-devel-cpu-gomp` and the XLA FFI headers of the
 installed jaxlib, and kept under `kernel_dir()` with a name that hashes all of those, so a new
-jaxlib or oneDNN builds a new one. `python -m iga_jax.onednn build` does it ahead of time
+jaxlib or oneDNN builds a new one (the KEEP_KERNELS newest are kept). `python -m iga_jax.onednn build` does it ahead of time
 (`make venv` runs it); `python -m iga_jax.onednn check` says what is missing where it cannot.
 Where it cannot be built (no compiler, no oneDNN wheel, not x86-64 Linux), `available()` says
 why and the model falls back to lax with one warning (iga_jax.model.resolve_conv_impl): the same
@@ -48,6 +48,7 @@ import numpy as np
 from iga_jax.errors import IgaError
 
 SOURCE = Path(__file__).with_name("csrc") / "onednn_conv.cc"
+STEM = "libiga_onednn_conv"  # kernel file names: STEM-<hash of source, jaxlib, oneDNN, compiler, flags>.so
 DIST, DEVEL = "onednn-cpu-gomp", "onednn-devel-cpu-gomp"  # the runtime and the headers (same version)
 FLAGS = ("-O2", "-fno-trapping-math", "-std=c++17", "-shared", "-fPIC", "-fopenmp")
 # OpenMP: the phase copies and gates run on oneDNN's GNU OpenMP runtime. No trapping math: without it GCC will
@@ -119,7 +120,7 @@ def _library_path(toolchain: tuple[str, Path, Path, Path]) -> Path:
     h = hashlib.sha256(SOURCE.read_bytes())
     for part in (jaxlib.__version__, importlib.metadata.version(DIST), *map(str, toolchain), *FLAGS):
         h.update(part.encode())
-    return kernel_dir() / f"libiga_onednn_conv-{h.hexdigest()[:16]}.so"
+    return kernel_dir() / f"{STEM}-{h.hexdigest()[:16]}.so"
 
 
 def library_path() -> Path:
@@ -147,7 +148,30 @@ def build(force: bool = False) -> Path:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+    _prune(out)
     return out
+
+
+KEEP_KERNELS = 4  # builds kept per kernel dir: this one and the three before it (another jaxlib, compiler, source)
+
+
+def _prune(keep: Path) -> None:
+    """Deletes all but the KEEP_KERNELS newest kernels beside `keep`: each source edit or jaxlib
+    upgrade builds a new one (~0.2 MB), and nothing else ever removes the old ones. A pruned kernel
+    that another environment sharing the dir still wants is rebuilt there on its next load; one
+    already loaded stays mapped after its file is unlinked."""
+    def mtime(p: Path) -> float:
+        try:
+            return p.stat().st_mtime
+        except OSError:
+            return 0.0
+
+    built = sorted(keep.parent.glob(f"{STEM}-*.so"), key=mtime, reverse=True)
+    for old in [p for p in built if p != keep][KEEP_KERNELS - 1:]:
+        try:
+            old.unlink()
+        except OSError:  # read-only or raced by another build: harmless, it is only disk
+            pass
 
 
 @functools.cache

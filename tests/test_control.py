@@ -382,6 +382,22 @@ def test_default_safety_file_documents_every_limit():
     assert dataclasses.replace(cfg, source="x") == dataclasses.replace(SafetyConfig(), source="x")
 
 
+def test_a_safety_file_with_the_dropped_push_z_offset_is_refused_by_name(tmp_path):
+    # The field was documented as the push's depth below the surface but never read: a user who
+    # set it would believe the push runs where it does not. The push height is planned instead.
+    from iga_jax.deploy.safety import load_safety
+
+    from iga_jax.errors import ConfigError
+
+    p = tmp_path / "safety.json"
+    p.write_text(json.dumps({"push_z_offset_m": 0.05, "push_length_m": 0.13}))
+    with pytest.raises(ConfigError, match=r"push_z_offset_m is no longer a setting.*delete the field") as e:
+        load_safety(p)
+    assert str(p) in str(e.value)
+    p.write_text(json.dumps({"push_length_m": 0.1}))
+    assert load_safety(p).push_length_m == pytest.approx(0.1)
+
+
 # --- the robot side imports no training stack ---------------------------------------------------------
 
 HEAVY = ("jax", "flax", "torch", "tensorflow", "transformers", "optax", "orbax")

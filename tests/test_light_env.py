@@ -8,6 +8,7 @@ the development venv. It asserts that no training-stack module was imported.
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import venv
@@ -33,7 +34,13 @@ def light_python(tmp_path_factory):
     d = tmp_path_factory.mktemp("light-venv")
     venv.create(d / "venv", with_pip=True)
     py = d / "venv" / "bin" / "python"
-    r = subprocess.run([str(py), "-m", "pip", "install", "-q", "--disable-pip-version-check", "-c", str(ROOT / "constraints.txt"), str(ROOT)],
+    # pip builds the wheel in the source tree's build/, and setuptools copies whatever an earlier
+    # build left there into it (a module since moved would be installed again): build from a copy
+    # holding only the sources, which also keeps build/ out of the checkout.
+    src = d / "src"
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".git", ".venv", "build", "*.egg-info", "__pycache__", ".*_cache",
+                                                             ".hypothesis", "demo_out*"))
+    r = subprocess.run([str(py), "-m", "pip", "install", "-q", "--disable-pip-version-check", "-c", str(src / "constraints.txt"), str(src)],
                        capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     return py

@@ -97,8 +97,18 @@ def test_bfloat16_models_use_lax_since_the_kernel_is_float32():
 def test_the_kernel_is_a_cached_build_keyed_by_source_and_compiler(tmp_path, monkeypatch):
     # A fresh kernel dir builds once (atomically: no temporary files left), the second call reuses it.
     monkeypatch.setenv("IGA_KERNEL_DIR", str(tmp_path))
+    # Five older builds (other sources or jaxlibs) and a file that is not a kernel: a new build
+    # keeps itself and the three newest of the old ones, and touches nothing else.
+    old = [tmp_path / f"{onednn.STEM}-{i:016x}.so" for i in range(5)]
+    for i, p in enumerate(old):
+        p.write_bytes(b"old")
+        os.utime(p, (1_000_000 + i, 1_000_000 + i))
+    (tmp_path / "notes.txt").write_text("mine")
     path = onednn.build()
     assert path.parent == tmp_path and path.is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([path.name, "notes.txt", *(p.name for p in old[2:])])
+    for p in [*old[2:], tmp_path / "notes.txt"]:
+        p.unlink()
     mtime = path.stat().st_mtime_ns
     assert onednn.build() == path and path.stat().st_mtime_ns == mtime
     assert [p.name for p in tmp_path.iterdir()] == [path.name]

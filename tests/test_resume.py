@@ -37,6 +37,8 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path, tiny_cache):
     r = iga("train", "--cache", str(tiny_cache), "--workdir", str(cut), *ARGS, "--resume")
     assert r.returncode == 0, r.stderr
 
+    starts = json.loads((cut / "runtime.json").read_text())["starts"]
+    assert [e["step"] for e in starts] == [0, 2]  # the resume appended its own start
     losses = lambda run: [(row["step"], row["loss"]) for row in read_metrics(run / "metrics.jsonl") if "loss" in row]  # noqa: E731
     assert losses(cut) == losses(full) and len(losses(full)) == 4
     step_a, pa = _params(full)

@@ -22,6 +22,25 @@ def test_smoke_training_learns(trained):
     assert result["sensitivity_pairs"] > 0 and result["instruction_sensitivity"] > 0.5
 
 
+def test_the_run_records_the_conv_impl_it_resolved_to(trained, tiny_cache, tmp_path, monkeypatch):
+    import json
+
+    from iga_jax import onednn
+
+    run, _ = trained
+    (entry,) = json.loads((run / "runtime.json").read_text())["starts"]
+    want = "onednn" if onednn.available() is None else "lax"
+    assert entry["conv_impl"] == {"configured": "onednn", "resolved": want} and entry["step"] == 0
+    # Where the kernel cannot load, config.json still says onednn but the run says it ran lax.
+    monkeypatch.setattr(onednn, "available", lambda: "no C++ compiler: 'c++' is not on PATH")
+    cfg = config.get_config("tiny", ["train.progress=false", "train.steps=2", "train.eval_every=0"])
+    with pytest.warns(RuntimeWarning, match="using lax"):
+        train(cfg, tmp_path / "fallback", tiny_cache)
+    saved = json.loads((tmp_path / "fallback" / "config.json").read_text())
+    (entry,) = json.loads((tmp_path / "fallback" / "runtime.json").read_text())["starts"]
+    assert saved["model"]["conv_impl"] == "onednn" and entry["conv_impl"]["resolved"] == "lax"
+
+
 def test_without_fusion_stays_near_chance(tmp_path, tiny_cache):
     cfg = config.get_config("tiny", ["train.progress=false", "model.fusion=none"])
     result = train(cfg, tmp_path / "none", tiny_cache)

@@ -6,6 +6,8 @@ Run directory:
   config.json        the full config, model widths resolved from the cache (resume reads it back and refuses a different one)
   cache.json         the cache's path and encoder fingerprints (export and control check them)
   metrics.jsonl      one JSON row per logged step and per evaluation
+  runtime.json       how each start of the run computed: the conv_impl it resolved to (onednn falls back to
+                     lax where its kernel cannot load), devices, jax version; a resume appends one entry
   tb/                TensorBoard events (scalars, predicted-vs-ground-truth heatmaps)
   checkpoints/       orbax steps (train/checkpoint.py)
   eval.json          written by `iga eval`
@@ -113,6 +115,25 @@ def _check_same_encoders(workdir: Path, cache: FeatureCache, resume: bool) -> No
         raise RunDirError(f"{workdir}: cannot resume on {cache.root}: its {bad[0]} encoder fingerprint differs from the run's ({bad[1]})")
 
 
+def _record_start(workdir: Path, cfg: config_lib.Config, model, mesh, start: int) -> None:
+    """Appends this start to runtime.json. config.json keeps what was asked for (resume compares it);
+    this says what ran, so a run that silently fell back from onednn to lax shows it."""
+    import datetime
+
+    path = workdir / "runtime.json"
+    starts = io.read_json(path, RunDirError, expect=dict).get("starts", []) if path.exists() else []
+    devices = list(mesh.devices.flat) if mesh is not None else jax.local_devices()[:1]
+    starts.append({
+        "step": start,
+        "time_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "conv_impl": {"configured": cfg.model.conv_impl, "resolved": model.conv_impl},
+        "devices": len(devices),
+        "platform": devices[0].platform,
+        "jax": jax.__version__,
+    })
+    io.atomic_write_json(path, {"starts": starts})
+
+
 def widths_from_cache(cfg: config_lib.Config, cache: FeatureCache) -> config_lib.Config:
     """`cfg` with the model widths it leaves at 0 taken from the cache manifest (one home for them).
 
@@ -200,6 +221,8 @@ def _train(cfg: config_lib.Config, workdir: Path, cache_dir: str | Path, *, resu
                 nnx.update(obj, state)
             data_iter.set_state(data_state)
     writer = MetricWriter(workdir, resume_step=start if resume else None) if primary else None
+    if primary:
+        _record_start(workdir, cfg, model, mesh, start)
     kill_after = int(os.environ.get(_KILL_AFTER_STEP, "0") or 0)
 
     bar = None
