@@ -286,6 +286,34 @@ def test_the_gated_layer_equals_relu_conv_then_interleave_times_the_tiled_gate(i
         np.testing.assert_allclose(np.asarray(g_), np.asarray(w_), rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("interleave", [True, False])
+def test_the_gated_layer_masks_a_non_finite_gradient_to_zero_as_xla_relu_does(interleave):
+    # Under the ReLU's mask the input gradient is 0 whatever arrives there (inf, NaN), exactly as
+    # jax.nn.relu's where(): a multiply by the 0/1 mask would pass NaN*0 = NaN into dx, dw, db.
+    n, h, w, c, o = 2, 4, 5, 3, 8
+    ks = jax.random.split(jax.random.key(5), 5)
+    kernel = jax.random.normal(ks[0], (2, 2, c, 4 * o) if interleave else (3, 3, c, o))
+    x, bias = jax.random.normal(ks[1], (n, h, w, c)), jax.random.normal(ks[2], kernel.shape[-1:])
+    gate = jax.random.normal(ks[3], (n, o))
+
+    def ref(x, k, b, g):  # lax and jax.nn.relu: none of the oneDNN code
+        z = jax.lax.conv_general_dilated(x, k, (1, 1), [(1, 1), (1, 1)], dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        z = jax.nn.relu(z + b)
+        z = model._interleave_phases(z, h, w, o) if interleave else z
+        return z * g[:, None, None, :]
+
+    want, want_vjp = jax.vjp(ref, x, kernel, bias, gate)
+    got, got_vjp = jax.vjp(lambda *a: onednn.conv_relu_gate(*a, 1, interleave), x, kernel, bias, gate)
+    masked = np.asarray(want) == 0
+    assert 0.2 < masked.mean() < 0.8
+    ct = np.array(jax.random.normal(ks[4], want.shape))
+    ct[masked] = np.where(np.arange(masked.sum()) % 2, np.nan, np.inf)
+    ct = jnp.asarray(ct)
+    for name, g_, w_ in zip(("dx", "dkernel", "dbias"), got_vjp(ct)[:3], want_vjp(ct)[:3], strict=True):
+        assert np.isfinite(np.asarray(w_)).all(), name
+        np.testing.assert_allclose(np.asarray(g_), np.asarray(w_), rtol=1e-5, atol=1e-5, err_msg=name)
+
+
 def test_the_gated_layer_refuses_a_gate_that_is_not_one_per_sample_and_channel():
     x, k, b = jnp.ones((2, 4, 4, 3)), jnp.ones((3, 3, 3, 5)), jnp.ones((5,))
     with pytest.raises(ValueError, match=r"expected a float32 gate \[2, 5\], found float32 \(2, 4\)"):

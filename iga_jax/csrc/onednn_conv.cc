@@ -389,7 +389,11 @@ ffi::Error GateBwd(F32 d, F32 y, Gate g, F32Out dy, GateOut dg, int64_t phases) 
 #pragma omp simd
           for (int64_t k = 0; k < o; ++k) {
             acc[k] += s[k] * v[k];
-            t[k] = s[k] * gb[k] * static_cast<float>(v[k] > 0.f);  // branch-free, so that it vectorises
+            // A select, not a multiply by 0/1: where d*g is inf or NaN under the mask it gives 0, as
+            // XLA's ReLU gradient does. Computed unconditionally so that it stays branch-free and
+            // vectorises (with -fno-trapping-math: a compare and an and).
+            const float dg_k = s[k] * gb[k];
+            t[k] = v[k] > 0.f ? dg_k : 0.f;
           }
         }
       }

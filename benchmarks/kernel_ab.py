@@ -1,0 +1,122 @@
+"""The oneDNN kernel library's gate handlers (iga_gate_fwd / iga_gate_bwd) as in the working tree
+against the same handlers from another git revision, in one process, interleaved round by round.
+
+    python benchmarks/kernel_ab.py --against HEAD~1 --rounds 40
+
+Both libraries are compiled with the working tree's toolchain and FLAGS (iga_jax/onednn.py) and
+registered under their own FFI target names, so one jitted call of each runs on the same buffers,
+in the same process, alternating: the machine's state (noisy here) hits both alike. Reported per
+shape: the median of each side, and their ratio (working tree / revision). The shapes are the demo
+decoder's gated layers at batch 16: the x2 layers (phases 4) and the gated 1x layer (phases 1).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from iga_jax import onednn  # noqa: E402
+
+# (name, batch, output height, width, channels O, phases): iga_gate_* see y [B, h+1, w+1, 4*O] for
+# an x2 layer (its 2x2 folded convolution's output) and [B, H, W, O] for a 1x layer.
+SHAPES = [("x2 96x96x32", 16, 96, 96, 32, 4), ("x2 48x48x64", 16, 48, 48, 64, 4), ("1x 24x24x128", 16, 24, 24, 128, 1)]
+
+
+def build(source: Path, out: Path) -> Path:
+    cxx, include, lib, ffi_include = onednn._toolchain()
+    cmd = [cxx, *onednn.FLAGS, f"-I{include}", f"-I{ffi_include}", str(source), str(lib), f"-Wl,-rpath,{lib.parent}", "-o", str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        sys.exit(f"kernel_ab: compiling {source} failed: {(proc.stderr.strip().splitlines() or ['?'])[-1]}")
+    return out
+
+
+def register(path: Path, tag: str) -> None:
+    lib = ctypes.CDLL(str(path))
+    for target in ("iga_gate_fwd", "iga_gate_bwd"):
+        jax.ffi.register_ffi_target(f"{target}_{tag}", jax.ffi.pycapsule(getattr(lib, onednn.TARGETS[target])), platform="cpu")
+
+
+def calls(tag: str, shape):
+    _, b, h, w, o, phases = shape
+    y_shape = (b, h // 2 + 1, w // 2 + 1, 4 * o) if phases == 4 else (b, h, w, o)
+    d_shape = (b, h, w, o)
+    f32 = lambda s: jax.ShapeDtypeStruct(s, jnp.float32)  # noqa: E731
+    fwd = jax.jit(lambda y, g: jax.ffi.ffi_call(f"iga_gate_fwd_{tag}", f32(d_shape))(y, g, phases=np.int64(phases)))
+    bwd = jax.jit(lambda d, y, g: jax.ffi.ffi_call(f"iga_gate_bwd_{tag}", (f32(y_shape), f32((b, o))))(d, y, g, phases=np.int64(phases)))
+    return y_shape, d_shape, fwd, bwd
+
+
+def timed(fn, *args) -> float:
+    t = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    return (time.perf_counter() - t) * 1e3
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--against", default="HEAD", help="git revision whose iga_jax/csrc/onednn_conv.cc is the baseline (default HEAD)")
+    ap.add_argument("--rounds", type=int, default=40, help="timed rounds per shape and pass; each round runs both sides once, alternating which goes first")
+    ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    args = ap.parse_args(argv)
+    try:
+        src = subprocess.run(["git", "-C", str(ROOT), "show", f"{args.against}:iga_jax/csrc/onednn_conv.cc"], capture_output=True, text=True, check=True).stdout
+    except subprocess.CalledProcessError as e:
+        sys.exit(f"kernel_ab: git show {args.against}:iga_jax/csrc/onednn_conv.cc failed: {e.stderr.strip()}")
+    with tempfile.TemporaryDirectory() as tmp:
+        base_src = Path(tmp) / "onednn_conv.cc"
+        base_src.write_text(src)
+        register(build(onednn.SOURCE, Path(tmp) / "new.so"), "new")
+        register(build(base_src, Path(tmp) / "base.so"), "base")
+        rng = np.random.default_rng(0)
+        rows = []
+        for shape in SHAPES:
+            y_shape, d_shape, *_ = calls("new", shape)
+            y = jnp.asarray(rng.standard_normal(y_shape, np.float32))
+            d = jnp.asarray(rng.standard_normal(d_shape, np.float32))
+            g = jnp.asarray(rng.standard_normal((shape[1], shape[4]), np.float32))
+            sides = {tag: calls(tag, shape)[2:] for tag in ("new", "base")}
+            for tag, (fwd, bwd) in list(sides.items()):  # compile, warm, and keep the outputs to compare
+                sides[tag] = (fwd, bwd, (fwd(y, g), bwd(d, y, g)))
+            (fn, bn, on), (fb, bb, ob) = sides["new"], sides["base"]
+            same = all(float(jnp.max(jnp.abs(a - b))) <= 1e-5 for a, b in [(on[0], ob[0]), (on[1][0], ob[1][0]), (on[1][1], ob[1][1])])
+            ms = {("fwd", "new"): [], ("fwd", "base"): [], ("bwd", "new"): [], ("bwd", "base"): []}
+            for r in range(args.rounds):
+                order = ("new", "base") if r % 2 == 0 else ("base", "new")
+                for tag in order:
+                    f, b_ = (fn, bn) if tag == "new" else (fb, bb)
+                    ms[("fwd", tag)].append(timed(f, y, g))
+                    ms[("bwd", tag)].append(timed(b_, d, y, g))
+            for pass_ in ("fwd", "bwd"):
+                new, base = statistics.median(ms[(pass_, "new")]), statistics.median(ms[(pass_, "base")])
+                rows.append({"shape": shape[0], "pass": pass_, "new_ms": round(new, 3), "base_ms": round(base, 3),
+                             "ratio": round(new / base, 3), "same_values": same})
+    meta = {"against": args.against, "rounds": args.rounds, "load_avg": [round(x, 2) for x in os.getloadavg()],
+            "threads": os.environ.get("OMP_NUM_THREADS", "all cores")}
+    if args.json:
+        print(json.dumps({**meta, "rows": rows}))
+        return 0
+    print(f"working tree vs {args.against}, {args.rounds} interleaved rounds, load {meta['load_avg']}")
+    print(f"{'shape':<14} {'pass':<4} {'tree ms':>8} {args.against[:10]:>10} {'ratio':>6}  same values")
+    for r in rows:
+        print(f"{r['shape']:<14} {r['pass']:<4} {r['new_ms']:>8.3f} {r['base_ms']:>10.3f} {r['ratio']:>6.3f}  {r['same_values']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
