@@ -31,7 +31,15 @@ from typing import Any
 import numpy as np
 
 from iga_jax.errors import ConfigError, PlannerError
-from iga_jax.instructions import DIRECTIONS, GRASP_VERBS, PUSH_VERBS, goal_clause, plain_text, plain_words
+from iga_jax.instructions import (
+    DIRECTIONS,
+    GRASP_VERBS,
+    PUSH_VERBS,
+    goal_clause,
+    goal_is_direction,
+    plain_text,
+    plain_words,
+)
 
 log = logging.getLogger("iga.planner")
 
@@ -105,7 +113,7 @@ def rules_plan(instruction: str, scene: SceneSummary, start: tuple[float, float]
     target = _find_category(subject[: len(subject) - len(goal_phrase)] if goal_phrase else subject, scene.categories)
     if target is None:  # the verb comes last: "bring the mug closer to the bowl by pushing"
         target = _find_category(low[: m.start()] if m else low, scene.categories)
-    if goal_phrase:
+    if goal_phrase and not goal_is_direction(goal_phrase):  # "to the left of the bowl" is a direction, as to the decoder
         goal = _find_category(goal_phrase, scene.categories)
         if goal is not None and goal != target:
             x0, y0, x1, y1 = scene.boxes[goal]

@@ -79,12 +79,31 @@ def goal_clause(low: str) -> re.Match | None:
     return m or GOAL_CLAUSE.search(low)
 
 
+# Words that start a qualifier of the goal: "the bowl *on* the left", "the mug *by* the sink".
+_QUALIFIERS = frozenset({"on", "in", "at", "of", "near", "by", "beside", "next", "with", "from", "behind", "that", "which"})
+
+
+def goal_is_direction(phrase: str) -> bool:
+    """Whether a goal clause's phrase (`goal_clause(...).group(1)`) names a direction rather than a
+    place: a direction word before any qualifier. "left", "far left", "left of the bowl" are
+    directions; "bowl on the left" is the bowl (which stands on the left), a place. The rules
+    planner and `affordance_text` both decide with this, so the decoder drops exactly the goal the
+    planner aims at (before, "push the mug toward the bowl on the left" was a place goal to the
+    planner and a direction to the decoder, which then read "bowl" as a candidate target)."""
+    for w in phrase.split():
+        if w in _QUALIFIERS:
+            return False
+        if w in DIRECTIONS:
+            return True
+    return False
+
+
 def _place_goal(text: str) -> tuple[str, re.Match] | None:
     """(plain_text, its goal clause) when the clause names a place; None for no clause, or a
-    direction ("to the left")."""
+    direction ("to the left": goal_is_direction)."""
     low = plain_text(text)
     m = goal_clause(low)
-    if m is None or any(w in DIRECTIONS for w in m.group(1).split()):
+    if m is None or goal_is_direction(m.group(1)):
         return None
     return low, m
 

@@ -193,3 +193,28 @@ def test_rules_reads_the_scene_generators_phrasings(text, direction):
 def test_rules_push_toward_with_late_or_rare_verbs(text):
     d = rules_plan(text, SCENE, START, 50)
     assert d.primitive == "push" and d.target == 0 and d.end_point == pytest.approx((230.0, 180.0))
+
+
+@pytest.mark.parametrize(
+    "text, place",
+    [("push the red block toward the bowl on the left", True),  # the bowl, which stands on the left
+     ("slide the red block to the bowl at the back", True),
+     ("push the red block to the left of the bowl", False),  # a direction beside the bowl, not its centre
+     ("push the red block to the far left", False),
+     ("push the red block toward the bowl", True)],
+)
+def test_the_planner_and_the_decoder_text_agree_on_goal_or_direction(text, place):
+    # One parse for both: where the planner aims at a goal object, the decoder's text has dropped
+    # that goal (it must not read "bowl" as a candidate to push); where the planner takes a
+    # direction, the decoder reads the whole instruction.
+    from iga_jax.instructions import affordance_text
+
+    d = rules_plan(text, SCENE, START, 50)
+    assert d.primitive == "push" and d.target == 1, d
+    toward_bowl = d.end_point == pytest.approx((230.0, 180.0))
+    assert toward_bowl == place, d
+    decoder = affordance_text(text)
+    if place:
+        assert "bowl" not in decoder.split() and decoder.split()[-2:] == ["red", "block"], decoder
+    else:
+        assert decoder == text and d.end_relative and np.subtract(d.end_point, START)[0] < 0, (decoder, d)
