@@ -176,7 +176,7 @@ def _prune(keep: Path) -> None:
 
 @functools.cache
 def _load() -> ctypes.CDLL:
-    """Builds (if needed) and loads the kernel, and registers its three FFI targets with jax (once)."""
+    """Builds (if needed) and loads the kernel, and registers its FFI targets (TARGETS) with jax (once)."""
     lib = ctypes.CDLL(str(build()))
     for target, symbol in TARGETS.items():
         jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")

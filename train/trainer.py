@@ -20,6 +20,7 @@ losses and parameters as an uninterrupted one (tests/test_resume.py).
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import json
 import os
 import shutil
@@ -118,8 +119,6 @@ def _check_same_encoders(workdir: Path, cache: FeatureCache, resume: bool) -> No
 def _record_start(workdir: Path, cfg: config_lib.Config, model, mesh, start: int) -> None:
     """Appends this start to runtime.json. config.json keeps what was asked for (resume compares it);
     this says what ran, so a run that silently fell back from onednn to lax shows it."""
-    import datetime
-
     path = workdir / "runtime.json"
     starts = io.read_json(path, RunDirError, expect=dict).get("starts", []) if path.exists() else []
     devices = list(mesh.devices.flat) if mesh is not None else jax.local_devices()[:1]
