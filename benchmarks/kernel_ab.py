@@ -1,13 +1,16 @@
-"""The oneDNN kernel library's gate handlers (iga_gate_fwd / iga_gate_bwd) as in the working tree
-against the same handlers from another git revision, in one process, interleaved round by round.
+"""The oneDNN kernel library's gate handlers (iga_gate_fwd / iga_gate_bwd) and kernel gradient
+(iga_conv_dw), as in the working tree, against the same handlers from another git revision: one
+process, interleaved round by round.
 
     python benchmarks/kernel_ab.py --against HEAD~1 --rounds 40
 
 Both libraries are compiled with the working tree's toolchain and FLAGS (iga_jax/onednn.py) and
 registered under their own FFI target names, so one jitted call of each runs on the same buffers,
 in the same process, alternating: the machine's state (noisy here) hits both alike. Reported per
-shape: the median of each side, and their ratio (working tree / revision). The shapes are the demo
-decoder's gated layers at batch 16: the x2 layers (phases 4) and the gated 1x layer (phases 1).
+shape: the median of each side, and their ratio (working tree / revision). The gate shapes are the
+demo decoder's gated layers at batch 16: the x2 layers (phases 4) and the gated 1x layer (phases
+1). The kernel-gradient shapes (DW_SHAPES) are b16's, b32's and the demo's 3x3 and folded 2x2
+layers, and the 1x1 stem, which both revisions give to oneDNN's convolution, as a control.
 """
 
 from __future__ import annotations
@@ -46,9 +49,17 @@ def build(source: Path, out: Path) -> Path:
     return out
 
 
+# The kernel-gradient call (iga_conv_dw) at the decoders' 3x3 and folded 2x2 layers: (name, x, kernel, pad).
+DW_SHAPES = [("b16 48x48 3x3 128>128", (8, 48, 48, 128), (3, 3, 128, 128), 1), ("b16 48x48 2x2 128>4*64", (8, 48, 48, 128), (2, 2, 128, 256), 1),
+             ("b16 96x96 3x3 64>64", (8, 96, 96, 64), (3, 3, 64, 64), 1), ("b16 96x96 3x3 64>32", (8, 96, 96, 64), (3, 3, 64, 32), 1),
+             ("b32 24x24 3x3 256>256", (8, 24, 24, 256), (3, 3, 256, 256), 1), ("b32 24x24 2x2 256>4*128", (8, 24, 24, 256), (2, 2, 256, 512), 1),
+             ("demo 48x48 2x2 128>4*64 b16", (16, 48, 48, 128), (2, 2, 128, 256), 1), ("demo 96x96 3x3 32>32 b16", (16, 96, 96, 32), (3, 3, 32, 32), 1),
+             ("1x1 stem 48x48 768>128", (8, 48, 48, 768), (1, 1, 768, 128), 0)]
+
+
 def register(path: Path, tag: str) -> None:
     lib = ctypes.CDLL(str(path))
-    for target in ("iga_gate_fwd", "iga_gate_bwd"):
+    for target in ("iga_gate_fwd", "iga_gate_bwd", "iga_conv_dw"):
         jax.ffi.register_ffi_target(f"{target}_{tag}", jax.ffi.pycapsule(getattr(lib, onednn.TARGETS[target])), platform="cpu")
 
 
@@ -106,15 +117,31 @@ def main(argv=None) -> int:
                 new, base = statistics.median(ms[(pass_, "new")]), statistics.median(ms[(pass_, "base")])
                 rows.append({"shape": shape[0], "pass": pass_, "new_ms": round(new, 3), "base_ms": round(base, 3),
                              "ratio": round(new / base, 3), "same_values": same})
+        for name, xs, ks, pad in DW_SHAPES:
+            x = jnp.asarray(rng.standard_normal(xs, np.float32))
+            oh, ow = xs[1] + 2 * pad - ks[0] + 1, xs[2] + 2 * pad - ks[1] + 1
+            d = jnp.asarray(rng.standard_normal((xs[0], oh, ow, ks[3]), np.float32))
+            out = (jax.ShapeDtypeStruct(ks, jnp.float32), jax.ShapeDtypeStruct(ks[-1:], jnp.float32))
+            fns = {tag: jax.jit(lambda x, d, tag=tag, pad=pad, out=out: jax.ffi.ffi_call(f"iga_conv_dw_{tag}", out)(x, d, pad=np.int64(pad)))
+                   for tag in ("new", "base")}
+            got = {tag: fn(x, d) for tag, fn in fns.items()}
+            scale = float(jnp.abs(got["base"][0]).max())
+            same = all(float(jnp.max(jnp.abs(a - b))) <= 1e-4 * max(scale, 1.0) for a, b in zip(got["new"], got["base"], strict=True))
+            ms = {"new": [], "base": []}
+            for r in range(args.rounds):
+                for tag in (("new", "base") if r % 2 == 0 else ("base", "new")):
+                    ms[tag].append(timed(fns[tag], x, d))
+            new, base = statistics.median(ms["new"]), statistics.median(ms["base"])
+            rows.append({"shape": name, "pass": "dw", "new_ms": round(new, 3), "base_ms": round(base, 3), "ratio": round(new / base, 3), "same_values": same})
     meta = {"against": args.against, "rounds": args.rounds, "load_avg": [round(x, 2) for x in os.getloadavg()],
             "threads": os.environ.get("OMP_NUM_THREADS", "all cores")}
     if args.json:
         print(json.dumps({**meta, "rows": rows}))
         return 0
     print(f"working tree vs {args.against}, {args.rounds} interleaved rounds, load {meta['load_avg']}")
-    print(f"{'shape':<14} {'pass':<4} {'tree ms':>8} {args.against[:10]:>10} {'ratio':>6}  same values")
+    print(f"{'shape':<28} {'pass':<4} {'tree ms':>8} {args.against[:10]:>10} {'ratio':>6}  same values")
     for r in rows:
-        print(f"{r['shape']:<14} {r['pass']:<4} {r['new_ms']:>8.3f} {r['base_ms']:>10.3f} {r['ratio']:>6.3f}  {r['same_values']}")
+        print(f"{r['shape']:<28} {r['pass']:<4} {r['new_ms']:>8.3f} {r['base_ms']:>10.3f} {r['ratio']:>6.3f}  {r['same_values']}")
     return 0
 
 

@@ -13,7 +13,11 @@ and `interleave_phases` is the folded x2 layers' phase interleave as row copies 
 handlers in the same library): the model's oneDNN path uses both (docs/BENCHMARKS.md, session 10).
 `conv_relu_gate` is a Hadamard-gated layer: conv_bias's convolution, then the gate (and the
 interleave, for an x2 layer) as one C++ pass forward, and the gate's gradient, the interleave's
-transpose and the ReLU's mask as one pass backward (session 11).
+transpose and the ReLU's mask as one pass backward (session 11). The kernel gradient of a 3x3 or
+2x2 convolution is one oneDNN sgemm per kernel tap over zero-padded rows (DwTaps in the C++), not
+oneDNN's backward-weights convolution, which is jit:avx2 on AVX2 CPUs, at half the forward rate:
+benchmarks/conv_dw_sgemm.py and kernel_ab.py (session 12). IGA_ONEDNN_DW=conv keeps the
+convolution, for A/B runs.
 
 The handler library is compiled once per environment, on first use, with the C++ compiler
 (`$CXX`, else `c++`) against the headers of `onednn-devel-cpu-gomp` and the XLA FFI headers of the

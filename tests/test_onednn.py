@@ -205,6 +205,37 @@ def test_conv_bias_is_conv_plus_bias_then_relu_with_autodiffs_gradients(relu, k,
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-4)
 
 
+def test_both_kernel_gradient_paths_agree(tmp_path):
+    # 3x3 and 2x2 kernel gradients are one sgemm per tap over padded rows (DwTaps); IGA_ONEDNN_DW=conv
+    # (read once per process) keeps oneDNN's convolution. Same gradients, bias gradient included,
+    # at a batch, a non-square map and the folded layer's h+1 output.
+    code = """
+import sys, numpy as np, jax, jax.numpy as jnp
+from iga_jax import onednn
+rng = np.random.default_rng(0)
+out = {}
+for i, (k, pad) in enumerate([(3, 1), (2, 1), (3, 0)]):
+    x = jnp.asarray(rng.standard_normal((3, 9, 7, 6), np.float32))
+    w = jnp.asarray(rng.standard_normal((k, k, 6, 5), np.float32))
+    b = jnp.asarray(rng.standard_normal((5,), np.float32))
+    r = jnp.asarray(rng.standard_normal(onednn.conv_bias(x, w, b, pad).shape, np.float32))
+    gw, gb = jax.grad(lambda w, b: (onednn.conv_bias(x, w, b, pad) * r).sum(), argnums=(0, 1))(w, b)
+    out[f"w{i}"], out[f"b{i}"] = np.asarray(gw), np.asarray(gb)
+np.savez(sys.argv[1], **out)
+"""
+    runs = {}
+    for mode in ("taps", "conv"):
+        env = {k: v for k, v in os.environ.items() if k != "IGA_ONEDNN_DW"}
+        if mode == "conv":
+            env["IGA_ONEDNN_DW"] = "conv"
+        r = subprocess.run([sys.executable, "-c", code, str(tmp_path / f"{mode}.npz")], capture_output=True, text=True, env=env)
+        assert r.returncode == 0, r.stderr[-2000:]
+        runs[mode] = np.load(tmp_path / f"{mode}.npz")
+    for key in runs["conv"].files:
+        a, b = runs["taps"][key], runs["conv"][key]
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(np.abs(b).max()), err_msg=key)
+
+
 def test_the_onednn_model_applies_bias_and_relu_in_the_convolution():
     # The point of conv_bias: no ReLU (a max over an activation) after a oneDNN convolution, the
     # folded x2 layers included (their bias is tiled over the 4 phases), and no bias gradient of

@@ -29,6 +29,7 @@
 // step calls ~20 of them). The threads are oneDNN's OpenMP team (OMP_NUM_THREADS, else every core).
 
 #include <cstdint>
+#include <cstdlib>
 #include <cstdio>
 #include <cstring>
 #include <memory>
@@ -226,11 +227,75 @@ ffi::Error ConvDx(F32 dy, F32 w, F32Out dx, int64_t pad) {
   return Guard(kDx, s, dx->typed_data(), w.typed_data(), dy.typed_data(), nullptr);
 }
 
+// IGA_ONEDNN_DW=conv keeps oneDNN's own kernel-gradient convolution for every layer (for A/B runs).
+bool DwTapsEnabled() {
+  static const bool on = [] {
+    const char* v = std::getenv("IGA_ONEDNN_DW");
+    return !(v && std::string(v) == "conv");
+  }();
+  return on;
+}
+
+// The kernel gradient of a kh x kw > 1 convolution as one sgemm per tap (benchmarks/conv_dw_sgemm.py):
+// oneDNN's only kernel-gradient convolution on AVX2 (jit:avx2) ran at ~80 GFLOP/s on these layers,
+// half its forward rate. With x and dy copied into one zero-padded [n, h+2p, w+2p, .] row layout
+// (dy top-left), output pixel q reads x at q + i (w+2p) + j for tap (i, j), so the tap's gradient is
+// x_flat[off:]^T . dy_flat: one long-K GEMM on contiguous rows, no im2col. The bias gradient is
+// ones^T . dy. The pad cells of dy are zero, so the rows past a valid pixel add nothing.
+std::vector<float>& Scratch(int which) {  // used under ExecMutex only: one set of buffers per process
+  static std::vector<float> bufs[3];
+  return bufs[which];
+}
+
+ffi::Error DwTaps(const Shape& s, const float* x, float* dw, const float* dy, float* db) {
+  const int64_t hp = s.h + 2 * s.pad, wp = s.w + 2 * s.pad, oh = s.oh(), ow = s.ow(), c = s.c, o = s.o;
+  const int64_t rows = s.n * hp * wp, valid = s.n * oh * ow;
+  std::lock_guard<std::mutex> lock(ExecMutex());
+  auto& xb = Scratch(0);
+  auto& db_ = Scratch(1);
+  auto& ones = Scratch(2);
+  if (xb.size() < static_cast<size_t>(rows * c)) xb.resize(rows * c);
+  if (db_.size() < static_cast<size_t>(rows * o)) db_.resize(rows * o);
+  if (ones.size() < static_cast<size_t>(valid)) ones.assign(valid, 1.f);
+  float* xp = xb.data();
+  float* dp = db_.data();
+#pragma omp parallel for schedule(static)
+  for (int64_t r = 0; r < s.n * hp; ++r) {  // padded row r: image r / hp, row r % hp
+    const int64_t b = r / hp, i = r % hp, si = i - s.pad;
+    float* xr = xp + r * wp * c;
+    if (si < 0 || si >= s.h) {
+      std::memset(xr, 0, sizeof(float) * wp * c);
+    } else {
+      std::memset(xr, 0, sizeof(float) * s.pad * c);
+      std::memcpy(xr + s.pad * c, x + (b * s.h + si) * s.w * c, sizeof(float) * s.w * c);
+      std::memset(xr + (s.pad + s.w) * c, 0, sizeof(float) * s.pad * c);
+    }
+    float* dr = dp + r * wp * o;
+    if (i >= oh) {
+      std::memset(dr, 0, sizeof(float) * wp * o);
+    } else {
+      std::memcpy(dr, dy + (b * oh + i) * ow * o, sizeof(float) * ow * o);
+      std::memset(dr + ow * o, 0, sizeof(float) * (wp - ow) * o);
+    }
+  }
+  for (int64_t i = 0; i < s.kh; ++i) {
+    for (int64_t j = 0; j < s.kw; ++j) {
+      const int64_t off = i * wp + j;
+      if (dnnl_sgemm('T', 'N', c, o, rows - off, 1.f, xp + off * c, c, dp, o, 0.f, dw + (i * s.kw + j) * c * o, o) != dnnl_success)
+        return ffi::Error::Internal("iga onednn conv: dnnl_sgemm failed in the kernel gradient");
+    }
+  }
+  if (dnnl_sgemm('N', 'N', 1, o, valid, 1.f, ones.data(), valid, dy, o, 0.f, db, o) != dnnl_success)
+    return ffi::Error::Internal("iga onednn conv: dnnl_sgemm failed in the bias gradient");
+  return ffi::Error::Success();
+}
+
 ffi::Error ConvDw(F32 x, F32 dy, F32Out dw, BiasOut db, int64_t pad) {
   auto xd = x.dimensions(), wd = dw->dimensions();
   Shape s{xd[0], xd[1], xd[2], xd[3], wd[3], wd[0], wd[1], pad};
   if (auto e = Check(s, xd, wd, dy.dimensions()); e.failure()) return e;
   if (auto e = CheckBias(s, db->dimensions()[0]); e.failure()) return e;
+  if (s.kh * s.kw > 1 && DwTapsEnabled()) return DwTaps(s, x.typed_data(), dw->typed_data(), dy.typed_data(), db->typed_data());
   return Guard(kDw, s, x.typed_data(), dw->typed_data(), dy.typed_data(), db->typed_data());
 }
 
