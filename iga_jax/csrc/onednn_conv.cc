@@ -252,13 +252,13 @@ ffi::Error DwTaps(const Shape& s, const float* x, float* dw, const float* dy, fl
   const int64_t rows = s.n * hp * wp, valid = s.n * oh * ow;
   std::lock_guard<std::mutex> lock(ExecMutex());
   auto& xb = Scratch(0);
-  auto& db_ = Scratch(1);
+  auto& dyb = Scratch(1);
   auto& ones = Scratch(2);
   if (xb.size() < static_cast<size_t>(rows * c)) xb.resize(rows * c);
-  if (db_.size() < static_cast<size_t>(rows * o)) db_.resize(rows * o);
+  if (dyb.size() < static_cast<size_t>(rows * o)) dyb.resize(rows * o);
   if (ones.size() < static_cast<size_t>(valid)) ones.assign(valid, 1.f);
   float* xp = xb.data();
-  float* dp = db_.data();
+  float* dp = dyb.data();
 #pragma omp parallel for schedule(static)
   for (int64_t r = 0; r < s.n * hp; ++r) {  // padded row r: image r / hp, row r % hp
     const int64_t b = r / hp, i = r % hp, si = i - s.pad;
