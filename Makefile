@@ -6,7 +6,7 @@ PIP    := $(BIN)/python -m pip
 # constraints.txt pins the versions CI and the benchmarks were run with.
 INSTALL := $(PIP) install -q --disable-pip-version-check -c constraints.txt
 # Installs pull ~2 GB from PyPI (tensorflow alone is 635 MB), and a CI run once failed when the
-# connection dropped five times at the same byte of that wheel. pip resumes a broken download up to
+# connection dropped six times at the same byte of that wheel. pip resumes a broken download up to
 # PIP_RESUME_RETRIES times (pip >= 25.1; older pips ignore the variable) and retries a failed
 # connection PIP_RETRIES times; $(call retry,...) reruns the whole install after a pause when that is
 # not enough.

@@ -41,11 +41,10 @@ SHAPES = [("x2 96x96x32", 16, 96, 96, 32, 4), ("x2 48x48x64", 16, 48, 48, 64, 4)
 
 
 def build(source: Path, out: Path) -> Path:
-    cxx, include, lib, ffi_include = onednn._toolchain()
-    cmd = [cxx, *onednn.FLAGS, f"-I{include}", f"-I{ffi_include}", str(source), str(lib), f"-Wl,-rpath,{lib.parent}", "-o", str(out)]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    if proc.returncode != 0:
-        sys.exit(f"kernel_ab: compiling {source} failed: {(proc.stderr.strip().splitlines() or ['?'])[-1]}")
+    try:
+        onednn.compile_library(source, out)
+    except onednn.OneDNNUnavailable as e:
+        sys.exit(f"kernel_ab: {e}")
     return out
 
 
@@ -79,6 +78,20 @@ def timed(fn, *args) -> float:
     return (time.perf_counter() - t) * 1e3
 
 
+def alternate(fns: dict, args: tuple, rounds: int) -> dict:
+    """Median ms of each of fns' calls on `args`, all of them once per round, the order reversed every other round."""
+    ms = {tag: [] for tag in fns}
+    for r in range(rounds):
+        for tag in (list(fns) if r % 2 == 0 else list(fns)[::-1]):
+            ms[tag].append(timed(fns[tag], *args))
+    return {tag: statistics.median(v) for tag, v in ms.items()}
+
+
+def row(shape: str, pass_: str, med: dict, same: bool) -> dict:
+    return {"shape": shape, "pass": pass_, "new_ms": round(med["new"], 3), "base_ms": round(med["base"], 3),
+            "ratio": round(med["new"] / med["base"], 3), "same_values": same}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--against", default="HEAD", help="git revision whose iga_jax/csrc/onednn_conv.cc is the baseline (default HEAD)")
@@ -101,22 +114,14 @@ def main(argv=None) -> int:
             y = jnp.asarray(rng.standard_normal(y_shape, np.float32))
             d = jnp.asarray(rng.standard_normal(d_shape, np.float32))
             g = jnp.asarray(rng.standard_normal((shape[1], shape[4]), np.float32))
-            sides = {tag: calls(tag, shape)[2:] for tag in ("new", "base")}
-            for tag, (fwd, bwd) in list(sides.items()):  # compile, warm, and keep the outputs to compare
-                sides[tag] = (fwd, bwd, (fwd(y, g), bwd(d, y, g)))
-            (fn, bn, on), (fb, bb, ob) = sides["new"], sides["base"]
-            same = all(float(jnp.max(jnp.abs(a - b))) <= 1e-5 for a, b in [(on[0], ob[0]), (on[1][0], ob[1][0]), (on[1][1], ob[1][1])])
-            ms = {("fwd", "new"): [], ("fwd", "base"): [], ("bwd", "new"): [], ("bwd", "base"): []}
-            for r in range(args.rounds):
-                order = ("new", "base") if r % 2 == 0 else ("base", "new")
-                for tag in order:
-                    f, b_ = (fn, bn) if tag == "new" else (fb, bb)
-                    ms[("fwd", tag)].append(timed(f, y, g))
-                    ms[("bwd", tag)].append(timed(b_, d, y, g))
-            for pass_ in ("fwd", "bwd"):
-                new, base = statistics.median(ms[(pass_, "new")]), statistics.median(ms[(pass_, "base")])
-                rows.append({"shape": shape[0], "pass": pass_, "new_ms": round(new, 3), "base_ms": round(base, 3),
-                             "ratio": round(new / base, 3), "same_values": same})
+            fwd, bwd = {}, {}
+            for tag in ("new", "base"):
+                fwd[tag], bwd[tag] = calls(tag, shape)[2:]
+            # compiled and warmed here, and both sides' outputs compared
+            outs = {tag: jax.tree.leaves((fwd[tag](y, g), bwd[tag](d, y, g))) for tag in ("new", "base")}
+            same = all(float(jnp.max(jnp.abs(a - b))) <= 1e-5 for a, b in zip(outs["new"], outs["base"], strict=True))
+            rows.append(row(shape[0], "fwd", alternate(fwd, (y, g), args.rounds), same))
+            rows.append(row(shape[0], "bwd", alternate(bwd, (d, y, g), args.rounds), same))
         for name, xs, ks, pad in DW_SHAPES:
             x = jnp.asarray(rng.standard_normal(xs, np.float32))
             oh, ow = xs[1] + 2 * pad - ks[0] + 1, xs[2] + 2 * pad - ks[1] + 1
@@ -127,12 +132,7 @@ def main(argv=None) -> int:
             got = {tag: fn(x, d) for tag, fn in fns.items()}
             scale = float(jnp.abs(got["base"][0]).max())
             same = all(float(jnp.max(jnp.abs(a - b))) <= 1e-4 * max(scale, 1.0) for a, b in zip(got["new"], got["base"], strict=True))
-            ms = {"new": [], "base": []}
-            for r in range(args.rounds):
-                for tag in (("new", "base") if r % 2 == 0 else ("base", "new")):
-                    ms[tag].append(timed(fns[tag], x, d))
-            new, base = statistics.median(ms["new"]), statistics.median(ms["base"])
-            rows.append({"shape": name, "pass": "dw", "new_ms": round(new, 3), "base_ms": round(base, 3), "ratio": round(new / base, 3), "same_values": same})
+            rows.append(row(name, "dw", alternate(fns, (x, d), args.rounds), same))
     meta = {"against": args.against, "rounds": args.rounds, "load_avg": [round(x, 2) for x in os.getloadavg()],
             "threads": os.environ.get("OMP_NUM_THREADS", "all cores")}
     if args.json:

@@ -132,22 +132,28 @@ def library_path() -> Path:
     return _library_path(_toolchain())
 
 
+def compile_library(source: Path, out: Path, toolchain: tuple[str, Path, Path, Path] | None = None) -> None:
+    """Compiles `source` (this kernel's C++, or another revision of it: benchmarks/kernel_ab.py)
+    into the shared library `out`, with FLAGS; OneDNNUnavailable with the compiler's last line."""
+    cxx, include, lib, ffi_include = toolchain or _toolchain()
+    cmd = [cxx, *FLAGS, f"-I{include}", f"-I{ffi_include}", str(source), str(lib), f"-Wl,-rpath,{lib.parent}", "-o", str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        last = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
+        raise OneDNNUnavailable(f"compiling {source.name} failed ({cmd[0]} exit {proc.returncode}): {last}")
+
+
 def build(force: bool = False) -> Path:
     """Compile the kernel if it is not there yet (atomic: a temporary file, then rename); returns its path."""
     toolchain = _toolchain()
     out = _library_path(toolchain)
     if out.is_file() and not force:
         return out
-    cxx, include, lib, ffi_include = toolchain
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=out.parent)
     os.close(fd)
-    cmd = [cxx, *FLAGS, f"-I{include}", f"-I{ffi_include}", str(SOURCE), str(lib), f"-Wl,-rpath,{lib.parent}", "-o", tmp]
     try:
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if proc.returncode != 0:
-            last = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
-            raise OneDNNUnavailable(f"compiling {SOURCE.name} failed ({cmd[0]} exit {proc.returncode}): {last}")
+        compile_library(SOURCE, Path(tmp), toolchain)
         os.replace(tmp, out)
     finally:
         if os.path.exists(tmp):
