@@ -23,6 +23,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _timing import load_average, machine  # noqa: E402  (this script's folder is on sys.path)
 from iga_jax.data.augment import Options, augment  # noqa: E402
 from iga_jax.data.dataset import Dataset  # noqa: E402
 from iga_jax.data.sim import synth  # noqa: E402
@@ -80,7 +81,8 @@ def main() -> None:
                 secs.append(dt)
             results[name] = {"samples": n, "median_s": round(statistics.median(secs), 2), "median_samples_per_s": round(statistics.median(rates), 1)}
             print(f"{name:<58} {n:5d} samples  {statistics.median(secs):7.2f} s  {statistics.median(rates):8.1f} samples/s", flush=True)
-        print(json.dumps({"scenes": args.scenes, "size": args.size, "workers": args.workers, "repeats": args.repeats, "results": results}))
+        print(json.dumps({"scenes": args.scenes, "size": args.size, "workers": args.workers, "repeats": args.repeats, "results": results,
+                          "machine": machine(), "load_after": load_average()}))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

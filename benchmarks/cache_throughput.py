@@ -30,6 +30,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _timing import load_average, machine  # noqa: E402  (this script's folder is on sys.path)
+
 
 def _dataset(root: Path, n: int, rng: np.random.Generator) -> Path:
     (root / "images").mkdir(parents=True)
@@ -152,7 +154,7 @@ def main() -> None:
 
         encoders.load_vision("owlvit-random:b32")  # generate + save_pretrained once
         gen_s = time.perf_counter() - t
-        results = {"machine": "2-core Sapphire Rapids Xeon, shared, noisy", "images": args.images, "batch": args.batch,
+        results = {"machine": machine(), "load_before": load_average(), "images": args.images, "batch": args.batch,
                    "threads": args.threads, "generate_b32_s": round(gen_s, 1), "sizes": []}
         for size in (768, 384):
             results["sizes"].append(bench_size(size, images, data, tmp / "caches", args.repeats, args.threads, args.batch))
@@ -163,6 +165,7 @@ def main() -> None:
         results["bytes_per_sample_768"] = int(info["bytes_per_sample"])
         results["bytes_per_sample_384"] = int(FeatureCache(tmp / "caches" / "384-0").info()["bytes_per_sample"])
         results["loader_vs_train_b32"] = bench_loader_vs_train(tmp / "caches" / "768-0")
+        results["load_after"] = load_average()
     print(json.dumps(results, indent=2))
 
 

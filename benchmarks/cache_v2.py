@@ -15,12 +15,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import resource
 import statistics
 import sys
 import time
 from pathlib import Path
+
+from _timing import load_average, machine  # this script's folder is on sys.path
 
 
 def main() -> None:
@@ -56,7 +57,7 @@ def main() -> None:
         "bytes": info["bytes"], "mb": round(info["bytes"] / 1e6, 1),
         "loader_samples_per_s": round(statistics.median(rates), 1), "loader_rates": [round(r, 1) for r in rates],
         "batch": a.batch, "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3, 1),
-        "loadavg": os.getloadavg(),
+        "loadavg": load_average(), "machine": machine(),
     }))
 
 

@@ -25,6 +25,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _timing import load_average, machine  # noqa: E402  (this script's folder is on sys.path)
+
 
 def main() -> None:
     ap = argparse.ArgumentParser()
@@ -53,7 +55,8 @@ def main() -> None:
     loaded = cl.load_scenes(spec0)
     cl.load_scenes = lambda spec: loaded  # time the loop, not scene generation
     report = {"scenes": scenes, "tasks_per_scene": a.tasks, "render": list(spec0.size),
-              "owl": {k: kw[k] for k in ("owl", "owl_origin", "owl_random_weights")} if "owl_origin" in kw else None}
+              "owl": {k: kw[k] for k in ("owl", "owl_origin", "owl_random_weights")} if "owl_origin" in kw else None,
+              "machine": machine(), "load_before": load_average()}
     for m in methods:
         out = {}
         for w in (int(x) for x in a.workers.split(",")):
@@ -69,6 +72,7 @@ def main() -> None:
                                    "successes": sum(t["success"] for t in ts)}
             shutil.rmtree(d)
         report[m] = out
+    report["load_after"] = load_average()
     print(json.dumps(report, indent=2))
 
 

@@ -7,7 +7,7 @@ the map grasp rule against the paper's, on the six paper scenes and on fresh dra
 Each (draw, rule) runs `iga eval sim`'s evaluate() into OUT/<draw>-<rule>/ (results.json and
 report.md, resumable), then prints one JSON line per (draw, rule, method): success over all tasks,
 grasps, pushes, and tasks whose instructed part is not the body; tasks/s of that run (scene
-generation included only for the first run of a draw); and /proc/loadavg before and after, because
+generation included only for the first run of a draw); and the load average before and after, because
 the machine is shared.
 """
 
@@ -23,11 +23,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def _loadavg() -> str:
-    try:
-        return Path("/proc/loadavg").read_text().split(" tasks")[0].strip()
-    except OSError:
-        return "n/a"
+from _timing import load_average  # noqa: E402  (this script's folder is on sys.path)
 
 
 def rates(results: list[dict], method: str) -> dict:
@@ -61,7 +57,7 @@ def main() -> None:
             kw = {"bundle": None, "bundle_noaug": None, "owl": None, "threads": 1, "grasp_rule": rule, "gripper": Gripper().to_dict()}
             spec = cl.EvalSpec(a.methods.split(","), [1, 2, 3, 4, 5, 6], a.tasks, 0, a.workers, out, kw, dataclasses.asdict(Criteria()),
                                eval_seed=eval_seed)
-            before = _loadavg()
+            before = load_average()
             t0 = time.perf_counter()
             res = cl.evaluate(spec, progress=False)
             wall = time.perf_counter() - t0
@@ -70,7 +66,7 @@ def main() -> None:
             write_report(res, out)
             for m in spec.methods:
                 print(json.dumps({"draw": draw, "rule": rule, "method": m, **rates(res["results"], m), "tasks_per_s": res["tasks_per_s"],
-                                  "wall_s": round(wall, 1), "workers": a.workers, "loadavg_before": before, "loadavg_after": _loadavg()}), flush=True)
+                                  "wall_s": round(wall, 1), "workers": a.workers, "loadavg_before": before, "loadavg_after": load_average()}), flush=True)
 
 
 if __name__ == "__main__":

@@ -18,6 +18,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from _timing import machine_line  # this script's folder is on sys.path
+
 CHILD = r"""
 import json, sys, time
 import jax
@@ -46,6 +48,7 @@ def main() -> None:
     p.add_argument("--batch", type=int, default=8, help="batch size of the compiled step")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override, e.g. model.conv_impl=lax (repeatable)")
     args = p.parse_args()
+    print(f"before: {machine_line()}")
     with tempfile.TemporaryDirectory() as cache:
         runs, entries = [], []
         for _ in range(2):
@@ -61,6 +64,7 @@ def main() -> None:
     print(f"{args.config} batch {args.batch} (conv_impl {runs[0]['conv_impl']}, {' '.join(args.set) or 'no overrides'}): train-step compile "
           f"cold {runs[0]['compile_s']:.2f} s, from the warm persistent cache {runs[1]['compile_s']:.2f} s; "
           f"cache entries {entries[0]} then {entries[1]}: {'hit' if hit else 'MISS (the second run compiled and wrote again)'}")
+    print(f"after: {machine_line()}")
 
 
 if __name__ == "__main__":

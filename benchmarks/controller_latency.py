@@ -32,14 +32,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-
-def _median_ms(fn, n: int) -> float:
-    ts = []
-    for _ in range(n):
-        t = time.perf_counter()
-        fn()
-        ts.append((time.perf_counter() - t) * 1e3)
-    return statistics.median(ts)
+from _timing import alternate, load_average, machine, ratio_medians  # noqa: E402  (this script's folder is on sys.path)
 
 
 def decoder_latency(runs: int) -> dict:
@@ -68,15 +61,10 @@ def decoder_latency(runs: int) -> dict:
     def run_ort():
         sess.run(["logits"], x)
 
-    for _ in range(3):
-        run_jax()
-        run_ort()
-    ort_ms, jax_ms = [], []
-    for _ in range(runs):  # interleaved, so load changes on the shared machine hit both
-        ort_ms.append(_median_ms(run_ort, 1))
-        jax_ms.append(_median_ms(run_jax, 1))
-    return {"ort_ms": statistics.median(ort_ms), "jax_ms": statistics.median(jax_ms),
-            "jax_over_ort": statistics.median(jax_ms) / statistics.median(ort_ms)}
+    # Alternating rounds, so load changes on the shared machine hit both runtimes alike.
+    t = alternate({"ort": run_ort, "jax": run_jax}, runs, warmup=3)
+    ort_ms, jax_ms = (statistics.median(t[k]) * 1e3 for k in ("ort", "jax"))
+    return {"ort_ms": ort_ms, "jax_ms": jax_ms, "jax_over_ort": ratio_medians(t, "ort")["jax"]}
 
 
 def _iga(*args, env=None) -> subprocess.CompletedProcess:
@@ -195,7 +183,7 @@ def main() -> None:
     ap.add_argument("--json", default=None, help="also write the raw numbers here")
     args = ap.parse_args()
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-    res: dict = {"load_before": os.getloadavg(), "cores": os.cpu_count()}
+    res: dict = {"load_before": load_average(), "cores": os.cpu_count(), "machine": machine()}
     res["decoder"] = decoder_latency(args.runs * 2)
     work = Path(tempfile.mkdtemp(prefix="iga-bench-"))
     try:
@@ -204,7 +192,7 @@ def main() -> None:
             res["base_install"] = base_install_bytes(work)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    res["load_after"] = os.getloadavg()
+    res["load_after"] = load_average()
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2, default=str))
     # The machine is shared: the load average says how many other processes competed for the cores.

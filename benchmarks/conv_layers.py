@@ -11,13 +11,13 @@ and batch, this times the three passes separately:
   dw   the kernel gradient (what the optimiser receives)
 
 in JAX (jitted, the project's XLA flags from `import iga_jax`; `iga_jax.model.conv2d`'s lax path,
-XLA's own convolution, and its onednn path, the default since session 8: oneDNN called through
+XLA's own convolution, and its onednn path, the default: oneDNN called through
 XLA FFI, iga_jax/onednn.py) and in PyTorch 2.13 eager (`aten.convolution_backward`, oneDNN), NCHW and
 channels_last, denormals flushed as XLA does. Interleaved: each repetition times every layer and
 pass in both frameworks back to back; medians of `--reps`. It also says which XLA:CPU runtime
 runs each pass (an Eigen convolution thunk, or a YNNPACK fusion), read from the compiled HLO.
 
-The point (docs/BENCHMARKS.md, issue 17): the train step's gap to PyTorch is in the convolutions;
+The point (docs/PERFORMANCE.md; docs/history/2026-12-15-jax-vs-pytorch.md): the train step's gap to PyTorch is in the convolutions;
 this shows which pass of which layer, and by how much, without the rest of the step around it.
 """
 
@@ -29,10 +29,11 @@ import json
 import re
 import statistics
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's iga_jax, not an installed one
+
+from _timing import machine_line, median_ms  # noqa: E402  (benchmarks/' one timer; this script's folder is on sys.path)
 
 import iga_jax  # noqa: E402,F401  (the project's XLA flags, before jax starts its CPU backend)
 
@@ -60,17 +61,6 @@ def gflop(layer: dict) -> float:
     b, hp, wp, c = layer["x"]
     k, o = layer["k"], layer["o"]
     return 2 * b * (hp - k + 1) * (wp - k + 1) * c * o * k * k / 1e9
-
-
-def median_ms(fn, steps: int) -> float:
-    """Median wall time of `steps` calls of fn() in ms, after one untimed call (the conv benchmarks' one timer)."""
-    fn()
-    ts = []
-    for _ in range(steps):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts) * 1e3
 
 
 def xla_runtime(hlo: str) -> str:
@@ -142,7 +132,7 @@ def main() -> None:
 
     from iga_jax import config as config_lib
 
-    torch.set_flush_denormal(True)  # XLA:CPU flushes denormals; so does the fair twin (benchmarks/torch_denormals.py)
+    torch.set_flush_denormal(True)  # XLA:CPU flushes denormals; so does the fair twin (docs/history/2026-12-15-jax-vs-pytorch.md)
     demo_widths = {"feat_hw": 24, "feat_dim": 432, "text_dim": 384}  # the demo cache's (EfficientNet-Lite0 at 768 px, MiniLM)
     rows = []
     for name in args.configs:
@@ -162,6 +152,8 @@ def main() -> None:
             for impl, passes in row["_fns"].items():
                 for p, fn in passes.items():
                     row["impls"].setdefault(impl, {}).setdefault(p, []).append(median_ms(fn, args.steps))
+    print(machine_line())
+    print()
     print("| config | layer | padded input | k, out | GFLOP | pass | XLA runtime | JAX lax ms | JAX onednn ms | torch NCHW ms | torch CL ms | JAX lax GFLOP/s | best torch GFLOP/s | lax / best torch speed | onednn / best torch speed |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     totals: dict[str, dict[str, float]] = {}

@@ -28,12 +28,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's iga_jax, not an installed one
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from _timing import load_line, machine_line  # noqa: E402
 from cache_throughput import _dataset  # noqa: E402  (640x480 PNGs + maps + records.jsonl)
 from controller_latency import _frame  # noqa: E402  (a 640x480 RGB-D frame and its camera)
-
-
-def _load() -> str:
-    return Path("/proc/loadavg").read_text().split()[0]
 
 
 def tower_runtimes(repeats: int, threads: int) -> list[str]:
@@ -132,17 +129,17 @@ def main() -> None:
     ap.add_argument("--skip", default="", help="comma-separated steps to skip: tower,build,control")
     args = ap.parse_args()
     skip = set(args.skip.split(","))
-    print(f"load before: {Path('/proc/loadavg').read_text().strip()}")
+    print(f"before: {machine_line()}")
     if "tower" not in skip:
         print("| px | batch | runtime | wall s/image | CPU s/image |\n|---|---|---|---|---|")
         print("\n".join(tower_runtimes(args.repeats, args.threads)), flush=True)
-        print(f"load: {_load()}")
+        print(load_line())
     if "build" not in skip:
         print("cache build:", json.dumps(cache_build_rate(args.images, args.threads)), flush=True)
-        print(f"load: {_load()}")
+        print(load_line())
     if args.run and "control" not in skip:
         print("controller:", json.dumps(controller(Path(args.run), args.runs, args.frame, args.instruction)), flush=True)
-    print(f"load after: {Path('/proc/loadavg').read_text().strip()}")
+    print(f"after: {load_line()}")
 
 
 if __name__ == "__main__":

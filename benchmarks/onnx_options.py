@@ -36,9 +36,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 GAP_S = 0.02  # idle time before each timed call
 
-
-def load() -> str:
-    return " ".join(f"{x:.2f}" for x in os.getloadavg())
+from _timing import load_line as load  # noqa: E402  (benchmarks/' one helper; this script's folder is on sys.path)
+from _timing import machine_line  # noqa: E402
 
 
 def session(path: Path, *, level: str = "all", intra: int | None = None, inter: int | None = None,
@@ -152,7 +151,7 @@ def time_rows(title: str, rows: dict[str, tuple[Path, Callable]], feeds: list[di
             cpu[label].append(time.process_time() - c)
     after = load()
     base = statistics.median(times[ref_label])
-    print(f"\n{title}: {runs} runs per row, interleaved in a shuffled order; load average before {before}, after {after}")
+    print(f"\n{title}: {runs} runs per row, interleaved in a shuffled order; before: {before}, after: {after}")
     print(f"| session | file nodes | session create (ms, median of {creates}) | median wall (ms) | first row / this | "
           "median CPU, all threads (ms) | max rel. err vs first row |")
     print("|---|---|---|---|---|---|---|")
@@ -198,7 +197,7 @@ def main() -> None:
 
     from iga_jax import config
 
-    print(f"onnxruntime {ort.__version__}, {os.cpu_count()} CPUs, load average {load()}", flush=True)
+    print(f"onnxruntime {ort.__version__}; {machine_line()}", flush=True)
     cfg = config.get_config(args.config).model
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from _timing import load_average, machine  # this script's folder is on sys.path
 
 
 def _status(pid: int) -> dict[str, int]:
@@ -41,7 +42,7 @@ def main() -> None:
     cmd = a.cmd[1:] if a.cmd[:1] == ["--"] else a.cmd
     if not cmd:
         p.error("no command given (put it after --)")
-    load0 = os.getloadavg()
+    load0 = load_average()
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd)
     peak = {"VmHWM": 0, "RssAnon": 0, "RssFile": 0}
@@ -53,7 +54,7 @@ def main() -> None:
         "label": a.label, "cmd": " ".join(cmd), "rc": proc.returncode, "wall_s": round(time.perf_counter() - t0, 1),
         "peak_rss_mb": round(peak["VmHWM"] / 1024, 1), "peak_anon_mb": round(peak["RssAnon"] / 1024, 1),
         "peak_file_mb": round(peak["RssFile"] / 1024, 1),
-        "loadavg_before": [round(x, 2) for x in load0], "loadavg_after": [round(x, 2) for x in os.getloadavg()],
+        "loadavg_before": load0, "loadavg_after": load_average(), "machine": machine(),
     }), flush=True)
     sys.exit(proc.returncode)
 

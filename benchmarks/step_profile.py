@@ -31,9 +31,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)  # this checkout's iga_jax, not an installed one
 
 import jax  # noqa: E402
+from _timing import load_line  # noqa: E402  (this script's folder is on sys.path)
 from flax import nnx  # noqa: E402
 from iga_jax.train.trainer import make_optimizer, train_step  # noqa: E402
-from train_throughput import inputs  # noqa: E402  (this script's folder is on sys.path)
+from train_throughput import inputs  # noqa: E402
 
 from iga_jax import config as config_lib  # noqa: E402
 
@@ -171,7 +172,7 @@ def main() -> None:
     busy = sum(per_op.values())
     print(f"{args.config} batch {args.batch} {' '.join(args.overrides)}: step {wall * 1e3:.0f} ms wall, thunks {busy:.0f} ms "
           f"(launch to end, summed; asynchronous thunks overlap others), XLA cost analysis {total_flops / 1e9:.1f} GFLOP, "
-          f"load {open('/proc/loadavg').read().split()[0]}")
+          f"{load_line()}")
     kinds = collections.defaultdict(lambda: [0.0, 0.0, 0])
     rows = []
     for name, ms in per_op.items():

@@ -14,12 +14,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import statistics
 import tempfile
 import time
 from pathlib import Path
+
+from _timing import load_average, machine  # this script's folder is on sys.path
 
 
 def _bytes_by_kind(root: Path) -> dict[str, float]:
@@ -50,7 +51,7 @@ def main() -> None:
     from iga_jax.data.sim import scene, synth
 
     tmp = Path(tempfile.mkdtemp(prefix="iga-synth-bench-"))
-    res: dict = {"size": "640x480", "scenes": args.scenes, "load_average_at_start": os.getloadavg()}
+    res: dict = {"size": "640x480", "scenes": args.scenes, "load_average_at_start": load_average(), "machine": machine()}
     try:
         for workers in (1, 2):
             rates, cpu = [], []

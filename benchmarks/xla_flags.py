@@ -31,6 +31,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "benchmarks" / "train_throughput.py"
 
+from _timing import load_average, machine_line  # noqa: E402  (this script's folder is on sys.path)
+
 # name -> XLA_FLAGS value ("" = none). Defaults of jaxlib 0.10.2 are in the comments
 # (from XLA_FLAGS=--help); xla_cpu_use_thunk_runtime and
 # xla_cpu_enable_concurrency_optimized_scheduler are listed there as deprecated no-ops and are
@@ -73,11 +75,11 @@ def run_row(name: str, flags: str, args, env: dict[str, str]) -> dict:
         row_env["XLA_FLAGS"] = flags
     cmd = [sys.executable, str(SCRIPT), "--configs", args.config, "--batches", str(args.batch), "--steps", str(args.steps),
            "--torch", "none", "--json"]
-    load0 = os.getloadavg()[0]
+    load0 = (load_average() or [float('nan')])[0]
     t = time.perf_counter()
     r = subprocess.run(cmd, env=row_env, capture_output=True, text=True, cwd=ROOT, timeout=args.timeout)
     wall = time.perf_counter() - t
-    load1 = os.getloadavg()[0]
+    load1 = (load_average() or [float('nan')])[0]
     out = {"name": name, "flags": flags, "wall_s": wall, "load": (load0, load1), "rc": r.returncode}
     if r.returncode != 0 or "\n{" not in r.stdout:
         tail = (r.stderr or r.stdout).strip().splitlines()
@@ -187,7 +189,7 @@ def main() -> None:
     plan = ["baseline"]
     for _ in range(args.rounds):
         plan += [*runnable, "baseline"]
-    print(f"{len(known)} XLA flags known to this jaxlib; {len(plan)} rows, load average {os.getloadavg()}", flush=True)
+    print(f"{len(known)} XLA flags known to this jaxlib; {len(plan)} rows; {machine_line()}", flush=True)
     rows = []
     for i, n in enumerate(plan):
         row = run_row(n if i == 0 or n != "baseline" else "baseline (again)", CANDIDATES[n], args, env)
