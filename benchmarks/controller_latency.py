@@ -11,7 +11,7 @@
    at 384 px (the fast mode), then `iga control` run N times on a 640x480 RGB-D frame: per-stage
    medians in the warm process (Perception reused) and the cold `iga control` wall time.
 3. Bundle sizes, and the size of a venv holding only the base install (what the robot PC needs).
-Prints markdown for docs/BENCHMARKS.md and, with --json, the raw numbers.
+Prints markdown (docs/PERFORMANCE.md, "On the robot") and, with --json, the raw numbers.
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ bicycle, race car, table) from several viewpoints with TinyRenderer, and counts 
 expected class is top-1 / top-5 of the classifier on the same weights (iga_jax.encoders.effnet.
 classifier), for three inputs: ours ((x - 127) / 128 with symmetric k//2 padding), ImageNet
 mean/std normalisation, and random initialisation. A wrong normalisation or a mis-wired layer
-shows up here long before it shows up in the decoder's metrics. docs/BENCHMARKS.md records it.
+shows up here long before it shows up in the decoder's metrics. docs/QUALITY.md records it.
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@
 3. RUN (a run trained on effnet-lite0 features) exported at 768 and 384 px, then `control` called
    --runs times in one warm process on an RGB-D frame (--frame, e.g. an evaluation scene):
    per-stage medians, and the bundle's files and bytes.
-Prints markdown rows for docs/BENCHMARKS.md, with the load average before and after.
+Prints markdown rows (docs/PERFORMANCE.md), with the machine and the load average before and after.
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 For every task of an evaluation dataset: the bundle's logits, the map under each head, the
 connected component the controller targets without detections (iga_jax.deploy.controller.
 affordance_component, >= 0.5 of the peak), its area and the share of it inside the task's
-ground-truth region. Prints medians (docs/BENCHMARKS.md, "The map head").
+ground-truth region. Prints medians (docs/history/2026-12-15-map-head.md).
 
     python benchmarks/map_head_components.py --bundle demo_out/bundle_aug --data demo_out/eval_scenes
 """

@@ -1,4 +1,4 @@
-"""Scene generator throughput and dataset size (numbers for docs/BENCHMARKS.md).
+"""Scene generator throughput and dataset size (docs/PERFORMANCE.md, "Data and encoders").
 
     .venv/bin/python benchmarks/synth_throughput.py [--scenes 40] [--repeats 3] [--default-set 300]
 
