@@ -17,7 +17,7 @@ from iga_jax.errors import ConfigError, IgaError
 # it must import only light modules at import time.
 COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("iga_jax.train.cli", "train the decoder on a feature cache"),
-    "eval": ("iga_jax.train.cli_eval", "evaluate a run on a feature cache (RUN/eval.json; per seen/unseen group into --report DIR), or `eval sim`: closed loop in simulation"),
+    "eval": ("iga_jax.closedloop.cli_eval", "evaluate a run on a feature cache (RUN/eval.json; per seen/unseen group into --report DIR), or `eval sim`: closed loop in simulation"),
     "cache": ("iga_jax.data.cli_cache", "feature caches: build | merge | migrate | synth | verify | info"),
     "data": ("iga_jax.data.cli", "datasets: validate | import | synth | show | augment"),
     "export": ("iga_jax.export.cli", "export a run as an ONNX bundle for the robot (decoder, vision, text, model card)"),
@@ -25,8 +25,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("iga_jax.deploy.cli_serve", "serve the controller over HTTP/JSON (POST /v1/act), bundle loaded once"),
     "calibrate": ("iga_jax.deploy.cli_calibrate", "camera calibration: handeye (ChArUco, eye-to-hand) -> camera-to-base extrinsics"),
 }
-# "COMMAND WORD" -> module, for a command whose second word is a stage of its own (`iga eval sim`:
-# the closed loop is closedloop/, not train/). Listed under its command's summary, not apart.
+# "COMMAND WORD" -> module, for a command whose second word has a module of its own (`iga eval sim`:
+# closedloop/cli.py beside `iga eval`'s cli_eval.py). Listed under its command's summary, not apart.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "eval sim": ("iga_jax.closedloop.cli", "closed-loop evaluation in simulation: success rates of grasp/push methods (docs/EVAL.md)"),
 }

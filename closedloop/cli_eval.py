@@ -1,5 +1,11 @@
 """iga eval --run DIR --cache DIR [--split NAME ...] [--report DIR --name NAME]   offline metrics of a run on a feature cache
-iga eval sim --bundle B --scenes 1-6 --tasks 20 --methods ... --report DIR   closed loop in simulation"""
+iga eval sim --bundle B --scenes 1-6 --tasks 20 --methods ... --report DIR   closed loop in simulation (cli.py)
+
+The metrics are train/'s (evaluate.py computes them, offline.py owns offline.json and its "Offline
+metrics" section); the command lives here, in the stage after them, because `--report DIR` redraws
+the closed-loop report.md (report.py), which only this stage can draw. So every import of it points
+to an earlier stage.
+"""
 
 from __future__ import annotations
 
@@ -68,7 +74,7 @@ def _report(args: argparse.Namespace) -> int:
     entry = offline_eval(args.run, args.cache, args.split)
     path = write_offline(report, name, entry)
     # report.md is the closed-loop report's (it may hold `iga eval sim` results too): its renderer
-    # redraws it. The one place a stage names a later one, lazily, in a CLI.
+    # redraws it, with the section offline.json now gives.
     from iga_jax.closedloop.report import render
 
     md = render(report)
