@@ -13,8 +13,9 @@ import sys
 
 from iga_jax.errors import ConfigError, IgaError
 
-# name -> (module, one-line summary). The module provides add_arguments(parser) and run(args);
-# it must import only light modules at import time.
+# name -> (module, one-line summary). The module provides add_arguments(parser) and run(args), and
+# may provide parse(parser, argv) and error_note(error) -> str (what its error line adds, e.g. train's
+# count of writer-thread reports it folded); it must import only light modules at import time.
 COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("iga_jax.train.cli", "train the decoder on a feature cache"),
     "eval": ("iga_jax.closedloop.cli_eval", "evaluate a run on a feature cache (RUN/eval.json; per seen/unseen group into --report DIR), or `eval sim`: closed loop in simulation"),
@@ -53,16 +54,10 @@ def _top_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _folded(e: IgaError) -> str:
-    """On a full disk, what the writer threads reported too (train/writers.py folds their tracebacks)."""
-    from iga_jax.errors import DiskFullError
-
-    writers = sys.modules.get("iga_jax.train.writers")
-    if writers is None or not isinstance(e, DiskFullError):
-        return ""
-    writers.DISK_FULL.set()  # from here on, a writer thread's failure is this error's echo
-    n = sum(writers.FOLDED.values())
-    return f" ({n} writer-thread reports of it folded: {dict(writers.FOLDED)})" if n else ""
+def _note(module, e: IgaError) -> str:
+    """The command's own addition to its one error line (its module's error_note, if it has one)."""
+    note = getattr(module, "error_note", None)
+    return note(e) if note is not None else ""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -88,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         args = module.parse(parser, rest) if hasattr(module, "parse") else parser.parse_args(rest)
         return int(module.run(args) or 0)
     except IgaError as e:
-        print(f"iga {name}: error: {e}{_folded(e)}", file=sys.stderr)
+        print(f"iga {name}: error: {e}{_note(module, e)}", file=sys.stderr)
         return e.exit_code
     except KeyboardInterrupt:
         print(f"iga {name}: interrupted", file=sys.stderr)
@@ -100,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
         if not io.is_disk_full(e):
             raise
         err = io.disk_full_error(e.filename or ".", "writing")
-        print(f"iga {name}: error: {err}{_folded(err)}", file=sys.stderr)
+        print(f"iga {name}: error: {err}{_note(module, err)}", file=sys.stderr)
         return err.exit_code
 
 

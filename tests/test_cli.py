@@ -137,3 +137,32 @@ def test_one_name_for_the_vision_input_size():
     for cmd in (("export", "--help"), ("cache", "build", "--help")):
         r = iga(*cmd)
         assert r.returncode == 0 and "--image-size" in r.stdout and "--vision-size" not in r.stdout, r.stdout
+
+
+def test_disk_full_line_counts_the_writer_threads_it_folded(monkeypatch, capsys):
+    """The command owns its error note: train/'s writer threads report a full disk to their own
+    counter, and `iga train`'s one line says how many it folded, with later reports folded too."""
+    import threading
+    from collections import Counter
+
+    from iga_jax import cli
+    from iga_jax.errors import DiskFullError
+    from iga_jax.train import cli as train_cli
+    from iga_jax.train import writers
+
+    monkeypatch.setattr(writers, "FOLDED", Counter())
+    monkeypatch.setattr(writers, "DISK_FULL", threading.Event())
+
+    def run(args):
+        writers.FOLDED["orbax"] += 2  # as _OrbaxDiskFull counts them
+        raise DiskFullError("disk full writing run/checkpoints/4")
+
+    monkeypatch.setattr(train_cli, "run", run)
+    rc = cli.main(["train", "--config", "tiny", "--cache", "c", "--workdir", "w"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == DiskFullError.exit_code and len(err) == 1, err
+    assert err[0] == "iga train: error: disk full writing run/checkpoints/4 (2 writer-thread reports of it folded: {'orbax': 2})"
+    assert writers.DISK_FULL.is_set()  # tensorboardX's atexit flush, after this line, is folded as its echo
+    from iga_jax.errors import InputError
+
+    assert train_cli.error_note(InputError("bad file")) == ""  # only a full disk has writer-thread echoes

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from iga_jax import config as config_lib
 from iga_jax.cli import parse_with_overrides
+from iga_jax.errors import DiskFullError, IgaError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -55,3 +56,12 @@ def run(args: argparse.Namespace) -> int:
     if result and jax.process_index() == 0:
         print(json.dumps({"val": result}, indent=2))
     return 0
+
+
+def error_note(e: IgaError) -> str:
+    """On a full disk, what orbax's and tensorboardX's writer threads reported too (folded by train/writers.py)."""
+    if not isinstance(e, DiskFullError):
+        return ""
+    from iga_jax.train import writers
+
+    return writers.disk_full_note()

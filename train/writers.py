@@ -7,8 +7,8 @@ the log of an uninterrupted one.
 On a full disk, the writer threads of orbax (absl ERROR logs with tracebacks) and tensorboardX
 (a thread exception, then an atexit one) would each print their own traceback beside the CLI's
 one-line DiskFullError. `quiet_writer_threads` folds them: they are counted in `FOLDED`, not
-printed, and iga_jax/cli.py appends the count to its one line. Anything else they report is
-printed as before.
+printed, and `disk_full_note` (train/cli.py's error_note, which iga_jax/cli.py appends to its one
+line) gives the count. Anything else they report is printed as before.
 """
 
 from __future__ import annotations
@@ -90,6 +90,15 @@ def quiet_writer_threads() -> None:
         prev_unraisable(u)
 
     threading.excepthook, sys.unraisablehook = thread_hook, unraisable_hook
+
+
+def disk_full_note() -> str:
+    """Once the command has reported a full disk: the writer-thread reports folded so far ("" if none).
+    From here on a writer thread's failure is that error's echo (tensorboardX's atexit flush comes
+    after the error line), so it is folded too."""
+    DISK_FULL.set()
+    n = sum(FOLDED.values())
+    return f" ({n} writer-thread reports of it folded: {dict(FOLDED)})" if n else ""
 
 
 def read_metrics(path: str | Path) -> list[dict[str, Any]]:
