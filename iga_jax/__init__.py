@@ -34,7 +34,13 @@ def _stage_path() -> None:
     """One namespace: the stage folders data/, train/, export/, deploy/ and closedloop/ are the
     packages iga_jax.data, ... (pyproject.toml `package-dir`). An installed wheel has them inside
     this folder; in a checkout (`make test` from the repository root, an editable install) they
-    sit beside it, so the repository root joins this package's search path (docs/ARCHITECTURE.md)."""
+    sit beside it, so the repository root joins this package's search path (docs/ARCHITECTURE.md).
+
+    setuptools' editable finder maps them too, but it is asked only after this `__path__`: without
+    this line a checkout run from its root or PYTHONPATH takes its core from itself and its stages
+    from whichever checkout the venv has installed, and one with no install has no stages at all.
+    Static readers see neither mapping: tests/test_stages.py resolves every import through
+    package-dir and checks the stage order."""
     here = _os.path.dirname(_os.path.abspath(__file__))
     root = _os.path.dirname(here)
     if not _os.path.isdir(_os.path.join(here, "deploy")) and _os.path.isfile(_os.path.join(root, "deploy", "__init__.py")):
