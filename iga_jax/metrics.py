@@ -98,7 +98,7 @@ def instruction_sensitivity(
     ia, ib = np.array(pairs).T
     # Summed over chunks of pairs: gathering all pairs at once held 4+ float64 copies of
     # [pairs, H, W] (1446 pairs of 96x96 maps on the demo's val split: ~0.7 GB at the end of
-    # every training run, its peak anonymous memory; docs/BENCHMARKS.md, session 8).
+    # every training run, its peak anonymous memory, as benchmarks/peak_memory.py measures it).
     pred_tv = gt_tv = moves = 0.0
     for s in range(0, len(ia), PAIR_CHUNK):
         a, b = ia[s : s + PAIR_CHUNK], ib[s : s + PAIR_CHUNK]
