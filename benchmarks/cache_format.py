@@ -40,10 +40,9 @@ def main() -> None:
     p.add_argument("--reps", type=int, default=5, help="repetitions; medians are reported")
     args = p.parse_args()
 
+    from iga_jax.cache import FeatureCache
     from iga_jax.data.loader import train_dataset
     from iga_jax.data.synth_cache import build_synthetic_cache
-
-    from iga_jax.cache import FeatureCache
 
     cfg = config_lib.get_config(args.config, [f"data.synth_train={args.samples}", "data.synth_val=32"])
     m = cfg.model

@@ -27,10 +27,9 @@ def _load() -> str:
 
 
 def run_one(name: str, cache: str, steps: int, seed: int, eval_cache: str, workdir: Path, extra: list[str]) -> dict:
+    from iga_jax import config
     from iga_jax.train.evaluate import offline_eval
     from iga_jax.train.trainer import train
-
-    from iga_jax import config
 
     over = [f"train.steps={steps}", f"train.seed={seed}", "train.eval_every=0", f"train.ckpt_every={steps}",
             "train.progress=false", *extra]

@@ -43,11 +43,11 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from flax import nnx  # noqa: E402
-from iga_jax.train.trainer import make_optimizer  # noqa: E402
 
 from iga_jax import config as config_lib  # noqa: E402
 from iga_jax import model as model_lib  # noqa: E402
 from iga_jax.loss import cross_entropy  # noqa: E402
+from iga_jax.train.trainer import make_optimizer  # noqa: E402
 
 
 def _conv_per_sample(x: jax.Array, kernel: jax.Array, bias: jax.Array, factor: int, impl: str) -> jax.Array:

@@ -41,9 +41,9 @@ def main() -> None:
     args = ap.parse_args()
     import cv2
     import torch
-    from iga_jax.data.dataset import Dataset
 
     from iga_jax import encoders, preprocess
+    from iga_jax.data.dataset import Dataset
     from iga_jax.encoders import effnet
 
     names = class_names(args.timm_info)

@@ -35,9 +35,9 @@ def main() -> None:
     import torch
     import torch_reference as tr
     from flax import nnx
-    from iga_jax.export.decoder import export_decoder
 
     from iga_jax import config
+    from iga_jax.export.decoder import export_decoder
 
     cfg = config.get_config(args.config).model
     model = cfg.create(0)

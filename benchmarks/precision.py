@@ -73,11 +73,10 @@ def _val_metrics(model, cache, batch: int, vision_dtype=None) -> tuple[dict, np.
 
 
 def accuracy(steps: int) -> dict[str, dict]:
+    from iga_jax.cache import FeatureCache
     from iga_jax.data.synth_cache import build_synthetic_cache
     from iga_jax.train.evaluate import load_run
     from iga_jax.train.trainer import train
-
-    from iga_jax.cache import FeatureCache
 
     keep = ("top1_hit", "kld", "sim", "nss", "instruction_sensitivity")
     out: dict[str, dict] = {}

@@ -58,11 +58,11 @@ def main() -> None:
 
     import torch
     import torch_reference as tr
-    from iga_jax.data.loader import train_dataset
-    from iga_jax.train.trainer import widths_from_cache
 
     from iga_jax import config as config_lib
     from iga_jax.cache import FeatureCache
+    from iga_jax.data.loader import train_dataset
+    from iga_jax.train.trainer import widths_from_cache
 
     cache = FeatureCache(args.train_cache)
     cfg = widths_from_cache(config_lib.get_config("demo", [f"train.steps={args.schedule_steps}"]), cache)
