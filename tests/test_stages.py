@@ -33,13 +33,13 @@ def stage_of(module: str) -> str | None:
     return max(hits, key=len) if hits else None
 
 
-def resolve(module: str, package_dir: dict[str, str] = PACKAGE_DIR, root: Path = ROOT) -> Path | None:
+def resolve(module: str) -> Path | None:
     """The file a dotted `iga_jax.*` name is, through package-dir alone (no __path__, no sys.path)."""
-    pkg = max((p for p in package_dir if module == p or module.startswith(p + ".")), key=len, default=None)
+    pkg = stage_of(module)
     if pkg is None:
         return None
     rest = module[len(pkg) + 1:].split(".") if module != pkg else []
-    base = (root / package_dir[pkg]).joinpath(*rest)
+    base = (ROOT / PACKAGE_DIR[pkg]).joinpath(*rest)
     for candidate in ((base / "__init__.py"), *((base.with_suffix(".py"),) if rest else ())):
         if candidate.is_file():
             return candidate
@@ -134,8 +134,8 @@ def test_no_stage_imports_a_later_one():
         for line, name in imports(path):
             there = stage_of(name)
             if there is not None and ORDER.index(there) > ORDER.index(here):
-                back.append(f"{path.relative_to(ROOT)}:{line}: {here} imports {name}")
-    assert not back, "a stage imports a later one:\n" + "\n".join(back)
+                back.append(f"{path.relative_to(ROOT)}:{line}: {here} imports {there}")
+    assert not back, "a stage imports a later one:\n" + "\n".join(dict.fromkeys(back))
 
 
 def test_deploy_reaches_no_training_stack():
