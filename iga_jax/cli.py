@@ -13,11 +13,12 @@ import sys
 
 from iga_jax.errors import ConfigError, IgaError
 
-# name -> (module, one-line summary). The module provides add_arguments(parser) and run(args);
-# it must import only light modules at import time.
+# name -> (module, one-line summary). The module provides add_arguments(parser) and run(args), and
+# may provide parse(parser, argv) and error_note(error) -> str (what its error line adds, e.g. train's
+# count of writer-thread reports it folded); it must import only light modules at import time.
 COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("iga_jax.train.cli", "train the decoder on a feature cache"),
-    "eval": ("iga_jax.train.cli_eval", "evaluate a run on a feature cache (RUN/eval.json; per seen/unseen group into --report DIR), or `eval sim`: closed loop in simulation"),
+    "eval": ("iga_jax.closedloop.cli_eval", "evaluate a run on a feature cache (RUN/eval.json; per seen/unseen group into --report DIR), or `eval sim`: closed loop in simulation"),
     "cache": ("iga_jax.data.cli_cache", "feature caches: build | merge | migrate | synth | verify | info"),
     "data": ("iga_jax.data.cli", "datasets: validate | import | synth | show | augment"),
     "export": ("iga_jax.export.cli", "export a run as an ONNX bundle for the robot (decoder, vision, text, model card)"),
@@ -25,8 +26,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("iga_jax.deploy.cli_serve", "serve the controller over HTTP/JSON (POST /v1/act), bundle loaded once"),
     "calibrate": ("iga_jax.deploy.cli_calibrate", "camera calibration: handeye (ChArUco, eye-to-hand) -> camera-to-base extrinsics"),
 }
-# "COMMAND WORD" -> module, for a command whose second word is a stage of its own (`iga eval sim`:
-# the closed loop is closedloop/, not train/). Listed under its command's summary, not apart.
+# "COMMAND WORD" -> module, for a command whose second word has a module of its own (`iga eval sim`:
+# closedloop/cli.py beside `iga eval`'s cli_eval.py). Listed under its command's summary, not apart.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "eval sim": ("iga_jax.closedloop.cli", "closed-loop evaluation in simulation: success rates of grasp/push methods (docs/EVAL.md)"),
 }
@@ -53,16 +54,10 @@ def _top_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _folded(e: IgaError) -> str:
-    """On a full disk, what the writer threads reported too (train/writers.py folds their tracebacks)."""
-    from iga_jax.errors import DiskFullError
-
-    writers = sys.modules.get("iga_jax.train.writers")
-    if writers is None or not isinstance(e, DiskFullError):
-        return ""
-    writers.DISK_FULL.set()  # from here on, a writer thread's failure is this error's echo
-    n = sum(writers.FOLDED.values())
-    return f" ({n} writer-thread reports of it folded: {dict(writers.FOLDED)})" if n else ""
+def _note(module, e: IgaError) -> str:
+    """The command's own addition to its one error line (its module's error_note, if it has one)."""
+    note = getattr(module, "error_note", None)
+    return note(e) if note is not None else ""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -88,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         args = module.parse(parser, rest) if hasattr(module, "parse") else parser.parse_args(rest)
         return int(module.run(args) or 0)
     except IgaError as e:
-        print(f"iga {name}: error: {e}{_folded(e)}", file=sys.stderr)
+        print(f"iga {name}: error: {e}{_note(module, e)}", file=sys.stderr)
         return e.exit_code
     except KeyboardInterrupt:
         print(f"iga {name}: interrupted", file=sys.stderr)
@@ -100,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
         if not io.is_disk_full(e):
             raise
         err = io.disk_full_error(e.filename or ".", "writing")
-        print(f"iga {name}: error: {err}{_folded(err)}", file=sys.stderr)
+        print(f"iga {name}: error: {err}{_note(module, err)}", file=sys.stderr)
         return err.exit_code
 
 
