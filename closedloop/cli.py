@@ -9,6 +9,7 @@ import os
 from pathlib import Path
 
 from iga_jax.deploy import flags
+
 from iga_jax.errors import ConfigError
 
 DEFAULT_METHODS = "iganet,iganet-noaug,box-center-owl,box-center-gt,affordance-gt"
@@ -70,6 +71,7 @@ def parse_scenes(s: str) -> list[int]:
 
 def criteria_from(overrides: list[str]) -> dict:
     from iga_jax.closedloop.execute import Criteria
+
     from iga_jax.config import override_sections
 
     return dataclasses.asdict(override_sections({"criteria": Criteria()}, overrides)["criteria"])

@@ -23,8 +23,8 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-
 from iga_jax.data.sim.scene import LiveScene
+
 from iga_jax.gripper import Gripper
 
 PALM_HALF_Y, PALM_HALF_Z = 0.012, 0.01  # the palm's size across the jaw axis and its thickness

@@ -78,11 +78,11 @@ def _thumb(bgr: np.ndarray) -> bytes:
 
 def run_task(method, scene_json: dict, spec: dict, task: dict, crit, frames_dir: Path | None) -> dict[str, Any]:
     import cv2
-
     from iga_jax.closedloop import execute as ex
     from iga_jax.closedloop.methods import Observation
     from iga_jax.data.sim.scene import reload_scene
     from iga_jax.deploy.robots import waypoints
+
     from iga_jax.errors import IgaError
 
     t0 = time.perf_counter()
@@ -223,6 +223,7 @@ def load_scenes(spec: EvalSpec) -> dict[int, tuple[dict, dict]]:
             found = (sc.raw.get("source") or {}).get("eval_seed")
             if found != spec.eval_seed:
                 from iga_jax.data.sim import draw_name
+
                 from iga_jax.errors import ConfigError
 
                 raise ConfigError(f"--eval-data {spec.eval_data}: scene eval-{k} is {draw_name(found)}, but {draw_name(spec.eval_seed)} was asked "

@@ -28,8 +28,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-
-from iga_jax import geometry, io
 from iga_jax.data.records import (
     DEPTH_UNIT_M,
     FORMAT,
@@ -42,6 +40,8 @@ from iga_jax.data.records import (
     TaskRecord,
     load_json,
 )
+
+from iga_jax import geometry, io
 from iga_jax.errors import DatasetError
 
 # ---------------------------------------------------------------- PNG helpers

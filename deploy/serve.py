@@ -134,6 +134,7 @@ class Controller:
         from iga_jax.deploy import inputs
         from iga_jax.deploy.controller import control
         from iga_jax.deploy.planner import make_planner
+
         from iga_jax.errors import DepthError
 
         if not isinstance(req, dict) or "rgb_png" not in req:

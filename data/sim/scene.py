@@ -25,7 +25,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
 from iga_jax.data.dataset import affordance_png, encode_png, mask_axis, mask_boxes, mask_to_affordance
 from iga_jax.data.sim import grammar, objects, textures
 

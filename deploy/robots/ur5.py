@@ -13,6 +13,7 @@ import time
 from collections.abc import Sequence
 
 from iga_jax.deploy.robots.base import Waypoint
+
 from iga_jax.errors import ConfigError, IgaError
 
 
