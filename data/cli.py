@@ -32,6 +32,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--eval-seed", type=int, default=None,
                    help="with --eval-scenes: a fresh draw S of six evaluation scenes of the same recipe (same targets and clutter, "
                         "1-3 seen and 4-6 held-out models and phrasings, tasks from the same grammar); without it, the six paper scenes")
+    s.add_argument("--appearance", choices=["default", "strong"], default="default",
+                   help="default: colours drawn per part, a texture on 30%% of the objects, the table and the light varied (the "
+                        "datasets so far). strong: the simulator's restyle: every part its own colour and material (texture, "
+                        "shine), so a handle may differ from its body; parts borrowing other objects' colours; distractors "
+                        "in the targets' colours; a table picture with mats and cloths; a wider light. Drawn from a generator "
+                        "of its own: the scenes' geometry, masks, parts, tasks and maps are the default's, pixel for pixel. "
+                        "Not with --eval-scenes (the evaluation scenes keep one look)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing output directory")
     w = sub.add_parser("show", help="write contact sheets: part masks, and each task's instruction over its affordance")
     w.add_argument("dir", help="dataset directory")
@@ -107,7 +114,8 @@ def run(args: argparse.Namespace) -> int:
         w, h = _size(args.size)
         workers = args.workers or os.cpu_count() or 1
         res = synthesize(args.out, scenes=args.scenes, seed=args.seed, workers=workers, width=w, height=h, val_frac=args.val,
-                         test_frac=args.test, eval_scenes=args.eval_scenes, tasks=args.tasks, eval_seed=args.eval_seed, overwrite=args.overwrite, progress=True)
+                         test_frac=args.test, eval_scenes=args.eval_scenes, tasks=args.tasks, eval_seed=args.eval_seed, overwrite=args.overwrite, progress=True,
+                         appearance=args.appearance)
         info = dataset.Dataset(args.out).info()
         print(f"wrote {res['written']} scenes ({res['skipped']} already there) to {res['path']}: {info['scenes']}, {info['tasks']} tasks, {res['bytes_written'] / 1e6:.1f} MB written")
         return 0

@@ -56,6 +56,8 @@ def _job(args: tuple) -> tuple[str, str, int]:
         unseen_objects=None if held_out else False, unseen_instructions=None if held_out else False, pb=_client(),
     )
     sc["source"] = {"generator": "iga data synth", "seed": seed, "index": index}
+    if cfg.appearance != "default":
+        sc["source"]["appearance"] = cfg.appearance
     write_scene(scenes_dir, sc, images, {"sim.json": spec})
     return sid, split, sum(len(v) for v in images.values())
 
@@ -104,11 +106,15 @@ def _eval_job(args: tuple) -> tuple[str, str, int]:
 
 def synthesize(out: str | os.PathLike, *, scenes: int, seed: int = 0, workers: int = 1, width: int = 640, height: int = 480,
                val_frac: float = 0.1, test_frac: float = 0.1, eval_scenes: bool = False, tasks: int = 20,
-               eval_seed: int | None = None, overwrite: bool = False, progress: bool = False) -> dict:
+               eval_seed: int | None = None, overwrite: bool = False, progress: bool = False, appearance: str = "default") -> dict:
     """Write a dataset of `scenes` random scenes (or the six evaluation scenes, or a fresh draw of
-    them with `eval_seed`). Returns a summary."""
+    them with `eval_seed`). Returns a summary. appearance: scene_lib.SceneConfig.appearance."""
     out = Path(out)
-    cfg = dataclasses.asdict(scene_lib.SceneConfig(width=width, height=height))
+    if appearance not in scene_lib.APPEARANCES:
+        raise DatasetError(f"--appearance: expected one of {', '.join(scene_lib.APPEARANCES)}, found {appearance!r}")
+    if appearance != "default" and eval_scenes:
+        raise DatasetError("--appearance: the evaluation scenes keep the default appearance (every report measures the same scenes)")
+    cfg = dataclasses.asdict(scene_lib.SceneConfig(width=width, height=height, appearance=appearance))
     if eval_seed is not None and not eval_scenes:
         raise DatasetError("--eval-seed draws evaluation scenes: give it with --eval-scenes")
     if eval_scenes:
@@ -121,6 +127,8 @@ def synthesize(out: str | os.PathLike, *, scenes: int, seed: int = 0, workers: i
         if scenes < 1:
             raise DatasetError(f"--scenes: expected at least 1, found {scenes}")
         args = {"scenes": scenes, "seed": seed, "width": width, "height": height, "val_frac": val_frac, "test_frac": test_frac}
+        if appearance != "default":  # absent by default: synth.json of the datasets so far stays as it was (resume)
+            args["appearance"] = appearance
         jobs = [(str(out), seed, i, split, cfg) for i, split in enumerate(plan(scenes, val_frac, test_frac))]
         fn = _job
     claim_output(out, args, overwrite, "iga data synth", "synth.json")

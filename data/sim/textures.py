@@ -5,6 +5,7 @@ regenerated from it byte for byte, so a scene spec stays small and reloads exact
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -16,6 +17,9 @@ import numpy as np
 
 TABLE_KINDS = ("wood", "checker", "marble", "plain", "linen")
 OBJECT_KINDS = ("stripes", "speckle", "checker")
+# What the camera sees past the table (--appearance strong): a wall and floor in two colours, or
+# a blurred room (large soft blobs), or one of the table textures stretched.
+BACKGROUND_KINDS = ("gradient", "blobs", "wood", "checker", "marble", "linen")
 SIZE = 128
 
 
@@ -33,10 +37,9 @@ def _noise(rng: np.random.Generator, n: int, octaves: int = 4) -> np.ndarray:
     return np.clip((out - out.min()) / max(1e-6, float(out.max() - out.min())), 0, 1)
 
 
-def render(desc: dict) -> np.ndarray:
-    """[SIZE, SIZE, 3] uint8 RGB texture of a description."""
+def render(desc: dict, n: int = SIZE) -> np.ndarray:
+    """[n, n, 3] uint8 RGB texture of a description (n = SIZE for the files pybullet loads)."""
     rng = np.random.default_rng(int(desc["seed"]))
-    n = SIZE
     base = np.asarray(desc["colour"], np.float32)[:3]
     kind = desc["kind"]
     yy, xx = np.mgrid[0:n, 0:n].astype(np.float32) / n
@@ -61,7 +64,26 @@ def render(desc: dict) -> np.ndarray:
     else:  # plain: a faint grain so the table is not a flat colour
         shade = 0.95 + 0.1 * (_noise(rng, n, 6) - 0.5)
     img = np.clip(base[None, None, :] * shade[..., None], 0, 1)
-    return (img * 255 + 0.5).astype(np.uint8)
+    out = (img * 255 + 0.5).astype(np.uint8)
+    for patch in desc.get("patches", ()):
+        _paint_patch(out, patch)
+    return out
+
+
+def _paint_patch(img: np.ndarray, patch: dict) -> None:
+    """A placemat, sheet or cloth on the table (--appearance strong): a rotated rectangle or an
+    ellipse of another texture, in place. Only the table's picture changes, never its shape."""
+    n = img.shape[0]
+    fill = render({k: v for k, v in patch.items() if k not in ("shape", "center", "size", "angle")}, n)
+    mask = np.zeros((n, n), np.uint8)
+    c = (float(patch["center"][0]) * n, float(patch["center"][1]) * n)
+    size = (float(patch["size"][0]) * n, float(patch["size"][1]) * n)
+    if patch["shape"] == "ellipse":
+        cv2.ellipse(mask, (round(c[0]), round(c[1])), (round(size[0] / 2), round(size[1] / 2)), float(patch["angle"]), 0, 360, 255, -1)
+    else:
+        pts = cv2.boxPoints((c, size, float(patch["angle"])))
+        cv2.fillPoly(mask, [np.round(pts).astype(np.int32)], 255)
+    img[mask > 0] = fill[mask > 0]
 
 
 def texture_file(desc: dict, cache_dir: str | os.PathLike | None = None) -> Path:
@@ -75,3 +97,35 @@ def texture_file(desc: dict, cache_dir: str | os.PathLike | None = None) -> Path
         cv2.imwrite(str(tmp), cv2.cvtColor(render(desc), cv2.COLOR_RGB2BGR))
         os.replace(tmp, path)
     return path
+
+
+def background(desc: dict, width: int, height: int) -> np.ndarray:
+    """[height, width, 3] uint8 RGB backdrop of a description {kind, seed, colour, colour2}."""
+    rng = np.random.default_rng(int(desc["seed"]))
+    a = np.asarray(desc["colour"], np.float32)[:3]
+    b = np.asarray(desc.get("colour2", desc["colour"]), np.float32)[:3]
+    kind = desc["kind"]
+    if kind == "gradient":
+        t = np.linspace(0.0, 1.0, SIZE, dtype=np.float32)[:, None, None] ** float(rng.uniform(0.5, 2.0))
+        img = np.broadcast_to(a * (1 - t) + b * t, (SIZE, SIZE, 3)) * (0.93 + 0.07 * _noise(rng, SIZE, 5))[..., None]
+    elif kind == "blobs":
+        t = _noise(rng, SIZE, 2)[..., None]
+        img = a * (1 - t) + b * t
+    else:
+        img = render({"kind": kind, "seed": int(desc["seed"]), "colour": [float(c) for c in a]}).astype(np.float32) / 255.0
+    img = np.clip(np.asarray(img, np.float32), 0, 1)
+    return (cv2.resize(img, (int(width), int(height)), interpolation=cv2.INTER_LINEAR) * 255 + 0.5).astype(np.uint8)
+
+
+SURFACE_SIZE = 512  # texels over the table top: about 3 mm each on the 1.6 x 1.4 m table
+
+
+@functools.lru_cache(maxsize=8)
+def _surface(key: str) -> np.ndarray:
+    return render(json.loads(key), SURFACE_SIZE).astype(np.float32) / 255.0
+
+
+def surface(desc: dict) -> np.ndarray:
+    """[SURFACE_SIZE, SURFACE_SIZE, 3] float32 in [0, 1]: the table top's picture, row = y, column = x
+    of the table's extent (cached: a closed-loop task renders its scene twice)."""
+    return _surface(json.dumps(desc, sort_keys=True))
