@@ -86,6 +86,11 @@ DEMO_EXPORT ?=
 IGA_HOME    ?= $(HOME)/.cache/iga-jax
 DEMO_OWL    ?= $(IGA_HOME)/encoders/owlvit-random-demo-seed0
 D := $(DEMO_DIR)
+# The demo's one `iga control` call, on evaluation scene 1: a part task (the pan's handle), in the
+# spirit of the paper's "pick up the cup with hot coffee". closedloop/frame.py SHOWCASE is the same
+# text; tests/test_showcase.py checks that they agree and that the ground-truth map succeeds on it
+# in scene 1, so the demo does not open on a refusal the scene causes.
+DEMO_INSTRUCTION ?= lift the pan, it is hot
 
 # The default training set (PyBullet scenes, format v1), the six evaluation scenes and contact
 # sheets. Rerunning resumes: finished scenes are skipped.
@@ -128,7 +133,7 @@ $(D)/.owl: | demo-data
 	touch $@
 
 demo: demo-banner demo-data $(D)/.bundle-aug $(D)/.bundle-noaug $(D)/.cache-eval $(if $(findstring owlvit-random-,$(DEMO_OWL)),$(D)/.owl)
-	$(BIN)/python -m iga_jax.closedloop.frame $(D)/eval_scenes/scenes/eval-1 $(D)/control
+	$(BIN)/python -m iga_jax.closedloop.frame $(D)/eval_scenes/scenes/eval-1 $(D)/control --instruction "$(DEMO_INSTRUCTION)"
 	$(BIN)/iga control --bundle $(D)/bundle_aug --rgb $(D)/eval_scenes/scenes/eval-1/rgb.png --depth $(D)/eval_scenes/scenes/eval-1/depth.png \
 		--camera $(D)/control/cam.json --instruction "$$(cat $(D)/control/instruction.txt)" --out $(D)/control/action.json --overlay $(D)/control/overlay.png \
 		|| echo "iga demo: the controller refused this instruction (see above); continuing"

@@ -23,15 +23,20 @@ def render(rgb: np.ndarray, aff: np.ndarray, result: dict[str, Any]) -> np.ndarr
         d = np.asarray(g["jaw_dir"], np.float64)
         half = g["jaw_len_px"] / 2.0
         a, b = p - d * half, p + d * half
-        cv2.line(out, _pt(a), _pt(b), (0, 255, 0), thick, cv2.LINE_AA)
-        # Jaw plates: short bars across the axis at both ends.
+        # Jaw plates: short bars across the axis at both ends. The points are the action's (another
+        # renderer of this action draws the same endpoints); only the styling is the overlay's.
         n = np.array([-d[1], d[0]]) * max(half * 0.35, 4.0)
-        for end in (a, b):
-            cv2.line(out, _pt(end - n), _pt(end + n), (0, 255, 0), thick, cv2.LINE_AA)
-        cv2.circle(out, _pt(p), thick + 2, (0, 0, 255), -1, cv2.LINE_AA)
+        segments = [(a, b)] + [(end - n, end + n) for end in (a, b)]
+        # A dark outline under a bright line: the jaws stay visible over any colour of the map.
+        for colour, width in (((0, 0, 0), thick + 2), (JAW_BGR, thick)):
+            for s, e in segments:
+                cv2.line(out, _pt(s), _pt(e), colour, width, cv2.LINE_AA)
+        cv2.circle(out, _pt(p), thick + 3, (0, 0, 0), -1, cv2.LINE_AA)
+        cv2.circle(out, _pt(p), thick + 1, (255, 255, 255), -1, cv2.LINE_AA)
     else:
-        cv2.arrowedLine(out, _pt(g["start"]), _pt(g["end"]), (0, 255, 255), thick + 1, cv2.LINE_AA, tipLength=0.2)
-        cv2.circle(out, _pt(g["start"]), thick + 2, (0, 0, 255), -1, cv2.LINE_AA)  # where the fingers come down
+        cv2.arrowedLine(out, _pt(g["start"]), _pt(g["end"]), (0, 0, 0), thick + 3, cv2.LINE_AA, tipLength=0.2)
+        cv2.arrowedLine(out, _pt(g["start"]), _pt(g["end"]), JAW_BGR, thick + 1, cv2.LINE_AA, tipLength=0.2)
+        cv2.circle(out, _pt(g["start"]), thick + 2, (255, 255, 255), -1, cv2.LINE_AA)  # where the fingers come down
         if "contact" in g:  # where they are expected to meet the object
             cv2.circle(out, _pt(g["contact"]), thick + 2, (255, 255, 255), max(1, thick // 2), cv2.LINE_AA)
     _label(out, [f"{result['action']['primitive']} | {result['instruction'][:60]}"])
@@ -52,14 +57,56 @@ def render_refusal(rgb: np.ndarray, aff: np.ndarray, instruction: str, reason: s
     return out
 
 
+# The jaws and the push arrow: cyan, a colour the map's colormap (turbo) leaves to its mid-low values
+# only, which are drawn mostly transparent.
+JAW_BGR = (255, 255, 0)
+HEAT_GAMMA = 0.5  # the map is shown as (a / max) ** 0.5: a peaked map keeps a visible halo, not a dot
+HEAT_ALPHA = 0.7  # opacity of the map where it is at its highest
+HEAT_FLOOR = 0.2  # below this (of the stretched map) the map is transparent; it ramps up to HEAT_FLOOR + 0.3
+
+
+def heat_layer(aff: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(BGR colours [H, W, 3] uint8, opacity [H, W] float32 in [0, HEAT_ALPHA]) of a map: turbo over
+    the map scaled to its maximum and stretched, transparent where the map is low, so the scene
+    stays visible around the region the map names."""
+    top = float(aff.max()) if aff.size else 0.0
+    s = (np.clip(aff / top, 0.0, 1.0) ** HEAT_GAMMA).astype(np.float32) if top > 0 else np.zeros(aff.shape, np.float32)
+    colours = cv2.applyColorMap((s * 255.0 + 0.5).astype(np.uint8), cv2.COLORMAP_TURBO)
+    alpha = HEAT_ALPHA * np.clip((s - HEAT_FLOOR) / 0.3, 0.0, 1.0)
+    return colours, alpha.astype(np.float32)
+
+
 def _heat(rgb: np.ndarray, aff: np.ndarray) -> np.ndarray:
-    bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
-    top = float(aff.max())
-    norm = (aff / top * 255.0).clip(0, 255).astype(np.uint8) if top > 0 else np.zeros(aff.shape, np.uint8)
-    heat = cv2.applyColorMap(norm, cv2.COLORMAP_JET)
-    # Blend only where there is affordance, so the scene stays visible elsewhere.
-    alpha = (norm.astype(np.float32) / 255.0 * 0.6)[..., None]
-    return (bgr * (1 - alpha) + heat * alpha).astype(np.uint8)
+    top = float(aff.max()) if aff.size else 0.0
+    if top <= 0:
+        return cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR).astype(np.float32)
+    colours, alpha = heat_layer(aff)
+    # The scene a little darker under the map, so the map's colours read against a bright table.
+    out = bgr * 0.8 * (1 - alpha[..., None]) + colours.astype(np.float32) * alpha[..., None]
+    out = np.clip(out + 0.5, 0, 255).astype(np.uint8)
+    # The half-maximum outline: where the map's region ends, whatever its colours.
+    contours, _ = cv2.findContours((aff >= 0.5 * top).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    cv2.drawContours(out, contours, -1, (255, 255, 255), 1, cv2.LINE_AA)
+    _colour_bar(out)
+    return out
+
+
+def _colour_bar(out: np.ndarray) -> None:
+    """A small turbo strip at the bottom right, labelled, so a reader knows red is the map's peak."""
+    h, w = out.shape[:2]
+    bw, bh = max(40, w // 6), max(6, h // 60)
+    x1, y1 = w - 6, h - 6
+    x0, y0 = x1 - bw, y1 - bh
+    if x0 < 0 or y0 < 0:
+        return
+    ramp = (np.linspace(HEAT_FLOOR, 1.0, bw) * 255).astype(np.uint8)[None, :].repeat(bh, 0)
+    out[y0:y1, x0:x1] = cv2.applyColorMap(ramp, cv2.COLORMAP_TURBO)
+    cv2.rectangle(out, (x0 - 1, y0 - 1), (x1, y1), (0, 0, 0), 1)
+    scale = min(max(min(h, w) / 900.0, 0.3), 0.8)
+    (tw, th), _ = cv2.getTextSize("affordance low-high", cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    cv2.rectangle(out, (x1 - tw - 4, y0 - th - 8), (x1, y0 - 2), (0, 0, 0), -1)
+    cv2.putText(out, "affordance low-high", (x1 - tw - 2, y0 - 5), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
 
 
 def _label(out: np.ndarray, lines: list[str], colours: list[tuple[int, int, int]] | None = None) -> None:
