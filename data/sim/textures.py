@@ -117,7 +117,7 @@ def background(desc: dict, width: int, height: int) -> np.ndarray:
     return (cv2.resize(img, (int(width), int(height)), interpolation=cv2.INTER_LINEAR) * 255 + 0.5).astype(np.uint8)
 
 
-SURFACE_SIZE = 512  # texels over the table top: about 3 mm each on the 1.6 x 1.4 m table
+SURFACE_SIZE = 256  # texels over the table top: about 6 mm each on the 1.6 x 1.4 m table, bilinear between them
 
 
 @functools.lru_cache(maxsize=8)
