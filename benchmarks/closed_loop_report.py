@@ -177,6 +177,38 @@ def mean_cell(s: dict | None) -> str:
     return f"{pct(s['mean'])}{sd}{runs} [{100 * s['min']:.0f}–{100 * s['max']:.0f}]"
 
 
+HEADLINES = (  # the issue's targets, per draw: (column, function of the draw's mean rates)
+    ("iganet − box-center-gt, all", lambda r: r["iganet", "all"] - r["box-center-gt", "all"]),
+    ("iganet − box-center-gt, unseen", lambda r: r["iganet", "unseen"] - r["box-center-gt", "unseen"]),
+    ("iganet / affordance-gt, all", lambda r: r["iganet", "all"] / r["affordance-gt", "all"] if r["affordance-gt", "all"] else None),
+    ("iganet − iganet-noaug, unseen", lambda r: r["iganet", "unseen"] - r["iganet-noaug", "unseen"]),
+)
+
+
+def headlines(draws: list[dict]) -> dict:
+    """Per draw key, the headline numbers (differences in points, the ratio as a fraction), and their
+    mean and standard deviation over the report draws."""
+    out: dict = {"draws": {}, "mean": {}, "sd": {}}
+    for d in draws:
+        r = {(m, k): draw_value(d, m, "split", k)[0] for m in METHODS for k in ("all", "unseen")}
+        if any(v is None for v in r.values()):
+            continue
+        out["draws"][d["key"]] = {name: f(r) for name, f in HEADLINES}
+    report = [v for k, v in out["draws"].items() if k != "paper"]
+    for name, _ in HEADLINES:
+        vals = [v[name] for v in report if v[name] is not None]
+        out["mean"][name] = statistics.fmean(vals) if vals else None
+        out["sd"][name] = statistics.stdev(vals) if len(vals) > 1 else None
+    return out
+
+
+def _fmt(name: str, v: float | None, sd: float | None = None) -> str:
+    if v is None:
+        return "–"
+    unit = (lambda x: f"{100 * x:.0f}%") if "/" in name else (lambda x: f"{100 * x:+.1f} pts")
+    return unit(v) + ("" if sd is None else f" ± {100 * sd:.1f}")
+
+
 def markdown(draws: list[dict], summary: dict, meta: dict) -> str:
     L = [f"# Closed loop on the report draws of {meta['commit'][:12]}", "",
          f"Report draws `--eval-seed` {', '.join(str(d['eval_seed']) for d in draws if d['eval_seed'] is not None)} "
@@ -184,6 +216,12 @@ def markdown(draws: list[dict], summary: dict, meta: dict) -> str:
          "the paper scenes are development scenes and stay out of the mean. A draw's cell: success rate of that many tasks, "
          "for iganet the mean over training seeds (each seed's in brackets). The mean: over report draws ± the standard "
          "deviation over draws (runs ±: over draws x seeds) [lowest–highest draw].", ""]
+    h = meta["headlines"]
+    names = [n for n, _ in HEADLINES]
+    L += ["## Headline (iganet: mean over training seeds)", "", "| draw | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    for key, v in h["draws"].items():
+        L.append(f"| {key} | " + " | ".join(_fmt(n, v[n]) for n in names) + " |")
+    L += ["| **mean of report draws** | " + " | ".join(_fmt(n, h["mean"][n], h["sd"][n]) for n in names) + " |", ""]
     groups = [("split", "all, seen (scenes 1-3), unseen (4-6)"), ("part", "per instructed part"), ("intent", "per intent")]
     for group, title in groups:
         keys = sorted({k for d in draws for m in METHODS for run in d["runs"][m].values() for k in run[group]},
@@ -249,6 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = summarise(draws)
     meta = {"commit": commit, "report_draws": seeds, "tasks": a.tasks, "scenes": a.scenes, "seeds": list(bundles), "bundles": bundles, "noaug_bundles": noaug,
             "size": a.size, "wall_s": time.perf_counter() - t0, "load_before": load0, "load_after": " ".join(f"{x:.1f}" for x in os.getloadavg())}
+    meta["headlines"] = headlines(draws)
     md = markdown(draws, summary, meta)
     from iga_jax import io
 

@@ -63,6 +63,16 @@ def test_report_on_tiny_bundles(tmp_path, request):
     vals = [d["runs"]["affordance-gt"]["gt"]["split"]["all"][0] / 2 for d in rep["draws"]]
     m = rep["mean_of_report_draws"]["affordance-gt"]["split"]["all"]
     assert m["draws"] == 2 and abs(m["mean"] - sum(vals) / 2) < 1e-9 and abs(m["sd_draws"] - abs(vals[0] - vals[1]) / 2 ** 0.5) < 1e-9
+    # The headline: iganet − box-center-gt per draw, from the same tallies, and its mean over draws.
+    h = rep["headlines"]
+    gaps = []
+    for d in rep["draws"]:
+        ig = sum(r["split"]["all"][0] / r["split"]["all"][1] for r in d["runs"]["iganet"].values()) / 2
+        box = d["runs"]["box-center-gt"]["gt"]["split"]["all"]
+        gaps.append(ig - box[0] / box[1])
+        assert abs(h["draws"][d["key"]]["iganet − box-center-gt, all"] - gaps[-1]) < 1e-9
+    assert abs(h["mean"]["iganet − box-center-gt, all"] - sum(gaps) / 2) < 1e-9
     md = (out / "report.md").read_text()
+    assert "## Headline" in md
     assert "mean of report draws" in md and "per intent" in md and "per instructed part" in md and f"draw{seeds[0]}" in md
     assert "report draws --eval-seed" in r.stdout
