@@ -130,3 +130,10 @@ def test_cli_flag(tmp_path):
     assert "table_surface" in json.loads((out / "scenes" / "000000" / "sim.json").read_text())
     r = iga("data", "validate", str(out))
     assert r.returncode == 0, r.stderr
+    # Two worker processes draw the same scenes byte for byte (the appearance generator is the
+    # scene's, not the process's).
+    out2 = tmp_path / "d2"
+    r = iga("data", "synth", "--appearance", "strong", "--out", str(out2), "--scenes", "2", "--size", "160x120", "--workers", "2", timeout=300)
+    assert r.returncode == 0, r.stderr
+    for sid in ("000000", "000001"):
+        assert (out / "scenes" / sid / "rgb.png").read_bytes() == (out2 / "scenes" / sid / "rgb.png").read_bytes()
