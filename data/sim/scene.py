@@ -19,6 +19,7 @@ import dataclasses
 import hashlib
 import math
 import os
+import re
 import sys
 import tempfile
 from pathlib import Path
@@ -168,7 +169,6 @@ def recolour_urdf(urdf: str, old: dict[str, list[float]], new: dict[str, list[fl
     """The URDF with part p's visuals recoloured from old[p] to new[p], each primitive keeping its
     shade (its colour / the part colour) and the dark interiors unchanged. Visual materials only:
     the collision shapes, masses and inertias, so the physics, are the same text."""
-    import re
 
     def sub(m: re.Match) -> str:
         part, j, rgba = m.group(1), m.group(2), [float(x) for x in m.group(3).split()]
@@ -252,9 +252,9 @@ def restyle_spec(spec: dict, arng: np.random.Generator) -> None:
                         "size": [round(float(arng.uniform(0.06, 0.3)), 4), round(float(arng.uniform(0.06, 0.3)), 4)],
                         "angle": round(float(arng.uniform(0, 180)), 2)})
     tdesc["patches"] = patches
-    # pybullet's box maps its whole top face onto about one texel, so a texture on the table shows as
-    # a flat colour: the table is drawn white and lit, and render() paints this picture on it in
-    # table coordinates (surface_picture), the light and shadows kept.
+    # pybullet's box does not map its top face onto a texture as a picture (a four-colour test
+    # texture rendered as one colour over the whole view), so the table is drawn white and lit, and
+    # render() paints this picture on it in table coordinates (surface_picture), light and shadows kept.
     table["textures"] = {}
     spec["table_surface"] = tdesc
     bkind = textures.BACKGROUND_KINDS[int(arng.integers(len(textures.BACKGROUND_KINDS)))]
