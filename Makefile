@@ -26,9 +26,9 @@ $(BIN)/python:
 
 # One stamp per set of extras: editing pyproject.toml or constraints.txt reinstalls.
 # EXTRAS are what the test suite and the demo need: [encoders] brings torch (CPU), transformers,
-# tensorflow + tensorflow-hub and MiniLM; [sim] brings pybullet; [augment] diffusers and openai. setuptools is pinned again
+# tensorflow + tensorflow-hub and MiniLM; [sim] brings pybullet; [augment] diffusers and openai; [viz] rerun-sdk (--rerun). setuptools is pinned again
 # because torch would upgrade it past the version tensorflow-hub can import with.
-EXTRAS := train,export,encoders,sim,augment,dev
+EXTRAS := train,export,encoders,sim,augment,viz,dev
 $(VENV)/.stamp-deps: pyproject.toml constraints.txt | $(BIN)/python
 	$(call retry,$(INSTALL) -e ".[$(EXTRAS)]" $(SETUPTOOLS))
 	@# model.conv_impl=onednn's kernel (iga_jax/onednn.py): compiled now rather than in the first

@@ -1,5 +1,5 @@
 """iga eval sim --bundle B --scenes 1-6 --tasks 20 --methods iganet,iganet-noaug,box-center-owl,box-center-gt,affordance-gt --report DIR
-[--seed S] [--workers W] [--eval-seed S] [--grasp-rule map|paper] [--safety SAFETY.json]"""
+[--seed S] [--workers W] [--eval-seed S] [--grasp-rule map|paper] [--safety SAFETY.json] [--rerun FILE.rrd]"""
 
 from __future__ import annotations
 
@@ -50,6 +50,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--size", default="640x480", help="render size WxH when the scenes are generated in memory")
     p.add_argument("--strip-samples", type=int, default=2, help="successes and failures shown per scene in report.md")
     p.add_argument("--overwrite", action="store_true", help="discard finished jobs in DIR/jobs instead of resuming from them")
+    p.add_argument("--rerun", default=None, metavar="FILE.rrd",
+                   help="write one 3-D recording of every task run for the Rerun viewer: the RGB, the depth as points in the base frame, "
+                        "the map, the grasp's jaws or the push path, the executed motion, the objects before and after, and the verdict, "
+                        "on a `task` and a `sim_time` timeline. Tasks of jobs resumed from DIR/jobs are not in it (--overwrite records "
+                        "them). Needs rerun-sdk: pip install 'iga-jax[viz]' (docs/EVAL.md 'Recordings')")
 
 
 def parse_scenes(s: str) -> list[int]:
@@ -128,11 +133,16 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"bundle {b}: no model_card.json (write a bundle with 'iga export')")
     if "box-center-owl" in methods:
         kw.update(owl_options(args))
+    if args.rerun:
+        from iga_jax.deploy.recording import check_path, import_rerun
+
+        check_path(args.rerun)
+        import_rerun()  # a missing extra fails before any work
     report = Path(args.report)
     if args.overwrite and (report / "jobs").exists():
         shutil.rmtree(report / "jobs")
     spec = EvalSpec(methods, parse_scenes(args.scenes), args.tasks, args.seed, max(1, args.workers), report, {**kw, "threads": 1},
-                    criteria_from(args.overrides), args.eval_data, (w, h), args.eval_seed)
+                    criteria_from(args.overrides), args.eval_data, (w, h), args.eval_seed, args.rerun)
     res = evaluate(spec)
     out = write_report(res, report, per=args.strip_samples)
     from iga_jax.closedloop.report import tally
@@ -145,4 +155,7 @@ def run(args: argparse.Namespace) -> int:
     resumed = res.get("resumed_tasks", 0)
     ran = f"{len(res['results']) - resumed} tasks run in {res['wall_s']:.0f} s ({res['tasks_per_s']} tasks/s)" if res["tasks_per_s"] else "no task run"
     print(f"iga eval sim: {ran}, {resumed} resumed from {report / 'jobs'}; report: {out}")
+    if args.rerun:
+        note = f"; the {resumed} resumed tasks are not in it (--overwrite reruns and records them)" if resumed else ""
+        print(f"iga eval sim: recording {args.rerun} ({len(res['results']) - resumed} tasks{note})")
     return 0

@@ -106,6 +106,7 @@ class GripperBackend:
         self.contacts: list[dict] = []  # {step, phase, body, link, finger, force}, first touch of each (body, link, finger)
         self._seen: set[tuple[int, int, int]] = set()
         self.gripper_closed = False
+        self.on_step = None  # called with the backend after every step (a --rerun recording samples the motion)
 
     # ---- construction
 
@@ -160,6 +161,8 @@ class GripperBackend:
             self.p.stepSimulation()
             self.step_count += 1
             self._log_contacts()
+            if self.on_step is not None:
+                self.on_step(self)
 
     def _log_contacts(self) -> None:
         for c in self.p.getContactPoints(bodyA=self.uid):
@@ -327,8 +330,10 @@ def judge_push(task: dict, crit: Criteria, p0, q0, p1, q1, goal0, goal1, touched
 
 
 def execute(scene: LiveScene, path: Sequence[Any], task: dict, crit: Criteria, motion: Motion | None = None,
-            gripper: Gripper | None = None) -> tuple[Outcome, GripperBackend]:
-    """Build a gripper in `scene`, run the waypoints of `task` (grasp or push), judge. The scene is consumed."""
+            gripper: Gripper | None = None, on_step=None) -> tuple[Outcome, GripperBackend]:
+    """Build a gripper in `scene`, run the waypoints of `task` (grasp or push), judge. The scene is consumed.
+    `on_step(backend)` runs after every simulation step (GripperBackend.on_step)."""
     backend = GripperBackend(scene, motion, gripper)
+    backend.on_step = on_step
     run = execute_grasp if task["action"] == "grasp" else execute_push
     return run(scene, backend, path, task, crit), backend

@@ -76,7 +76,8 @@ def _thumb(bgr: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def run_task(method, scene_json: dict, spec: dict, task: dict, crit, frames_dir: Path | None) -> dict[str, Any]:
+def run_task(method, scene_json: dict, spec: dict, task: dict, crit, frames_dir: Path | None, recording=None) -> dict[str, Any]:
+    """One task; `recording` (closedloop/recording.py TaskRecording) records it for --rerun."""
     import cv2
     from iga_jax.closedloop import execute as ex
     from iga_jax.closedloop.methods import Observation
@@ -94,14 +95,17 @@ def run_task(method, scene_json: dict, spec: dict, task: dict, crit, frames_dir:
         t1 = time.perf_counter()
         rec: dict[str, Any] = {"task_id": task["id"], "instruction": task["instruction"], "action": task["action"], "target": task["target"], "part": task["part"],
                                "object_split": task["split"]["object"], "instruction_split": task["split"]["instruction"]}
+        error = None
         try:
             acted = method.act(obs)
         except IgaError as e:
-            acted = None
+            acted, error = None, e
             rec.update(success=False, reason=f"refused: {e}", metrics={}, executed=None)
             if getattr(e, "method_info", None):
                 rec["method_info"] = e.method_info
         t2 = time.perf_counter()
+        if recording is not None:
+            recording.planned(live, obs, task, acted, error)
         overlay = None
         if acted is not None:
             from iga_jax.deploy.overlay import render as draw
@@ -117,11 +121,14 @@ def run_task(method, scene_json: dict, spec: dict, task: dict, crit, frames_dir:
             else:
                 # The executor replays the controller's action as a robot would: the push's approach
                 # and line, and the grasp's opening, are the controller's (deploy/geometry.py).
-                out, _ = ex.execute(live, waypoints(act), task, crit, gripper=getattr(method, "gripper", None))
+                out, _ = ex.execute(live, waypoints(act), task, crit, gripper=getattr(method, "gripper", None),
+                                    on_step=recording.on_step if recording is not None else None)
                 rec.update(success=out.success, reason=out.reason, metrics=out.metrics, executed=act)
             rec["target_chosen"] = result["target"]
             rec["planner"] = result["planner"]
             rec["controller_ms"] = result["timings_ms"]
+        if recording is not None:
+            recording.finished(live, rec)
         t3 = time.perf_counter()
         after = live.render()[0]
         if frames_dir is not None:
@@ -155,6 +162,7 @@ class Job:
     report: str
     seed: int
     eval_seed: int | None
+    recording: dict | None = None  # --rerun: this job's part file (closedloop/recording.py plan)
 
 
 def _job(job: Job) -> dict[str, Any]:
@@ -182,14 +190,28 @@ def _job(job: Job) -> dict[str, Any]:
     t0 = time.perf_counter()
     tasks = {t["id"]: t for t in scene_json["tasks"]}
     recs = []
-    for tid in task_ids:
-        r = run_task(method, scene_json, spec, tasks[tid], crit, Path(report) / "frames" / method_name / f"scene{k}")
+    part = recorder_for(job)
+    for i, tid in enumerate(task_ids):
+        task_rec = part.task(i, f"{method_name}, scene {k}, task {tid}", scene_json) if part else None
+        r = run_task(method, scene_json, spec, tasks[tid], crit, Path(report) / "frames" / method_name / f"scene{k}", task_rec)
         r.update(method=method_name, scene=k, seed=seed)
         recs.append(r)
+    if part:
+        part.close()
     job = {"method": method_name, "scene": k, "tasks": recs, "wall_s": round(time.perf_counter() - t0, 3),
            "grasp_rule": method_kw.get("grasp_rule"), "eval_seed": eval_seed, "gripper": method_kw.get("gripper"), "motion": motion}
     io.atomic_write_json(path, job)
     return job
+
+
+def recorder_for(job: Job):
+    if job.recording is None:
+        return None
+    from iga_jax.closedloop.recording import PartRecorder
+
+    from iga_jax.gripper import Gripper
+
+    return PartRecorder(job.recording, Gripper.from_dict(job.method_kw.get("gripper") or {}))
 
 
 @dataclasses.dataclass
@@ -205,6 +227,7 @@ class EvalSpec:
     eval_data: str | None = None
     size: tuple[int, int] = (640, 480)
     eval_seed: int | None = None  # None: the six paper scenes; S: fresh draw S (iga_jax.data.sim.synth.eval_scene)
+    rerun: str | None = None  # --rerun FILE.rrd (closedloop/recording.py)
 
 
 def load_scenes(spec: EvalSpec) -> dict[int, tuple[dict, dict]]:
@@ -257,6 +280,11 @@ def evaluate(spec: EvalSpec, progress: bool = True) -> dict[str, Any]:
         for k in spec.scenes:
             sc, sim = scenes[k]
             jobs.append(Job(m, k, sc, sim, task_order(sc, spec.tasks), spec.criteria, spec.method_kw, str(spec.report), spec.seed, spec.eval_seed))
+    if spec.rerun:
+        from iga_jax.closedloop import recording
+
+        run_rec, parts = recording.plan(spec.rerun, [(j.method, j.scene, len(j.task_ids)) for j in jobs])
+        jobs = [dataclasses.replace(j, recording=r) for j, r in zip(jobs, parts, strict=True)]
     n_tasks = sum(len(j.task_ids) for j in jobs)
     done = []
     bar = progress_bar(n_tasks, unit="task", desc="iga eval sim", enabled=progress)
@@ -271,6 +299,8 @@ def evaluate(spec: EvalSpec, progress: bool = True) -> dict[str, Any]:
                 done.append(res)
                 bar.update(len(res["tasks"]))
     bar.close()
+    if spec.rerun:
+        recording.merge(run_rec, sum(1 for j in done if not j.get("resumed")))
     wall = time.perf_counter() - t0
     order = {(j.method, j.scene): i for i, j in enumerate(jobs)}
     done.sort(key=lambda r: order[(r["method"], r["scene"])])

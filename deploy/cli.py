@@ -1,5 +1,5 @@
 """iga control --bundle B --rgb IMG [--depth IMG --camera CAM.json] --instruction "..." [--scene SCENE.json]
-[--planner rules|llm:<model>] [--grasp-rule map|paper] --out action.json [--overlay out.png] [--timing]
+[--planner rules|llm:<model>] [--grasp-rule map|paper] --out action.json [--overlay out.png] [--rerun rec.rrd] [--timing]
 
 Imports only numpy, onnxruntime, OpenCV and tokenizers (and iga_jax's numpy-only modules).
 Exit codes: 0 ok, 3 refused for safety (action.json says why), 8 bad bundle, 10 bad image,
@@ -39,6 +39,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     flags.add_grasp_rule(p)
     p.add_argument("--out", required=True, help="action.json to write (also written, with the reason, when refused)")
     p.add_argument("--overlay", default=None, help="PNG: affordance heatmap over the RGB with the grasp or push drawn (refused: the heatmap, its peak and the reason)")
+    p.add_argument("--rerun", default=None, metavar="FILE.rrd",
+                   help="write a 3-D recording for the Rerun viewer: the RGB, the depth as points in the base frame, the affordance map, "
+                        "the grasp with the gripper's jaws at the planned opening or the push path, or the refusal reason "
+                        "(needs rerun-sdk: pip install 'iga-jax[viz]'; docs/EVAL.md 'Recordings')")
     p.add_argument("--timing", action="store_true", help="print per-stage latency (ms) to stderr")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: all cores)")
     add_session_arguments(p)
@@ -77,6 +81,24 @@ def _write_png(path: str, bgr) -> None:
     io.atomic_write_bytes(path, buf.tobytes())
 
 
+def _record(path: str, rgb, depth, camera, aff, safety, *, record=None, instruction: str = "", reason: str = "") -> None:
+    """--rerun: one task, the control step's inputs and its action (or the refusal reason)."""
+    from iga_jax.deploy.recording import Recording
+
+    rec = Recording.open(path)
+    try:
+        rec.start_task(0)
+        rec.observation(rgb, depth, camera, aff, max_depth=safety.max_depth_m)
+        if record is not None:
+            rec.action(record, safety.gripper)
+        else:
+            rec.refusal(instruction, reason)
+    except BaseException:
+        rec.discard()
+        raise
+    rec.close()
+
+
 def run(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     logging.basicConfig(level=logging.WARNING, format="iga control: %(message)s", stream=sys.stderr)
@@ -94,6 +116,11 @@ def run(args: argparse.Namespace) -> int:
         from iga_jax.errors import ConfigError
 
         raise ConfigError("--robot needs a 3-D action in the base frame: give --depth and --camera")
+    if args.rerun:
+        from iga_jax.deploy.recording import check_path, import_rerun
+
+        check_path(args.rerun)
+        import_rerun()  # a missing extra fails before any work
     safety = load_safety(args.safety)
     instruction = inputs.check_instruction(args.instruction)
     planner = make_planner(args.planner, timeout=args.llm_timeout, retries=args.llm_retries, cache_dir=args.llm_cache)
@@ -118,6 +145,8 @@ def run(args: argparse.Namespace) -> int:
             from iga_jax.deploy.overlay import render_refusal
 
             _write_png(args.overlay, render_refusal(rgb, e.affordance, instruction, str(e)))
+        if args.rerun:
+            _record(args.rerun, rgb, depth, camera, getattr(e, "affordance", None), safety, instruction=instruction, reason=str(e))
         raise
     result, aff = step.record, step.affordance
     result["timings_ms"] = {"inputs": round(t_inputs, 3), "bundle_load": round(t_load, 3), **result["timings_ms"]}
@@ -129,6 +158,8 @@ def run(args: argparse.Namespace) -> int:
         from iga_jax.deploy.overlay import render
 
         _write_png(args.overlay, render(rgb, aff, result))
+    if args.rerun:
+        _record(args.rerun, rgb, depth, camera, aff, safety, record=result)
     if args.robot:
         from iga_jax.deploy.robots import make_robot, waypoints
 

@@ -1,0 +1,151 @@
+"""`iga eval sim --rerun FILE.rrd`: every task of an evaluation in one Rerun recording.
+
+Each task is one step of the `task` timeline (its number in the run: jobs in --methods x --scenes
+order, then the job's tasks; `task/summary` names the method, scene and task). On it, at sim_time 0,
+what the controller saw and chose (iga_jax.deploy.recording: the RGB, the depth as base-frame
+points, the map, the grasp's jaws or the push path) and the objects before; then, on `sim_time`
+(the simulator's clock since the task began), the executed motion:
+
+    world/executed/gripper   the palm and the two fingers as boxes, SAMPLE_HZ times a simulated second
+    world/executed/target    the target object's centre at those instants
+    world/executed/path      the tool point's path, whole, at the end
+    world/objects/before     each object's centre and up axis (an arrow, labelled) before the action ...
+    world/objects/after      ... and after it
+    task/verdict             the judge's verdict (success or the reason it failed)
+
+Workers: a job (method, scene) runs in one spawned worker, which writes its tasks to a part file
+(`<FILE>.parts/<method>-scene<k>.rrd`, all parts of one recording id); the parent merges the parts
+into FILE when every job is done, and removes them. A job resumed from REPORT/jobs runs no task, so
+its tasks are not in the recording (`--overwrite` reruns and records them).
+"""
+
+from __future__ import annotations
+
+import shutil
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from iga_jax.deploy.recording import Recording, check_path, import_rerun, temp_path
+
+SAMPLE_HZ = 30.0  # executed-motion samples per simulated second (a 0.3 m/s move: one per cm)
+PAD_COLOUR, PALM_COLOUR = (200, 200, 215), (90, 90, 110)
+
+
+def plan(path: str, jobs: list[tuple[str, int, int]]) -> tuple[dict, list[dict]]:
+    """The recording of a run: (its settings, one dict per job in `jobs` = [(method, scene, n_tasks)])
+    giving the job's part file and the `task` number of its first task."""
+    out = check_path(path)
+    import_rerun()  # a missing extra fails before any work
+    parts = out.with_name(out.name + ".parts")
+    shutil.rmtree(parts, ignore_errors=True)  # parts of an interrupted run: its tasks are rerun
+    parts.mkdir()
+    rid = str(uuid.uuid4())
+    first, per_job = 0, []
+    for method, scene, n in jobs:
+        per_job.append({"part": str(parts / f"{method}-scene{scene}.rrd"), "recording_id": rid, "first_task": first})
+        first += n
+    return {"path": str(out), "parts": str(parts), "recording_id": rid}, per_job
+
+
+def merge(run: dict, recorded_jobs: int) -> Path:
+    """Merge the part files into the recording (atomically) and remove them. With no part (every job
+    resumed) the recording holds only the world frame."""
+    import rerun.chunk as rc
+
+    out, parts = Path(run["path"]), Path(run["parts"])
+    files = sorted(parts.glob("*.rrd"))
+    if len(files) != recorded_jobs:  # a worker's part is missing: say so rather than write a partial replay
+        raise RuntimeError(f"--rerun: {len(files)} part files in {parts}, expected {recorded_jobs}")
+    if not files:
+        Recording.open(out, recording_id=run["recording_id"]).close()
+    else:
+        tmp = temp_path(out)
+        rc.LazyChunkStream.merge(*(rc.RrdReader(f).stream() for f in files)).write_rrd(
+            tmp, application_id="iga", recording_id=run["recording_id"])
+        tmp.replace(out)
+    shutil.rmtree(parts, ignore_errors=True)
+    return out
+
+
+class TaskRecording:
+    """One task's hooks for closedloop/run.py's run_task (see the module docstring)."""
+
+    def __init__(self, rec: Recording, index: int, label: str, scene_json: dict, gripper):
+        self.rec, self.index, self.label, self.gripper = rec, index, label, gripper
+        self.names = {int(o["id"]): o["category"] for o in scene_json.get("objects", [])}
+        self.path: list[np.ndarray] = []
+        self.target: int | None = None
+        self.every = 0
+
+    def planned(self, live, obs, task: dict, acted, error: Exception | None) -> None:
+        """What the controller saw and chose (or its refusal), and the objects before the action."""
+        rec = self.rec
+        rec.start_task(self.index)
+        self.target = int(task["target"])
+        aff = acted.result.affordance if acted is not None else getattr(error, "affordance", None)
+        rec.observation(obs.rgb, obs.depth, obs.camera, aff)
+        where = f"\n\n{self.label}, target {self.names.get(self.target, self.target)} ({task['part']}, a {task['action']} task)\n"
+        if acted is not None:
+            rec.action(acted.result.record, self.gripper, where)
+        else:
+            rec.refusal(task["instruction"], str(error), where)
+        self._objects(live, "before")
+
+    def on_step(self, backend) -> None:
+        """GripperBackend's per-step hook: the palm, fingers and target, SAMPLE_HZ times a simulated second."""
+        if not self.every:
+            self.every = max(1, round(1.0 / (SAMPLE_HZ * backend.dt)))
+        if backend.step_count % self.every:
+            return
+        rr, p = self.rec.rr, backend.p
+        self.rec.set_sim_time(backend.step_count * backend.dt)
+        pos, orn = p.getBasePositionAndOrientation(backend.uid)
+        centres, quats = [pos], [orn]
+        for j in (0, 1):
+            s = p.getLinkState(backend.uid, j)
+            centres.append(s[4])
+            quats.append(s[5])
+        fh, ph = backend.finger_half, backend.palm_half
+        self.rec.log("world/executed/gripper", rr.Boxes3D(centers=centres, half_sizes=[ph, fh, fh], quaternions=quats,
+                                                          colors=[PALM_COLOUR, PAD_COLOUR, PAD_COLOUR], fill_mode="solid"))
+        # The tool point: the fingertips' bottom, below the palm centre (the tool points straight down).
+        self.path.append(np.asarray(pos) - [0.0, 0.0, 2 * fh[2] + ph[2]])
+        if self.target is not None and self.target in backend.scene.bodies:
+            c = p.getBasePositionAndOrientation(backend.scene.bodies[self.target])[0]
+            self.rec.log("world/executed/target", rr.Points3D([c], colors=[(255, 80, 200)], radii=0.006))
+
+    def finished(self, live, rec: dict[str, Any]) -> None:
+        """The path, the objects after and the judge's verdict, at the end of the task's sim time."""
+        rr = self.rec.rr
+        if self.path:
+            self.rec.log("world/executed/path", rr.LineStrips3D([np.asarray(self.path)], colors=[(255, 80, 200)], radii=0.0015))
+        self._objects(live, "after")
+        verdict = "success" if rec.get("success") else "failure"
+        self.rec.log("task/verdict", rr.TextDocument(f"**{verdict}**: {rec.get('reason', '')}\n\n{self.label}", media_type="text/markdown"))
+
+    def _objects(self, live, when: str) -> None:
+        from iga_jax.closedloop.execute import _quat_z_axis  # the judge's up axis (its topple check)
+
+        rr = self.rec.rr
+        ids = sorted(k for k in live.bodies if k != 0)  # 0 is the table
+        poses = [live.pose(k) for k in ids]
+        up = [_quat_z_axis(q) * 0.06 for _, q in poses]  # unit already: a rotation's column
+        colour = (120, 200, 255) if when == "before" else (255, 160, 60)
+        self.rec.log(f"world/objects/{when}", rr.Arrows3D(origins=[pos for pos, _ in poses], vectors=up, colors=[colour], radii=0.002,
+                                                          labels=[f"{self.names.get(k, k)} ({when})" for k in ids]))
+
+
+class PartRecorder:
+    """A job's part file (opened in the worker that runs the job)."""
+
+    def __init__(self, part: dict, gripper):
+        self.part, self.gripper = part, gripper
+        self.rec = Recording.open(part["part"], recording_id=part["recording_id"])
+
+    def task(self, i: int, label: str, scene_json: dict) -> TaskRecording:
+        return TaskRecording(self.rec, self.part["first_task"] + i, label, scene_json, self.gripper)
+
+    def close(self) -> None:
+        self.rec.close()
