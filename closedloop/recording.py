@@ -3,13 +3,14 @@
 Each task is one step of the `task` timeline (its number in the run: jobs in --methods x --scenes
 order, then the job's tasks; `task/summary` names the method, scene and task). On it, at sim_time 0,
 what the controller saw and chose (iga_jax.deploy.recording: the RGB, the depth as base-frame
-points, the map, the grasp's jaws or the push path) and the objects before; then, on `sim_time`
-(the simulator's clock since the task began), the executed motion:
+points, the map, the grasp's jaws or the push path) and the objects before, at the start of the
+task's slot of `sim_time` (task N from N x TASK_SLOT_S); then, on the simulator's clock from there,
+the executed motion:
 
     world/executed/gripper   the palm and the two fingers as boxes, SAMPLE_HZ times a simulated second
     world/executed/target    the target object's centre at those instants
     world/executed/path      the tool point's path, whole, at the end
-    world/objects/before     each object's centre and up axis (an arrow, labelled) before the action ...
+    world/objects/before     each object's centre and up axis (an arrow labelled `category #id`) before the action ...
     world/objects/after      ... and after it
     task/verdict             the judge's verdict (success or the reason it failed)
 
@@ -134,7 +135,7 @@ class TaskRecording:
         up = [_quat_z_axis(q) * 0.06 for _, q in poses]  # unit already: a rotation's column
         colour = (120, 200, 255) if when == "before" else (255, 160, 60)
         self.rec.log(f"world/objects/{when}", rr.Arrows3D(origins=[pos for pos, _ in poses], vectors=up, colors=[colour], radii=0.002,
-                                                          labels=[f"{self.names.get(k, k)} ({when})" for k in ids]))
+                                                          labels=[f"{self.names.get(k, 'object')} #{k} ({when})" for k in ids]))
 
 
 class PartRecorder:

@@ -18,8 +18,10 @@ Entities (base frame, metres, z up; `world/camera` is the camera's pose, `world/
     world/action/push/{path,points}          approach -> contact -> end, and the three points labelled
     task/summary                   markdown: instruction, primitive, target, planner, refusal reason
 
-Timelines: `task` (a sequence, one step per task) and `sim_time` (seconds since the task began; the
-controller logs at 0, the simulator's motion after it: iga_jax.closedloop.recording).
+Timelines: `task` (a sequence, one step per task: at step N the viewer shows task N as it ended) and
+`sim_time` (seconds of simulated time: task N's begins at N x TASK_SLOT_S, where the controller logs,
+and the simulator's motion follows, iga_jax.closedloop.recording; scrubbing it plays the tasks one
+after another, none overlapping, since a task's motion lasts a few simulated seconds).
 
 rerun is imported only here and only by `Recording.open`: deploy/ imports without it and without the
 training stack (tests/test_light_env.py).
@@ -42,6 +44,7 @@ APPLICATION_ID = "iga"
 POINT_STRIDE = 4  # every 4th pixel each way: 19k points at 640x480, ~0.3 MB a task (120 tasks well under 200 MB)
 AFFORDANCE_POINT_FRACTION = 0.2  # the map's points drawn in 3-D: where it is at least this fraction of its peak
 JPEG_QUALITY = 85
+TASK_SLOT_S = 20.0  # task N's sim_time starts at N x this (a grasp or push runs 2-5 simulated seconds)
 APPROACH_M = 0.10  # the pre-grasp height above the grasp (deploy/robots/base.py waypoints' default)
 # Entities one task draws; cleared when the next task starts, so the viewer never shows a stale grasp.
 PER_TASK = ("world/camera/image/action", "world/camera/image/affordance", "world/points", "world/affordance", "world/action", "world/executed", "world/objects", "task")
@@ -77,6 +80,7 @@ class Recording:
 
     def __init__(self, rr, stream, path: Path, tmp: Path | None):
         self.rr, self.stream, self.path, self._tmp = rr, stream, path, tmp
+        self._origin = 0.0  # the current task's start on the sim_time timeline
 
     @classmethod
     def open(cls, path: str | os.PathLike, *, recording_id: str | None = None, atomic: bool = True) -> Recording:
@@ -93,14 +97,17 @@ class Recording:
     # ---- time
 
     def start_task(self, index: int) -> None:
-        """Task `index` on the `task` timeline, sim_time 0; the last task's drawings are cleared."""
+        """Task `index` on the `task` timeline, at the start of its slot of sim_time; the last task's
+        drawings are cleared (logged after the clear at the same time, this task's drawings stay)."""
         self.stream.set_time("task", sequence=int(index))
+        self._origin = int(index) * TASK_SLOT_S
         self.set_sim_time(0.0)
         for entity in PER_TASK:
             self.stream.log(entity, self.rr.Clear(recursive=True))
 
     def set_sim_time(self, seconds: float) -> None:
-        self.stream.set_time("sim_time", duration=float(seconds))
+        """`seconds` since the current task began."""
+        self.stream.set_time("sim_time", duration=self._origin + float(seconds))
 
     def log(self, entity: str, *archetypes: Any) -> None:
         self.stream.log(entity, *archetypes)
@@ -243,3 +250,31 @@ def summary_markdown(record: dict[str, Any]) -> str:
     if planner:
         lines.append(f"- planner: {planner.get('planner', '?')}" + (" (fallback)" if record.get("fallback") else ""))
     return "\n".join(lines) + "\n"
+
+
+def read_rows(path: str | os.PathLike) -> dict[str, list[dict[str, Any]]]:
+    """A recording read back with rerun's own reader (rerun.chunk.RrdReader): per entity, its rows in
+    (task, sim_time, logging) order, each {"task": int | None, "sim_time": seconds | None, "t": seconds
+    since the task began | None, "<Archetype:field>": value}. Static rows have task None. For tests and
+    for looking into a recording without the viewer."""
+    import rerun.chunk as rc
+
+    import_rerun()
+    out: dict[str, list[dict[str, Any]]] = {}
+    for chunk in rc.RrdReader(str(path)).stream().to_chunks():
+        rb = chunk.to_record_batch()
+        names = [n for n in rb.schema.names if n not in ("rerun.controls.RowId", "log_time", "task", "sim_time")]
+        task = rb.column("task").to_pylist() if "task" in rb.schema.names else [None] * rb.num_rows
+        # Durations are nanoseconds (timedelta cannot hold them exactly): read them as integers.
+        sim = [None if s is None else s / 1e9 for s in rb.column("sim_time").cast("int64").to_pylist()] if "sim_time" in rb.schema.names else [None] * rb.num_rows
+        values = {n: rb.column(n).to_pylist() for n in names}
+        row_ids = rb.column("rerun.controls.RowId").to_pylist()  # time-ordered ids: the order of logging
+        rows = out.setdefault(chunk.entity_path, [])
+        for i in range(rb.num_rows):
+            t = None if task[i] is None or sim[i] is None else round(sim[i] - task[i] * TASK_SLOT_S, 9)
+            rows.append({"task": task[i], "sim_time": sim[i], "t": t, "_row": row_ids[i], **{n: values[n][i] for n in names}})
+    for rows in out.values():
+        rows.sort(key=lambda r: (-1 if r["task"] is None else r["task"], r["sim_time"] or 0.0, r["_row"]))
+        for r in rows:
+            del r["_row"]
+    return out
