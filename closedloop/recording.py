@@ -31,7 +31,7 @@ import numpy as np
 from iga_jax.deploy.recording import Recording, check_path, import_rerun, temp_path
 
 SAMPLE_HZ = 30.0  # executed-motion samples per simulated second (a 0.3 m/s move: one per cm)
-PAD_COLOUR, PALM_COLOUR = (200, 200, 215), (90, 90, 110)
+PAD_COLOUR, PALM_COLOUR, TARGET_COLOUR = (200, 200, 215), (90, 90, 110), (255, 80, 200)
 
 
 def plan(path: str, jobs: list[tuple[str, int, int]]) -> tuple[dict, list[dict]]:
@@ -76,7 +76,7 @@ class TaskRecording:
     def __init__(self, rec: Recording, index: int, label: str, scene_json: dict, gripper):
         self.rec, self.index, self.label, self.gripper = rec, index, label, gripper
         self.names = {int(o["id"]): o["category"] for o in scene_json.get("objects", [])}
-        self.path: list[np.ndarray] = []
+        self.samples: list[tuple] = []  # (t, box centres, box quaternions, target centre) per sample
         self.target: int | None = None
         self.every = 0
 
@@ -95,33 +95,41 @@ class TaskRecording:
         self._objects(live, "before")
 
     def on_step(self, backend) -> None:
-        """GripperBackend's per-step hook: the palm, fingers and target, SAMPLE_HZ times a simulated second."""
+        """GripperBackend's per-step hook: samples the palm, fingers and target SAMPLE_HZ times a simulated
+        second (numbers only; `finished` sends them as columns, one call per entity, not one per sample)."""
         if not self.every:
             self.every = max(1, round(1.0 / (SAMPLE_HZ * backend.dt)))
+            self.halves = [backend.palm_half, backend.finger_half, backend.finger_half]
+            self.tool_below_palm = 2 * backend.finger_half[2] + backend.palm_half[2]
         if backend.step_count % self.every:
             return
-        rr, p = self.rec.rr, backend.p
-        self.rec.set_sim_time(backend.step_count * backend.dt)
+        p = backend.p
         pos, orn = p.getBasePositionAndOrientation(backend.uid)
-        centres, quats = [pos], [orn]
-        for j in (0, 1):
-            s = p.getLinkState(backend.uid, j)
-            centres.append(s[4])
-            quats.append(s[5])
-        fh, ph = backend.finger_half, backend.palm_half
-        self.rec.log("world/executed/gripper", rr.Boxes3D(centers=centres, half_sizes=[ph, fh, fh], quaternions=quats,
-                                                          colors=[PALM_COLOUR, PAD_COLOUR, PAD_COLOUR], fill_mode="solid"))
-        # The tool point: the fingertips' bottom, below the palm centre (the tool points straight down).
-        self.path.append(np.asarray(pos) - [0.0, 0.0, 2 * fh[2] + ph[2]])
-        if self.target is not None and self.target in backend.scene.bodies:
-            c = p.getBasePositionAndOrientation(backend.scene.bodies[self.target])[0]
-            self.rec.log("world/executed/target", rr.Points3D([c], colors=[(255, 80, 200)], radii=0.006))
+        f0, f1 = p.getLinkState(backend.uid, 0), p.getLinkState(backend.uid, 1)
+        body = backend.scene.bodies.get(self.target)
+        target = p.getBasePositionAndOrientation(body)[0] if body is not None else (np.nan,) * 3
+        self.samples.append((backend.step_count * backend.dt, (pos, f0[4], f1[4]), (orn, f0[5], f1[5]), target))
 
     def finished(self, live, rec: dict[str, Any]) -> None:
-        """The path, the objects after and the judge's verdict, at the end of the task's sim time."""
-        rr = self.rec.rr
-        if self.path:
-            self.rec.log("world/executed/path", rr.LineStrips3D([np.asarray(self.path)], colors=[(255, 80, 200)], radii=0.0015))
+        """The sampled motion, the tool point's path, the objects after and the judge's verdict."""
+        rr, stream = self.rec.rr, self.rec.stream
+        if self.samples:
+            k = len(self.samples)
+            times = np.array([s[0] for s in self.samples])
+            centres = np.array([s[1] for s in self.samples], np.float64)  # [k, 3 boxes, 3]
+            quats = np.array([s[2] for s in self.samples], np.float64)
+            target = np.array([s[3] for s in self.samples], np.float64)
+            index = [rr.TimeColumn("task", sequence=[self.index] * k), rr.TimeColumn("sim_time", duration=self.rec.sim_origin + times)]
+            stream.send_columns("world/executed/gripper", indexes=index, columns=rr.Boxes3D.columns(
+                centers=centres.reshape(-1, 3), quaternions=quats.reshape(-1, 4), half_sizes=np.tile(self.halves, (k, 1)),
+                colors=np.tile([PALM_COLOUR, PAD_COLOUR, PAD_COLOUR], (k, 1)), fill_mode=["solid"] * (3 * k)).partition([3] * k))
+            if np.isfinite(target).all():
+                stream.send_columns("world/executed/target", indexes=index, columns=rr.Points3D.columns(
+                    positions=target, colors=[TARGET_COLOUR] * k, radii=[0.006] * k).partition([1] * k))
+            # The tool point: the fingertips' bottom, below the palm centre (the tool points straight down).
+            self.rec.set_sim_time(float(times[-1]))
+            path = centres[:, 0] - [0.0, 0.0, self.tool_below_palm]
+            self.rec.log("world/executed/path", rr.LineStrips3D([path], colors=[TARGET_COLOUR], radii=0.0015))
         self._objects(live, "after")
         verdict = "success" if rec.get("success") else "failure"
         self.rec.log("task/verdict", rr.TextDocument(f"**{verdict}**: {rec.get('reason', '')}\n\n{self.label}", media_type="text/markdown"))

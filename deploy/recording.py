@@ -105,6 +105,11 @@ class Recording:
         for entity in PER_TASK:
             self.stream.log(entity, self.rr.Clear(recursive=True))
 
+    @property
+    def sim_origin(self) -> float:
+        """Where the current task begins on the sim_time timeline (seconds)."""
+        return self._origin
+
     def set_sim_time(self, seconds: float) -> None:
         """`seconds` since the current task began."""
         self.stream.set_time("sim_time", duration=self._origin + float(seconds))
