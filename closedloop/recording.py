@@ -16,7 +16,7 @@ the executed motion:
 
 Workers: a job (method, scene) runs in one spawned worker, which writes its tasks to a part file
 (`<FILE>.parts/<method>-scene<k>.rrd`, all parts of one recording id); the parent merges the parts
-into FILE when every job is done, and removes them. A job resumed from REPORT/jobs runs no task, so
+and the viewer layout into FILE (`rerun rrd merge`) when every job is done, and removes them. A job resumed from REPORT/jobs runs no task, so
 its tasks are not in the recording (`--overwrite` reruns and records them).
 """
 
@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 from iga_jax.deploy.recording import Recording, check_path, import_rerun, temp_path
+
+from iga_jax.errors import IgaError
 
 SAMPLE_HZ = 30.0  # executed-motion samples per simulated second (a 0.3 m/s move: one per cm)
 PAD_COLOUR, PALM_COLOUR, TARGET_COLOUR = (200, 200, 215), (90, 90, 110), (255, 80, 200)
@@ -51,20 +53,30 @@ def plan(path: str, jobs: list[tuple[str, int, int]]) -> tuple[dict, list[dict]]
 
 
 def merge(run: dict, recorded_jobs: int) -> Path:
-    """Merge the part files into the recording (atomically) and remove them. With no part (every job
-    resumed) the recording holds only the world frame."""
-    import rerun.chunk as rc
+    """Merge the part files and the viewer layout (iga_jax.deploy.recording.blueprint) into the recording,
+    atomically, with rerun's own `rerun rrd merge`, and remove the parts. With no part (every job
+    resumed) the recording holds only the world frame and the layout."""
+    import subprocess
+    import sys
+
+    from iga_jax.deploy.recording import blueprint
 
     out, parts = Path(run["path"]), Path(run["parts"])
     files = sorted(parts.glob("*.rrd"))
     if len(files) != recorded_jobs:  # a worker's part is missing: say so rather than write a partial replay
-        raise RuntimeError(f"--rerun: {len(files)} part files in {parts}, expected {recorded_jobs}")
+        raise IgaError(f"--rerun: {len(files)} part files in {parts}, expected {recorded_jobs}")
     if not files:
         Recording.open(out, recording_id=run["recording_id"]).close()
     else:
+        layout = parts / "layout.rbl"
+        blueprint().save("iga", str(layout))
         tmp = temp_path(out)
-        rc.LazyChunkStream.merge(*(rc.RrdReader(f).stream() for f in files)).write_rrd(
-            tmp, application_id="iga", recording_id=run["recording_id"])
+        r = subprocess.run([sys.executable, "-m", "rerun_cli", "rrd", "merge", *map(str, files), str(layout), "-o", str(tmp)],
+                           capture_output=True, text=True)
+        if r.returncode != 0:
+            tmp.unlink(missing_ok=True)
+            last = (r.stderr.strip().splitlines() or ["no message"])[-1]
+            raise IgaError(f"--rerun: merging the {len(files)} part files in {parts} failed: {last}")
         tmp.replace(out)
     shutil.rmtree(parts, ignore_errors=True)
     return out
@@ -151,7 +163,7 @@ class PartRecorder:
 
     def __init__(self, part: dict, gripper):
         self.part, self.gripper = part, gripper
-        self.rec = Recording.open(part["part"], recording_id=part["recording_id"])
+        self.rec = Recording.open(part["part"], recording_id=part["recording_id"], layout=False)  # the parent adds the layout once
 
     def task(self, i: int, label: str, scene_json: dict) -> TaskRecording:
         return TaskRecording(self.rec, self.part["first_task"] + i, label, scene_json, self.gripper)

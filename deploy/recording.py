@@ -83,14 +83,15 @@ class Recording:
         self._origin = 0.0  # the current task's start on the sim_time timeline
 
     @classmethod
-    def open(cls, path: str | os.PathLike, *, recording_id: str | None = None, atomic: bool = True) -> Recording:
-        """Start writing `path` (atomic: into a temp file renamed on close). Parts of one recording
-        (iga eval sim's workers) share `recording_id`."""
+    def open(cls, path: str | os.PathLike, *, recording_id: str | None = None, atomic: bool = True, layout: bool = True) -> Recording:
+        """Start writing `path` (atomic: into a temp file renamed on close), with the viewer layout
+        `blueprint()` unless `layout` is False. Parts of one recording (iga eval sim's workers) share
+        `recording_id`."""
         rr = import_rerun()
         path = check_path(path)
         tmp = temp_path(path) if atomic else None
         stream = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id or str(uuid.uuid4()), send_properties=False)
-        stream.save(str(tmp or path))
+        stream.save(str(tmp or path), default_blueprint=blueprint() if layout else None)
         stream.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         return cls(rr, stream, path, tmp)
 
@@ -192,6 +193,18 @@ class Recording:
         if self._tmp is not None:
             self._tmp.unlink(missing_ok=True)
             self._tmp = None
+
+
+def blueprint():
+    """The viewer's layout: the 3-D scene large; the camera image (RGB, map, action), the plan and the
+    verdict beside it; the side panels folded."""
+    import rerun.blueprint as rrb
+
+    side = rrb.Vertical(rrb.Spatial2DView(origin="/world/camera/image", name="camera: RGB, map, action"),
+                        rrb.TextDocumentView(origin="/task/summary", name="plan"),
+                        rrb.TextDocumentView(origin="/task/verdict", name="verdict"), row_shares=[3, 2, 1])
+    return rrb.Blueprint(rrb.Horizontal(rrb.Spatial3DView(origin="/world", name="base frame"), side, column_shares=[3, 2]),
+                         rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"), rrb.TimePanel(state="collapsed"))
 
 
 # ---------------------------------------------------------------- pure helpers (tested without rerun)

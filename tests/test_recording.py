@@ -151,7 +151,8 @@ def test_eval_sim_recording_with_two_workers_holds_every_task(tmp_path):
     import rerun.chunk as rc
     from iga_jax.deploy.recording import TASK_SLOT_S
 
-    assert len(rc.RrdReader(str(rrd)).recordings()) == 1  # one recording, the workers' parts merged
+    reader = rc.RrdReader(str(rrd))
+    assert len(reader.recordings()) == 1 and len(reader.blueprints()) == 1  # the workers' parts merged, one layout
     res = json.loads((rep / "results.json").read_text())["results"]
     rec = rows(rrd)
     # Task numbers: jobs in --methods x --scenes order, then each job's tasks (results.json's order).
