@@ -155,6 +155,7 @@ class TaskRecording:
         up = [_quat_z_axis(q) * 0.06 for _, q in poses]  # unit already: a rotation's column
         colour = (120, 200, 255) if when == "before" else (255, 160, 60)
         self.rec.log(f"world/objects/{when}", rr.Arrows3D(origins=[pos for pos, _ in poses], vectors=up, colors=[colour], radii=0.002,
+                                                          show_labels=False,  # on hover: ten labels hide the scene
                                                           labels=[f"{self.names.get(k, 'object')} #{k} ({when})" for k in ids]))
 
 

@@ -9,7 +9,8 @@
 Entities (base frame, metres, z up; `world/camera` is the camera's pose, `world/camera/image` its pinhole):
 
     world/camera/image/rgb         the RGB frame (JPEG)
-    world/camera/image/affordance  the map in JET colours (deploy/overlay.py's), a JPEG drawn at half opacity over the RGB
+    world/camera/image/affordance  the map blended onto the RGB where it is non-zero (deploy/overlay.py's JET blend), a JPEG
+                                   drawn over world/camera/image/rgb (hide it to see the bare frame)
     world/camera/image/action      the grasp axis or push arrow on the image (deploy/overlay.py's geometry)
     world/points                   the depth as points in the base frame, every POINT_STRIDE-th pixel, RGB colours
     world/affordance               those points where the map is >= AFFORDANCE_POINT_FRACTION of its peak, JET colours
@@ -132,10 +133,12 @@ class Recording:
                                                       camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.1))
         self.log("world/camera/image/rgb", rr.EncodedImage(contents=encode(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)), media_type="image/jpeg"))
         if affordance is not None:
-            # A JPEG of the colours rather than a PNG of the values: 3-10x cheaper to encode and smaller;
-            # the values themselves are on world/affordance's points.
-            self.log("world/camera/image/affordance", rr.EncodedImage(contents=encode(heat_bgr(affordance)), media_type="image/jpeg",
-                                                                      opacity=0.5, draw_order=1.0))
+            # A JPEG of overlay.py's blend rather than an RGBA PNG of the map: 3-10x cheaper to encode and
+            # smaller; the values themselves are on world/affordance's points.
+            from iga_jax.deploy.overlay import _heat  # the one heatmap blend (--overlay's)
+
+            self.log("world/camera/image/affordance", rr.EncodedImage(contents=encode(_heat(rgb, affordance)), media_type="image/jpeg",
+                                                                      draw_order=1.0))
         if camera is None or depth is None:
             return
         points, colours, aff = cloud(rgb, depth, camera, affordance, max_depth=max_depth)
@@ -216,13 +219,6 @@ def encode(bgr: np.ndarray) -> bytes:
     if not ok:
         raise ValueError(f"could not encode a {bgr.shape} image as JPEG")
     return buf.tobytes()
-
-
-def heat_bgr(aff: np.ndarray) -> np.ndarray:
-    """BGR uint8 of the map over its peak in JET colours (deploy/overlay.py's colour map)."""
-    top = float(aff.max())
-    norm = (aff / top * 255.0).clip(0, 255).astype(np.uint8) if top > 0 else np.zeros(aff.shape, np.uint8)
-    return cv2.applyColorMap(norm, cv2.COLORMAP_JET)
 
 
 def cloud(rgb: np.ndarray, depth: np.ndarray, camera, affordance: np.ndarray | None, *, max_depth: float,

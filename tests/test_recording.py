@@ -195,3 +195,16 @@ def test_eval_sim_without_the_flag_never_imports_rerun(tmp_path):
     report, _ = run_iga("eval", "sim", "--scenes", "1", "--tasks", "1", "--size", "320x240", "--methods", "box-center-gt", "--workers", "1",
                         "--report", str(tmp_path / "rep"))
     assert report["rc"] == 0 and report["rerun"] == []
+
+
+def test_missing_viz_extra_is_one_line_before_any_work(tmp_path):
+    """Without rerun-sdk (here: a `rerun` that fails to import, ahead on the path) --rerun names the extra."""
+    fake = tmp_path / "site"
+    (fake / "rerun").mkdir(parents=True)
+    (fake / "rerun" / "__init__.py").write_text("raise ImportError('no rerun here')\n")
+    env = {"PYTHONPATH": f"{fake}:{ROOT}"}
+    rep = tmp_path / "rep"
+    r = iga("eval", "sim", "--scenes", "1", "--tasks", "1", "--methods", "box-center-gt", "--report", str(rep),
+            "--rerun", str(tmp_path / "x.rrd"), env=env)
+    assert r.returncode == 2 and "pip install 'iga-jax[viz]'" in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and not rep.exists()
