@@ -1,4 +1,4 @@
-"""iga serve --bundle B [--camera CAM.json] [--safety S.json] [--host H] [--port P] [--token-file F]"""
+"""iga serve --bundle B [--camera CAM.json] [--safety S.json] [--source SPEC] [--host H] [--port P] [--token-file F]"""
 
 from __future__ import annotations
 
@@ -14,13 +14,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.description = (
         "Serve the controller over HTTP/JSON: POST /v1/act with base64 rgb_png (+ depth_png), instruction "
         "and scene; the reply is the action.json object (422 bad input, 409 safety refusal, 503 busy with "
-        "Retry-After, 401 without the token). GET /v1/health, GET /v1/metrics. Every response and log line "
-        "carries a request id (X-Request-Id). The bundle is checked and loaded once."
+        "Retry-After, 401 without the token). GET /v1/health, GET /v1/metrics, GET /v1/frame (the --source camera's "
+        "next frame). GET / is a page (open it in a browser) that shows the map and the action for a camera frame or "
+        "an uploaded image; it never moves a robot. Every response and log line carries a request id (X-Request-Id). "
+        "The bundle is checked and loaded once."
     )
     flags.add_bundle(p)
     p.add_argument("--camera", default=None, help="CAM.json of the fixed camera (needed for 3-D actions)")
     p.add_argument("--safety", default=None, help="safety JSON (workspace, gripper, limits; see deploy/default_safety.json)")
     flags.add_grasp_rule(p, note="; as in 'iga control --grasp-rule'")
+    p.add_argument("--source", default=None, metavar="SPEC",
+                   help="a camera for GET /v1/frame and the page's 'camera frame' button: files:DIR (replays DIR/*_rgb.png, "
+                   "*_depth.png and DIR/camera.json, looping) or realsense[:SERIAL] (needs --camera for T_base_camera and size)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default localhost only; any other needs --token-file)")
     p.add_argument("--port", type=int, default=8765, help="port (0: any free port; the chosen one is printed)")
     p.add_argument("--token-file", default=None,
@@ -56,12 +61,14 @@ def run(args: argparse.Namespace) -> int:
     logger = logging.getLogger()  # the root: every log line of the process carries the request id
     logger.addHandler(handler)
     logger.setLevel(args.log_level.upper())
-    controller = Controller(args.bundle, args.camera, args.safety, settings=session_settings(args), grasp_rule=args.grasp_rule)
+    controller = Controller(args.bundle, args.camera, args.safety, settings=session_settings(args), grasp_rule=args.grasp_rule,
+                            source=args.source)
     server = make_server(controller, args.host, args.port, token=token, max_in_flight=args.max_in_flight,
                          max_connections=args.max_connections, read_timeout=args.read_timeout)
     host, port = server.server_address[:2]
     # The first stdout line says where it listens: scripts (and the tests) read the port from it.
-    print(json.dumps({"listening": f"http://{host}:{port}", "bundle": args.bundle, "auth": token is not None}), flush=True)
+    print(json.dumps({"listening": f"http://{host}:{port}", "bundle": args.bundle, "auth": token is not None,
+                      "page": f"http://{host}:{port}/"}), flush=True)
     try:
         server.serve_forever()
     except KeyboardInterrupt:

@@ -129,28 +129,47 @@ def _matrix(value: Any, where: str) -> np.ndarray:
 
 def load_camera(path: str | Path) -> Camera:
     p = Path(path)
-    raw = io.read_json(p, CameraError, name=f"camera file {p}", expect=dict)
+    return parse_camera(io.read_json(p, CameraError, name=f"camera file {p}", expect=dict), f"camera file {p}", p.parent, str(p))
+
+
+def parse_camera(raw: dict, where: str, base: Path | None, name: str = "") -> Camera:
+    """A CAM.json object. `base`: the folder an "extrinsics" file name is relative to; None (a camera
+    sent in a request) refuses a file reference: a request never makes the server read a file."""
+    if not isinstance(raw, dict):
+        raise CameraError(f"{where}: expected a JSON object, found {type(raw).__name__}")
     for key in ("width", "height", "fx", "fy", "cx", "cy"):
         v = raw.get(key)
         if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v) or v <= 0:
-            raise CameraError(f"camera file {p}: {key}: expected a positive number, found {v!r}")
+            raise CameraError(f"{where}: {key}: expected a positive number, found {v!r}")
     K = Intrinsics(int(raw["width"]), int(raw["height"]), float(raw["fx"]), float(raw["fy"]), float(raw["cx"]), float(raw["cy"]))
     if "T_base_camera" in raw:
-        T = _matrix(raw["T_base_camera"], f"camera file {p}: T_base_camera")
+        T = _matrix(raw["T_base_camera"], f"{where}: T_base_camera")
+    elif "extrinsics" in raw and base is None:
+        raise CameraError(f"{where}: extrinsics names a file; give T_base_camera (4x4) inline instead")
     elif "extrinsics" in raw:
-        ext = (p.parent / str(raw["extrinsics"])).resolve()
+        ext = (base / str(raw["extrinsics"])).resolve()
         try:
             T = _matrix(json.loads(ext.read_text())["T_base_camera"], f"extrinsics file {ext}: T_base_camera")
         except FileNotFoundError:
-            raise CameraError(f"camera file {p}: extrinsics file {ext} does not exist") from None
+            raise CameraError(f"{where}: extrinsics file {ext} does not exist") from None
         except (json.JSONDecodeError, KeyError, TypeError) as e:
             raise CameraError(f"extrinsics file {ext}: expected JSON with T_base_camera ({e})") from None
     else:
-        raise CameraError(f"camera file {p}: no T_base_camera or extrinsics (run 'iga calibrate handeye' first)")
+        raise CameraError(f"{where}: no T_base_camera or extrinsics (run 'iga calibrate handeye' first)")
     scale = raw.get("depth_scale")
     if scale is not None and (not isinstance(scale, int | float) or not scale > 0):
-        raise CameraError(f"camera file {p}: depth_scale: expected a positive number, found {scale!r}")
-    return Camera(K, T, None if scale is None else float(scale), str(p))
+        raise CameraError(f"{where}: depth_scale: expected a positive number, found {scale!r}")
+    return Camera(K, T, None if scale is None else float(scale), name)
+
+
+def camera_json(cam: Camera) -> dict:
+    """`cam` as a CAM.json object (T_base_camera inline): what parse_camera reads back."""
+    K = cam.intrinsics
+    out = {"width": K.width, "height": K.height, "fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy,
+           "T_base_camera": np.asarray(cam.T_base_camera, np.float64).tolist()}
+    if cam.depth_scale is not None:
+        out["depth_scale"] = cam.depth_scale
+    return out
 
 
 def check_camera_matches(cam: Camera, rgb: np.ndarray, depth: np.ndarray | None) -> None:

@@ -3,6 +3,7 @@ for a refused action, the heatmap with the map's peak and the reason (`render_re
 
 from __future__ import annotations
 
+import math
 import textwrap
 from typing import Any
 
@@ -19,20 +20,16 @@ def render(rgb: np.ndarray, aff: np.ndarray, result: dict[str, Any]) -> np.ndarr
     cv2.polylines(out, [np.round(box).astype(np.int32)], True, (255, 255, 255), max(1, thick // 2), cv2.LINE_AA)
     g = result["overlay"]
     if result["action"]["primitive"] == "grasp":
-        p = np.asarray(g["point"], np.float64)
-        d = np.asarray(g["jaw_dir"], np.float64)
-        half = g["jaw_len_px"] / 2.0
-        a, b = p - d * half, p + d * half
-        # Jaw plates: short bars across the axis at both ends. The points are the action's (another
-        # renderer of this action draws the same endpoints); only the styling is the overlay's.
-        n = np.array([-d[1], d[0]]) * max(half * 0.35, 4.0)
-        segments = [(a, b)] + [(end - n, end + n) for end in (a, b)]
+        # The points are the action's (the page of `iga serve` draws the same ones, jaw_pixels);
+        # only the styling is the overlay's.
+        jaw = jaw_pixels(g)
+        segments = [jaw["axis"], *jaw["plates"]]
         # A dark outline under a bright line: the jaws stay visible over any colour of the map.
         for colour, width in (((0, 0, 0), thick + 2), (JAW_BGR, thick)):
             for s, e in segments:
-                cv2.line(out, _pt(s), _pt(e), colour, width, cv2.LINE_AA)
-        cv2.circle(out, _pt(p), thick + 3, (0, 0, 0), -1, cv2.LINE_AA)
-        cv2.circle(out, _pt(p), thick + 1, (255, 255, 255), -1, cv2.LINE_AA)
+                cv2.line(out, s, e, colour, width, cv2.LINE_AA)
+        cv2.circle(out, jaw["point"], thick + 3, (0, 0, 0), -1, cv2.LINE_AA)
+        cv2.circle(out, jaw["point"], thick + 1, (255, 255, 255), -1, cv2.LINE_AA)
     else:
         cv2.arrowedLine(out, _pt(g["start"]), _pt(g["end"]), (0, 0, 0), thick + 3, cv2.LINE_AA, tipLength=0.2)
         cv2.arrowedLine(out, _pt(g["start"]), _pt(g["end"]), JAW_BGR, thick + 1, cv2.LINE_AA, tipLength=0.2)
@@ -41,6 +38,19 @@ def render(rgb: np.ndarray, aff: np.ndarray, result: dict[str, Any]) -> np.ndarr
             cv2.circle(out, _pt(g["contact"]), thick + 2, (255, 255, 255), max(1, thick // 2), cv2.LINE_AA)
     _label(out, [f"{result['action']['primitive']} | {result['instruction'][:60]}"])
     return out
+
+
+def jaw_pixels(g: dict[str, Any]) -> dict[str, Any]:
+    """A grasp's drawn jaws in integer pixels, from action.json's overlay hints (point, jaw_dir,
+    jaw_len_px): the axis between the jaws, a plate (a short bar across the axis) at each end, and
+    the grasp point. The page of `iga serve` draws the same pixels: deploy/web/app.js `jawPixels`
+    is this function, line for line (tests/test_page.py compares the two in a browser)."""
+    p = np.asarray(g["point"], np.float64)
+    d = np.asarray(g["jaw_dir"], np.float64)
+    half = float(g["jaw_len_px"]) / 2.0
+    a, b = p - d * half, p + d * half
+    n = np.array([-d[1], d[0]]) * max(half * 0.35, 4.0)
+    return {"axis": (_pt(a), _pt(b)), "plates": ((_pt(a - n), _pt(a + n)), (_pt(b - n), _pt(b + n))), "point": _pt(p)}
 
 
 def render_refusal(rgb: np.ndarray, aff: np.ndarray, instruction: str, reason: str) -> np.ndarray:
@@ -124,4 +134,6 @@ def _label(out: np.ndarray, lines: list[str], colours: list[tuple[int, int, int]
 
 
 def _pt(p) -> tuple[int, int]:
-    return int(round(float(p[0]))), int(round(float(p[1])))
+    # Half up (floor(x + 0.5)), not Python's half-to-even round: JavaScript's Math.round is half up,
+    # and the page must land on the same pixels.
+    return math.floor(float(p[0]) + 0.5), math.floor(float(p[1]) + 0.5)

@@ -1,15 +1,27 @@
 """`iga serve`: the controller over HTTP/JSON, so a robot process calls a warm model.
 
     iga serve --bundle B [--camera CAM.json] [--safety S.json] [--host 127.0.0.1] [--port 8765]
-              [--token-file F] [--max-in-flight 4] [--max-connections 64] [--read-timeout 10]
+              [--source files:DIR | realsense[:SERIAL]] [--token-file F] [--max-in-flight 4] [--max-connections 64] [--read-timeout 10]
 
     POST /v1/act   {"rgb_png": <base64 PNG/JPEG>, "depth_png": <base64 16-bit PNG, optional>,
-                    "instruction": "...", "scene": {"objects": [...]} (boxes/polygons), "planner": "rules"}
+                    "instruction": "...", "scene": {"objects": [...]} (boxes/polygons), "planner": "rules",
+                    "camera": {CAM.json object, optional: instead of --camera for this frame},
+                    "include": ["affordance", "parsed"] (optional extras, for the page)}
       200 -> the action.json object;  422 -> {"error", "exit_code"} for bad input (same codes as
       `iga control`);  409 -> a safety refusal (exit_code 3) with its reason;  503 + Retry-After
-      -> busy (more than --max-in-flight requests already in flight)
-    GET  /v1/health  -> {"ok": true, "bundle": ..., "step": ...}
+      -> busy (more than --max-in-flight requests already in flight). With "include", the reply
+      (a refusal's too, where the step got that far) adds "affordance": {"png": base64 8-bit PNG
+      of the map over its peak, "max", "width", "height"} and "parsed": the instruction as the
+      intent grammar reads it (iga_jax.instructions.parse_instruction).
+    GET  /v1/health  -> {"ok": true, "bundle": ..., "step": ..., "source": bool, "camera": bool}
     GET  /v1/metrics -> requests and refusals by kind, latency percentiles of /v1/act, in flight
+    GET  /v1/frame   -> the --source camera's next frame {"name", "rgb_png", "depth_png", "camera"}
+                        (404 without --source), ready to send back to /v1/act
+    GET  /           -> the page (deploy/web/): the frame or an uploaded RGB(-D) pair, an instruction,
+                        the map, the action, the safety verdict. It only calls the routes above and
+                        never moves a robot. Its three static files are served without the token
+                        (a browser cannot send a bearer header when it opens a URL; they hold no
+                        data); the page asks for the token and sends it on every /v1 call.
 
 Every response carries `X-Request-Id` (the client's, if it sent a plain one, else a fresh id),
 also in its JSON body as "request_id", and every log line names it (`rid=`).
@@ -60,6 +72,14 @@ _RID = re.compile(r"[A-Za-z0-9._-]{1,64}")
 _DRAIN = 8 << 20  # an unauthorised body up to this size is read (and dropped) so the 401 is seen
 _LATENCY_WINDOW = 2048  # /v1/act latencies kept for the percentiles (bounded memory)
 _local = threading.local()
+INCLUDES = ("affordance", "parsed")  # what a /v1/act request may ask to have added to its reply
+WEB = Path(__file__).resolve().parent / "web"
+# route -> (file under WEB, content type): the page, served as is (no build step, no CDN).
+PAGE_FILES = {"/": ("index.html", "text/html; charset=utf-8"), "/app.js": ("app.js", "text/javascript; charset=utf-8"),
+              "/style.css": ("style.css", "text/css; charset=utf-8")}
+# The page loads nothing but its own files and talks only to this server.
+PAGE_HEADERS = {"Content-Security-Policy": "default-src 'self'; img-src 'self' data: blob:; frame-ancestors 'none'",
+                "X-Content-Type-Options": "nosniff", "Cache-Control": "no-cache"}
 
 
 class RequestIdFilter(logging.Filter):
@@ -105,6 +125,36 @@ def read_token(path: str | Path) -> str:
     return token
 
 
+def _b64_png(img: np.ndarray) -> str:
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise ImageError(f"cannot encode a {img.shape} {img.dtype} image as PNG")
+    return base64.b64encode(buf.tobytes()).decode()
+
+
+def affordance_json(aff: np.ndarray) -> dict[str, Any]:
+    """The map as the page draws it: an 8-bit PNG of the map over its peak (overlay.normalised_map)."""
+    from iga_jax.deploy.overlay import normalised_map
+
+    return {"png": _b64_png(normalised_map(aff)), "max": float(aff.max()), "width": int(aff.shape[1]), "height": int(aff.shape[0])}
+
+
+def _includes(value: Any) -> tuple[str, ...]:
+    if value is None:
+        return ()
+    if not isinstance(value, list) or not all(isinstance(v, str) and v in INCLUDES for v in value):
+        raise ConfigError(f"request: include: expected a list of {', '.join(INCLUDES)}, found {value!r}")
+    return tuple(value)
+
+
+def load_page() -> dict[str, tuple[bytes, str]]:
+    """The page's files (route -> (bytes, content type)), read once at start."""
+    try:
+        return {route: ((WEB / name).read_bytes(), ctype) for route, (name, ctype) in PAGE_FILES.items()}
+    except OSError as e:
+        raise ConfigError(f"the page's files are missing from this install ({e}); reinstall iga-jax") from None
+
+
 def check_token(header: str | None, token: str) -> bool:
     """Whether an Authorization header carries `token`, in time independent of where they differ."""
     scheme, _, given = (header or "").partition(" ")
@@ -117,7 +167,7 @@ class Controller:
     """Perception loaded once; `act(request)` runs one control step. One step at a time (ORT uses all cores)."""
 
     def __init__(self, bundle: str, camera: str | None = None, safety: str | None = None, threads: int | None = None,
-                 settings=None, grasp_rule: str | None = None):
+                 settings=None, grasp_rule: str | None = None, source: str | None = None):
         from iga_jax.deploy import inputs
         from iga_jax.deploy.controller import DEFAULT_GRASP_RULE
         from iga_jax.deploy.runtime import Perception
@@ -129,35 +179,80 @@ class Controller:
         self.bundle = bundle
         self.grasp_rule = grasp_rule or DEFAULT_GRASP_RULE
         self._lock = threading.Lock()
+        self._frame_lock = threading.Lock()
+        if source:
+            from iga_jax.deploy.cameras import open_source
+
+            self.source = open_source(source, self.camera)
+        else:
+            self.source = None
+
+    def frame(self) -> dict[str, Any]:
+        """The camera source's next frame as /v1/act takes it: base64 PNGs and the CAM.json object."""
+        from iga_jax.deploy.inputs import camera_json
+
+        if self.source is None:
+            raise ConfigError("no camera source: start iga serve with --source files:DIR or --source realsense")
+        with self._frame_lock:
+            f = self.source.read()
+        cam = f.camera or self.camera
+        out = {"name": f.name, "rgb_png": _b64_png(cv2.cvtColor(f.rgb, cv2.COLOR_RGB2BGR)), "depth_png": None,
+               "camera": camera_json(cam) if cam is not None else None}
+        if f.depth_m is not None and cam is not None:
+            scale = cam.depth_scale or 0.001  # a camera without one: millimetres, said in the JSON sent back
+            out["camera"]["depth_scale"] = scale
+            raw = np.round(np.nan_to_num(f.depth_m, nan=0.0, posinf=0.0, neginf=0.0) / scale)
+            out["depth_png"] = _b64_png(np.clip(raw, 0, 65535).astype(np.uint16))
+        return out
 
     def act(self, req: dict[str, Any]) -> dict[str, Any]:
+        """The action.json object; an IgaError raised carries `extras` (what `include` asked for that exists)."""
+        if not isinstance(req, dict) or "rgb_png" not in req:
+            raise ImageError("request: expected a JSON object with rgb_png (base64) and instruction")
+        include = _includes(req.get("include"))
+        extras: dict[str, Any] = {}
+        if "parsed" in include:
+            from iga_jax.instructions import parse_instruction
+
+            extras["parsed"] = parse_instruction(str(req.get("instruction", "")))
+        try:
+            step = self._step(req)
+        except IgaError as e:
+            aff = getattr(e, "affordance", None)
+            if "affordance" in include and aff is not None:
+                extras["affordance"] = affordance_json(aff)
+            e.extras = extras
+            raise
+        if "affordance" in include:
+            extras["affordance"] = affordance_json(step.affordance)
+        return {**step.record, "refused": False, "bundle": {"path": self.bundle, "step": self.perception.card.get("step")}, **extras}
+
+    def _step(self, req: dict[str, Any]):
         from iga_jax.deploy import inputs
         from iga_jax.deploy.controller import control
         from iga_jax.deploy.planner import make_planner
 
         from iga_jax.errors import DepthError
 
-        if not isinstance(req, dict) or "rgb_png" not in req:
-            raise ImageError("request: expected a JSON object with rgb_png (base64) and instruction")
+        camera = self.camera
+        if req.get("camera") is not None:
+            camera = inputs.parse_camera(req["camera"], "request: camera", None, "request")
         bgr = _decode(req["rgb_png"], cv2.IMREAD_UNCHANGED, "rgb_png", ImageError)
         rgb = inputs.check_rgb(bgr, "rgb_png")
         rgb = cv2.cvtColor(rgb, cv2.COLOR_BGR2RGB)
         depth = None
         if req.get("depth_png") is not None:
-            if self.camera is None:
-                raise DepthError("depth_png given, but the server was started without --camera")
+            if camera is None:
+                raise DepthError("depth_png given, but no camera: start the server with --camera or send the request's camera")
             raw = _decode(req["depth_png"], cv2.IMREAD_UNCHANGED, "depth_png", DepthError)
-            depth = inputs.depth_to_metres(raw, self.camera.depth_scale, "depth_png")
-            inputs.check_camera_matches(self.camera, rgb, depth)
+            depth = inputs.depth_to_metres(raw, camera.depth_scale, "depth_png")
+            inputs.check_camera_matches(camera, rgb, depth)
         scene = inputs.parse_scene(req["scene"], (rgb.shape[1], rgb.shape[0]), "request: scene") if req.get("scene") else []
         planner = make_planner(str(req.get("planner", "rules")))
         with self._lock:
-            result = control(self.perception, rgb, str(req.get("instruction", "")), depth=depth,
-                             camera=self.camera if depth is not None else None, scene=scene, planner=planner, safety=self.safety,
-                             grasp_rule=self.grasp_rule).record
-        result["refused"] = False
-        result["bundle"] = {"path": self.bundle, "step": self.perception.card.get("step")}
-        return result
+            return control(self.perception, rgb, str(req.get("instruction", "")), depth=depth,
+                           camera=camera if depth is not None else None, scene=scene, planner=planner, safety=self.safety,
+                           grasp_rule=self.grasp_rule)
 
 
 class Metrics:
@@ -335,6 +430,8 @@ def make_server(controller: Controller, host: str, port: int, *, token: str | No
         raise ConfigError(f"--max-in-flight {max_in_flight}, --max-connections {max_connections}, --read-timeout {read_timeout}: "
                           "each must be positive")
 
+    page = load_page()
+
     class Handler(BaseHTTPRequestHandler):
         server: BoundedHTTPServer
         # Per socket operation, a backstop: the server's reaper drops a request at its total deadline
@@ -388,10 +485,12 @@ def make_server(controller: Controller, host: str, port: int, *, token: str | No
 
         def _send(self, code: int, obj: dict, headers: dict[str, str] | None = None) -> None:
             obj = {**obj, "request_id": self.rid}
-            data = json.dumps(obj).encode()
+            self._send_bytes(code, json.dumps(obj).encode(), "application/json", headers)
+
+        def _send_bytes(self, code: int, data: bytes, ctype: str, headers: dict[str, str] | None = None) -> None:
             self.send_response_only(code)
             self.send_header("Server", "iga-serve")
-            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Type", ctype)
             self.send_header("Content-Length", str(len(data)))
             for k, v in (headers or {}).items():
                 self.send_header(k, v)
@@ -414,13 +513,25 @@ def make_server(controller: Controller, host: str, port: int, *, token: str | No
 
         def do_GET(self):
             self.server.request_read(self.request)
+            path = self.path.split("?")[0]
+            if path in page:  # before the token check: see the module docstring
+                return self._send_bytes(200, *page[path], PAGE_HEADERS)
             if not self._authorised():
                 return
-            route = self.path.split("?")[0].rstrip("/")
+            route = path.rstrip("/")
             if route == "/v1/health":
-                return self._send(200, {"ok": True, "bundle": controller.bundle, "step": controller.perception.card.get("step")})
+                return self._send(200, {"ok": True, "bundle": controller.bundle, "step": controller.perception.card.get("step"),
+                                        "source": controller.source is not None, "camera": controller.camera is not None})
             if route == "/v1/metrics":
                 return self._send(200, self.server.metrics.snapshot(self.server.in_flight_now(), self.server))
+            if route == "/v1/frame":
+                try:
+                    return self._send(200, controller.frame())
+                except ConfigError as e:
+                    return self._send(404, {"error": str(e), "exit_code": e.exit_code})
+                except IgaError as e:
+                    self._refusal = "camera"
+                    return self._send(503, {"error": str(e), "exit_code": e.exit_code})
             self._send(404, {"error": f"no route {self.path}"})
 
         def do_POST(self):
@@ -467,10 +578,10 @@ def make_server(controller: Controller, host: str, port: int, *, token: str | No
                 return 200, controller.act(req)
             except SafetyRefusal as e:
                 self._refusal = "safety"
-                return 409, {"refused": True, "error": str(e), "exit_code": e.exit_code}
+                return 409, {"refused": True, "error": str(e), "exit_code": e.exit_code, **getattr(e, "extras", {})}
             except IgaError as e:
                 self._refusal = "bad_input"
-                return 422, {"error": str(e), "exit_code": e.exit_code}
+                return 422, {"error": str(e), "exit_code": e.exit_code, **getattr(e, "extras", {})}
 
     return BoundedHTTPServer((host, port), Handler, max_connections=max_connections, max_in_flight=max_in_flight,
                              read_timeout=read_timeout)

@@ -161,3 +161,48 @@ def unique_instructions(items: list[str], where: str, error: type[Exception] = V
             raise error(f"{where}: {out[k]!r} and {s!r} are the same instruction (key {k!r}); keep one of them")
         out.setdefault(k, s)
     return list(out.values())
+
+
+# The parts the scene generator's objects are made of (data/sim/objects.py; a test keeps the two in
+# step). A part named in an instruction is shown as parsed; most instructions name none ("pick up the
+# hot mug": the model's map, not the text, says it is the handle).
+PART_WORDS = frozenset({"handle", "handles", "body", "spout", "lid", "cap", "blade", "blades", "head", "bristles", "rim"})
+_FILLER = frozenset({"up", "the", "a", "an", "me", "us", "its", "it", "of", "please", "you", "could", "can", "would"})
+_PHRASE_END = frozenset({"with", "by", "so", "to", "toward", "towards", "from", "for", "without", "as", "and", "carefully",
+                         "safely", "off", "over", "into", "on", "at", "near", "next", "a", "bit", "it", "is", "but"})
+
+
+def parse_instruction(text: str) -> dict:
+    """What the intent grammar reads in an instruction, for showing it to a person (the page of
+    `iga serve`): intent (grasp | push) and its verb, the target phrase, the part if one is named,
+    and a push's goal phrase or direction word. Display only: the controller acts on the map and
+    the planner's own decision, which the action records."""
+    words = TO_ME.sub("closer", " ".join(re.findall(r"[a-z0-9]+", str(text).lower()))).split()
+    verbs = [i for i, w in enumerate(words) if w in PUSH_VERBS]
+    push = bool(verbs)
+    if not push:
+        verbs = [i for i, w in enumerate(words) if w in GRASP_VERBS]
+    # Without a grammar verb ("open the bottle") the first word is the imperative.
+    verb = verbs[0] if verbs else 0
+    goal = push_goal(text) if push else None
+    target = _noun_phrase(words[verb + 1 :]) or _noun_phrase(words[1:])  # "bring the pan closer ... by pushing"
+    return {
+        "intent": "push" if push else "grasp",
+        "verb": words[verb] if words else None,
+        "target": target,
+        "part": next((w for w in words if w in PART_WORDS), None),
+        "goal": goal,
+        "direction": next((w for w in reversed(words) if w in DIRECTIONS), None) if push and goal is None else None,
+    }
+
+
+def _noun_phrase(words: list[str]) -> str | None:
+    """The first run of words that are not fillers, part names, directions or clause starters."""
+    out: list[str] = []
+    for w in words:
+        if w in _PHRASE_END or w in DIRECTIONS or w in PART_WORDS or w in PUSH_VERBS or (w in _FILLER and not out):
+            if out:
+                break
+            continue
+        out.append(w)
+    return " ".join(out) or None
