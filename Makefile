@@ -18,7 +18,7 @@ retry = n=1; until $(1); do \
 	  if [ $$n -ge 3 ]; then echo "make: pip install failed $$n times; giving up (network? see above)" >&2; exit 1; fi; \
 	  echo "make: pip install failed (try $$n of 3); retrying in 30 s" >&2; sleep 30; n=$$((n+1)); done
 
-.PHONY: test reliability demo demo-data lint bench venv clean
+.PHONY: test reliability demo demo-data lint bench venv clean chromium
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -38,8 +38,17 @@ $(VENV)/.stamp-deps: pyproject.toml constraints.txt | $(BIN)/python
 
 venv: $(VENV)/.stamp-deps
 
-test: $(VENV)/.stamp-deps
+test: $(VENV)/.stamp-deps chromium
 	$(BIN)/python -m pytest -q
+
+# tests/test_page.py drives the distribution's Chromium (playwright, executable /usr/bin/chromium;
+# never `playwright install`). Installed here where it is missing and we may (root with apt-get, as
+# in CI); otherwise that test fails with one line saying so.
+CHROMIUM := /usr/bin/chromium
+chromium:
+	@test -x $(CHROMIUM) || { if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	  apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium; \
+	  else echo "make: $(CHROMIUM) is missing and cannot be installed here (not root with apt-get); tests/test_page.py will fail" >&2; fi; }
 
 # The fault-injection suite at full size (SIGKILLs, corruption, full disks, ...); `make test` runs
 # the same tests with a few trials each. Writes docs/RELIABILITY.md (tests/reliability/report.py).

@@ -33,7 +33,7 @@ Under load and abuse (tests/reliability/test_serve.py):
   once by the accepting thread, so stalled clients cannot pile up threads;
 - at most --max-in-flight /v1/act requests run or wait for the model; past that, 503 with
   Retry-After (the model runs one step at a time: onnxruntime already uses every core);
-- with --token-file, every route needs `Authorization: Bearer <token>`, compared in constant time
+- with --token-file, every /v1 route needs `Authorization: Bearer <token>`, compared in constant time
   (hmac.compare_digest). A non-loopback --host without a token file refuses to start.
 
 Why stdlib http.server and not an ASGI server: a request is one model step (tens of ms to

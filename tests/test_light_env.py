@@ -101,6 +101,19 @@ def test_base_install_adds_one_top_level_name(light_python, tmp_path):
     assert got == {"top": ["iga_jax"], "old_names": [], "schema": True}, got
 
 
+@pytest.mark.slow
+def test_base_install_carries_the_page(light_python, tmp_path):
+    """The wheel ships deploy/web/ (package-data): `iga serve` on the robot PC serves its page, and
+    loading it imports none of the training stack."""
+    code = ("import json, sys\nfrom iga_jax.deploy import serve\npage = serve.load_page()\n"
+            f"heavy = sorted(m for m in sys.modules if m.split('.')[0] in {set(HEAVY)!r})\n"
+            "print(json.dumps({'routes': sorted(page), 'sizes': [len(b) for b, _ in page.values()], 'heavy': heavy}))\n")
+    r = subprocess.run([str(light_python), "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    assert got["routes"] == ["/", "/app.js", "/style.css"] and min(got["sizes"]) > 100 and got["heavy"] == [], got
+
+
 def test_package_list_matches_the_folders():
     """pyproject.toml lists every package folder (setuptools cannot find mapped subpackages itself)."""
     import tomllib
