@@ -241,13 +241,14 @@ function drawAction(d) {
     ctx.beginPath(); box.forEach((p, i) => (i ? ctx.lineTo(p[0], p[1]) : ctx.moveTo(p[0], p[1]))); ctx.closePath(); ctx.stroke();
   }
   const a = d.action, g = d.overlay;
+  const chosen = d.target ? ` Target: ${d.target.category || "the map's peak region"} (${d.target.chosen_by}).` : "";
   if (a.primitive === "grasp") {
     const jaw = jawPixels(g);
     line(jaw.axis[0], jaw.axis[1], "#0f0", thick);
     for (const p of jaw.plates) line(p[0], p[1], "#0f0", thick);
     dot(jaw.point, thick + 2, "#f00", true);
     const open = a.opening_m ?? a.width_m ?? a.width_m_estimate;
-    $("action-words").textContent = `Grasp at the red dot, jaws along the green line; opening ${(open * 100).toFixed(1)} cm (${a.rule || d.grasp_rule} rule).`;
+    $("action-words").textContent = `Grasp at the red dot, jaws along the green line; opening ${(open * 100).toFixed(1)} cm (${a.rule || d.grasp_rule} rule).${chosen}`;
   } else {
     const s = g.start, e = g.end, ang = Math.atan2(e[1] - s[1], e[0] - s[0]);
     const tip = 0.2 * Math.hypot(e[0] - s[0], e[1] - s[1]);
@@ -256,7 +257,7 @@ function drawAction(d) {
     dot(s, thick + 2, "#f00", true);
     if (g.contact) dot(g.contact, thick + 2, "#fff", false);
     const cm = 100 * (a.frame === "base" ? a.length : a.length_m);
-    $("action-words").textContent = `Push: the fingers come down at the red dot${g.contact ? ", meet the object at the white ring" : ""} and move ${cm.toFixed(0)} cm along the yellow arrow.`;
+    $("action-words").textContent = `Push: the fingers come down at the red dot${g.contact ? ", meet the object at the white ring" : ""} and move ${cm.toFixed(0)} cm along the yellow arrow.${chosen}`;
   }
 }
 
