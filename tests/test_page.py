@@ -196,7 +196,7 @@ def test_page_draws_the_map_and_the_action(browser, served):
     assert a["action"]["primitive"] == "grasp" and "affordance" not in a  # the JSON shown is action.json
     assert page.text_content("#verdict").startswith("Safe")
     assert page.text_content("#p-part") == "handle" and page.text_content("#p-intent").startswith("grasp")
-    assert "total" in page.text_content("#timings") and "opening" in page.text_content("#action-words")
+    assert "total" in page.text_content("#timings") and "width" in page.text_content("#action-words")
 
     code, _, body = call(served["port"], "POST", "/v1/act", {"rgb_png": rgb_b64(served), "instruction": GRASP, "include": ["affordance"]})
     m = png(json.loads(body)["affordance"]["png"]).astype(np.int32)

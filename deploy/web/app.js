@@ -228,7 +228,7 @@ function drawAction(d) {
   };
   const dot = (p, r, colour, fill) => {
     ctx.beginPath(); ctx.arc(p[0], p[1], r, 0, 2 * Math.PI);
-    if (fill) { ctx.fillStyle = colour; ctx.fill(); } else { ctx.strokeStyle = colour; ctx.lineWidth = Math.max(1, thick >> 1); ctx.stroke(); }
+    if (fill) { ctx.fillStyle = colour; ctx.fill(); ctx.strokeStyle = "#fff"; ctx.lineWidth = 1; ctx.stroke(); } else { ctx.strokeStyle = colour; ctx.lineWidth = Math.max(1, thick >> 1); ctx.stroke(); }
   };
   if (!d.action) { // a refusal: ring the map's peak, where the model looked
     if (window.igaPage.peak) dot(window.igaPage.peak, 3 * thick, "#fff", false);
@@ -247,8 +247,9 @@ function drawAction(d) {
     line(jaw.axis[0], jaw.axis[1], "#0f0", thick);
     for (const p of jaw.plates) line(p[0], p[1], "#0f0", thick);
     dot(jaw.point, thick + 2, "#f00", true);
-    const open = a.opening_m ?? a.width_m ?? a.width_m_estimate;
-    $("action-words").textContent = `Grasp at the red dot, jaws along the green line; opening ${(open * 100).toFixed(1)} cm (${a.rule || d.grasp_rule} rule).${chosen}`;
+    const width = a.opening_m !== undefined ? `opening ${(a.opening_m * 100).toFixed(1)} cm`
+      : `object width ${((a.width_m ?? a.width_m_estimate) * 100).toFixed(1)} cm`;
+    $("action-words").textContent = `Grasp at the red dot, jaws along the green line; ${width} (${a.rule || d.grasp_rule} rule).${chosen}`;
   } else {
     const s = g.start, e = g.end, ang = Math.atan2(e[1] - s[1], e[0] - s[0]);
     const tip = 0.2 * Math.hypot(e[0] - s[0], e[1] - s[1]);
