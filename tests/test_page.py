@@ -127,6 +127,22 @@ def test_frame_and_act_extras(served):
     assert code == 422 and json.loads(body)["exit_code"] == 13 and "inline" in json.loads(body)["error"]
 
 
+def test_frame_without_a_source_is_404(table_bundle, tmp_path):
+    """No --source, no token: /v1/frame says how to get one, health says there is none, the page is served."""
+    proc = subprocess.Popen([sys.executable, "-m", "iga_jax.cli", "serve", "--bundle", str(table_bundle), "--host", HOST, "--port", "0",
+                             "--threads", "1", "--log-level", "warning"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        port = int(json.loads(proc.stdout.readline())["listening"].rsplit(":", 1)[1])
+        code, _, body = call(port, "GET", "/v1/frame", token=None)
+        assert code == 404 and "--source" in json.loads(body)["error"]
+        code, _, body = call(port, "GET", "/v1/health", token=None)
+        assert code == 200 and json.loads(body)["source"] is False and json.loads(body)["camera"] is False
+        assert call(port, "GET", "/", token=None)[0] == 200
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
 def test_parse_instruction_knows_the_generators_parts():
     from iga_jax.data.sim.grammar import CATEGORY_INTENTS
 
@@ -146,12 +162,15 @@ def test_parse_instruction_knows_the_generators_parts():
 
 @pytest.fixture(scope="module")
 def browser():
+    """Chromium under playwright, or the one-line reason there is none (each browser test then fails with it)."""
     if not Path(CHROMIUM).exists():
-        pytest.fail(f"{CHROMIUM} is missing: install Debian's chromium (apt-get install -y chromium; `make test` does as root)", pytrace=False)
+        yield f"{CHROMIUM} is missing: install Debian's chromium (apt-get install -y chromium; `make test` does, as root)"
+        return
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
-        pytest.fail("playwright is not installed: pip install -c constraints.txt 'playwright==1.65.2' (the dev extra)", pytrace=False)
+        yield "playwright is not installed: pip install -c constraints.txt playwright==1.65.2 (the dev extra)"
+        return
     with sync_playwright() as pw:
         b = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
         yield b
@@ -159,6 +178,8 @@ def browser():
 
 
 def open_page(browser, served, token: str | None = TOKEN):
+    if isinstance(browser, str):
+        pytest.fail(browser, pytrace=False)  # never a skip: the page is tested or the suite is red
     # bypass_csp: playwright's own evaluate() is eval, which the page's CSP (rightly) forbids.
     ctx = browser.new_context(bypass_csp=True, viewport={"width": 900, "height": 1200})
     page = ctx.new_page()
