@@ -10,9 +10,9 @@
       200 -> the action.json object;  422 -> {"error", "exit_code"} for bad input (same codes as
       `iga control`);  409 -> a safety refusal (exit_code 3) with its reason;  503 + Retry-After
       -> busy (more than --max-in-flight requests already in flight). With "include", the reply
-      (a refusal's too, where the step got that far) adds "affordance": {"png": base64 8-bit PNG
-      of the map over its peak, "max", "width", "height"} and "parsed": the instruction as the
-      intent grammar reads it (iga_jax.instructions.parse_instruction).
+      (a refusal's too, where the step got that far) adds "affordance": {"png": base64 RGBA PNG
+      of the map as --overlay colours it, "max", "peak_px", "opacity", "width", "height"} and
+      "parsed": the instruction as the intent grammar reads it (iga_jax.instructions.parse_instruction).
     GET  /v1/health  -> {"ok": true, "bundle": ..., "step": ..., "source": bool, "camera": bool}
     GET  /v1/metrics -> requests and refusals by kind, latency percentiles of /v1/act, in flight
     GET  /v1/frame   -> the --source camera's next frame {"name", "rgb_png", "depth_png", "camera"}
@@ -133,10 +133,16 @@ def _b64_png(img: np.ndarray) -> str:
 
 
 def affordance_json(aff: np.ndarray) -> dict[str, Any]:
-    """The map as the page draws it: an 8-bit PNG of the map over its peak (overlay.normalised_map)."""
-    from iga_jax.deploy.overlay import normalised_map
+    """The map as the page draws it: overlay.heat_layer's colours and opacity as one RGBA PNG (alpha
+    255 = the overlay's HEAT_ALPHA, the page's default opacity), so the page and --overlay colour a
+    map alike without a second copy of the colour rules; plus the map's max and its peak pixel."""
+    from iga_jax.deploy.overlay import HEAT_ALPHA, heat_layer
 
-    return {"png": _b64_png(normalised_map(aff)), "max": float(aff.max()), "width": int(aff.shape[1]), "height": int(aff.shape[0])}
+    colours, alpha = heat_layer(aff)
+    bgra = np.dstack([colours, np.clip(alpha / HEAT_ALPHA * 255.0 + 0.5, 0, 255).astype(np.uint8)])
+    v, u = np.unravel_index(int(np.argmax(aff)), aff.shape)
+    return {"png": _b64_png(bgra), "max": float(aff.max()), "peak_px": [int(u), int(v)], "opacity": HEAT_ALPHA,
+            "width": int(aff.shape[1]), "height": int(aff.shape[0])}
 
 
 def _includes(value: Any) -> tuple[str, ...]:

@@ -107,15 +107,20 @@ def test_frame_and_act_extras(served):
     assert code == 409 and "outside the workspace" in r["error"] and r["exit_code"] == 3
     assert r["parsed"] == {"intent": "grasp", "verb": "pick", "target": "object 0 v0", "part": "handle", "goal": None, "direction": None}
     m = png(r["affordance"]["png"])
-    assert m.shape == (sent.shape[0], sent.shape[1]) and m.dtype == np.uint8 and m.max() == 255
+    assert m.shape == (sent.shape[0], sent.shape[1], 4) and m.dtype == np.uint8 and m[..., 3].max() == 255
 
-    # 2-D (no depth): 200; the map is the one acted on (its value at the target's peak).
+    # 2-D (no depth): 200. The layer is overlay.heat_layer of the map acted on: at the map's peak,
+    # turbo's top colour at full opacity; where the map is low, transparent.
+    from iga_jax.deploy.overlay import heat_layer
+
     code, _, body = call(port, "POST", "/v1/act", {"rgb_png": rgb_b64(served), "instruction": GRASP, "include": ["affordance"]})
     a = json.loads(body)
     assert code == 200 and a["mode"] == "2d" and "parsed" not in a
     m = png(a["affordance"]["png"])
-    u, v = a["target"]["peak_px"]
-    assert abs(int(m[v, u]) - a["target"]["peak_value"] / a["affordance"]["max"] * 255) <= 1
+    u, v = a["affordance"]["peak_px"]
+    top_colour = heat_layer(np.ones((1, 1), np.float32))[0][0, 0]
+    assert m[v, u, 3] == 255 and np.array_equal(m[v, u, :3], top_colour)
+    assert a["target"]["peak_value"] <= a["affordance"]["max"] and (m[..., 3] == 0).any()
 
     # Without include the reply is what it always was; a bad include or a camera naming a file is bad input.
     code, _, body = call(port, "POST", "/v1/act", {"rgb_png": rgb_b64(served), "instruction": GRASP})
@@ -220,13 +225,16 @@ def test_page_draws_the_map_and_the_action(browser, served):
     assert "total" in page.text_content("#timings") and "width" in page.text_content("#action-words")
 
     code, _, body = call(served["port"], "POST", "/v1/act", {"rgb_png": rgb_b64(served), "instruction": GRASP, "include": ["affordance"]})
-    m = png(json.loads(body)["affordance"]["png"]).astype(np.int32)
-    alpha = np.asarray(page.evaluate("""() => { const c = document.getElementById('heat');
-        return Array.from(c.getContext('2d').getImageData(0, 0, c.width, c.height).data.filter((_, i) => i % 4 == 3)); }"""))
-    alpha = alpha.reshape(m.shape)
-    high, low = m >= 230, m <= 10
-    assert high.any() and low.any()
-    assert (alpha[high] >= 200).all() and (alpha[low] <= 20).all()  # coloured where the map is high, clear where it is not
+    aff = json.loads(body)["affordance"]
+    layer = png(aff["png"]).astype(np.int32)  # BGRA
+    canvas = np.asarray(page.evaluate("""() => { const c = document.getElementById('heat');
+        return Array.from(c.getContext('2d').getImageData(0, 0, c.width, c.height).data); }""")).reshape(layer.shape)
+    u, v = aff["peak_px"]
+    assert canvas[v, u, 3] == 255 and (canvas[..., 3] == 0).any()  # coloured where the map is high, clear where it is low
+    # ... and it is the server's layer (overlay.py's colours), pixel for pixel where it is opaque.
+    opaque = layer[..., 3] == 255
+    assert opaque.sum() > 20 and np.abs(canvas[opaque][:, :3] - layer[opaque][:, 2::-1]).max() <= 1
+    assert np.abs(canvas[..., 3] - layer[..., 3]).max() <= 1
 
     from iga_jax.deploy.overlay import jaw_pixels
 

@@ -187,36 +187,19 @@ function say(kind, words) {
 
 // --- drawing ---------------------------------------------------------------------------------
 
-// A jet colour ramp (as OpenCV's COLORMAP_JET, which the --overlay PNG uses).
-const JET = Array.from({ length: 256 }, (_, i) => {
-  const x = i / 255, c = (o) => Math.round(255 * Math.min(1, Math.max(0, 1.5 - Math.abs(4 * x - o))));
-  return [c(3), c(2), c(1)];
-});
-
-// The map (8-bit, 255 at its peak) in jet colours with alpha = the map's value: where the map is
-// zero the image shows through, as in overlay.py; the opacity slider scales the whole layer.
+// The map as the server sends it: overlay.py's heat layer (its colours, and its opacity as alpha),
+// so the page colours a map as --overlay does. The opacity slider scales the whole layer.
 async function drawHeat(aff) {
   const heat = $("heat"), ctx = heat.getContext("2d");
   ctx.clearRect(0, 0, heat.width, heat.height);
   window.igaPage.peak = null;
   if (!aff) return;
   const img = await loadImage("data:image/png;base64," + aff.png);
-  const tmp = document.createElement("canvas");
-  tmp.width = aff.width;
-  tmp.height = aff.height;
-  const t = tmp.getContext("2d", { willReadFrequently: true });
-  t.drawImage(img, 0, 0);
-  const src = t.getImageData(0, 0, aff.width, aff.height), v = src.data;
-  let best = -1, at = 0;
-  for (let i = 0; i < v.length; i += 4) {
-    const m = v[i], c = JET[m];
-    if (m > best) { best = m; at = i / 4; }
-    v[i] = c[0]; v[i + 1] = c[1]; v[i + 2] = c[2]; v[i + 3] = m;
-  }
-  t.putImageData(src, 0, 0);
-  ctx.drawImage(tmp, 0, 0, heat.width, heat.height);
-  window.igaPage.peak = [(at % aff.width) * heat.width / aff.width, Math.floor(at / aff.width) * heat.height / aff.height];
+  ctx.drawImage(img, 0, 0, heat.width, heat.height);
+  window.igaPage.peak = [aff.peak_px[0] * heat.width / aff.width, aff.peak_px[1] * heat.height / aff.height];
 }
+
+const JAW = "#0ff"; // overlay.py's JAW_BGR: cyan, which the map's colours (turbo) leave to its faint values
 
 function drawAction(d) {
   const c = $("action"), ctx = c.getContext("2d");
@@ -228,7 +211,7 @@ function drawAction(d) {
   };
   const dot = (p, r, colour, fill) => {
     ctx.beginPath(); ctx.arc(p[0], p[1], r, 0, 2 * Math.PI);
-    if (fill) { ctx.fillStyle = colour; ctx.fill(); ctx.strokeStyle = "#fff"; ctx.lineWidth = 1; ctx.stroke(); } else { ctx.strokeStyle = colour; ctx.lineWidth = Math.max(1, thick >> 1); ctx.stroke(); }
+    if (fill) { ctx.fillStyle = colour; ctx.fill(); } else { ctx.strokeStyle = colour; ctx.lineWidth = Math.max(1, thick >> 1); ctx.stroke(); }
   };
   if (!d.action) { // a refusal: ring the map's peak, where the model looked
     if (window.igaPage.peak) dot(window.igaPage.peak, 3 * thick, "#fff", false);
@@ -244,21 +227,23 @@ function drawAction(d) {
   const chosen = d.target ? ` Target: ${d.target.category || "the map's peak region"} (${d.target.chosen_by}).` : "";
   if (a.primitive === "grasp") {
     const jaw = jawPixels(g);
-    line(jaw.axis[0], jaw.axis[1], "#0f0", thick);
-    for (const p of jaw.plates) line(p[0], p[1], "#0f0", thick);
-    dot(jaw.point, thick + 2, "#f00", true);
+    for (const [colour, w] of [["#000", thick + 2], [JAW, thick]]) for (const [s, e] of [jaw.axis, ...jaw.plates]) line(s, e, colour, w);
+    dot(jaw.point, thick + 3, "#000", true);
+    dot(jaw.point, thick + 1, "#fff", true);
     const width = a.opening_m !== undefined ? `opening ${(a.opening_m * 100).toFixed(1)} cm`
       : `object width ${((a.width_m ?? a.width_m_estimate) * 100).toFixed(1)} cm`;
-    $("action-words").textContent = `Grasp at the red dot, jaws along the green line; ${width} (${a.rule || d.grasp_rule} rule).${chosen}`;
+    $("action-words").textContent = `Grasp at the white dot, jaws along the cyan line; ${width} (${a.rule || d.grasp_rule} rule).${chosen}`;
   } else {
     const s = g.start, e = g.end, ang = Math.atan2(e[1] - s[1], e[0] - s[0]);
     const tip = 0.2 * Math.hypot(e[0] - s[0], e[1] - s[1]);
-    line(s, e, "#ff0", thick + 1);
-    for (const k of [-1, 1]) line(e, [e[0] - tip * Math.cos(ang + k * 0.5), e[1] - tip * Math.sin(ang + k * 0.5)], "#ff0", thick + 1);
-    dot(s, thick + 2, "#f00", true);
+    for (const [colour, w] of [["#000", thick + 3], [JAW, thick + 1]]) {
+      line(s, e, colour, w);
+      for (const k of [-1, 1]) line(e, [e[0] - tip * Math.cos(ang + k * 0.5), e[1] - tip * Math.sin(ang + k * 0.5)], colour, w);
+    }
+    dot(s, thick + 2, "#fff", true);
     if (g.contact) dot(g.contact, thick + 2, "#fff", false);
     const cm = 100 * (a.frame === "base" ? a.length : a.length_m);
-    $("action-words").textContent = `Push: the fingers come down at the red dot${g.contact ? ", meet the object at the white ring" : ""} and move ${cm.toFixed(0)} cm along the yellow arrow.${chosen}`;
+    $("action-words").textContent = `Push: the fingers come down at the white dot${g.contact ? ", meet the object at the white ring" : ""} and move ${cm.toFixed(0)} cm along the cyan arrow.${chosen}`;
   }
 }
 
