@@ -1,5 +1,5 @@
 """iga eval sim --bundle B --scenes 1-6 --tasks 20 --methods iganet,iganet-noaug,box-center-owl,box-center-gt,affordance-gt --report DIR
-[--seed S] [--workers W] [--eval-seed S] [--grasp-rule map|paper] [--safety SAFETY.json]"""
+[--seed S] [--workers W] [--eval-seed S] [--grasp-rule map|paper] [--safety SAFETY.json] [--sensor ideal|d435|ideal,d435]"""
 
 from __future__ import annotations
 
@@ -49,7 +49,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-data", default=None, help="dataset from 'iga data synth --eval-scenes' to read the scenes from (default: generate them in memory)")
     p.add_argument("--size", default="640x480", help="render size WxH when the scenes are generated in memory")
     p.add_argument("--strip-samples", type=int, default=2, help="successes and failures shown per scene in report.md")
-    p.add_argument("--overwrite", action="store_true", help="discard finished jobs in DIR/jobs instead of resuming from them")
+    p.add_argument("--overwrite", action="store_true", help="discard finished jobs in DIR/jobs instead of resuming from them "
+                   "(without it a finished job is resumed only when its tasks, seeds, criteria, bundle, sensor, executor and package version all match)")
+    p.add_argument("--sensor", default="ideal",
+                   help="what the controller sees: 'ideal' (the simulator's exact depth and calibration), 'd435' (an Intel RealSense "
+                        "D435 model: depth noise growing with distance, holes at edges and on dark or shiny surfaces, 1 mm "
+                        "quantisation, a hand-eye calibration error per scene; docs/EVAL.md \"Sensing\"), or both, 'ideal,d435', "
+                        "reported side by side. The judge always measures the true scene")
 
 
 def parse_scenes(s: str) -> list[int]:
@@ -67,6 +73,18 @@ def parse_scenes(s: str) -> list[int]:
     if bad or not out:
         raise ConfigError(f"--scenes: the evaluation scenes are 1-6, found {s!r}")
     return sorted(set(out))
+
+
+def parse_sensors(s: str) -> list[str]:
+    """--sensor: one condition or a comma list of them (each a full run of every method)."""
+    from iga_jax.closedloop.sensor import get_sensor
+
+    names = [x.strip() for x in s.split(",") if x.strip()]
+    if not names or len(set(names)) != len(names):
+        raise ConfigError(f"--sensor: expected one or more distinct names like 'ideal' or 'ideal,d435', found {s!r}")
+    for n in names:
+        get_sensor(n)  # one line naming the choices when unknown
+    return names
 
 
 def criteria_from(overrides: list[str]) -> dict:
@@ -132,16 +150,17 @@ def run(args: argparse.Namespace) -> int:
     if args.overwrite and (report / "jobs").exists():
         shutil.rmtree(report / "jobs")
     spec = EvalSpec(methods, parse_scenes(args.scenes), args.tasks, args.seed, max(1, args.workers), report, {**kw, "threads": 1},
-                    criteria_from(args.overrides), args.eval_data, (w, h), args.eval_seed)
+                    criteria_from(args.overrides), args.eval_data, (w, h), args.eval_seed, parse_sensors(args.sensor))
     res = evaluate(spec)
     out = write_report(res, report, per=args.strip_samples)
     from iga_jax.closedloop.report import tally
 
-    t = tally(res["results"])
-    for m in methods:
-        k = sum(t[(m, s)][0] for s in spec.scenes)
-        n = sum(t[(m, s)][1] for s in spec.scenes)
-        print(f"{m:<16} {k}/{n} ({100 * k / max(n, 1):.0f}%)")
+    for sensor in spec.sensors:
+        t = tally([r for r in res["results"] if r.get("sensor", "ideal") == sensor])
+        for m in methods:
+            k = sum(t[(m, s)][0] for s in spec.scenes)
+            n = sum(t[(m, s)][1] for s in spec.scenes)
+            print(f"{m:<16} {sensor:<6} {k}/{n} ({100 * k / max(n, 1):.0f}%)")
     resumed = res.get("resumed_tasks", 0)
     ran = f"{len(res['results']) - resumed} tasks run in {res['wall_s']:.0f} s ({res['tasks_per_s']} tasks/s)" if res["tasks_per_s"] else "no task run"
     print(f"iga eval sim: {ran}, {resumed} resumed from {report / 'jobs'}; report: {out}")

@@ -5,9 +5,12 @@ that is moved every step (`changeConstraint`), so it is driven like a Cartesian 
 and lifts objects through real contacts and friction, nothing is teleported once it has made
 contact. (The Franka Panda with IK was slower and added no information about the affordance.)
 
-`GripperBackend` implements the sim adapter's backend interface (`deploy/robots/sim.py`):
+`GripperBackend` implements the robots' motion interface (`deploy/robots/base.py` MotionBackend):
 `move_linear(pose)` with pose = [x, y, z, rx, ry, rz] (base frame, the tool pointing down, jaws
-along the tool x axis) and `set_gripper(closed)`. The tool point is the bottom of the fingertips.
+along the tool x axis), `guarded_move(pose, guard)` (descend until the fingers feel the guard's
+force or reach its `until_z`, as the UR5 adapter does on the arm) and `set_gripper(closed, width)`.
+The tool point is the bottom of the fingertips. A motion commanded below the table is a protective
+stop (`ProtectiveStop`): the task fails with that reason, as it would on an arm with a safety plane.
 While it moves, every contact of the fingers with a scene body is logged, so the judge can say
 which part of which object was touched first.
 
@@ -27,10 +30,12 @@ from iga_jax.data.sim.scene import LiveScene
 
 from iga_jax.gripper import Gripper
 
+from iga_jax.deploy.robots.base import ProtectiveStop, run_path
+
 PALM_HALF_Y, PALM_HALF_Z = 0.012, 0.01  # the palm's size across the jaw axis and its thickness
-# The lowest the fingertips go: the controller's lowest grasp (deploy/geometry.py
-# GRASP_TABLE_CLEARANCE_M, fingertips on the table for a flat part); a real arm's guarded descent stops there.
-TABLE_STOP_M = 0.0005
+# The table's top in the base frame (data/sim/scene.py). A plain move whose fingertips are commanded
+# below it is a protective stop; only a guarded move may aim lower, and the table's contact stops it.
+TABLE_TOP_Z = 0.0
 APPEAR_ABOVE_M = 0.08  # the gripper appears this far above its first waypoint (pre-grasp / pre-push, already 10 cm up)
 
 
@@ -106,6 +111,8 @@ class GripperBackend:
         self.contacts: list[dict] = []  # {step, phase, body, link, finger, force}, first touch of each (body, link, finger)
         self._seen: set[tuple[int, int, int]] = set()
         self.gripper_closed = False
+        self.contact_force = 0.0
+        self.guarded: list[dict] = []  # what each guarded move did (deploy/robots/base.py run_path)
 
     # ---- construction
 
@@ -162,8 +169,10 @@ class GripperBackend:
             self._log_contacts()
 
     def _log_contacts(self) -> None:
+        force = 0.0
         for c in self.p.getContactPoints(bodyA=self.uid):
             body, link, finger = int(c[2]), int(c[4]), int(c[3])
+            force += float(c[9])
             if body == self.scene.bodies[0]:
                 continue  # the table
             key = (body, link, finger)
@@ -171,6 +180,7 @@ class GripperBackend:
                 continue
             self._seen.add(key)
             self.contacts.append({"step": self.step_count, "phase": self.phase, "body": body, "link": link, "finger": finger, "force": float(c[9])})
+        self.contact_force = force  # the normal force on the gripper from everything it touches, the table included
 
     def settle(self, seconds: float) -> None:
         self.step(max(1, round(seconds / self.dt)))
@@ -179,21 +189,46 @@ class GripperBackend:
 
     def move_linear(self, pose: Sequence[float]) -> None:
         tcp = np.asarray(pose[:3], np.float64)
-        tcp[2] = max(tcp[2], TABLE_STOP_M)  # the table stops a real arm too (a protective stop, not a crash)
-        yaw = pose_yaw(pose)
+        if tcp[2] < TABLE_TOP_Z:
+            raise ProtectiveStop(f"protective stop: {self.phase} commanded the fingertips to z = {tcp[2] * 1000:.1f} mm, "
+                                 f"below the table (z = {TABLE_TOP_Z * 1000:.1f} mm)")
+        self._travel(tcp, pose_yaw(pose), self.motion.speed_mps)
+        self.settle(self.motion.settle_s)
+
+    def guarded_move(self, pose: Sequence[float], guard: dict) -> tuple[float, bool]:
+        """Descend toward (x, y, guard["until_z"]) at guard["speed_mps"]; stop where the contact force on
+        the gripper reaches guard["force_n"] (the table, the part or a neighbour alike) and hold there.
+        Returns (the fingertips' reached height, whether they touched)."""
+        tcp = np.array([pose[0], pose[1], float(guard["until_z"])], np.float64)
+        touched = self._travel(tcp, pose_yaw(pose), float(guard["speed_mps"]), stop_force=float(guard["force_n"]))
+        if touched:  # hold where it touched rather than keep pressing toward until_z
+            self.target = (self._tcp_actual(), self.target[1])
+            self._drive_constraint()
+        self.settle(self.motion.settle_s)
+        return float(self._tcp_actual()[2]), touched
+
+    def _travel(self, tcp: np.ndarray, yaw: float, speed: float, stop_force: float | None = None) -> bool:
+        """Move the constraint's target in a straight line at `speed`; True when stopped by contact force."""
         if self.target is None:
             self._place(np.array([tcp[0], tcp[1], tcp[2] + APPEAR_ABOVE_M]), yaw)
             self.settle(0.05)
         start, yaw0 = self.target
         dist = float(np.linalg.norm(tcp - start))
         dyaw = (yaw - yaw0 + math.pi) % (2 * math.pi) - math.pi
-        n = max(1, math.ceil(max(dist / self.motion.speed_mps, abs(dyaw) / 2.0) / self.dt))
+        n = max(1, math.ceil(max(dist / speed, abs(dyaw) / 2.0) / self.dt))
         for i in range(1, n + 1):
             a = i / n
             self.target = (start + a * (tcp - start), yaw0 + a * dyaw)
             self._drive_constraint()
             self.step()
-        self.settle(self.motion.settle_s)
+            if stop_force is not None and self.contact_force >= stop_force:
+                return True
+        return False
+
+    def _tcp_actual(self) -> np.ndarray:
+        """Where the fingertips are (not where the constraint pulls them)."""
+        pos, _ = self.p.getBasePositionAndOrientation(self.uid)
+        return np.array([pos[0], pos[1], pos[2] - 2 * self.finger_half[2] - self.palm_half[2]], np.float64)
 
     def set_gripper(self, closed: bool, width: float | None = None) -> None:
         """Close, or open to `width` between the pads (None: the full stroke; capped by it)."""
@@ -238,13 +273,17 @@ def _first_contact(backend: GripperBackend, body: int) -> list[dict]:
 
 
 def _replay(backend: GripperBackend, path: Sequence[Any]) -> None:
-    """Run the waypoints as given (iga_jax.deploy.robots.Waypoint), each contact logged under its name."""
-    for w in path:
+    """Run the waypoints as a robot runs them (deploy/robots/base.py run_path), each contact logged under
+    its name; what the guarded moves did goes to `backend.guarded`. A protective stop propagates."""
+
+    def phase(w) -> None:
         backend.phase = w.name
-        if w.gripper is not None:
-            backend.set_gripper(w.gripper == "close", getattr(w, "width", None))
-        if w.pose is not None:
-            backend.move_linear(list(w.pose))
+
+    backend.guarded = run_path(path, backend, on_waypoint=phase)
+
+
+def _stopped(backend: GripperBackend, e: ProtectiveStop) -> Outcome:
+    return Outcome(False, str(e), {"protective_stop": backend.phase, "guarded": backend.guarded})
 
 
 def execute_grasp(scene: LiveScene, backend: GripperBackend, path: Sequence[Any], task: dict, crit: Criteria) -> Outcome:
@@ -252,12 +291,17 @@ def execute_grasp(scene: LiveScene, backend: GripperBackend, path: Sequence[Any]
     inst = int(task["target"])
     body = scene.bodies[inst]
     z0 = scene.pose(inst)[0][2]
-    _replay(backend, path)
+    try:
+        _replay(backend, path)
+    except ProtectiveStop as e:
+        return _stopped(backend, e)
     backend.phase = "hold"
     z_lift = scene.pose(inst)[0][2]
     backend.settle(crit.grasp_hold_s)
     z_end = scene.pose(inst)[0][2]
-    return judge_grasp(scene, task, crit, first=_first_contact(backend, body), rise_lift=z_lift - z0, rise_end=z_end - z0, fingers=backend.fingers_touching(body))
+    out = judge_grasp(scene, task, crit, first=_first_contact(backend, body), rise_lift=z_lift - z0, rise_end=z_end - z0, fingers=backend.fingers_touching(body))
+    out.metrics["guarded"] = backend.guarded
+    return out
 
 
 def judge_grasp(scene: LiveScene, task: dict, crit: Criteria, *, first: list[dict], rise_lift: float, rise_end: float, fingers: set[int]) -> Outcome:
@@ -280,12 +324,17 @@ def execute_push(scene: LiveScene, backend: GripperBackend, path: Sequence[Any],
     inst = int(task["target"])
     p0, q0 = scene.pose(inst)
     goal0 = _goal_position(scene, task)
-    _replay(backend, path)
+    try:
+        _replay(backend, path)
+    except ProtectiveStop as e:
+        return _stopped(backend, e)
     backend.phase = "after"
     backend.settle(0.3)  # let it come to rest before judging
     p1, q1 = scene.pose(inst)
     goal1 = _goal_position(scene, task)
-    return judge_push(task, crit, p0, q0, p1, q1, goal0, goal1, touched=any(c["body"] == scene.bodies[inst] for c in backend.contacts))
+    out = judge_push(task, crit, p0, q0, p1, q1, goal0, goal1, touched=any(c["body"] == scene.bodies[inst] for c in backend.contacts))
+    out.metrics["guarded"] = backend.guarded
+    return out
 
 
 def _goal_position(scene: LiveScene, task: dict) -> np.ndarray | None:

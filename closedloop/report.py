@@ -140,6 +140,52 @@ def ceiling_note(res: dict[str, Any]) -> str:
     return " ".join(out) + "\n"
 
 
+def sensors_of(res: dict[str, Any]) -> list[str]:
+    """The sensor conditions of a run (closedloop/sensor.py), in the order they were asked for."""
+    return list(res.get("sensors") or ["ideal"])
+
+
+def for_sensor(res: dict[str, Any], sensor: str) -> dict[str, Any]:
+    """The run as if only `sensor` had been asked for (its tasks alone)."""
+    return {**res, "results": [r for r in res["results"] if r.get("sensor", "ideal") == sensor], "sensors": [sensor]}
+
+
+def sensor_table(res: dict[str, Any]) -> str:
+    """Every method under every sensor condition, side by side: all tasks, grasps, pushes, and the
+    change of the all-task rate against the first condition (points)."""
+    conds = sensors_of(res)
+    head = ["method"] + [f"{c}: {what}" for what in ("all", "grasp", "push") for c in conds] + [f"{c} vs {conds[0]}" for c in conds[1:]]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for m in res["methods"]:
+        rs = {c: [r for r in res["results"] if r["method"] == m and r.get("sensor", "ideal") == c] for c in conds}
+        row = [m]
+        for pred in (lambda r: True, lambda r: r["action"] == "grasp", lambda r: r["action"] == "push"):
+            for c in conds:
+                sel = [r for r in rs[c] if pred(r)]
+                row.append(cell(sum(bool(r["success"]) for r in sel), len(sel)))
+        rate = {c: sum(bool(r["success"]) for r in rs[c]) / len(rs[c]) if rs[c] else None for c in conds}
+        for c in conds[1:]:
+            row.append("–" if rate[c] is None or rate[conds[0]] is None else f"{100 * (rate[c] - rate[conds[0]]):+.0f}")
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def sensor_note(res: dict[str, Any]) -> str:
+    from iga_jax.closedloop.sensor import SENSORS
+
+    out = []
+    for c in sensors_of(res):
+        m = SENSORS.get(c)
+        if m is None:
+            out.append(f"`{c}`: the simulator's exact depth and camera calibration.")
+        else:
+            out.append(f"`{c}`: depth noise σ = z²·{m.subpixel}/({m.focal_px:.0f} px·{m.baseline_m * 1000:.0f} mm) "
+                       f"({m.depth_sigma(0.8) * 1000:.1f} mm at 0.8 m), holes at depth edges (p {m.edge_hole_p}) and on dark (p {m.dark_hole_p}) "
+                       f"or specular (p {m.shiny_hole_p}) pixels, {m.depth_unit_m * 1000:.0f} mm quantisation, a hand-eye error per scene "
+                       f"(σ {m.calib_trans_sigma_m * 1000:.0f} mm, {m.calib_rot_sigma_deg}° per axis).")
+    return "Sensing (docs/EVAL.md \"Sensing\"; the method sees it, the judge measures the true scene): " + " ".join(out) + "\n"
+
+
 COLOURS = [(66, 133, 244), (219, 68, 55), (244, 180, 0), (15, 157, 88), (171, 71, 188), (0, 172, 193)]  # BGR-ish palette
 
 
@@ -216,14 +262,16 @@ def strip(report: Path, k: int, recs: list[dict]) -> Path | None:
 
     rows = []
     for r in recs:
-        d = report / "frames" / r["method"] / f"scene{k}"
+        from iga_jax.closedloop.run import run_name
+
+        d = report / "frames" / run_name(r["method"], r.get("sensor", "ideal")) / f"scene{k}"
         imgs = [cv2.imread(str(d / f"{r['task_id']}_{n}.jpg")) for n in ("before", "overlay", "after")]
         if any(i is None for i in imgs):
             continue
         sep = np.full((imgs[0].shape[0], 4, 3), 255, np.uint8)
         row = np.concatenate([imgs[0], sep, imgs[1], sep, imgs[2]], 1)
         verdict = "SUCCESS" if r["success"] else "FAILURE"
-        rows.append(_caption(row, [f"{verdict} | {r['method']} | {r['task_id']}: \"{r['instruction']}\" ({r['action']} {r['part']})", f"{r['reason'][:95]}"]))
+        rows.append(_caption(row, [f"{verdict} | {r['method']} ({r.get('sensor', 'ideal')}) | {r['task_id']}: \"{r['instruction']}\" ({r['action']} {r['part']})", f"{r['reason'][:95]}"]))
     if not rows:
         return None
     w = max(x.shape[1] for x in rows)
@@ -256,12 +304,41 @@ def _draw(res: dict[str, Any]) -> str:
     return draw_name(res.get("eval_seed"))
 
 
+def condition_sections(res: dict[str, Any], report: Path) -> list[str]:
+    """The per-method tables of one run; with several sensor conditions, the whole set per condition."""
+    conds = sensors_of(res)
+    md: list[str] = []
+    for c in conds:
+        rc = for_sensor(res, c) if len(conds) > 1 else res
+        chart = "success.png" if c == conds[0] else f"success-{c}.png"
+        bar_chart(rc, report / chart)
+        if len(conds) > 1:
+            md += [f"## Sensor `{c}`", ""]
+        md += [table(rc), "", "The box-centre rows are analogues of the paper's GPT+ViT and GPT+DINO baselines: the same rules planner "
+               "(not GPT-4) names the target, and the robot acts at the centre of its box.", "", owl_note(rc), ceiling_note(rc),
+               "### By primitive" if len(conds) > 1 else "## By primitive", "", by_action(rc), "",
+               "### By instructed part" if len(conds) > 1 else "## By instructed part", "", by_part(rc), "",
+               f"![success per scene and method, {c}]({chart})", ""]
+    return md
+
+
+def resumed_note(res: dict[str, Any]) -> str:
+    n = res.get("resumed_tasks", 0)
+    jobs = res.get("jobs")
+    of = f" of {jobs}" if jobs is not None else ""
+    if not n:
+        return f"Resumed: none (0{of} jobs); every task ran in this invocation."
+    return (f"Resumed: {res.get('resumed_jobs', '?')}{of} jobs ({n} tasks resumed from an earlier run whose tasks, seeds, criteria, bundle, sensor, "
+            f"executor and package version all matched; not counted in tasks/s; their jobs took {res.get('job_seconds', 0):.0f} s of worker time when they ran).")
+
+
 def write_report(res: dict[str, Any], report: Path, per: int = 2, extra: str = "") -> Path:
     report = Path(report)
     res = {**res, "strip_samples": per}  # so that `render` (after `iga eval --report`) draws the same strips
     io.atomic_write_json(report / "results.json", res)
-    bar_chart(res, report / "success.png")
     strips = [(k, strip(report, k, sample(res, k, per, res["seed"]))) for k in res["scenes"]]
+    conds = sensors_of(res)
+    side = ["## Sensing conditions side by side", "", sensor_table(res), ""] if len(conds) > 1 else []
     md = [
         "# Closed-loop evaluation in simulation",
         "",
@@ -270,33 +347,19 @@ def write_report(res: dict[str, Any], report: Path, per: int = 2, extra: str = "
         f"grasp rule `{res.get('grasp_rule') or 'paper'}`; gripper stroke {(res.get('gripper') or {}).get('stroke_m', 0.12) * 100:.1f} cm; "
         f"{res['workers']} worker(s); {res['wall_s']:.0f} s wall, "
         + (f"{res['tasks_per_s']} tasks/s" if res.get("tasks_per_s") else "no task run in this invocation")
-        + f", median {res['median_task_s']} s per task"
-        + (f" ({res['resumed_tasks']} tasks resumed from an earlier run and not counted in tasks/s; "
-           f"their jobs took {res.get('job_seconds', 0):.0f} s of worker time when they ran)." if res.get("resumed_tasks") else "."),
+        + f", median {res['median_task_s']} s per task; sensor {', '.join(f'`{c}`' for c in conds)}.",
         "",
+        resumed_note(res),
+        "",
+        sensor_note(res),
         "Each cell: successes/tasks (rate) [Wilson 95% interval]. Criteria (docs/EVAL.md): grasp = lifted "
         f"≥ {res['criteria']['grasp_lift_m'] * 100:.0f} cm and held {res['criteria']['grasp_hold_s']:.0f} s by both fingers, first contact on "
         f"the instructed part; push = centre moved ≥ {res['criteria']['push_min_move_m'] * 100:.0f} cm within "
         f"{res['criteria']['push_max_angle_deg']:.0f}° of the instructed direction, or ≥ {res['criteria']['push_closer_min_m'] * 100:.0f} cm closer "
         f"to the goal object, without toppling (> {res['criteria']['topple_deg']:.0f}°).",
         "",
-        table(res),
-        "",
-        "The box-centre rows are analogues of the paper's GPT+ViT and GPT+DINO baselines: the same rules planner "
-        "(not GPT-4) names the target, and the robot acts at the centre of its box.",
-        "",
-        owl_note(res),
-        ceiling_note(res),
-        "## By primitive",
-        "",
-        by_action(res),
-        "",
-        "## By instructed part",
-        "",
-        by_part(res),
-        "",
-        "![success per scene and method](success.png)",
-        "",
+        *side,
+        *condition_sections(res, report),
         extra,
         offline_section(report),
         "## Samples (successes and failures per scene)",

@@ -1,10 +1,15 @@
 """The closed loop: reload a scene, render, ask a method for an action, execute it, judge it.
 
-One job is (method, scene): its tasks run in order in one worker process (the method's bundle
+One job is (method, scene, sensor): its tasks run in order in one worker process (the method's bundle
 and the scene's spec are loaded once per job). Each task starts from a fresh reload of the
 stored scene, so tasks are independent and the result does not depend on the worker or the
-order. A finished job is written atomically to REPORT/jobs/<method>-scene<k>.json; a rerun
-skips finished jobs (an interrupted evaluation resumes).
+order. A finished job is written atomically to REPORT/jobs/<method>[-<sensor>]-scene<k>.json; a
+rerun resumes a finished job only when everything that decided its outcomes matches (`job_key`:
+tasks, seeds, grasp rule, gripper, criteria, the method's bundle, the sensor condition, the
+executor's motion and the package version); any other job is rerun.
+
+The sensor condition (closedloop/sensor.py) changes only what the method is handed (depth and
+the camera's calibration); the judge reads the simulator's own state.
 """
 
 from __future__ import annotations
@@ -76,10 +81,13 @@ def _thumb(bgr: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def run_task(method, scene_json: dict, spec: dict, task: dict, crit, frames_dir: Path | None) -> dict[str, Any]:
+def run_task(method, scene_json: dict, spec: dict, task: dict, crit, frames_dir: Path | None, sensor: str = "ideal",
+             scene_seed: Any = None) -> dict[str, Any]:
+    """One task: reload, render, hand the method what `sensor` sees, execute, judge (on the true scene)."""
     import cv2
     from iga_jax.closedloop import execute as ex
     from iga_jax.closedloop.methods import Observation
+    from iga_jax.closedloop.sensor import get_sensor, observe
     from iga_jax.data.sim.scene import reload_scene
     from iga_jax.deploy.robots import waypoints
 
@@ -90,10 +98,14 @@ def run_task(method, scene_json: dict, spec: dict, task: dict, crit, frames_dir:
     try:
         rgb, depth, seg = live.render()
         camera = camera_of(live)
-        obs = Observation(rgb, depth, camera, task["instruction"], detections_from(scene_json, seg, live), gt_affordance=gt_affordance(task, seg, live))
+        frame = [t["id"] for t in scene_json["tasks"]].index(task["id"])  # the task's own noise draw, whatever ran before it
+        seen = observe(get_sensor(sensor), rgb, depth, camera.T_base_camera, scene_seed=scene_seed, frame=frame)
+        camera = dataclasses.replace(camera, T_base_camera=seen.T_base_camera)
+        obs = Observation(rgb, seen.depth, camera, task["instruction"], detections_from(scene_json, seg, live), gt_affordance=gt_affordance(task, seg, live))
         t1 = time.perf_counter()
         rec: dict[str, Any] = {"task_id": task["id"], "instruction": task["instruction"], "action": task["action"], "target": task["target"], "part": task["part"],
-                               "object_split": task["split"]["object"], "instruction_split": task["split"]["instruction"]}
+                               "object_split": task["split"]["object"], "instruction_split": task["split"]["instruction"], "sensor": sensor,
+                               "missing_depth_px": int(seen.holes.sum())}
         try:
             acted = method.act(obs)
         except IgaError as e:
@@ -155,24 +167,65 @@ class Job:
     report: str
     seed: int
     eval_seed: int | None
+    sensor: str = "ideal"  # closedloop/sensor.py: what the method is handed
+
+
+def run_name(method: str, sensor: str) -> str:
+    """The job's and the frames' folder name: the method, tagged with the sensor unless ideal."""
+    return method if sensor == "ideal" else f"{method}-{sensor}"
+
+
+def method_fingerprint(method: str, method_kw: dict) -> dict[str, Any]:
+    """What identifies the method's own inputs: the bundle's sealed model card (card_sha256 hashes
+    every file of it) for the bundle methods, the detector for box-center-owl; {} for the others."""
+    from iga_jax.bundle import SEAL_FIELD
+
+    def card(b):
+        if not b:
+            return None
+        try:
+            return json.loads(Path(b, "model_card.json").read_text()).get(SEAL_FIELD)
+        except (OSError, ValueError):
+            return None
+
+    if method == "iganet":
+        return {"bundle": card(method_kw.get("bundle"))}
+    if method == "iganet-noaug":
+        return {"bundle": card(method_kw.get("bundle_noaug"))}
+    if method == "box-center-owl":
+        return {"owl": method_kw.get("owl"), "owl_threshold": method_kw.get("owl_threshold"), "bundle": card(method_kw.get("bundle"))}
+    return {}
+
+
+def job_key(job: Job) -> dict[str, Any]:
+    """Everything that decided a job's outcomes; a finished job is resumed only when all of it matches.
+    The executor's settings (pad contact, speeds, force) are in it: a job run by another executor
+    is rerun, not resumed; so is one of another package version (the controller may have changed)."""
+    from iga_jax import __version__
+    from iga_jax.closedloop.execute import Motion
+    from iga_jax.closedloop.sensor import sensor_record
+
+    key = {"task_ids": list(job.task_ids), "seed": job.seed, "eval_seed": job.eval_seed, "grasp_rule": job.method_kw.get("grasp_rule"),
+           "gripper": job.method_kw.get("gripper"), "criteria": dict(job.criteria), "method": method_fingerprint(job.method, job.method_kw),
+           "sensor": sensor_record(job.sensor), "motion": dataclasses.asdict(Motion()), "version": __version__}
+    return json.loads(json.dumps(key))  # as it is stored (tuples become lists), so that equality is the test
 
 
 def _job(job: Job) -> dict[str, Any]:
     method_name, k, scene_json, spec, task_ids = job.method, job.scene, job.scene_json, job.sim_spec, job.task_ids
     crit_dict, method_kw, report, seed, eval_seed = job.criteria, job.method_kw, job.report, job.seed, job.eval_seed
-    from iga_jax.closedloop.execute import Criteria, Motion
+    from iga_jax.closedloop.execute import Criteria
     from iga_jax.closedloop.methods import make_method
 
-    # The executor's own settings (pad contact, speeds, force) are part of what a job measured: a job
-    # run by another executor (e.g. before the rubber pads) is rerun, not resumed.
-    motion = dataclasses.asdict(Motion())
-    path = Path(report) / "jobs" / f"{method_name}-scene{k}.json"
+    key_now = job_key(job)
+    name = run_name(method_name, job.sensor)
+    path = Path(report) / "jobs" / f"{name}-scene{k}.json"
     if path.is_file():
-        done = json.loads(path.read_text())
-        # Resume only a job of the same tasks (a rerun with another --tasks or --seed redoes it).
-        same = done.get("grasp_rule") == method_kw.get("grasp_rule") and done.get("eval_seed") == eval_seed and done.get("gripper") == method_kw.get("gripper")
-        same = same and done.get("motion") == motion
-        if same and [t.get("task_id") for t in done.get("tasks", [])] == list(task_ids) and all(t.get("seed") == seed for t in done["tasks"]):
+        try:
+            done = json.loads(path.read_text())
+        except ValueError:
+            done = {}
+        if done.get("key") == key_now:
             return {**done, "resumed": True}
     key = json.dumps([method_name, method_kw.get("grasp_rule"), method_kw.get("gripper")], sort_keys=True)
     if key not in _METHOD_CACHE:
@@ -183,13 +236,14 @@ def _job(job: Job) -> dict[str, Any]:
     tasks = {t["id"]: t for t in scene_json["tasks"]}
     recs = []
     for tid in task_ids:
-        r = run_task(method, scene_json, spec, tasks[tid], crit, Path(report) / "frames" / method_name / f"scene{k}")
+        r = run_task(method, scene_json, spec, tasks[tid], crit, Path(report) / "frames" / name / f"scene{k}", sensor=job.sensor,
+                     scene_seed=(eval_seed, k))
         r.update(method=method_name, scene=k, seed=seed)
         recs.append(r)
-    job = {"method": method_name, "scene": k, "tasks": recs, "wall_s": round(time.perf_counter() - t0, 3),
-           "grasp_rule": method_kw.get("grasp_rule"), "eval_seed": eval_seed, "gripper": method_kw.get("gripper"), "motion": motion}
-    io.atomic_write_json(path, job)
-    return job
+    out = {"method": method_name, "scene": k, "sensor": job.sensor, "tasks": recs, "wall_s": round(time.perf_counter() - t0, 3),
+           "grasp_rule": method_kw.get("grasp_rule"), "eval_seed": eval_seed, "gripper": method_kw.get("gripper"), "key": key_now}
+    io.atomic_write_json(path, out)
+    return out
 
 
 @dataclasses.dataclass
@@ -205,6 +259,7 @@ class EvalSpec:
     eval_data: str | None = None
     size: tuple[int, int] = (640, 480)
     eval_seed: int | None = None  # None: the six paper scenes; S: fresh draw S (iga_jax.data.sim.synth.eval_scene)
+    sensors: list[str] = dataclasses.field(default_factory=lambda: ["ideal"])  # closedloop/sensor.py conditions, each a full run
 
 
 def load_scenes(spec: EvalSpec) -> dict[int, tuple[dict, dict]]:
@@ -253,10 +308,11 @@ def evaluate(spec: EvalSpec, progress: bool = True) -> dict[str, Any]:
     t0 = time.perf_counter()
     scenes = load_scenes(spec)
     jobs = []
-    for m in spec.methods:
-        for k in spec.scenes:
-            sc, sim = scenes[k]
-            jobs.append(Job(m, k, sc, sim, task_order(sc, spec.tasks), spec.criteria, spec.method_kw, str(spec.report), spec.seed, spec.eval_seed))
+    for s in spec.sensors:
+        for m in spec.methods:
+            for k in spec.scenes:
+                sc, sim = scenes[k]
+                jobs.append(Job(m, k, sc, sim, task_order(sc, spec.tasks), spec.criteria, spec.method_kw, str(spec.report), spec.seed, spec.eval_seed, s))
     n_tasks = sum(len(j.task_ids) for j in jobs)
     done = []
     bar = progress_bar(n_tasks, unit="task", desc="iga eval sim", enabled=progress)
@@ -272,8 +328,8 @@ def evaluate(spec: EvalSpec, progress: bool = True) -> dict[str, Any]:
                 bar.update(len(res["tasks"]))
     bar.close()
     wall = time.perf_counter() - t0
-    order = {(j.method, j.scene): i for i, j in enumerate(jobs)}
-    done.sort(key=lambda r: order[(r["method"], r["scene"])])
+    order = {(j.method, j.scene, j.sensor): i for i, j in enumerate(jobs)}
+    done.sort(key=lambda r: order[(r["method"], r["scene"], r.get("sensor", "ideal"))])
     tasks = [t for j in done for t in j["tasks"]]
     task_s = [t["timings_s"]["total"] for t in tasks]
     # Throughput counts only the tasks run by this invocation, not those resumed from jobs/.
@@ -283,7 +339,8 @@ def evaluate(spec: EvalSpec, progress: bool = True) -> dict[str, Any]:
         "grasp_rule": spec.method_kw.get("grasp_rule"), "gripper": spec.method_kw.get("gripper"), "methods": spec.methods, "scenes": spec.scenes, "tasks_per_scene": spec.tasks,
         "workers": spec.workers, "criteria": spec.criteria, "method_options": {k: v for k, v in spec.method_kw.items() if k != "threads"},
         "wall_s": round(wall, 3), "tasks_per_s": round(fresh / wall, 4) if wall > 0 and fresh else None,
-        "resumed_tasks": len(tasks) - fresh,
+        "resumed_tasks": len(tasks) - fresh, "resumed_jobs": sum(1 for j in done if j.get("resumed")), "jobs": len(done),
+        "sensors": spec.sensors,
         # Seconds each job took when it ran (resumed ones: in the earlier run), summed over jobs.
         "job_seconds": round(sum(j.get("wall_s", 0.0) for j in done), 3),
         "median_task_s": round(float(np.median(task_s)), 4) if task_s else None, "results": tasks,

@@ -137,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
     # action.json exists before the robot moves: a failure mid-motion leaves the record.
     _write(args.out, result)
     if args.robot:
-        robot = make_robot(args.robot, host=args.robot_host, dry_run=args.dry_run)
+        robot = make_robot(args.robot, host=args.robot_host, dry_run=args.dry_run, config=safety.robot, stroke_m=safety.gripper.stroke_m)
         robot.execute(path)
     if args.timing:
         width = max(len(k) for k in result["timings_ms"])

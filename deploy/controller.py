@@ -25,6 +25,7 @@ from iga_jax.deploy.flags import (  # the rules are described there, with the fl
     DEFAULT_GRASP_RULE,
     GRASP_RULES,
 )
+from iga_jax.deploy.guarded import guarded_descent
 from iga_jax.deploy.inputs import Camera, SceneObject, check_camera_matches, check_instruction, check_rgb
 from iga_jax.deploy.planner import Decision, SceneSummary, rules_plan
 from iga_jax.deploy.safety import SafetyConfig, check_action
@@ -215,6 +216,8 @@ def control(
                 action["rule"] = "paper"  # without depth only the image's rotated box is known
             else:
                 action = geometry.push_2d((float(u), float(v)), end_hint, safety.push_length_m, safety.pixels_per_metre)
+        if three_d:
+            action["guarded"] = guarded_descent(action, safety.descent)
         timer.lap("action")
         check_action(action, safety, (w, h), target=target, intrinsics=camera.intrinsics if three_d else None)
         timer.lap("safety")

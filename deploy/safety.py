@@ -12,6 +12,10 @@
       "max_target_area_m2": 0.06,    an affordance region (no scene masks) larger than this is refused
       "gripper": {"stroke_m": 0.085, ...}   the two-finger gripper (iga_jax/gripper.py: one definition
                                      that the grasp rule, this check and the simulator share)
+      "descent": {"speed_mps": 0.05, "force_n": 15, "margin_m": 0.01, "start_above_m": 0.02}
+                                     the guarded approach every 3-D action carries (deploy/guarded.py)
+      "robot": {"speed_mps": 0.1, "acceleration": 0.3, "gripper_driver": {"type": "digital_output", ...}}
+                                     the arm adapter's settings (deploy/robots/drivers.py; the controller ignores them)
     }
 
 Every field is optional; missing ones take the defaults below (deploy/default_safety.json is the
@@ -20,7 +24,7 @@ ignored). A refused action raises SafetyRefusal (exit code 3) with the reason,
 and the reason names the limit it hit (the field of this file, and the file). The limits
 `check_action` enforces, in order:
   finite           every number of the action (point, angle, length, direction, width) is finite
-  workspace        3-D points (grasp point, push start and end) inside the workspace box
+  workspace        3-D points (grasp point, push start and end, the guarded descent's lowest point) inside the workspace box
   image_margin_px  2-D points inside the image, this far from its border
   gripper.stroke_m a grasp no wider than the gripper opens: `width_m` (3-D) or `width_m_estimate`
                    (2-D, at pixels_per_metre); a wider object cannot be closed on
@@ -40,6 +44,8 @@ from typing import Any
 
 from iga_jax import io
 from iga_jax.errors import ConfigError, SafetyRefusal
+from iga_jax.deploy.guarded import Descent
+from iga_jax.deploy.robots.drivers import RobotConfig
 from iga_jax.gripper import Gripper
 
 
@@ -55,6 +61,8 @@ class SafetyConfig:
     pixels_per_metre: the scale of 2-D actions. image_margin_px: 2-D points stay this far inside.
     max_target_area_m2: the largest affordance region (no scene masks) an action may target.
     gripper: the two-finger gripper (iga_jax/gripper.py); a grasp wider than gripper.stroke_m is refused.
+    descent: the guarded approach's speed, force and margins (deploy/guarded.py).
+    robot: the arm adapter's speeds and gripper driver (deploy/robots/drivers.py).
     """
 
     workspace: dict[str, tuple[float, float]] = dataclasses.field(
@@ -72,11 +80,14 @@ class SafetyConfig:
     # first value, refused 6 of its 120 tasks). A region past this covers several objects at once.
     max_target_area_m2: float = 0.06
     gripper: Gripper = dataclasses.field(default_factory=Gripper)
+    descent: Descent = dataclasses.field(default_factory=Descent)
+    robot: RobotConfig = dataclasses.field(default_factory=RobotConfig)
     source: str = "built-in defaults"
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["workspace"] = {k: list(v) for k, v in self.workspace.items()}
+        d["robot"] = self.robot.to_dict()
         return d
 
 
@@ -108,7 +119,11 @@ def load_safety(path: str | Path | None) -> SafetyConfig:
         kw["workspace"] = bounds
     if "gripper" in raw:
         kw["gripper"] = Gripper.from_dict(raw["gripper"], where=f"safety config {p}: gripper")
-    for name in fields - {"workspace", "gripper"}:
+    if "descent" in raw:
+        kw["descent"] = Descent.from_dict(raw["descent"], where=f"safety config {p}: descent")
+    if "robot" in raw:
+        kw["robot"] = RobotConfig.from_dict(raw["robot"], where=f"safety config {p}: robot")
+    for name in fields - {"workspace", "gripper", "descent", "robot"}:
         if name in raw:
             value = raw[name]
             if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value) or value < 0:
@@ -127,8 +142,14 @@ def _finite(values: list[float], what: str) -> None:
 
 def _points(action: dict[str, Any]) -> list[tuple[str, list[float]]]:
     if action["primitive"] == "grasp":
-        return [("grasp point", action["position"])]
-    return [("push start", action["start"]), ("push end", action["end"])]
+        out = [("grasp point", action["position"])]
+    else:
+        out = [("push start", action["start"]), ("push end", action["end"])]
+    g = action.get("guarded")
+    if g is not None:  # the deepest the guarded approach may go is a point the robot receives too
+        x, y = out[0][1][:2]
+        out.append(("guarded descent's lowest point", [x, y, g["until_z"]]))
+    return out
 
 
 def check_action(

@@ -52,12 +52,12 @@ def test_closed_loop_box_center_gt(tmp_path):
     assert "resumed from an earlier run" in (rep / "report.md").read_text()
     # A job that another executor ran (here: its pads' contact differs) is rerun, not resumed.
     stale = json.loads(before)
-    stale["motion"]["pad_stiffness_n_per_m"] = 0.0
+    stale["key"]["motion"]["pad_stiffness_n_per_m"] = 0.0
     job.write_text(json.dumps(stale))
     r_stale = _sim(rep, "--methods", "box-center-gt")
     assert r_stale.returncode == 0, r_stale.stderr
     assert json.loads((rep / "results.json").read_text())["resumed_tasks"] == 0
-    assert json.loads(job.read_text())["motion"] == json.loads(before)["motion"]
+    assert json.loads(job.read_text())["key"]["motion"] == json.loads(before)["key"]["motion"]
     # Another task list is another job: it is run, not resumed.
     r3 = _sim(rep, "--methods", "box-center-gt", "--tasks", "1")
     assert r3.returncode == 0, r3.stderr

@@ -16,6 +16,7 @@ pytest.importorskip("pybullet")
 
 from iga_jax.closedloop import execute as ex  # noqa: E402
 from iga_jax.data.sim import eval_scene, reload_scene  # noqa: E402
+from iga_jax.deploy.geometry import GRASP_TABLE_CLEARANCE_M  # noqa: E402
 from iga_jax.deploy.robots.base import waypoints  # noqa: E402
 
 
@@ -162,7 +163,7 @@ def _plate_grasp(spec, motion, z_tip):
         live.close()
 
 
-@pytest.mark.parametrize("z_tip", [0.002, ex.TABLE_STOP_M])
+@pytest.mark.parametrize("z_tip", [0.002, GRASP_TABLE_CLEARANCE_M])
 def test_rubber_pads_pinch_a_flat_part_that_rigid_pads_ride_over(scene1, z_tip):
     """docs/EVAL.md "The gripper": the pads are a rubber layer's spring-damper contact (1e5 N/m)
     with static friction, so the 40 N squeeze sinks them F/k = 40 / 1e5 = 0.4 mm (plus the

@@ -4,9 +4,9 @@
     sim   any simulator backend with move_linear / set_gripper (the PyBullet evaluation plugs in here)
 """
 
-from iga_jax.deploy.robots.base import Robot, Waypoint, tool_rotvec, waypoints
+from iga_jax.deploy.robots.base import ProtectiveStop, Robot, Waypoint, run_path, tool_rotvec, waypoints
 
-__all__ = ["Robot", "Waypoint", "tool_rotvec", "waypoints", "make_robot"]
+__all__ = ["ProtectiveStop", "Robot", "Waypoint", "run_path", "tool_rotvec", "waypoints", "make_robot"]
 
 
 def make_robot(name: str, **kw) -> Robot:
