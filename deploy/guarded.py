@@ -7,8 +7,9 @@ depth or the hand-eye calibration is a few millimetres off (a real RGB-D camera'
 
     fast moveL to `from_z` (start_above_m above the planned fingertip height), then
     descend at `speed_mps` until the fingers feel `force_n`, or until `until_z`, then
-    a grasp closes where it stopped; a push backs off `back_off_m` above the touch and runs its
-    line from there (the rest of the path shifts by the touch's offset).
+    after a touch-down the tool backs off `back_off_m` (the plan's clearance) above the touch and the
+    rest of the path shifts by the touch's offset: a grasp closes there, a push runs its line there;
+    a grasp that meets something before its planned height closes where it stopped.
 
 `until_z` is the planned height, except where the plan puts the fingers onto a surface (a flat
 part picked with the fingertips on the table; every push, which runs just above the table): there
@@ -66,7 +67,10 @@ def guarded_descent(action: dict[str, Any], descent: Descent) -> dict[str, Any]:
         ground = action.get("ground_height_m")  # the map rule measures the table; the paper rule does not
         touch = ground is not None and target - float(ground) <= TOUCH_WITHIN_M
         surface = float(ground) if ground is not None else None
-        back_off = 0.0
+        # Touched down, the pads rest on the table with the stop force on them and their friction
+        # holds them open: rise to the planned clearance above the touch before closing (measured:
+        # closing while pressed, the fingers never reached a flat handle between them).
+        back_off = max(0.0, target - surface) if touch else 0.0
     else:
         target = float(action["start"][2])
         ground = action.get("ground_height_m")

@@ -428,10 +428,13 @@ def test_ur5_dry_run_prints_the_waypoints(table_bundle, frame, tmp_path, wide):
     r = control(table_bundle, frame, tmp_path / "a.json", "--robot", "ur5", "--dry-run", "--grasp-rule", "paper", "--safety", wide, three_d=True)
     assert r.returncode == 0, r.stderr
     lines = [json.loads(x) for x in r.stdout.splitlines() if x.startswith('{"robot"')]
-    assert [x["name"] for x in lines] == ["open", "pre_grasp", "descend", "close", "lift"]
+    assert [x["name"] for x in lines] == ["open", "pre_grasp", "guard_start", "descend", "close", "lift"]
     assert lines[0]["width"] == pytest.approx(0.3)  # the opening the grasp asked for (the paper rule: fully open, `wide`'s stroke)
     a = json.loads((tmp_path / "a.json").read_text())
-    assert lines[2]["pose"][:3] == pytest.approx(a["action"]["position"], abs=1e-6)
+    assert lines[3]["pose"][:3] == pytest.approx(a["action"]["position"], abs=1e-6)
+    # The descent is the action's guarded move: down to the plan, stopped early by contact (deploy/guarded.py).
+    assert lines[3]["guard"] == a["action"]["guarded"] and lines[3]["guard"]["until_z"] == pytest.approx(a["action"]["position"][2], abs=1e-5)
+    assert lines[2]["pose"][2] == pytest.approx(a["action"]["position"][2] + 0.02, abs=1e-6) and lines[0]["gripper_driver"] == "digital_output"
     assert a["waypoints"][1]["pose"][2] == pytest.approx(a["action"]["position"][2] + 0.10, abs=1e-6)
     # 2-D actions cannot drive a robot: a clear error, not a crash.
     r = control(table_bundle, frame, tmp_path / "b.json", "--robot", "ur5", "--dry-run")

@@ -153,3 +153,67 @@ def test_eval_data_of_another_draw_is_refused(tmp_path):
     res = json.loads((tmp_path / "b" / "results.json").read_text())
     assert res["eval_seed"] == 3 and len(res["results"]) == 1
     assert "fresh draw --eval-seed 3" in (tmp_path / "b" / "report.md").read_text()
+
+
+def test_a_resumed_job_with_other_criteria_another_bundle_or_version_is_rerun(tmp_path, monkeypatch):
+    """A finished job is resumed only when everything that decided its outcomes matches (run.job_key)."""
+    import dataclasses
+
+    from iga_jax.closedloop import run as run_mod
+    from iga_jax.closedloop.cli import criteria_from
+    from iga_jax.data.sim import eval_scene
+    from iga_jax.gripper import Gripper
+
+    from iga_jax import io
+
+    sc, _, spec = eval_scene(1, tasks=20, width=320, height=240)
+    crit = criteria_from([])
+    ids = [sc["tasks"][1]["id"]]
+    kw = {"grasp_rule": "map", "gripper": Gripper().to_dict(), "bundle": None, "bundle_noaug": None, "owl": None}
+    job = run_mod.Job("affordance-gt", 1, sc, spec, ids, crit, kw, str(tmp_path), 0, None)
+    first = run_mod._job(job)
+    assert not first.get("resumed") and len(first["tasks"]) == 1
+    assert run_mod._job(job)["resumed"]
+    # Other success criteria: rerun (and the stored job now carries them).
+    stricter = dataclasses.replace(job, criteria={**crit, "push_min_move_m": 0.08})
+    rerun = run_mod._job(stricter)
+    assert not rerun.get("resumed") and rerun["key"]["criteria"]["push_min_move_m"] == 0.08
+    # Another sensor condition is another job (its own file), run, not resumed from the ideal one.
+    d435 = run_mod._job(dataclasses.replace(job, sensor="d435"))
+    assert not d435.get("resumed") and (tmp_path / "jobs" / "affordance-gt-d435-scene1.json").is_file()
+
+    # Another bundle: the model card's seal (card_sha256) differs, so the job is rerun, which builds the method.
+    cards = {}
+    for name, digest in (("b1", "a" * 64), ("b2", "b" * 64)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "model_card.json").write_text(json.dumps({"format": "iga-bundle", "card_sha256": digest}))
+        cards[name] = str(tmp_path / name)
+    jb = run_mod.Job("iganet", 1, sc, spec, ids, crit, {**kw, "bundle": cards["b1"]}, str(tmp_path), 0, None)
+    io.atomic_write_json(tmp_path / "jobs" / "iganet-scene1.json", {**first, "method": "iganet", "key": run_mod.job_key(jb)})
+    assert run_mod._job(jb)["resumed"]
+
+    def built(*a, **k):
+        raise RuntimeError("rerun: the method was built")
+
+    monkeypatch.setattr("iga_jax.closedloop.methods.make_method", built)
+    with pytest.raises(RuntimeError, match="rerun"):
+        run_mod._job(dataclasses.replace(jb, method_kw={**kw, "bundle": cards["b2"]}))
+    # Another package version: rerun too.
+    monkeypatch.setattr("iga_jax.__version__", "0.0.0-other")
+    with pytest.raises(RuntimeError, match="rerun"):
+        run_mod._job(jb)
+
+
+def test_report_shows_both_sensor_conditions_side_by_side(tmp_path):
+    rep = tmp_path / "rep"
+    r = _sim(rep, "--methods", "box-center-gt", "--tasks", "1", "--sensor", "ideal,d435")
+    assert r.returncode == 0, r.stderr
+    res = json.loads((rep / "results.json").read_text())
+    assert res["sensors"] == ["ideal", "d435"] and sorted(t["sensor"] for t in res["results"]) == ["d435", "ideal"]
+    md = (rep / "report.md").read_text()
+    assert "## Sensing conditions side by side" in md and "| box-center-gt |" in md and "d435 vs ideal" in md
+    assert "## Sensor `ideal`" in md and "## Sensor `d435`" in md and "Resumed: none (0 of 2 jobs)" in md
+    assert (rep / "success-d435.png").is_file()
+    assert "box-center-gt    d435" in r.stdout
+    bad = _sim(rep, "--methods", "box-center-gt", "--sensor", "d455")
+    assert bad.returncode == 2 and "--sensor: expected one of ideal, d435, found 'd455'" in bad.stderr

@@ -1,0 +1,61 @@
+"""Closed loop under ideal and D435 sensing, side by side, on one draw.
+
+    PYTHONPATH=$PWD python benchmarks/closed_loop_sensor.py --eval-seed 7 --report /tmp/sensing-7 \
+        [--methods affordance-gt,box-center-gt] [--scenes 1-6] [--tasks 20] [--workers 2]
+
+Runs `iga eval sim --sensor ideal,d435` once (every method under both conditions, one report.md
+with the side-by-side table) and prints one JSON line: per condition and method the success
+rate, all tasks and grasps, and the condition's throughput (its tasks over its jobs' summed
+seconds, divided by the workers: the two conditions share the pool), with the load average.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--eval-seed", type=int, required=True)
+    ap.add_argument("--report", required=True)
+    ap.add_argument("--methods", default="affordance-gt,box-center-gt")
+    ap.add_argument("--scenes", default="1-6")
+    ap.add_argument("--tasks", type=int, default=20)
+    ap.add_argument("--workers", type=int, default=2)
+    a = ap.parse_args()
+    load0 = os.getloadavg()
+    t0 = time.time()
+    cmd = [sys.executable, "-m", "iga_jax.cli", "eval", "sim", "--methods", a.methods, "--scenes", a.scenes, "--tasks", str(a.tasks),
+           "--workers", str(a.workers), "--eval-seed", str(a.eval_seed), "--sensor", "ideal,d435", "--report", a.report]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode:
+        print(r.stderr[-2000:], file=sys.stderr)
+        return r.returncode
+    res = json.loads(Path(a.report, "results.json").read_text())
+    jobs = [json.loads(p.read_text()) for p in Path(a.report, "jobs").glob("*.json")]
+    out = {"command": " ".join(cmd[1:]), "wall_s": round(time.time() - t0, 1), "loadavg_before": [round(x, 2) for x in load0],
+           "loadavg_after": [round(x, 2) for x in os.getloadavg()], "tasks_per_s_all": res.get("tasks_per_s"), "conditions": {}}
+    for s in res["sensors"]:
+        rs = [t for t in res["results"] if t.get("sensor", "ideal") == s]
+        secs = sum(j["wall_s"] for j in jobs if j.get("sensor", "ideal") == s)
+        cond = {"tasks_per_s": round(len(rs) / (secs / a.workers), 3) if secs else None}
+        for m in res["methods"]:
+            mr = [t for t in rs if t["method"] == m]
+            g = [t for t in mr if t["action"] == "grasp"]
+            nb = [t for t in mr if t["part"] != "body"]
+            cond[m] = {"all": f"{sum(t['success'] for t in mr)}/{len(mr)}", "grasp": f"{sum(t['success'] for t in g)}/{len(g)}",
+                       "non_body": f"{sum(t['success'] for t in nb)}/{len(nb)}",
+                       "protective_stops": sum(1 for t in mr if t["reason"].startswith("protective stop"))}
+        out["conditions"][s] = cond
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
