@@ -42,7 +42,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timing", action="store_true", help="print per-stage latency (ms) to stderr")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: all cores)")
     add_session_arguments(p)
-    p.add_argument("--robot", default=None, choices=["ur5"], help="execute the action on a robot adapter")
+    p.add_argument("--robot", default=None, choices=["ur5"],
+                   help="execute the action on a robot adapter: moveL moves, the approach as the action's guarded descent "
+                        "(stopped on contact), the gripper through the --safety file's robot.gripper_driver (digital_output, robotiq or callback)")
     p.add_argument("--robot-host", default=None, help="robot IP for --robot ur5")
     p.add_argument("--dry-run", action="store_true", help="with --robot: print the waypoints, do not connect")
 
