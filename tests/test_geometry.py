@@ -631,3 +631,43 @@ def test_the_reach_never_takes_a_cap_over_the_shoulder_it_covers():
     assert not fit.ok and fit.why == "the pads would touch another part first"
     body = geometry.fit_jaws(hm, (0.0, 0.0), 0.08, 0.0, Gripper(), 0.10, shoulder)  # below the shoulder: the body's 7 cm
     assert body.width_m == pytest.approx(0.07, abs=2 * RES) and body.why != "the pads would touch another part first"
+
+
+def _model_height_map(prims) -> geometry.HeightMap:
+    """A height map of upright box and cylinder primitives (object frame = base frame): per cell the top of the highest."""
+    def fill(X, Y):
+        h = np.zeros_like(X)
+        for p in prims:
+            if not p.collide:
+                continue
+            if p.kind == "box":
+                inside = (np.abs(X - p.xyz[0]) <= p.dims[0] / 2) & (np.abs(Y - p.xyz[1]) <= p.dims[1] / 2)
+                top = p.xyz[2] + p.dims[2] / 2
+            else:
+                inside = np.hypot(X - p.xyz[0], Y - p.xyz[1]) <= p.dims[0]
+                top = p.xyz[2] + p.dims[1] / 2
+            h = np.where(inside, np.maximum(h, top), h)
+        return h
+
+    return _hm(fill)
+
+
+@pytest.mark.parametrize("name", ["box_cube", "box_shoe", "box_flat"])
+def test_box_lid_is_pinched_by_its_knob_or_bar_within_the_stroke(name):
+    # Every box model at the largest scale jitter: the lid is 10-19 cm wide, more than the 8.5 cm
+    # stroke, but its knob or bar is pinched across (the map rule at the lid's centre, its top the grip's).
+    from iga_jax.data.sim import objects
+
+    parts = dict(objects.lift(objects.MODELS[name].parts(1.12)))
+    hm = _model_height_map(parts["body"] + parts["lid"])
+    top = float(hm.height.max())
+    fit = geometry.plan_map_grasp(hm, (0.0, 0.0), top, Gripper(), z_offset=0.02)
+    assert fit.ok and fit.opening_m <= Gripper().stroke_m
+    assert fit.width_m <= 0.03
+    plate = parts["lid"][0]  # the lid itself; the knob or bar follows it
+    lid_top = plate.xyz[2] + plate.dims[2] / 2
+    assert fit.z_tip > lid_top  # the fingertips stay above the lid they would otherwise land on
+    # The lid alone (no grip on it) is what the generator used to make: no grasp can close on it.
+    plain = _model_height_map(parts["body"] + [plate])
+    with pytest.raises(SafetyRefusal, match="stroke"):
+        geometry.plan_map_grasp(plain, (0.0, 0.0), lid_top, Gripper(), z_offset=0.02)

@@ -287,3 +287,51 @@ def test_eval_scene_in_memory_matches_the_written_one(eval_dir):
     assert images["rgb.png"] == (stored / "rgb.png").read_bytes()
     assert sc["tasks"] == json.loads((stored / "scene.json").read_text())["tasks"]
     assert spec == json.loads((stored / "sim.json").read_text())
+
+
+def test_every_grasp_part_of_every_model_fits_the_default_stroke():
+    # At the extremes of the scale jitter and at any yaw, each part a grasp instruction names has a
+    # piece an 85 mm gripper closes on (a box lid by its knob or bar, not across the 10-19 cm lid).
+    from iga_jax.deploy import geometry
+
+    from iga_jax.gripper import Gripper
+
+    assert scene.GRASP_MIN_MARGIN_M == min(geometry.GRASP_MARGINS_M)  # one margin, the controller's
+    stroke = Gripper().stroke_m
+    for m in objects.MODELS.values():
+        for intent, part in grammar.CATEGORY_INTENTS[m.category].items():
+            if grammar.INTENTS[intent].action != "grasp":
+                continue
+            for s in (1 - scene.SceneConfig().scale_jitter, 1 + scene.SceneConfig().scale_jitter):
+                for yaw in (0.0, 0.7, 2.0):
+                    b = {"model": m.name, "scale": s, "orientation": [0.0, 0.0, float(np.sin(yaw / 2)), float(np.cos(yaw / 2))]}
+                    assert scene.part_fits_stroke(b, part, stroke), (m.name, part, s, yaw)
+    lid = {"model": "box_cube", "scale": 1.0, "orientation": [0.0, 0.0, 0.0, 1.0]}
+    assert scene.narrowest_piece_m(lid, "lid") == pytest.approx(2 * objects.LID_KNOB_RADIUS_M, rel=0.03)
+
+
+def test_generator_writes_no_grasp_task_no_gripper_of_the_stroke_could_do(monkeypatch):
+    # A lid with nothing on it (the old box model: 9.6-13 cm wide) is wider than the 85 mm stroke:
+    # "open the box" on it is a task no method can do, so the generator draws other tasks instead.
+    def plain_box(w=0.12, d=0.09, h=0.07, lid_h=0.018, **_):
+        return [("body", [objects._box(w, d, h, z=h / 2)]), ("lid", [objects._box(w + 0.006, d + 0.006, lid_h, z=h + lid_h / 2 - 0.004)])]
+
+    b = {"model": "box_cube", "scale": 1.0, "orientation": [0.0, 0.0, 0.0, 1.0]}
+    assert scene.part_fits_stroke(b, "lid", 0.085)
+    monkeypatch.setitem(objects.BUILDERS, "box", plain_box)
+    assert not scene.part_fits_stroke(b, "lid", 0.085)
+    assert scene.part_fits_stroke(b, "lid", 0.12)  # a wider gripper could
+    seen_box = 0
+    for k in range(12):
+        sc, _, _ = scene.generate(f"s{k}", "test", np.random.default_rng([5, k]), scene.SceneConfig(width=W, height=H, targets=(5, 6)), n_tasks=20)
+        cats = {o["id"]: o["category"] for o in sc["objects"]}
+        seen_box += "box" in cats.values()
+        assert not [t for t in sc["tasks"] if cats[t["target"]] == "box" and t["part"] == "lid"], k
+        assert len(sc["tasks"]) == 20  # the 20 tasks are drawn from the possible ones
+    assert seen_box >= 2
+    # A gripper whose stroke fits the plain lid gets lid tasks again, on the same scenes.
+    wide = 0
+    for k in range(12):
+        sc, _, _ = scene.generate(f"s{k}", "test", np.random.default_rng([5, k]), scene.SceneConfig(width=W, height=H, targets=(5, 6), grasp_stroke_m=0.14), n_tasks=20)
+        wide += sum(t["part"] == "lid" for t in sc["tasks"])
+    assert wide > 0

@@ -210,9 +210,24 @@ def brush(bristle_len=0.06, bristle_w=0.05, bristle_h=0.03, handle_len=0.16, rou
     return [("handle", handle), ("bristles", bristles)]
 
 
-def box(w=0.12, d=0.09, h=0.07, lid_h=0.018, **_) -> Parts:
+LID_GRIP_HEIGHT_M = 0.022  # a lid's knob or bar stands this far above the lid: the 2 cm bite fits above the lid
+LID_KNOB_RADIUS_M = 0.013
+LID_BAR_WIDTH_M = 0.014
+
+
+def box(w=0.12, d=0.09, h=0.07, lid_h=0.018, grip="knob", **_) -> Parts:
+    """A box with a lid that overhangs it by 3 mm, and on the lid what real lids carry to be lifted
+    by: a knob (grip="knob") or a bar along the lid's long side (grip="bar"). A plain lid 9-13 cm
+    wide is wider than any common parallel gripper's stroke (85 mm) and offers no rim to pinch, so
+    "open the box" would be a task no gripper could do; the knob or bar is pinched across it."""
     body = [_box(w, d, h, z=h / 2)]
-    lid = [_box(w + 0.006, d + 0.006, lid_h, z=h + lid_h / 2 - 0.004)]
+    top = h + lid_h - 0.004
+    lid = [_box(w + 0.006, d + 0.006, lid_h, z=top - lid_h / 2)]
+    g = LID_GRIP_HEIGHT_M
+    if grip == "bar":
+        lid.append(_box(0.45 * w, LID_BAR_WIDTH_M, g, z=top + g / 2 - 0.001, shade=0.8))
+    else:
+        lid.append(_cyl(LID_KNOB_RADIUS_M, g, z=top + g / 2 - 0.001, shade=0.8))
     return [("body", body), ("lid", lid)]
 
 
@@ -297,7 +312,7 @@ MODELS: dict[str, Model] = {
         _m("scissors_kitchen", "scissors", unseen=True, blade_len=0.12, loop=0.042),
         _m("brush_scrub", "brush", bristle_len=0.06, bristle_w=0.05, handle_len=0.15),
         _m("brush_paint", "brush", unseen=True, bristle_len=0.04, bristle_w=0.03, bristle_h=0.025, handle_len=0.18, round_handle=True),
-        _m("box_shoe", "box", w=0.14, d=0.09, h=0.06),
+        _m("box_shoe", "box", w=0.14, d=0.09, h=0.06, grip="bar"),
         _m("box_cube", "box", w=0.09, d=0.09, h=0.08),
         _m("box_flat", "box", unseen=True, w=0.16, d=0.11, h=0.04, lid_h=0.014),
         _m("bowl_deep", "bowl", r=0.07, h=0.055),

@@ -28,6 +28,8 @@ import numpy as np
 from iga_jax.data.dataset import affordance_png, encode_png, mask_axis, mask_boxes, mask_to_affordance
 from iga_jax.data.sim import grammar, objects, textures
 
+from iga_jax.gripper import Gripper
+
 SPEC_VERSION = 1
 TIME_STEP = 1.0 / 240.0
 SOLVER_ITERATIONS = 50
@@ -50,6 +52,9 @@ class SceneConfig:
     texture_prob: float = 0.3  # chance that an object's main part gets a texture
     min_part_frac: float = 1.5e-4  # a part needs this fraction of the image's pixels to get a task
     min_part_px: int = 12
+    # A grasp task is written only when its part has a piece a gripper of this stroke can close
+    # on (part_fits_stroke); otherwise another task is drawn. The robot's default gripper.
+    grasp_stroke_m: float = Gripper().stroke_m
 
 
 # ---------------------------------------------------------------- colours and sampling
@@ -424,11 +429,47 @@ def _quat_matrix(q: list[float]) -> list[list[float]]:
     ]
 
 
-def _plan_tasks(rng: np.random.Generator, labeled: list[dict], n_tasks: int | None, unseen_instructions: bool | None) -> list[tuple[dict, grammar.Instruction, bool]]:
+# Room for the fingers beside what they close on: the controller's smallest margin a side
+# (deploy/geometry.py GRASP_MARGINS_M[-1]; tests/test_sim.py checks the two agree).
+GRASP_MIN_MARGIN_M = 0.004
+
+
+def narrowest_piece_m(b: dict, part: str) -> float:
+    """The narrowest horizontal width of any solid primitive of `part` of body `b` in its settled
+    pose: per primitive, the smallest extent along a horizontal jaw axis (every 5 deg). A parallel
+    gripper closes on a part across one such piece (a lid's knob, a handle's bar, a blade) or not at all."""
+    parts = dict(objects.lift(objects.MODELS[b["model"]].parts(b["scale"])))
+    R = np.asarray(_quat_matrix(b["orientation"]))
+    a = np.radians(np.arange(0.0, 180.0, 5.0))
+    dirs = np.stack([np.cos(a), np.sin(a)], 1)
+    best = math.inf
+    for prim in parts[part]:
+        if not prim.collide:
+            continue
+        if prim.kind == "sphere":
+            best = min(best, 2 * prim.dims[0])
+            continue
+        xy = (prim.points() @ R.T)[:, :2]
+        proj = xy @ dirs.T
+        best = min(best, float((proj.max(0) - proj.min(0)).min()))
+    return best
+
+
+def part_fits_stroke(b: dict, part: str, stroke_m: float) -> bool:
+    """Whether a gripper of `stroke_m` could in principle close on `part`: some piece of it, with
+    GRASP_MIN_MARGIN_M a side for the fingers, is within the stroke. A grasp task on a part that
+    fails this is a task no method could do, so the generator never writes one."""
+    return narrowest_piece_m(b, part) + 2 * GRASP_MIN_MARGIN_M <= stroke_m
+
+
+def _plan_tasks(rng: np.random.Generator, labeled: list[dict], n_tasks: int | None, unseen_instructions: bool | None,
+                stroke_m: float = Gripper().stroke_m) -> list[tuple[dict, grammar.Instruction, bool]]:
     """(body, instruction, unseen-phrasing) triples.
 
     n_tasks None: one task per (object, instructable part), so every two-part object gets tasks on
     two different parts (disjoint maps). An int: that many tasks over all (object, intent) pairs.
+    A grasp intent on a part no gripper of `stroke_m` could close on (part_fits_stroke) is not
+    among them: the tasks are drawn from the possible ones.
     """
     targets = [b for b in labeled if b["category"] in grammar.CATEGORY_INTENTS and b["visible_parts"]]
     pairs = []
@@ -436,6 +477,8 @@ def _plan_tasks(rng: np.random.Generator, labeled: list[dict], n_tasks: int | No
         others = [o for o in labeled if o["instance"] != b["instance"] and not o.get("distractor")]
         by_part: dict[str, list[str]] = {}
         for intent, part in grammar.CATEGORY_INTENTS[b["category"]].items():
+            if grammar.INTENTS[intent].action == "grasp" and not part_fits_stroke(b, part, stroke_m):
+                continue
             if part in b["visible_parts"] and (intent != "push_toward" or others):
                 by_part.setdefault(part, []).append(intent)
         if n_tasks is None:
@@ -500,7 +543,7 @@ def generate(scene_id: str, split: str, rng: np.random.Generator, cfg: SceneConf
         })
         labeled.append({**b, "visible_parts": visible})
     tasks = []
-    for k, (b, ins, unseen_phr) in enumerate(_plan_tasks(rng, labeled, n_tasks, unseen_instructions)):
+    for k, (b, ins, unseen_phr) in enumerate(_plan_tasks(rng, labeled, n_tasks, unseen_instructions, cfg.grasp_stroke_m)):
         tid = f"t{k:02d}"
         pm = part_masks[(b["instance"], ins.part)]
         images[f"affordance_{tid}.png"] = encode_png(affordance_png(mask_to_affordance(pm)))
