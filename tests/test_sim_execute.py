@@ -178,3 +178,57 @@ def test_rubber_pads_pinch_a_flat_part_that_rigid_pads_ride_over(scene1, z_tip):
     assert depth < 0.002
     rise_rigid, _, vertical_rigid, _ = _plate_grasp(spec, ex.Motion(pad_stiffness_n_per_m=0.0), z_tip)
     assert rise_rigid < 0.01 and vertical_rigid > 0.9  # a pad ends on top of the plate, pressing it down
+
+
+def _scissors_blade_grasp(spec, blade_density: float, offset_m: float, jaw_deg: float = 90.0) -> float:
+    """Pinch the model scissors (scissors_office) alone on the table across both blades, 5 cm out
+    from the pivot, the jaws' centre `offset_m` off the blades' centre line (so one pad meets them
+    first, as on a measured depth map), fingertips at the lowest the controller sends; lift 15 cm,
+    hold 1 s. Returns the rise of the scissors."""
+    import dataclasses
+
+    from iga_jax.data.sim import objects
+    from iga_jax.data.sim import scene as scene_lib
+    from iga_jax.deploy.robots.base import tool_rotvec
+
+    parts = objects.lift(objects.MODELS["scissors_office"].parts())
+    parts = [(n, [dataclasses.replace(q, density=blade_density) for q in prims] if n == "blades" else prims) for n, prims in parts]
+    live = reload_scene(spec)
+    try:
+        p = live.p
+        for inst, uid in live.bodies.items():
+            if inst != 0:
+                p.removeBody(uid)
+        body = {"kind": "parts", "urdf": objects.build_urdf("scissors", parts, {n: (0.5, 0.5, 0.5) for n, _ in parts}), "lateral_friction": scene_lib.OBJECT_FRICTION,
+                "position": [0.5, 0.0, 0.001]}
+        uid = scene_lib._load_body(p, body, "")
+        for _ in range(120):
+            p.stepSimulation()
+        z0 = p.getBasePositionAndOrientation(uid)[0][2]
+        b = ex.GripperBackend(live)
+        down = [*tool_rotvec(jaw_deg)]  # 90: jaws along base y, across the blades
+        x, y = 0.55, offset_m
+        b.set_gripper(False, 0.044)  # the blades' 2.4 cm there + 1 cm a side
+        b.move_linear([x, y, ex.TABLE_STOP_M + 0.1, *down])
+        b.move_linear([x, y, ex.TABLE_STOP_M, *down])
+        b.set_gripper(True)
+        b.move_linear([x, y, ex.TABLE_STOP_M + 0.15, *down])
+        b.settle(1.0)
+        return p.getBasePositionAndOrientation(uid)[0][2] - z0
+    finally:
+        live.close()
+
+
+def test_steel_scissors_blades_are_lifted_where_light_ones_tip_under_a_pad(scene1):
+    """docs/EVAL.md "Where the ground-truth map still fails": blades are steel (7.8 g/cm^3: the
+    scissors weigh 80 g, as real ones do). At the generator's old 0.6 g/cm^3 (13 g) the first pad's
+    40 N squeeze tipped the blades and the other fingertip closed over them."""
+    from iga_jax.data.sim import objects
+
+    _, spec = scene1
+    # The jaw axis 8 deg off the blades' normal (the map rule's 36 directions, the blades' own 7 deg
+    # splay), its centre on or 6 mm off their centre line: the steel blades rise with the lift (15 cm).
+    tries = [(jaw, off) for jaw in (82.0, 98.0) for off in (0.0, 0.006)]
+    for jaw, off in tries:
+        assert _scissors_blade_grasp(spec, objects.STEEL_DENSITY, off, jaw) == pytest.approx(0.15, abs=0.01), (jaw, off)
+    assert min(_scissors_blade_grasp(spec, objects.DENSITY, off, jaw) for jaw, off in tries) < 0.05

@@ -22,6 +22,10 @@ import numpy as np
 # Material density for masses (kg/m^3); ceramic and metal are heavier, but pushes only need
 # plausible ratios between parts, and one density keeps each centre of mass at the geometric one.
 DENSITY = 600.0
+# Blades are steel plates modelled at their real size (3-4 mm thick), so they get steel's
+# density: a pair of scissors weighs 80 g as real ones do (50-100 g), not 13 g. At 13 g the
+# 40 N squeeze of the pads tipped the blade under a fingertip before the other pad met it.
+STEEL_DENSITY = 7800.0
 MIN_PART_MASS = 0.005
 INTERIOR_RGBA = (0.12, 0.10, 0.09, 1.0)  # the dark disc that reads as a container's opening
 
@@ -36,6 +40,7 @@ class Prim:
     rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
     collide: bool = True  # False: visual only (e.g. the dark interior of a mug)
     shade: float = 1.0  # multiplies the part colour (< 1 darkens), or -1 for INTERIOR_RGBA
+    density: float = DENSITY  # kg/m^3 (STEEL_DENSITY for a blade)
 
     def scaled(self, s: float) -> Prim:
         return dataclasses.replace(self, dims=tuple(d * s for d in self.dims), xyz=tuple(v * s for v in self.xyz))
@@ -150,7 +155,7 @@ def pan(r=0.11, h=0.035, handle_len=0.16, square=False, **_) -> Parts:
 
 
 def knife(blade_len=0.14, blade_w=0.024, handle_len=0.1, handle_t=0.016, **_) -> Parts:
-    blade = [_box(blade_len, blade_w, 0.003, x=blade_len / 2, z=0.0015)]
+    blade = [_box(blade_len, blade_w, 0.003, x=blade_len / 2, z=0.0015, density=STEEL_DENSITY)]
     handle = [_box(handle_len, 0.02, handle_t, x=-handle_len / 2, z=handle_t / 2)]
     return [("handle", handle), ("blade", blade)]
 
@@ -186,7 +191,7 @@ def bottle(r=0.035, h=0.17, neck_r=0.015, neck_h=0.03, cap_h=0.022, square=False
 
 def scissors(blade_len=0.1, loop=0.035, **_) -> Parts:
     a = 0.12  # the half-angle between the blades (closed scissors: small)
-    blades = [_box(blade_len, 0.012, 0.004, x=blade_len / 2 * math.cos(s * a), y=blade_len / 2 * math.sin(s * a), z=0.002, yaw=s * a) for s in (-1, 1)]
+    blades = [_box(blade_len, 0.012, 0.004, x=blade_len / 2 * math.cos(s * a), y=blade_len / 2 * math.sin(s * a), z=0.002, yaw=s * a, density=STEEL_DENSITY) for s in (-1, 1)]
     handles = []
     for s in (-1, 1):  # two square loops behind the pivot
         cy = s * (loop / 2 + 0.004)
@@ -351,9 +356,9 @@ def _origin(p: Prim) -> str:
 
 def _inertial(prims: list[Prim]) -> str:
     solid = [p for p in prims if p.collide]
-    vols = np.array([p.volume() for p in solid])
-    mass = max(MIN_PART_MASS, DENSITY * float(vols.sum()))
-    com = (np.array([p.xyz for p in solid]) * vols[:, None]).sum(0) / vols.sum()
+    masses = np.array([p.volume() * p.density for p in solid])
+    mass = max(MIN_PART_MASS, float(masses.sum()))
+    com = (np.array([p.xyz for p in solid]) * masses[:, None]).sum(0) / masses.sum()
     pts = np.concatenate([p.points() for p in solid])
     ext = np.maximum(pts.max(0) - pts.min(0), 1e-3)  # inertia of the part's bounding box: plausible, cheap
     ixx, iyy, izz = (mass / 12 * (ext[1] ** 2 + ext[2] ** 2), mass / 12 * (ext[0] ** 2 + ext[2] ** 2), mass / 12 * (ext[0] ** 2 + ext[1] ** 2))
