@@ -289,9 +289,10 @@ def test_eval_scene_in_memory_matches_the_written_one(eval_dir):
     assert spec == json.loads((stored / "sim.json").read_text())
 
 
-def test_every_grasp_part_of_every_model_fits_the_default_stroke():
+def test_every_grasp_part_of_every_model_fits_the_default_stroke_but_a_squat_bottles_body():
     # At the extremes of the scale jitter and at any yaw, each part a grasp instruction names has a
-    # piece an 85 mm gripper closes on (a box lid by its knob or bar, not across the 10-19 cm lid).
+    # piece an 85 mm gripper closes on (a box lid by its knob or bar, not across the 10-19 cm lid),
+    # except the squat bottle's body: 7.8-9.9 cm wide, and its 4 cm neck is under the 4.8 cm cap.
     from iga_jax.deploy import geometry
 
     from iga_jax.gripper import Gripper
@@ -305,9 +306,13 @@ def test_every_grasp_part_of_every_model_fits_the_default_stroke():
             for s in (1 - scene.SceneConfig().scale_jitter, 1 + scene.SceneConfig().scale_jitter):
                 for yaw in (0.0, 0.7, 2.0):
                     b = {"model": m.name, "scale": s, "orientation": [0.0, 0.0, float(np.sin(yaw / 2)), float(np.cos(yaw / 2))]}
-                    assert scene.part_fits_stroke(b, part, stroke), (m.name, part, s, yaw)
-    lid = {"model": "box_cube", "scale": 1.0, "orientation": [0.0, 0.0, 0.0, 1.0]}
-    assert scene.narrowest_piece_m(lid, "lid") == pytest.approx(2 * objects.LID_KNOB_RADIUS_M, rel=0.03)
+                    # A 7 cm water bottle at +12% is 7.8 cm: with 4 mm a side, more than 8.5 cm.
+                    too_wide = (m.name, part) == ("bottle_squat", "body") or ((m.name, part) == ("bottle_water", "body") and s > 1.1)
+                    assert scene.part_fits_stroke(b, part, stroke) != too_wide, (m.name, part, s, yaw)
+    upright = [0.0, 0.0, 0.0, 1.0]
+    assert scene.narrowest_piece_m({"model": "box_cube", "scale": 1.0, "orientation": upright}, "lid") == pytest.approx(2 * objects.LID_KNOB_RADIUS_M, rel=0.03)
+    # The squat bottle's widest-stroke check sees the body, not the covered neck: 9 cm.
+    assert scene.narrowest_piece_m({"model": "bottle_squat", "scale": 1.0, "orientation": upright}, "body") == pytest.approx(0.09, rel=0.03)
 
 
 def test_generator_writes_no_grasp_task_no_gripper_of_the_stroke_could_do(monkeypatch):

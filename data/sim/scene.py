@@ -434,17 +434,35 @@ def _quat_matrix(q: list[float]) -> list[list[float]]:
 GRASP_MIN_MARGIN_M = 0.004
 
 
+def _covered(prim: objects.Prim, others: list[objects.Prim]) -> bool:
+    """Whether another solid primitive of the object lies over all of `prim`'s footprint, from
+    its top up (object frame): a bottle's neck under its wider cap. A top-down gripper neither
+    sees nor reaches such a piece."""
+    pts = prim.points()
+    lo, hi = pts.min(0), pts.max(0)
+    for o in others:
+        if o is prim or not o.collide:
+            continue
+        q = o.points()
+        qlo, qhi = q.min(0), q.max(0)
+        if qlo[2] >= hi[2] - 0.001 and (qlo[:2] <= lo[:2] + 1e-6).all() and (qhi[:2] >= hi[:2] - 1e-6).all():
+            return True
+    return False
+
+
 def narrowest_piece_m(b: dict, part: str) -> float:
     """The narrowest horizontal width of any solid primitive of `part` of body `b` in its settled
     pose: per primitive, the smallest extent along a horizontal jaw axis (every 5 deg). A parallel
-    gripper closes on a part across one such piece (a lid's knob, a handle's bar, a blade) or not at all."""
+    gripper closes on a part across one such piece (a lid's knob, a handle's bar, a blade) or not at all.
+    A piece covered from above by another (`_covered`) does not count."""
     parts = dict(objects.lift(objects.MODELS[b["model"]].parts(b["scale"])))
+    every = [q for prims in parts.values() for q in prims]
     R = np.asarray(_quat_matrix(b["orientation"]))
     a = np.radians(np.arange(0.0, 180.0, 5.0))
     dirs = np.stack([np.cos(a), np.sin(a)], 1)
     best = math.inf
     for prim in parts[part]:
-        if not prim.collide:
+        if not prim.collide or _covered(prim, every):
             continue
         if prim.kind == "sphere":
             best = min(best, 2 * prim.dims[0])
