@@ -863,7 +863,12 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
         blob = np.zeros(hm.height.shape, bool)
     else:
         rr, cc = np.nonzero(blob)
-        c = hm.xy(float(rr.mean()), float(cc.mean()))
+        # The centre of mass, as far as a top view tells: the centroid of the volume under the
+        # seen surface (each cell weighted by its height), not of the footprint. A push line that
+        # misses it spins the object: a spatula's 4 mm head has more area than its 1.2 cm handle
+        # but a third of its volume, and pushed through the footprint's centroid it turned away.
+        wgt = np.maximum(hm.height[rr, cc] - hm.ground, 0.0) + 1e-6
+        c = hm.xy(float((rr * wgt).sum() / wgt.sum()), float((cc * wgt).sum() / wgt.sum()))
     obj_h = float(hm.height[blob].max()) - hm.ground if blob.any() else PUSH_OBJECT_MIN_M
     step = hm.res / 2
     ts = np.arange(0.0, HEIGHT_MAP_HALF_M - 0.01, step)
@@ -911,7 +916,12 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
             why = ("the approach behind the object is outside the camera's view" if unseen else
                    f"a surface {100 * (top - hm.ground):.1f} cm above the table behind the object, where the closed fingers would descend")
             continue
-        end = approach + d * length_m
+        # The object travels the same distance however far back the fingers had to descend:
+        # length_m is the push from the usual approach, PUSH_CLEARANCE_M behind the contact, so an
+        # approach found farther back (beside a neighbour, behind a long tool's diagonal edge)
+        # lengthens the line by the extra distance. Otherwise an approach 4-5 cm back left the
+        # object 8 cm of push, and a long tool that turns while pushed moved less than 6 cm.
+        end = contact + d * (length_m - PUSH_CLEARANCE_M)
         return {
             "approach": [float(approach[0]), float(approach[1]), float(z)],
             "contact": [float(contact[0]), float(contact[1]), float(z)],
@@ -919,6 +929,7 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
             "line_offset_m": off,
             "object_found": found,
             "end": [float(end[0]), float(end[1]), float(z)],
+            "length_m": float(np.linalg.norm(end - approach)),
             "direction": [float(d[0]), float(d[1]), 0.0],
             "edge_behind_centre_m": round(back, 4),
             "ground_height_m": round(hm.ground, 4),
@@ -982,6 +993,7 @@ def push_3d_planned(
         **base,
         "start": plan["approach"],
         "end": plan["end"],
+        "length": plan["length_m"],
         "direction": plan["direction"],
         "approach": plan["approach"],
         "contact": plan["contact"],

@@ -671,3 +671,38 @@ def test_box_lid_is_pinched_by_its_knob_or_bar_within_the_stroke(name):
     plain = _model_height_map(parts["body"] + [plate])
     with pytest.raises(SafetyRefusal, match="stroke"):
         geometry.plan_map_grasp(plain, (0.0, 0.0), lid_top, Gripper(), z_offset=0.02)
+
+
+def test_push_from_an_approach_farther_back_still_moves_the_object_the_full_length():
+    # The 6 cm cylinder of test_push_plan_starts_behind_the_object_through_its_centre, and a 3 cm
+    # high block 1-3 cm behind its back edge: the closed fingers find room only behind the block.
+    def fill(X, Y):
+        cyl = np.hypot(X - 0.05, Y - 0.02) <= 0.03
+        block = (X >= -0.012) & (X <= 0.01) & (np.abs(Y - 0.02) <= 0.05)
+        return np.where(cyl, 0.08, np.where(block, 0.03, 0.0))
+
+    plan = geometry.plan_push(_hm(fill), (0.05, 0.02), (1.0, 0.0), Gripper(), length_m=0.13)
+    assert plan["contact"][0] == pytest.approx(0.02, abs=RES)
+    gap = plan["contact"][0] - plan["approach"][0]
+    assert gap > 0.02  # by hand: the fingers' 1 cm half-width clears the block at x <= -2.2 cm
+    # The object is pushed 13 - 1.5 = 11.5 cm past its contact, as from the usual approach; the line
+    # is longer by the extra distance (it used to be 13 cm from the approach: 13 - gap of push).
+    assert plan["end"][0] - plan["contact"][0] == pytest.approx(0.13 - geometry.PUSH_CLEARANCE_M, abs=1e-9)
+    assert plan["length_m"] == pytest.approx(0.13 - geometry.PUSH_CLEARANCE_M + gap, abs=1e-9)
+
+
+def test_push_line_runs_through_the_volume_centroid_not_the_footprints():
+    # A spatula lying along x: a 4 mm plate (head, x in [0, 8] cm, 6 cm wide) and a 1.2 cm bar
+    # (handle, x in [-16, 0] cm, 2 cm wide). Pushed along +y (across it), the line must pass its
+    # centre of mass, or the push spins it. By hand (uniform density, volume under the surface):
+    # head 8 x 6 x 0.4 = 19.2 cm^3 at x = 4, handle 16 x 2 x 1.2 = 38.4 cm^3 at x = -8 -> x = -4 cm.
+    # The footprint's centroid (head 48 cm^2, handle 32 cm^2) would be at x = -0.8 cm, 3.2 cm off.
+    def fill(X, Y):
+        head = (X >= 0.0) & (X <= 0.08) & (np.abs(Y) <= 0.03)
+        handle = (X >= -0.16) & (X < 0.0) & (np.abs(Y) <= 0.01)
+        return np.where(handle, 0.012, np.where(head, 0.004, 0.0))
+
+    plan = geometry.plan_push(_hm(fill), (0.04, 0.0), (0.0, 1.0), Gripper(), length_m=0.13)
+    assert plan["object_centre"][0] == pytest.approx(-0.04, abs=2 * RES)
+    assert plan["contact"][0] == pytest.approx(-0.04, abs=2 * RES)
+
