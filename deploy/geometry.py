@@ -602,8 +602,17 @@ def _grasp_at(hm: HeightMap, point_xy, part_top: float, gripper, *, z_offset: fl
     floor = hm.ground + GRASP_TABLE_CLEARANCE_M
     offsets = [z_offset] + [o for o in GRASP_BITES_M if o < z_offset]
     first_fail = None
+    tried: set[int] = set()
     for off in offsets:
         z_tip = max(part_top - off, floor)
+        # Every bite is tried, shallowest last, even after one reached the table: a part lower than
+        # the 2 cm bite (a 1.7 cm handle) with a low surface beside it (its own 4 mm head, a flat
+        # neighbour) is closed on from higher fingertips that pass over that surface. (A break here
+        # once refused such a handle after the table-level try.) Bites that all reach the table are one.
+        key = round(z_tip / 1e-4)
+        if key in tried:
+            continue
+        tried.add(key)
         fits = [fit_jaws(hm, point_xy, z_tip, -90.0 + 180.0 * k / angles, gripper, part_top, region_top) for k in range(angles)]
         good = [f for f in fits if f.ok]
         if good:
@@ -623,8 +632,6 @@ def _grasp_at(hm: HeightMap, point_xy, part_top: float, gripper, *, z_offset: fl
             return first, False
         measured = [f for f in fits if f.width_m > 0]
         first_fail = first_fail or (min(measured, key=lambda f: f.width_m) if measured else fits[0])
-        if z_tip <= floor:
-            break
     assert first_fail is not None
     raise SafetyRefusal(f"no grasp that can close on the part: at its narrowest it is {first_fail.width_m * 100:.1f} cm wide ({first_fail.why}); "
                         f"the gripper's stroke is {gripper.stroke_m * 100:.1f} cm")

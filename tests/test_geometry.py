@@ -706,3 +706,19 @@ def test_push_line_runs_through_the_volume_centroid_not_the_footprints():
     assert plan["object_centre"][0] == pytest.approx(-0.04, abs=2 * RES)
     assert plan["contact"][0] == pytest.approx(-0.04, abs=2 * RES)
 
+
+def test_map_rule_low_part_beside_a_flat_surface_is_closed_on_from_a_shallower_bite():
+    # A 1.7 cm high, 2 cm wide bar (a spatula's handle) along x, and a 4 mm plate (its head, or a
+    # flat neighbour) along its whole +y side. The 2 cm bite puts the fingertips on the table, where
+    # the +y finger would land on the plate in every jaw direction that fits the stroke; the 1 cm
+    # bite holds them at 7 mm, over the plate (4 mm, less than 7 - 1 mm clearance). The rule must
+    # go on to that bite after the table-level one (it used to stop there and refuse).
+    def fill(X, Y):
+        bar = (np.abs(Y) <= 0.01) & (np.abs(X) <= 0.06)
+        plate = (Y > 0.01) & (Y <= 0.05) & (np.abs(X) <= 0.07)
+        return np.where(bar, 0.017, np.where(plate, 0.004, 0.0))
+
+    fit = geometry.plan_map_grasp(_hm(fill), (0.0, 0.0), 0.017, Gripper(), z_offset=0.02)
+    assert fit.ok and fit.z_tip == pytest.approx(0.007)
+    assert abs(abs(fit.angle_deg) - 90.0) <= 10.0 and fit.width_m == pytest.approx(0.02, abs=RES)
+    assert max(fit.finger_top_m) == pytest.approx(0.004)
