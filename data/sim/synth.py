@@ -71,14 +71,19 @@ def _client():
     return _PB
 
 
-def eval_scene(k: int, tasks: int = 20, width: int = 640, height: int = 480, pb=None, eval_seed: int | None = None) -> tuple[dict, dict[str, bytes], dict]:
+def eval_scene(k: int, tasks: int = 20, width: int = 640, height: int = 480, pb=None, eval_seed: int | None = None,
+               grasp_stroke_m: float | None = None) -> tuple[dict, dict[str, bytes], dict]:
     """Evaluation scene k (1-6) in memory: (scene.json dict, {file: PNG bytes}, sim spec).
 
     eval_seed None: the paper's six scenes (fixed seeds). An int: scene k of that fresh draw.
+    grasp_stroke_m: the stroke grasp tasks are checked against (scene.part_fits_stroke); None:
+    the default gripper's.
     """
     if k not in EVAL_SEEDS:
         raise DatasetError(f"evaluation scene: expected 1-6, found {k}")
     cfg = dataclasses.replace(scene_lib.SceneConfig(width=width, height=height), targets=EVAL_TARGETS)
+    if grasp_stroke_m is not None:
+        cfg = dataclasses.replace(cfg, grasp_stroke_m=float(grasp_stroke_m))
     unseen = k >= 4
     sc, images, spec = scene_lib.generate(f"eval-{k}", "test", eval_rng(k, eval_seed), cfg, unseen_objects=unseen, unseen_instructions=unseen, n_tasks=tasks, pb=pb)
     sc["source"] = {"generator": "iga data synth --eval-scenes", "eval_scene": k, "seed": EVAL_SEEDS[k] if eval_seed is None else [EVAL_DRAW_KEY, int(eval_seed), k],
