@@ -631,3 +631,94 @@ def test_the_reach_never_takes_a_cap_over_the_shoulder_it_covers():
     assert not fit.ok and fit.why == "the pads would touch another part first"
     body = geometry.fit_jaws(hm, (0.0, 0.0), 0.08, 0.0, Gripper(), 0.10, shoulder)  # below the shoulder: the body's 7 cm
     assert body.width_m == pytest.approx(0.07, abs=2 * RES) and body.why != "the pads would touch another part first"
+
+
+def _model_height_map(prims) -> geometry.HeightMap:
+    """A height map of upright box and cylinder primitives (object frame = base frame): per cell the top of the highest."""
+    def fill(X, Y):
+        h = np.zeros_like(X)
+        for p in prims:
+            if not p.collide:
+                continue
+            if p.kind == "box":
+                inside = (np.abs(X - p.xyz[0]) <= p.dims[0] / 2) & (np.abs(Y - p.xyz[1]) <= p.dims[1] / 2)
+                top = p.xyz[2] + p.dims[2] / 2
+            else:
+                inside = np.hypot(X - p.xyz[0], Y - p.xyz[1]) <= p.dims[0]
+                top = p.xyz[2] + p.dims[1] / 2
+            h = np.where(inside, np.maximum(h, top), h)
+        return h
+
+    return _hm(fill)
+
+
+@pytest.mark.parametrize("name", ["box_cube", "box_shoe", "box_flat"])
+def test_box_lid_is_pinched_by_its_knob_or_bar_within_the_stroke(name):
+    # Every box model at the largest scale jitter: the lid is 10-19 cm wide, more than the 8.5 cm
+    # stroke, but its knob or bar is pinched across (the map rule at the lid's centre, its top the grip's).
+    from iga_jax.data.sim import objects
+
+    parts = dict(objects.lift(objects.MODELS[name].parts(1.12)))
+    hm = _model_height_map(parts["body"] + parts["lid"])
+    top = float(hm.height.max())
+    fit = geometry.plan_map_grasp(hm, (0.0, 0.0), top, Gripper(), z_offset=0.02)
+    assert fit.ok and fit.opening_m <= Gripper().stroke_m
+    assert fit.width_m <= 0.03
+    plate = parts["lid"][0]  # the lid itself; the knob or bar follows it
+    lid_top = plate.xyz[2] + plate.dims[2] / 2
+    assert fit.z_tip > lid_top  # the fingertips stay above the lid they would otherwise land on
+    # The lid alone (no grip on it) is what the generator used to make: no grasp can close on it.
+    plain = _model_height_map(parts["body"] + [plate])
+    with pytest.raises(SafetyRefusal, match="stroke"):
+        geometry.plan_map_grasp(plain, (0.0, 0.0), lid_top, Gripper(), z_offset=0.02)
+
+
+def test_push_from_an_approach_farther_back_still_moves_the_object_the_full_length():
+    # The 6 cm cylinder of test_push_plan_starts_behind_the_object_through_its_centre, and a 3 cm
+    # high block 1-3 cm behind its back edge: the closed fingers find room only behind the block.
+    def fill(X, Y):
+        cyl = np.hypot(X - 0.05, Y - 0.02) <= 0.03
+        block = (X >= -0.012) & (X <= 0.01) & (np.abs(Y - 0.02) <= 0.05)
+        return np.where(cyl, 0.08, np.where(block, 0.03, 0.0))
+
+    plan = geometry.plan_push(_hm(fill), (0.05, 0.02), (1.0, 0.0), Gripper(), length_m=0.13)
+    assert plan["contact"][0] == pytest.approx(0.02, abs=RES)
+    gap = plan["contact"][0] - plan["approach"][0]
+    assert gap > 0.02  # by hand: the fingers' 1 cm half-width clears the block at x <= -2.2 cm
+    # The object is pushed 13 - 1.5 = 11.5 cm past its contact, as from the usual approach; the line
+    # is longer by the extra distance (it used to be 13 cm from the approach: 13 - gap of push).
+    assert plan["end"][0] - plan["contact"][0] == pytest.approx(0.13 - geometry.PUSH_CLEARANCE_M, abs=1e-9)
+    assert plan["length_m"] == pytest.approx(0.13 - geometry.PUSH_CLEARANCE_M + gap, abs=1e-9)
+
+
+def test_push_line_runs_through_the_volume_centroid_not_the_footprints():
+    # A spatula lying along x: a 4 mm plate (head, x in [0, 8] cm, 6 cm wide) and a 1.2 cm bar
+    # (handle, x in [-16, 0] cm, 2 cm wide). Pushed along +y (across it), the line must pass its
+    # centre of mass, or the push spins it. By hand (uniform density, volume under the surface):
+    # head 8 x 6 x 0.4 = 19.2 cm^3 at x = 4, handle 16 x 2 x 1.2 = 38.4 cm^3 at x = -8 -> x = -4 cm.
+    # The footprint's centroid (head 48 cm^2, handle 32 cm^2) would be at x = -0.8 cm, 3.2 cm off.
+    def fill(X, Y):
+        head = (X >= 0.0) & (X <= 0.08) & (np.abs(Y) <= 0.03)
+        handle = (X >= -0.16) & (X < 0.0) & (np.abs(Y) <= 0.01)
+        return np.where(handle, 0.012, np.where(head, 0.004, 0.0))
+
+    plan = geometry.plan_push(_hm(fill), (0.04, 0.0), (0.0, 1.0), Gripper(), length_m=0.13)
+    assert plan["object_centre"][0] == pytest.approx(-0.04, abs=2 * RES)
+    assert plan["contact"][0] == pytest.approx(-0.04, abs=2 * RES)
+
+
+def test_map_rule_low_part_beside_a_flat_surface_is_closed_on_from_a_shallower_bite():
+    # A 1.7 cm high, 2 cm wide bar (a spatula's handle) along x, and a 4 mm plate (its head, or a
+    # flat neighbour) along its whole +y side. The 2 cm bite puts the fingertips on the table, where
+    # the +y finger would land on the plate in every jaw direction that fits the stroke; the 1 cm
+    # bite holds them at 7 mm, over the plate (4 mm, less than 7 - 1 mm clearance). The rule must
+    # go on to that bite after the table-level one (it used to stop there and refuse).
+    def fill(X, Y):
+        bar = (np.abs(Y) <= 0.01) & (np.abs(X) <= 0.06)
+        plate = (Y > 0.01) & (Y <= 0.05) & (np.abs(X) <= 0.07)
+        return np.where(bar, 0.017, np.where(plate, 0.004, 0.0))
+
+    fit = geometry.plan_map_grasp(_hm(fill), (0.0, 0.0), 0.017, Gripper(), z_offset=0.02)
+    assert fit.ok and fit.z_tip == pytest.approx(0.007)
+    assert abs(abs(fit.angle_deg) - 90.0) <= 10.0 and fit.width_m == pytest.approx(0.02, abs=RES)
+    assert max(fit.finger_top_m) == pytest.approx(0.004)
