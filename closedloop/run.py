@@ -310,7 +310,12 @@ def load_scenes(spec: EvalSpec) -> dict[int, tuple[dict, dict]]:
         else:
             from iga_jax.data.sim import eval_scene
 
-            sc, _, sim = eval_scene(k, tasks=max(20, spec.tasks), width=spec.size[0], height=spec.size[1], eval_seed=spec.eval_seed)
+            from iga_jax.gripper import Gripper
+
+            # Grasp tasks are checked against the stroke of the gripper the methods act with (--safety).
+            stroke = Gripper.from_dict(spec.method_kw.get("gripper") or {}).stroke_m
+            sc, _, sim = eval_scene(k, tasks=max(20, spec.tasks), width=spec.size[0], height=spec.size[1], eval_seed=spec.eval_seed,
+                                    grasp_stroke_m=stroke)
             out[k] = (sc, sim)
     return out
 
