@@ -190,6 +190,7 @@ def _scissors_blade_grasp(spec, blade_density: float, offset_m: float, jaw_deg: 
 
     from iga_jax.data.sim import objects
     from iga_jax.data.sim import scene as scene_lib
+    from iga_jax.deploy.geometry import GRASP_TABLE_CLEARANCE_M as low
     from iga_jax.deploy.robots.base import tool_rotvec
 
     parts = objects.lift(objects.MODELS["scissors_office"].parts())
@@ -210,10 +211,10 @@ def _scissors_blade_grasp(spec, blade_density: float, offset_m: float, jaw_deg: 
         down = [*tool_rotvec(jaw_deg)]  # 90: jaws along base y, across the blades
         x, y = 0.55, offset_m
         b.set_gripper(False, 0.044)  # the blades' 2.4 cm there + 1 cm a side
-        b.move_linear([x, y, ex.TABLE_STOP_M + 0.1, *down])
-        b.move_linear([x, y, ex.TABLE_STOP_M, *down])
+        b.move_linear([x, y, low + 0.1, *down])
+        b.move_linear([x, y, low, *down])
         b.set_gripper(True)
-        b.move_linear([x, y, ex.TABLE_STOP_M + 0.15, *down])
+        b.move_linear([x, y, low + 0.15, *down])
         b.settle(1.0)
         return p.getBasePositionAndOrientation(uid)[0][2] - z0
     finally:
