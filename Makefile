@@ -31,9 +31,9 @@ $(BIN)/python:
 EXTRAS := train,export,encoders,sim,augment,dev
 $(VENV)/.stamp-deps: pyproject.toml constraints.txt | $(BIN)/python
 	$(call retry,$(INSTALL) -e ".[$(EXTRAS)]" $(SETUPTOOLS))
-	@# model.conv_impl=onednn's kernel (iga_jax/onednn.py): compiled now rather than in the first
-	@# training run. Where it cannot be (no C++ compiler, not x86-64 Linux) the model runs lax.
-	$(BIN)/python -m iga_jax.onednn build || echo "note: oneDNN convolutions unavailable (see above); training falls back to conv_impl=lax"
+	@# model.conv_impl=onednn's kernel (iga_jax/ops/onednn.py): compiled here, at install time, and
+	@# never at run time. Where it cannot be (no C++ compiler, not x86-64 Linux) the ops run lax.
+	$(BIN)/python -m iga_jax.ops.onednn build || echo "note: oneDNN convolutions unavailable (see above); training falls back to conv_impl=lax"
 	touch $@
 
 venv: $(VENV)/.stamp-deps

@@ -12,6 +12,7 @@ import numpy as np
 from iga_jax.export.parity import TOLERANCE, write_checked
 
 from iga_jax import bundle as bundle_fmt
+from iga_jax import ops
 from iga_jax.config import ModelConfig
 
 INPUT_NAMES = ("vision", "text")
@@ -49,20 +50,17 @@ def export_decoder(
     spec = dataclasses.replace(cfg, feat_hw=hw)
     # jax2onnx logs harmless serde warnings about shape values of constants; keep the CLI quiet.
     logging.getLogger("onnx_ir.serde").setLevel(logging.ERROR)
-    # ONNX has no oneDNN custom call: trace the same function through lax (conv_impl "onednn"
-    # computes what lax does; the parity gate below checks the file against `model` itself).
-    traced = model
-    if getattr(model, "conv_impl", "lax") == "onednn":
-        traced = nnx.clone(model)
-        traced.conv_impl = "lax"
-    proto = jax2onnx.to_onnx(
-        traced,
-        [("B", hw, hw, cfg.feat_dim), ("B", cfg.text_dim)],
-        model_name="iga_decoder",
-        opset=opset,
-        input_names=list(INPUT_NAMES),
-        output_names=[OUTPUT_NAME],
-    )
+    # ONNX has no oneDNN custom call: trace the ops' reference (the same function; the parity
+    # gate below checks the file against `model` as it runs here).
+    with ops.reference_only():
+        proto = jax2onnx.to_onnx(
+            model,
+            [("B", hw, hw, cfg.feat_dim), ("B", cfg.text_dim)],
+            model_name="iga_decoder",
+            opset=opset,
+            input_names=list(INPUT_NAMES),
+            output_names=[OUTPUT_NAME],
+        )
     path = Path(path)
 
     @nnx.jit

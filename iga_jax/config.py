@@ -26,7 +26,7 @@ from iga_jax.errors import ConfigError
 from iga_jax.instructions import PUSH_GOAL_MODES
 
 FUSIONS = ("mult", "film", "add", "none")
-CONV_IMPLS = ("lax", "patches", "taps", "auto", "shift", "onednn")  # how iga_jax.model computes a convolution (same function, other kernels); shift: flat-offset dots, no im2col (model.conv2d_shift); onednn: oneDNN via XLA FFI (iga_jax/onednn.py)
+CONV_IMPLS = ("lax", "patches", "taps", "auto", "shift", "onednn")  # how iga_jax.ops computes a convolution (same function, other kernels); shift: flat-offset dots, no im2col (ops.reference.conv2d_shift); onednn: oneDNN via XLA FFI on CPU (iga_jax/ops/onednn.py)
 WIDTHS = ("feat_hw", "feat_dim", "text_dim")  # model widths a feature cache records (0 in a config: take the cache's)
 
 
@@ -44,8 +44,8 @@ class ModelConfig:
     fusion: str = "mult"  # language fusion: mult (Hadamard, the paper) | film | add | none
     upsample_impl: str = "subpixel"  # x2 upsample+conv as folded 2x2 convs (subpixel, same function) | repeat
     dtype: str = "float32"  # compute dtype of convs and dense layers: float32 | bfloat16 (params and logits stay float32)
-    pointwise_dot: bool = False  # 1x1 convs (stem, head) as dots (iga_jax.model.pointwise), whose kernel gradient is a YNNPACK dot, not an Eigen convolution: the stem 1.1-1.3x faster, the step within noise (docs/BENCHMARKS.md)
-    conv_impl: str = "onednn"  # convolutions as XLA FFI calls into oneDNN, forward and backward (onednn: iga_jax/onednn.py; lax where it cannot load, or with bfloat16) | lax convs (lax) | patches then one dot (patches) | one dot per tap, summed (taps) | auto (patches where >= 64 outputs, else lax) | one dot per tap over row offsets of the flattened padded map, no copies (shift)
+    pointwise_dot: bool = False  # 1x1 convs (stem, head) as dots (iga_jax.ops.reference.pointwise), whose kernel gradient is a YNNPACK dot, not an Eigen convolution: the stem 1.1-1.3x faster, the step within noise (docs/BENCHMARKS.md)
+    conv_impl: str = "onednn"  # a runtime choice, not the model's identity (resume and export ignore it): convolutions as XLA FFI calls into oneDNN on CPU, forward and backward, the lax reference on other platforms (onednn: iga_jax/ops/onednn.py; lax where the kernel is not built, or with bfloat16) | lax convs (lax) | patches then one dot (patches) | one dot per tap, summed (taps) | auto (patches where >= 64 outputs, else lax) | one dot per tap over row offsets of the flattened padded map, no copies (shift)
 
     def __post_init__(self):
         if self.fusion not in FUSIONS:

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from iga_jax import config, model
+from iga_jax import config, model, ops
+from iga_jax.ops import reference
 from iga_jax.loss import cross_entropy
 
 
@@ -92,7 +93,7 @@ def test_subpixel_upsample_conv_equals_repeat_then_conv():
     k = jax.random.normal(jax.random.key(1), (3, 3, 3, 4))
     bias = jnp.arange(4.0)
     ref = jax.lax.conv_general_dilated(model.upsample_nearest(x, 2), k, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")) + bias
-    np.testing.assert_allclose(model.upsample2_conv3x3(x, k, bias), ref, atol=1e-5)
+    np.testing.assert_allclose(ops.upsample2_conv3x3(x, k, bias), ref, atol=1e-5)
 
 
 def test_upsample_impls_give_the_same_model():
@@ -139,13 +140,13 @@ def test_conv_as_dots_equals_lax_conv_and_its_gradients(impl, ksize, pad):
     x = jax.random.normal(jax.random.key(0), (2, 6, 5, 3))
     k = jax.random.normal(jax.random.key(1), (ksize, ksize, 3, 4))
     ref = jax.lax.conv_general_dilated(x, k, (1, 1), [(pad, pad)] * 2, dimension_numbers=("NHWC", "HWIO", "NHWC"))
-    np.testing.assert_allclose(model.conv2d(x, k, pad, impl), ref, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(reference.conv2d(x, k, pad, impl), ref, rtol=1e-5, atol=1e-5)
 
     def loss(f):
         return lambda xx, kk: (f(xx, kk) ** 2 * jnp.arange(4.0)).sum()  # a weighting so every output channel counts differently
 
-    gx, gk = jax.grad(loss(lambda xx, kk: model.conv2d(xx, kk, pad, impl)), argnums=(0, 1))(x, k)
-    rx, rk = jax.grad(loss(lambda xx, kk: model.conv2d(xx, kk, pad, "lax")), argnums=(0, 1))(x, k)
+    gx, gk = jax.grad(loss(lambda xx, kk: reference.conv2d(xx, kk, pad, impl)), argnums=(0, 1))(x, k)
+    rx, rk = jax.grad(loss(lambda xx, kk: reference.conv2d(xx, kk, pad, "lax")), argnums=(0, 1))(x, k)
     np.testing.assert_allclose(gx, rx, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(gk, rk, rtol=1e-4, atol=1e-4)
 
@@ -154,7 +155,7 @@ def test_matmul_custom_backward_is_the_matmul_gradient():
     x = jax.random.normal(jax.random.key(0), (7, 5))
     w = jax.random.normal(jax.random.key(1), (5, 3))
     dy = jax.random.normal(jax.random.key(2), (7, 3))
-    _, vjp = jax.vjp(model.matmul, x, w)
+    _, vjp = jax.vjp(reference.matmul, x, w)
     gx, gw = vjp(dy)
     np.testing.assert_allclose(gx, dy @ w.T, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(gw, x.T @ dy, rtol=1e-5, atol=1e-5)
@@ -209,7 +210,7 @@ def test_conv_impl_trains_a_b16_shaped_model_close_to_float64(impl):
 def test_pointwise_dot_trains_the_same_model_close_to_float64_and_its_kernel_gradient_is_a_dot(tmp_path):
     from iga_jax.export.decoder import export_decoder
 
-    from iga_jax.model import conv2d
+    from iga_jax.ops.reference import conv2d
 
     _assert_close_to_float64(("lax",), ["model.pointwise_dot=true"])
     x, w = jnp.ones((2, 12, 12, 48)), jnp.full((1, 1, 48, 16), 0.1)
@@ -238,7 +239,7 @@ def test_conv_impl_is_checked():
 def test_bias_add_gradient_is_the_sum_of_dy_computed_as_a_dot():
     # bias_add's backward must be exactly autodiff's (dy, dy summed over every leading axis),
     # and must be a dot in the compiled step, not XLA's reduce-window tree (the point of it).
-    from iga_jax.model import bias_add
+    from iga_jax.ops.reference import bias_add
 
     y = jax.random.normal(jax.random.key(0), (3, 5, 7, 6))
     b = jax.random.normal(jax.random.key(1), (6,))

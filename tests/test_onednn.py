@@ -1,4 +1,4 @@
-"""model.conv_impl=onednn: the XLA FFI oneDNN convolutions (iga_jax/onednn.py, iga_jax/csrc/onednn_conv.cc).
+"""model.conv_impl=onednn: the XLA FFI oneDNN convolutions (iga_jax/ops/onednn.py, iga_jax/ops/csrc/onednn_conv.cc).
 
 Values and gradients against lax and float64 are in tests/test_model.py (every conv_impl is
 checked there); these are the kernel's own contracts: that it is what the default model runs
@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from iga_jax import config, model, onednn
+from iga_jax import config, model, ops
+from iga_jax.ops import onednn, reference
 
 X86_LINUX = sys.platform == "linux" and platform.machine() == "x86_64"
 
@@ -30,7 +31,7 @@ def test_the_kernel_loads_on_x86_64_linux_and_is_the_default():
         pytest.skip("the onednn-cpu-gomp wheel is x86-64 Linux only")
     assert onednn.available() is None, onednn.available()
     assert config.get_config("tiny").model.conv_impl == "onednn"
-    assert config.get_config("tiny").model.create(0).conv_impl == "onednn"
+    assert ops.resolve(config.get_config("tiny").model.conv_impl) == "onednn"
 
 
 @pytest.mark.parametrize("pass_,shape", [("fwd", (8, 96, 96, 64)), ("dx", (8, 96, 96, 64)), ("dw", (8, 96, 96, 64)), ("dw", (8, 48, 48, 128))])
@@ -81,15 +82,50 @@ def test_a_oneDNN_model_exports_to_onnx_through_lax_and_passes_the_parity_gate(t
     assert net.conv_impl == "onednn"  # the trained model itself is left as it was
 
 
-def test_without_the_kernel_the_model_warns_once_and_runs_lax(monkeypatch):
-    monkeypatch.setattr(onednn, "available", lambda: "no C++ compiler: 'c++' is not on PATH")
-    with pytest.warns(RuntimeWarning, match=r"conv_impl=onednn is unavailable here \(no C\+\+ compiler.*using lax"):
-        net = config.get_config("tiny").model.create(0)
-    assert net.conv_impl == "lax"
+def test_without_the_kernel_the_step_warns_once_and_runs_lax(monkeypatch):
+    # The model is built and traced without the kernel: one warning, at trace time, saying why,
+    # and a step with no custom call that computes what the oneDNN step does.
+    monkeypatch.setattr(ops, "_warned", set())
+    want = jax.jit(lambda: _loss_and_grads(config.get_config("tiny").model))()
+    monkeypatch.setattr(onednn, "available", lambda: "the kernel is not built (libiga_onednn_conv-0.so)")
+    net = config.get_config("tiny").model.create(0)
+    assert net.conv_impl == "onednn"  # the runtime choice as asked for; the ops resolve it
+    with pytest.warns(RuntimeWarning, match=r"conv_impl=onednn is unavailable here \(the kernel is not built.*using lax") as rec:
+        hlo = _compiled_step_hlo()
+    assert len([w for w in rec if issubclass(w.category, RuntimeWarning)]) == 1
+    assert 'custom_call_target="iga_' not in hlo
+    got = jax.jit(lambda: _loss_and_grads(config.get_config("tiny").model))()
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+
+
+def _loss_and_grads(cfg):
+    from iga_jax.train.trainer import loss_fn
+
+    batch = {k: jnp.asarray(v) for k, v in cfg.fake_inputs(2, seed=1).items()}
+    batch["target"] = jnp.ones((2, cfg.map_hw, cfg.map_hw)) / cfg.map_hw**2
+    return nnx.value_and_grad(loss_fn)(cfg.create(0), batch)
+
+
+def test_building_or_exporting_a_model_never_compiles_the_kernel(monkeypatch, tmp_path):
+    # The C++ is built at install time (python -m iga_jax.ops.onednn build); a model, its step
+    # and its export only load it.
+    def no_build(*a, **k):
+        raise AssertionError("compiled the kernel at run time")
+
+    monkeypatch.setattr(onednn, "build", no_build)
+    monkeypatch.setattr(onednn, "compile_library", no_build)
+    from iga_jax.export.decoder import export_decoder
+
+    cfg = config.get_config("tiny")
+    net = cfg.model.create(0)
+    jax.block_until_ready(_loss_and_grads(cfg.model))
+    export_decoder(net, cfg.model, tmp_path / "decoder.onnx")
 
 
 def test_bfloat16_models_use_lax_since_the_kernel_is_float32():
-    assert model.resolve_conv_impl("onednn", "bfloat16") == "lax"
+    assert ops.resolve("onednn", "bfloat16") == "lax"
+    assert ops.resolve("onednn", "float32", platform="cuda") == "lax"
     with pytest.raises(ValueError, match="float32"):
         onednn.conv(jnp.ones((1, 4, 4, 2), jnp.bfloat16), jnp.ones((3, 3, 2, 2), jnp.bfloat16), 1)
 
@@ -128,12 +164,12 @@ def test_the_kernel_is_a_cached_build_keyed_by_source_and_compiler(tmp_path, mon
 
 def test_check_says_what_is_missing_in_one_line_and_exits_1(tmp_path):
     env = dict(os.environ, IGA_KERNEL_DIR=str(tmp_path), CXX="no-such-compiler-iga")
-    out = subprocess.run([sys.executable, "-m", "iga_jax.onednn", "check"], capture_output=True, text=True, env=env)
+    out = subprocess.run([sys.executable, "-m", "iga_jax.ops.onednn", "check"], capture_output=True, text=True, env=env)
     assert out.returncode == 1, out
     assert "Traceback" not in out.stderr
     assert out.stderr.strip().count("\n") == 0
     assert "no C++ compiler: 'no-such-compiler-iga' is not on PATH" in out.stderr and "falls back to lax" in out.stderr
-    build = subprocess.run([sys.executable, "-m", "iga_jax.onednn", "build"], capture_output=True, text=True, env=env)
+    build = subprocess.run([sys.executable, "-m", "iga_jax.ops.onednn", "build"], capture_output=True, text=True, env=env)
     assert build.returncode == 2 and build.stderr.startswith("error: no C++ compiler"), build
     assert list(tmp_path.iterdir()) == []
 
@@ -153,7 +189,7 @@ def test_same_values_as_lax_on_the_demo_layer_shapes():
     for (b, h, c, o, k, pad) in [(2, 24, 432, 256, 1, 0), (2, 24, 256, 4 * 128, 2, 1), (2, 96, 64, 32, 3, 1)]:
         x = jnp.asarray(rng.standard_normal((b, h, h, c), np.float32))
         w = jnp.asarray(rng.standard_normal((k, k, c, o), np.float32) * 0.05)
-        ref = model.conv2d(x, w, pad, "lax")
+        ref = reference.conv2d(x, w, pad, "lax")
         got = jax.jit(lambda x, w, pad=pad: onednn.conv(x, w, pad))(x, w)
         np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-4, atol=1e-4 * float(jnp.abs(ref).max()))
 
@@ -174,7 +210,7 @@ def test_the_handlers_refuse_buffers_that_are_not_one_convolution():
     with pytest.raises(Exception, match="bias length"):
         jax.block_until_ready(bad_kernel(x, w, jnp.ones((3,)), **attrs))
     good = jax.ffi.ffi_call("iga_conv_fwd", jax.ShapeDtypeStruct((1, 6, 6, 2), jnp.float32))(x, w, b, **attrs)
-    np.testing.assert_allclose(np.asarray(good), np.asarray(model.conv2d(x, w, 1, "lax")) + 0.5, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(good), np.asarray(reference.conv2d(x, w, 1, "lax")) + 0.5, rtol=1e-5)
 
 
 @pytest.mark.parametrize("relu", [False, True])
@@ -187,10 +223,10 @@ def test_conv_bias_is_conv_plus_bias_then_relu_with_autodiffs_gradients(relu, k,
     x = jnp.asarray(rng.standard_normal((3, 7, 6, 5), np.float32))
     w = jnp.asarray(rng.standard_normal((k, k, 5, 4), np.float32) * 0.3)
     b = jnp.asarray(rng.standard_normal((4,), np.float32))
-    r = jnp.asarray(rng.standard_normal(model.conv2d(x, w, pad, "lax").shape, np.float32))
+    r = jnp.asarray(rng.standard_normal(reference.conv2d(x, w, pad, "lax").shape, np.float32))
 
     def ref(x, w, b):
-        y = model.conv2d(x, w, pad, "lax") + b
+        y = reference.conv2d(x, w, pad, "lax") + b
         return jax.nn.relu(y) if relu else y
 
     def ours(x, w, b):
@@ -211,7 +247,7 @@ def test_both_kernel_gradient_paths_agree(tmp_path):
     # at a batch, a non-square map and the folded layer's h+1 output.
     code = """
 import sys, numpy as np, jax, jax.numpy as jnp
-from iga_jax import onednn
+from iga_jax.ops import onednn
 rng = np.random.default_rng(0)
 out = {}
 for i, (k, pad) in enumerate([(3, 1), (2, 1), (3, 0)]):
@@ -240,11 +276,12 @@ def test_the_onednn_model_applies_bias_and_relu_in_the_convolution():
     # The point of conv_bias: no ReLU (a max over an activation) after a oneDNN convolution, the
     # folded x2 layers included (their bias is tiled over the 4 phases), and no bias gradient of
     # its own (bias_add's ones-dot, which the lax model has, as the check that this can fail).
+    # Read from the CPU lowering: the jaxpr holds both branches of the ops' platform switch.
     import re
 
     from iga_jax.train.trainer import loss_fn
 
-    def jaxprs(impl):
+    def lowered(impl):
         cfg = config.get_config("tiny", ["model.fusion=none", f"model.conv_impl={impl}"]).model
         batch = {k: jnp.asarray(v) for k, v in cfg.fake_inputs(2, seed=1).items()}
         batch["target"] = jnp.ones((2, cfg.map_hw, cfg.map_hw)) / cfg.map_hw**2
@@ -253,15 +290,15 @@ def test_the_onednn_model_applies_bias_and_relu_in_the_convolution():
         def loss(s):
             return loss_fn(nnx.merge(graphdef, s), batch)
 
-        return str(jax.make_jaxpr(loss)(state)), str(jax.make_jaxpr(jax.grad(loss))(state)), cfg
+        return jax.jit(loss).lower(state).as_text(), jax.jit(jax.grad(loss)).lower(state).as_text(), cfg
 
-    relu = re.compile(r"f32\[\d+,\d+,\d+,\d+\] = max")
-    bias_dot = re.compile(r"f32\[1,\d+\] = dot_general")
-    fwd, bwd, cfg = jaxprs("onednn")
+    relu = re.compile(r"stablehlo.maximum .*tensor<\d+x\d+x\d+x\d+xf32>")
+    bias_dot = re.compile(r"stablehlo.dot_general .*-> tensor<1x\d+xf32>")
+    fwd, bwd, cfg = lowered("onednn")
     assert not relu.search(fwd) and not bias_dot.search(bwd)
     # stem, every block and head: one convolution each, and each x2 block's phase interleave
-    assert fwd.count("ffi_call") == len(cfg.widths) + 2 + sum(f == 2 for f in cfg.upsample)
-    fwd, bwd, _ = jaxprs("lax")
+    assert fwd.count("stablehlo.custom_call @iga_") == len(cfg.widths) + 2 + sum(f == 2 for f in cfg.upsample)
+    fwd, bwd, _ = lowered("lax")
     assert relu.search(fwd) and bias_dot.search(bwd)
 
 
@@ -272,7 +309,7 @@ def test_the_phase_interleave_copies_equal_the_jnp_form_and_its_gradient(shape):
     b, h, w, o = shape
     y = jax.random.normal(jax.random.key(0), (b, h + 1, w + 1, 4 * o))
     d = jax.random.normal(jax.random.key(1), (b, 2 * h, 2 * w, o))
-    ref, ref_vjp = jax.vjp(lambda y: model._interleave_phases(y, h, w, o), y)
+    ref, ref_vjp = jax.vjp(lambda y: reference.interleave_phases(y, h, w, o), y)
     got, got_vjp = jax.vjp(lambda y: onednn.interleave_phases(y, h, w), y)
     np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
     np.testing.assert_array_equal(np.asarray(got_vjp(d)[0]), np.asarray(ref_vjp(d)[0]))
@@ -301,7 +338,7 @@ def test_the_gated_layer_equals_relu_conv_then_interleave_times_the_tiled_gate(i
 
     def ref(x, k, b, g):
         z = onednn.conv_bias(x, k, b, 1, True)
-        z = model._interleave_phases(z, h, w, o) if interleave else z
+        z = reference.interleave_phases(z, h, w, o) if interleave else z
         return z * g[:, None, None, :]
 
     def ours(x, k, b, g):
@@ -330,7 +367,7 @@ def test_the_gated_layer_masks_a_non_finite_gradient_to_zero_as_xla_relu_does(in
     def ref(x, k, b, g):  # lax and jax.nn.relu: none of the oneDNN code
         z = jax.lax.conv_general_dilated(x, k, (1, 1), [(1, 1), (1, 1)], dimension_numbers=("NHWC", "HWIO", "NHWC"))
         z = jax.nn.relu(z + b)
-        z = model._interleave_phases(z, h, w, o) if interleave else z
+        z = reference.interleave_phases(z, h, w, o) if interleave else z
         return z * g[:, None, None, :]
 
     want, want_vjp = jax.vjp(ref, x, kernel, bias, gate)

@@ -25,7 +25,7 @@ def test_smoke_training_learns(trained):
 def test_the_run_records_the_conv_impl_it_resolved_to(trained, tiny_cache, tmp_path, monkeypatch):
     import json
 
-    from iga_jax import onednn
+    from iga_jax.ops import onednn
 
     run, _ = trained
     (entry,) = json.loads((run / "runtime.json").read_text())["starts"]

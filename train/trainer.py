@@ -3,11 +3,12 @@
     iga train --config tiny --cache /tmp/cache --workdir /tmp/run
 
 Run directory:
-  config.json        the full config, model widths resolved from the cache (resume reads it back and refuses a different one)
+  config.json        the full config, model widths resolved from the cache (resume reads it back and refuses a
+                     different one; model.conv_impl, a runtime choice, may change: the checkpoints are the same)
   cache.json         the cache's path and encoder fingerprints (export and control check them)
   metrics.jsonl      one JSON row per logged step and per evaluation
   runtime.json       how each start of the run computed: the conv_impl it resolved to (onednn falls back to
-                     lax where its kernel cannot load), devices, jax version; a resume appends one entry
+                     lax where its kernel is not built, and off CPU), devices, jax version; a resume appends one entry
   tb/                TensorBoard events (scalars, predicted-vs-ground-truth heatmaps)
   checkpoints/       orbax steps (train/checkpoint.py)
   eval.json          written by `iga eval`
@@ -19,6 +20,7 @@ losses and parameters as an uninterrupted one (tests/test_resume.py).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime
 import json
@@ -40,7 +42,7 @@ from iga_jax.train.evaluate import evaluate
 from iga_jax.train.writers import MetricWriter, heatmap_panel
 
 from iga_jax import config as config_lib
-from iga_jax import io
+from iga_jax import io, ops
 from iga_jax.cache import FeatureCache
 from iga_jax.errors import CacheError, RunDirError, TrainingDiverged
 from iga_jax.loss import cross_entropy
@@ -76,6 +78,10 @@ def train_step(model: nnx.Module, optimizer: nnx.Optimizer, batch: dict[str, jax
     return loss, optax.tree.norm(grads)
 
 
+def _mesh_context(mesh):
+    return jax.set_mesh(mesh) if mesh is not None else contextlib.nullcontext()
+
+
 def _prepare_workdir(cfg: config_lib.Config, workdir: Path, resume: bool, overwrite: bool) -> None:
     exists = workdir.exists() and any(workdir.iterdir())
     if resume and overwrite:
@@ -91,12 +97,13 @@ def _prepare_workdir(cfg: config_lib.Config, workdir: Path, resume: bool, overwr
         saved = config_lib.to_dict(config_lib.from_dict(json.loads(saved_path.read_text())))
         given = config_lib.to_dict(cfg)
         # Bookkeeping fields may change on resume; anything that changes the numbers may not.
-        free = {"progress", "log_every", "eval_every", "eval_images"}
+        # model.conv_impl only picks the kernels of the same function (iga_jax.ops).
+        free = {"train": {"progress", "log_every", "eval_every", "eval_images"}, "model": {"conv_impl"}}
         diffs = [
             f"{s}.{k}: run has {saved[s][k]!r}, given {given[s][k]!r}"
             for s in ("model", "data", "train")
             for k in saved[s]
-            if saved[s][k] != given[s][k] and not (s == "train" and k in free)
+            if saved[s][k] != given[s][k] and k not in free.get(s, ())
         ]
         if diffs:
             raise RunDirError(f"{workdir}: cannot resume with a different config: " + "; ".join(diffs))
@@ -116,16 +123,17 @@ def _check_same_encoders(workdir: Path, cache: FeatureCache, resume: bool) -> No
         raise RunDirError(f"{workdir}: cannot resume on {cache.root}: its {bad[0]} encoder fingerprint differs from the run's ({bad[1]})")
 
 
-def _record_start(workdir: Path, cfg: config_lib.Config, model, mesh, start: int) -> None:
+def _record_start(workdir: Path, cfg: config_lib.Config, mesh, start: int) -> None:
     """Appends this start to runtime.json. config.json keeps what was asked for (resume compares it);
     this says what ran, so a run that silently fell back from onednn to lax shows it."""
     path = workdir / "runtime.json"
     starts = io.read_json(path, RunDirError, expect=dict).get("starts", []) if path.exists() else []
     devices = list(mesh.devices.flat) if mesh is not None else jax.local_devices()[:1]
+    resolved = ops.resolve(cfg.model.conv_impl, cfg.model.dtype, devices[0].platform)
     starts.append({
         "step": start,
         "time_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "conv_impl": {"configured": cfg.model.conv_impl, "resolved": model.conv_impl},
+        "conv_impl": {"configured": cfg.model.conv_impl, "resolved": resolved},
         "devices": len(devices),
         "platform": devices[0].platform,
         "jax": jax.__version__,
@@ -221,7 +229,7 @@ def _train(cfg: config_lib.Config, workdir: Path, cache_dir: str | Path, *, resu
             data_iter.set_state(data_state)
     writer = MetricWriter(workdir, resume_step=start if resume else None) if primary else None
     if primary:
-        _record_start(workdir, cfg, model, mesh, start)
+        _record_start(workdir, cfg, mesh, start)
     kill_after = int(os.environ.get(_KILL_AFTER_STEP, "0") or 0)
 
     bar = None
@@ -235,7 +243,8 @@ def _train(cfg: config_lib.Config, workdir: Path, cache_dir: str | Path, *, resu
         for step in range(start + 1, tc.steps + 1):
             batch = next(data_iter)
             inputs = parallel.shard_batch({k: batch[k] for k in ("vision", "text", "target")}, mesh)
-            loss, gnorm = train_step(model, optimizer, inputs)
+            with _mesh_context(mesh):  # the ops' oneDNN calls run per device under it (iga_jax.ops)
+                loss, gnorm = train_step(model, optimizer, inputs)
             loss = float(loss)  # syncs every step: cheap next to the step, and needed for the NaN guard
             if not np.isfinite(loss):
                 ckpt.wait()

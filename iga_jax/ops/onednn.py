@@ -1,4 +1,7 @@
-"""oneDNN convolutions inside the jitted train step: model.conv_impl "onednn" (the default).
+"""The decoder's ops on CPU as oneDNN kernels inside the jitted step: model.conv_impl "onednn" (the default).
+
+iga_jax.ops chooses these on CPU and iga_jax/ops/reference.py elsewhere, when the step is
+lowered (jax.lax.platform_dependent), so the same jitted step compiles for a GPU or TPU.
 
 XLA:CPU in the pinned jaxlib runs convolutions in Eigen (or, without our flag, YNNPACK), and
 their backward passes are where JAX lost to PyTorch on this CPU: the kernel gradient of the
@@ -10,23 +13,28 @@ convolutions use) on the XLA buffers in place. `conv` is the same function as
 against float64), with a custom VJP whose two backward passes are those handlers. `conv_bias`
 adds the bias and ReLU inside the forward call and the bias gradient to the kernel-gradient call,
 and `interleave_phases` is the folded x2 layers' phase interleave as row copies (two more
-handlers in the same library): the model's oneDNN path uses both (docs/BENCHMARKS.md, session 10).
+handlers in the same library): the model's oneDNN path uses both.
 `conv_relu_gate` is a Hadamard-gated layer: conv_bias's convolution, then the gate (and the
 interleave, for an x2 layer) as one C++ pass forward, and the gate's gradient, the interleave's
-transpose and the ReLU's mask as one pass backward (session 11). The kernel gradient of a 3x3 or
+transpose and the ReLU's mask as one pass backward. The kernel gradient of a 3x3 or
 2x2 convolution is one oneDNN sgemm per kernel tap over zero-padded rows (DwTaps in the C++), not
 oneDNN's backward-weights convolution, which is jit:avx2 on AVX2 CPUs, at half the forward rate:
-benchmarks/conv_dw_sgemm.py and kernel_ab.py (session 12). IGA_ONEDNN_DW=conv keeps the
+benchmarks/conv_dw_sgemm.py and kernel_ab.py. IGA_ONEDNN_DW=conv keeps the
 convolution, for A/B runs.
 
-The handler library is compiled once per environment, on first use, with the C++ compiler
+The handler library is compiled once per environment, at install time, with the C++ compiler
 (`$CXX`, else `c++`) against the headers of `onednn-devel-cpu-gomp` and the XLA FFI headers of the
 installed jaxlib, and kept under `kernel_dir()` with a name that hashes all of those, so a new
-jaxlib or oneDNN builds a new one (the KEEP_KERNELS newest are kept). `python -m iga_jax.onednn build` does it ahead of time
-(`make venv` runs it); `python -m iga_jax.onednn check` says what is missing where it cannot.
-Where it cannot be built (no compiler, no oneDNN wheel, not x86-64 Linux), `available()` says
-why and the model falls back to lax with one warning (iga_jax.model.resolve_conv_impl): the same
-function, slower.
+jaxlib or oneDNN needs a new one (the KEEP_KERNELS newest are kept). `python -m iga_jax.ops.onednn
+build` compiles it (`make venv` runs it after the install); `python -m iga_jax.ops.onednn check`
+says what is missing where it cannot. Nothing at run time compiles: where the kernel is not built
+(or cannot be: no compiler, no oneDNN wheel, not x86-64 Linux), `available()` says why and the ops
+fall back to the reference with one warning (iga_jax.ops.resolve): the same function, slower.
+
+Batching: every FFI call is `vmap_method="sequential"` (a loop over the vmapped axis), the one
+correct choice for handlers that read fixed-rank NHWC buffers. Data parallelism: iga_jax.ops
+wraps these calls in a shard_map over the batch axis of the current mesh, so each device runs
+its own shard (the kernel and bias gradients are summed across devices by shard_map's transpose).
 
 Threads: oneDNN's OpenMP team, OMP_NUM_THREADS if set, else every core.
 """
@@ -186,8 +194,11 @@ def _prune(keep: Path) -> None:
 
 @functools.cache
 def _load() -> ctypes.CDLL:
-    """Builds (if needed) and loads the kernel, and registers its FFI targets (TARGETS) with jax (once)."""
-    lib = ctypes.CDLL(str(build()))
+    """Loads the kernel built at install time and registers its FFI targets (TARGETS) with jax (once); never compiles."""
+    path = library_path()
+    if not path.is_file():
+        raise OneDNNUnavailable(f"the kernel is not built for this source, jaxlib and oneDNN ({path.name}): run `python -m iga_jax.ops.onednn build`")
+    lib = ctypes.CDLL(str(path))
     for target, symbol in TARGETS.items():
         jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
     return lib
@@ -225,7 +236,8 @@ def _out_shape(x_shape, k_shape, pad: int) -> tuple[int, int, int, int]:
 def _call(target: str, shapes, *args, **attrs):
     _load()
     out = [jax.ShapeDtypeStruct(tuple(sh), jnp.float32) for sh in shapes]
-    res = jax.ffi.ffi_call(target, out)(*args, **{k: np.int64(v) for k, v in attrs.items()})
+    # sequential: the handlers take fixed-rank buffers, so a vmapped call is a loop of them.
+    res = jax.ffi.ffi_call(target, out, vmap_method="sequential")(*args, **{k: np.int64(v) for k, v in attrs.items()})
     return res if len(shapes) > 1 else res[0]
 
 
@@ -260,7 +272,7 @@ def _check(x, kernel, bias=None):
 def conv(x: jax.Array, kernel: jax.Array, pad: int) -> jax.Array:
     """Stride-1 convolution of x [B,H,W,C] (float32) with kernel [kh,kw,C,O], `pad` zeros on every side, by oneDNN.
 
-    The same function as iga_jax.model.conv2d's lax path (without its jnp.pad: oneDNN pads inside
+    The same function as iga_jax.ops.reference.conv2d's lax path (without its jnp.pad: oneDNN pads inside
     the primitive). Differentiable; both backward passes are oneDNN's too. CPU and float32 only.
     """
     _check(x, kernel)
@@ -295,7 +307,7 @@ _interleave.defvjp(_interleave_fwd, _interleave_bwd)
 
 
 def interleave_phases(y: jax.Array, h: int, w: int) -> jax.Array:
-    """iga_jax.model._interleave_phases (the folded x2 conv's [B, h+1, w+1, 4*O] -> [B, 2h, 2w, O]) as row copies in C++.
+    """iga_jax.ops.reference.interleave_phases (the folded x2 conv's [B, h+1, w+1, 4*O] -> [B, 2h, 2w, O]) as row copies in C++.
 
     The same function, and its gradient the transpose (a copy back, zeros where no output reads)."""
     if y.dtype != jnp.float32:
@@ -348,14 +360,26 @@ def conv_relu_gate(x: jax.Array, kernel: jax.Array, bias: jax.Array, gate: jax.A
     return _conv_relu_gate(x, kernel, bias, gate, int(pad), 4 if interleave else 1)
 
 
+def layer(x, kernel, bias, gate, *, pad: int, relu: bool, phases: int) -> jax.Array:
+    """iga_jax.ops.reference.layer by oneDNN: bias [O] is the output's (tiled over the 4 phases here when `phases` == 4)."""
+    if phases == 4:
+        bias = jnp.tile(bias, 4)  # each phase's channels carry the same bias: the interleave commutes with it and the ReLU
+    if gate is not None:
+        if not relu:
+            raise ValueError("a gate is fused into the convolution only after its ReLU")
+        return conv_relu_gate(x, kernel, bias, gate, pad, interleave=phases == 4)
+    y = conv_bias(x, kernel, bias, pad, relu)
+    return interleave_phases(y, x.shape[1], x.shape[2]) if phases == 4 else y
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
     p = argparse.ArgumentParser(
-        prog="python -m iga_jax.onednn",
-        description="Build or check the oneDNN convolution kernel of model.conv_impl=onednn (iga_jax/csrc/onednn_conv.cc).",
+        prog="python -m iga_jax.ops.onednn",
+        description="Build or check the oneDNN convolution kernel of model.conv_impl=onednn (iga_jax/ops/csrc/onednn_conv.cc).",
     )
-    p.add_argument("action", choices=["build", "check", "path"], help="build: compile it now if needed (make venv runs this); "
+    p.add_argument("action", choices=["build", "check", "path"], help="build: compile it now if needed (make venv runs this after the install; nothing else compiles it); "
                    "check: say whether it loads here and, if not, why (exit 1); path: print where it is or would be")  # fmt: skip
     p.add_argument("--force", action="store_true", help="with build: recompile even if a kernel for this source, jaxlib and oneDNN exists")
     args = p.parse_args(argv)
