@@ -27,7 +27,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from iga_jax import onednn  # noqa: E402
+from iga_jax.ops import onednn  # noqa: E402
 
 # (x [N, H, W, C], kernel [kh, kw, C, O], pad): b16's 1x layer, its x2 (folded) layer and its 96x96 layers.
 LAYERS = [((8, 48, 48, 128), (3, 3, 128, 128), 1), ((8, 48, 48, 128), (2, 2, 128, 256), 1),

@@ -12,7 +12,7 @@ and batch, this times the three passes separately:
 
 in JAX (jitted, the project's XLA flags from `import iga_jax`; `iga_jax.model.conv2d`'s lax path,
 XLA's own convolution, and its onednn path, the default since session 8: oneDNN called through
-XLA FFI, iga_jax/onednn.py) and in PyTorch 2.13 eager (`aten.convolution_backward`, oneDNN), NCHW and
+XLA FFI, iga_jax/ops/onednn.py) and in PyTorch 2.13 eager (`aten.convolution_backward`, oneDNN), NCHW and
 channels_last, denormals flushed as XLA does. Interleaved: each repetition times every layer and
 pass in both frameworks back to back; medians of `--reps`. It also says which XLA:CPU runtime
 runs each pass (an Eigen convolution thunk, or a YNNPACK fusion), read from the compiled HLO.
@@ -84,12 +84,12 @@ def jax_passes(layer: dict, impl: str = "lax"):
     """Three zero-argument callables (fwd, dx, dw) that block until done, and the XLA runtime of each.
 
     impl "lax" is XLA's own convolution; "onednn" the model's default, oneDNN through XLA FFI
-    (iga_jax/onednn.py), whose HLO is a custom call."""
+    (iga_jax/ops/onednn.py), whose HLO is a custom call."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from iga_jax.model import conv2d
+    from iga_jax.ops.reference import conv2d
 
     rng = np.random.default_rng(0)
     b, hp, wp, c = layer["x"]

@@ -47,6 +47,7 @@ from iga_jax.train.trainer import make_optimizer  # noqa: E402
 
 from iga_jax import config as config_lib  # noqa: E402
 from iga_jax import model as model_lib  # noqa: E402
+from iga_jax import ops  # noqa: E402
 from iga_jax.loss import cross_entropy  # noqa: E402
 
 
@@ -56,7 +57,7 @@ def _conv_per_sample(x: jax.Array, kernel: jax.Array, bias: jax.Array, factor: i
     def one(xi, ki):
         xi = xi[None]
         if factor == 2 and impl == "subpixel":
-            return model_lib.upsample2_conv3x3(xi, ki, bias)[0]
+            return ops.upsample2_conv3x3(xi, ki, bias)[0]
         xi = model_lib.upsample_nearest(xi, factor)
         y = jax.lax.conv_general_dilated(xi, ki, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
         return (y + bias)[0]
@@ -71,7 +72,7 @@ def forward_fold(m: model_lib.IGANet, vision: jax.Array, text: jax.Array) -> jax
     for i, (conv, factor) in enumerate(zip(m.blocks, m.upsample, strict=True)):
         if gate is None:
             if factor == 2 and m.upsample_impl == "subpixel":
-                x = jax.nn.relu(model_lib.upsample2_conv3x3(x, conv.kernel[...], conv.bias[...]))
+                x = jax.nn.relu(ops.upsample2_conv3x3(x, conv.kernel[...], conv.bias[...]))
             else:
                 x = jax.nn.relu(conv(model_lib.upsample_nearest(x, factor)))
         else:

@@ -4,7 +4,7 @@ process, interleaved round by round.
 
     python benchmarks/kernel_ab.py --against HEAD~1 --rounds 40
 
-Both libraries are compiled with the working tree's toolchain and FLAGS (iga_jax/onednn.py) and
+Both libraries are compiled with the working tree's toolchain and FLAGS (iga_jax/ops/onednn.py) and
 registered under their own FFI target names, so one jitted call of each runs on the same buffers,
 in the same process, alternating: the machine's state (noisy here) hits both alike. Reported per
 shape: the median of each side, and their ratio (working tree / revision). The gate shapes are the
@@ -33,7 +33,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from iga_jax import onednn  # noqa: E402
+from iga_jax.ops import onednn  # noqa: E402
 
 # (name, batch, output height, width, channels O, phases): iga_gate_* see y [B, h+1, w+1, 4*O] for
 # an x2 layer (its 2x2 folded convolution's output) and [B, H, W, O] for a 1x layer.
@@ -94,14 +94,14 @@ def row(shape: str, pass_: str, med: dict, same: bool) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--against", default="HEAD", help="git revision whose iga_jax/csrc/onednn_conv.cc is the baseline (default HEAD)")
+    ap.add_argument("--against", default="HEAD", help="git revision whose iga_jax/ops/csrc/onednn_conv.cc is the baseline (default HEAD)")
     ap.add_argument("--rounds", type=int, default=40, help="timed rounds per shape and pass; each round runs both sides once, alternating which goes first")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = ap.parse_args(argv)
     try:
-        src = subprocess.run(["git", "-C", str(ROOT), "show", f"{args.against}:iga_jax/csrc/onednn_conv.cc"], capture_output=True, text=True, check=True).stdout
+        src = subprocess.run(["git", "-C", str(ROOT), "show", f"{args.against}:iga_jax/ops/csrc/onednn_conv.cc"], capture_output=True, text=True, check=True).stdout
     except subprocess.CalledProcessError as e:
-        sys.exit(f"kernel_ab: git show {args.against}:iga_jax/csrc/onednn_conv.cc failed: {e.stderr.strip()}")
+        sys.exit(f"kernel_ab: git show {args.against}:iga_jax/ops/csrc/onednn_conv.cc failed: {e.stderr.strip()}")
     with tempfile.TemporaryDirectory() as tmp:
         base_src = Path(tmp) / "onednn_conv.cc"
         base_src.write_text(src)

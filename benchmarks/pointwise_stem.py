@@ -30,7 +30,7 @@ def main() -> None:
     import numpy as np
     from conv_layers import median_ms  # this script's folder is on sys.path
 
-    from iga_jax.model import conv2d
+    from iga_jax.ops.reference import conv2d
 
     def ms(f, *a):
         return median_ms(lambda: jax.block_until_ready(f(*a)), 9)

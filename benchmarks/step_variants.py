@@ -44,8 +44,8 @@ from flax import nnx  # noqa: E402
 from iga_jax.train.trainer import loss_fn, make_optimizer  # noqa: E402
 
 from iga_jax import config as config_lib  # noqa: E402
-from iga_jax import model as model_lib  # noqa: E402
-from iga_jax import onednn  # noqa: E402
+from iga_jax.ops import onednn  # noqa: E402
+from iga_jax.ops import reference as model_lib  # noqa: E402
 
 
 def _unfused_conv_bias(x, kernel, bias, pad, relu=False):
@@ -54,7 +54,7 @@ def _unfused_conv_bias(x, kernel, bias, pad, relu=False):
 
 
 def _xla_interleave(y, h, w):
-    return model_lib._interleave_phases(y, h, w, y.shape[-1] // 4)
+    return model_lib.interleave_phases(y, h, w, y.shape[-1] // 4)
 
 
 def _unfused_gate(x, kernel, bias, gate, pad, interleave=False):

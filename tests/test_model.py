@@ -5,8 +5,8 @@ import pytest
 from flax import nnx
 
 from iga_jax import config, model, ops
-from iga_jax.ops import reference
 from iga_jax.loss import cross_entropy
+from iga_jax.ops import reference
 
 
 @pytest.mark.parametrize("fusion", ["mult", "film", "add", "none"])
@@ -137,15 +137,20 @@ def test_unknown_dtype_is_a_config_error():
 @pytest.mark.parametrize("impl", ["patches", "taps", "onednn"])
 @pytest.mark.parametrize("ksize,pad", [(3, 1), (2, 1), (1, 0), (3, 0)])
 def test_conv_as_dots_equals_lax_conv_and_its_gradients(impl, ksize, pad):
+    from iga_jax.ops import onednn
+
+    def conv(x, k, pad, impl):
+        return onednn.conv(x, k, pad) if impl == "onednn" else reference.conv2d(x, k, pad, impl)
+
     x = jax.random.normal(jax.random.key(0), (2, 6, 5, 3))
     k = jax.random.normal(jax.random.key(1), (ksize, ksize, 3, 4))
     ref = jax.lax.conv_general_dilated(x, k, (1, 1), [(pad, pad)] * 2, dimension_numbers=("NHWC", "HWIO", "NHWC"))
-    np.testing.assert_allclose(reference.conv2d(x, k, pad, impl), ref, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(conv(x, k, pad, impl), ref, rtol=1e-5, atol=1e-5)
 
     def loss(f):
         return lambda xx, kk: (f(xx, kk) ** 2 * jnp.arange(4.0)).sum()  # a weighting so every output channel counts differently
 
-    gx, gk = jax.grad(loss(lambda xx, kk: reference.conv2d(xx, kk, pad, impl)), argnums=(0, 1))(x, k)
+    gx, gk = jax.grad(loss(lambda xx, kk: conv(xx, kk, pad, impl)), argnums=(0, 1))(x, k)
     rx, rk = jax.grad(loss(lambda xx, kk: reference.conv2d(xx, kk, pad, "lax")), argnums=(0, 1))(x, k)
     np.testing.assert_allclose(gx, rx, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(gk, rk, rtol=1e-4, atol=1e-4)

@@ -11,6 +11,7 @@ import os
 import platform
 import subprocess
 import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -18,7 +19,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from iga_jax import config, model, ops
+from iga_jax import config, ops
 from iga_jax.ops import onednn, reference
 
 X86_LINUX = sys.platform == "linux" and platform.machine() == "x86_64"
@@ -395,3 +396,20 @@ def test_the_gated_layer_refuses_a_gate_that_is_not_one_per_sample_and_channel()
     bad = jax.ffi.ffi_call("iga_gate_fwd", jax.ShapeDtypeStruct((2, 8, 6, 2), jnp.float32))
     with pytest.raises(Exception, match="phases must be"):
         jax.block_until_ready(bad(jnp.ones((2, 5, 4, 8)), jnp.ones((2, 2)), phases=np.int64(2)))
+
+
+def test_the_kernel_is_built_by_the_install_step_and_only_loaded_at_run_time(tmp_path):
+    # An empty kernel dir: the ops report "not built" (and compile nothing), the install step's
+    # entry point (`make venv` runs it) builds it, then it loads.
+    if not X86_LINUX:
+        pytest.skip("the onednn-cpu-gomp wheel is x86-64 Linux only")
+    env = dict(os.environ, IGA_KERNEL_DIR=str(tmp_path))
+    probe = "from iga_jax.ops import onednn; print(onednn.available())"
+    before = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env)
+    assert "is not built" in before.stdout and "python -m iga_jax.ops.onednn build" in before.stdout, before
+    assert list(tmp_path.iterdir()) == []
+    build = subprocess.run([sys.executable, "-m", "iga_jax.ops.onednn", "build"], capture_output=True, text=True, env=env)
+    assert build.returncode == 0, build.stderr
+    assert [p.name for p in tmp_path.iterdir()] == [Path(build.stdout.strip()).name]
+    after = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env)
+    assert after.stdout.strip() == "None", after

@@ -32,7 +32,10 @@ def test_the_run_records_the_conv_impl_it_resolved_to(trained, tiny_cache, tmp_p
     want = "onednn" if onednn.available() is None else "lax"
     assert entry["conv_impl"] == {"configured": "onednn", "resolved": want} and entry["step"] == 0
     # Where the kernel cannot load, config.json still says onednn but the run says it ran lax.
+    from iga_jax import ops
+
     monkeypatch.setattr(onednn, "available", lambda: "no C++ compiler: 'c++' is not on PATH")
+    monkeypatch.setattr(ops, "_warned", set())  # the warning is once per process and reason
     cfg = config.get_config("tiny", ["train.progress=false", "train.steps=2", "train.eval_every=0"])
     with pytest.warns(RuntimeWarning, match="using lax"):
         train(cfg, tmp_path / "fallback", tiny_cache)

@@ -29,13 +29,16 @@ from jax.sharding import PartitionSpec
 
 from iga_jax.config import CONV_IMPLS as IMPLS  # model.conv_impl: the reference's forms, or oneDNN on CPU
 from iga_jax.ops import reference
+
 _state = threading.local()
 _warned: set[str] = set()
 
 
 @contextlib.contextmanager
 def reference_only():
-    """Trace the reference, whatever impl is asked for (ONNX export: no custom calls, no platform switch)."""
+    """Trace the reference, whatever impl is asked for (ONNX export: no custom calls, no platform switch).
+
+    It applies to what is traced inside it: a jitted function already traced outside keeps its trace."""
     prev = getattr(_state, "reference_only", False)
     _state.reference_only = True
     try:
@@ -59,7 +62,7 @@ def resolve(impl: str, dtype=jnp.float32, platform: str = "cpu") -> str:
     reason = onednn.available()
     if reason is None:
         return "onednn"
-    if reason not in _warned:
+    if reason not in _warned and jax.default_backend() == "cpu":  # elsewhere lax is what runs anyway
         _warned.add(reason)
         warnings.warn(f"model.conv_impl=onednn is unavailable here ({reason}); using lax, the same function, slower",
                       RuntimeWarning, stacklevel=2)
@@ -87,12 +90,12 @@ def _per_device(f, n_sharded: int):
 
 def _layer(x, kernel, bias, gate, *, pad: int, relu: bool, phases: int, impl: str, pointwise_dot: bool = False):
     kernel, bias = kernel.astype(x.dtype), bias.astype(x.dtype)
-    if getattr(_state, "reference_only", False) or impl != "onednn" or resolve(impl, x.dtype) != "onednn":
-        lax_impl = "lax" if impl == "onednn" or getattr(_state, "reference_only", False) else impl
-        return reference.layer(x, kernel, bias, gate, pad=pad, relu=relu, phases=phases, impl=lax_impl, pointwise_dot=pointwise_dot)
+    ref_only = getattr(_state, "reference_only", False)
+    ref = functools.partial(reference.layer, pad=pad, relu=relu, phases=phases, pointwise_dot=pointwise_dot)
+    if ref_only or resolve(impl, x.dtype) != "onednn":
+        return ref(x, kernel, bias, gate, impl="lax" if ref_only or impl == "onednn" else impl)
     from iga_jax.ops import onednn
 
-    ref = functools.partial(reference.layer, pad=pad, relu=relu, phases=phases)
     fast = functools.partial(onednn.layer, pad=pad, relu=relu, phases=phases)
     if gate is None:  # platform_dependent's branches take arrays only
         return jax.lax.platform_dependent(x, kernel, bias, cpu=_per_device(lambda x, k, b: fast(x, k, b, None), 1),

@@ -6,7 +6,7 @@ lowered (jax.lax.platform_dependent), so the same jitted step compiles for a GPU
 XLA:CPU in the pinned jaxlib runs convolutions in Eigen (or, without our flag, YNNPACK), and
 their backward passes are where JAX lost to PyTorch on this CPU: the kernel gradient of the
 narrow 96x96 layers ran at 0.25-0.45x of oneDNN's (benchmarks/conv_layers.py). No XLA flag
-routes a convolution to oneDNN, so `iga_jax/csrc/onednn_conv.cc` does: three XLA FFI handlers
+routes a convolution to oneDNN, so `iga_jax/ops/csrc/onednn_conv.cc` does: three XLA FFI handlers
 (forward, input gradient, kernel gradient) that call oneDNN (the library PyTorch's CPU
 convolutions use) on the XLA buffers in place. `conv` is the same function as
 `jax.lax.conv_general_dilated` (tests/test_onednn.py checks values and gradients against it and
