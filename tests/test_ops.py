@@ -170,6 +170,7 @@ print("all-gather" in hlo, "all-reduce" in hlo)
     np.testing.assert_allclose(float(loss), float(f(*args)[0]), rtol=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("first,then", [("onednn", "lax"), ("lax", "onednn")])
 def test_a_run_resumes_with_the_other_conv_impl_from_the_same_checkpoints(tmp_path, tiny_cache, first, then):
     # conv_impl is outside the model's identity: resume accepts a change, restores the same
