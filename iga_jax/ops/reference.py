@@ -16,6 +16,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from iga_jax.config import CONV_IMPLS
 
@@ -51,7 +52,8 @@ tile_hw.defvjp(_tile_hw_fwd, _tile_hw_bwd)
 
 # Row (and column) tap weights of "nearest x2 upsample, then 3x3 conv" seen from the low-resolution
 # grid: output row 2i+a reads input rows i-1+a and i+a with these combinations of the kernel rows.
-_PHASE_TAPS = jnp.array([[[1, 0, 0], [0, 1, 1]], [[1, 1, 0], [0, 0, 1]]], jnp.float32)  # [phase a, tap t, kernel row]
+# numpy, not jnp: a jnp constant at import would start the XLA backend before jax.distributed.initialize.
+_PHASE_TAPS = np.array([[[1, 0, 0], [0, 1, 1]], [[1, 1, 0], [0, 0, 1]]], np.float32)  # [phase a, tap t, kernel row]
 
 
 AUTO_MIN_OUTPUTS = 64  # conv_impl "auto": patches for convs with at least this many output channels, lax below
