@@ -19,7 +19,7 @@ interleave, for an x2 layer) as one C++ pass forward, and the gate's gradient, t
 transpose and the ReLU's mask as one pass backward. The kernel gradient of a 3x3 or
 2x2 convolution is one oneDNN sgemm per kernel tap over zero-padded rows (DwTaps in the C++), not
 oneDNN's backward-weights convolution, which is jit:avx2 on AVX2 CPUs, at half the forward rate:
-benchmarks/conv_dw_sgemm.py and kernel_ab.py. IGA_ONEDNN_DW=conv keeps the
+kernel_ab.py (docs/history/). IGA_ONEDNN_DW=conv keeps the
 convolution, for A/B runs.
 
 The handler library is compiled once per environment, at install time, with the C++ compiler

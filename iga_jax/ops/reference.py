@@ -31,7 +31,7 @@ def tile_hw(v: jax.Array, h: int, w: int) -> jax.Array:
     result once more over B, XLA fused the product dy * x into two reductions that each read both
     big tensors. ones [B, 1, h*w] @ dy [B, h*w, C] is the same sum as one batched dot, and the bias
     then sums only the small [B, C]: on the demo's three gated layers at batch 16, 6.6 ms against
-    31 ms, alone, and the train step 0.87-0.90x (docs/BENCHMARKS.md, issue 17, session 10).
+    31 ms, alone, and the train step 0.87-0.90x (docs/history/).
     """
     return jnp.broadcast_to(v[:, None, None, :], (v.shape[0], h, w, v.shape[1]))
 
@@ -115,7 +115,7 @@ def bias_add(y: jax.Array, b: jax.Array) -> jax.Array:
 
     Autodiff's reduce_sum of dy [B, H, W, O] over B, H and W is a column reduction, which XLA:CPU
     splits into reduce-window trees that read dy at about 1 GB/s: three of them took 17 ms each in
-    the b16 step (docs/BENCHMARKS.md, issue 17). ones [1, B*H*W] @ dy [B*H*W, O] is the same sum
+    the b16 step (docs/PERFORMANCE.md). ones [1, B*H*W] @ dy [B*H*W, O] is the same sum
     as one XLA dot: 1.6 ms against 10.8 ms for the reduction on an [8, 96, 96, 64] dy, alone.
     """
     return y + b

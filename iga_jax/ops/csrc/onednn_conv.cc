@@ -1,8 +1,8 @@
 // The decoder's convolutions as XLA FFI custom calls into oneDNN (model.conv_impl "onednn").
 //
 // Why: XLA:CPU (jaxlib 0.10.2) runs convolutions in Eigen, whose kernel gradient on the narrow
-// 96x96 layers reaches 0.25-0.45x of oneDNN's (benchmarks/conv_layers.py, docs/BENCHMARKS.md,
-// issue 17), and no flag routes a convolution to oneDNN. PyTorch's CPU convolutions are oneDNN's;
+// 96x96 layers reaches 0.25-0.45x of oneDNN's (benchmarks/conv_layers.py, docs/PERFORMANCE.md),
+// and no flag routes a convolution to oneDNN. PyTorch's CPU convolutions are oneDNN's;
 // these three handlers call the same library straight from the compiled step, with no Python and
 // no copies: the XLA buffers are wrapped as oneDNN memories in place.
 //
@@ -21,8 +21,8 @@
 //
 // The bias (and the ReLU, as a oneDNN post-op) are applied while the output tile is still in
 // registers, and the bias gradient is summed in the same pass that computes the kernel
-// gradient: each would otherwise be an XLA pass over the whole activation (docs/BENCHMARKS.md,
-// issue 17, session 10). The ReLU's backward mask is left to XLA (iga_jax/onednn.py), where it
+// gradient: each would otherwise be an XLA pass over the whole activation (docs/PERFORMANCE.md,
+// docs/history/). The ReLU's backward mask is left to XLA (iga_jax/ops/onednn.py), where it
 // fuses into the pass that produces dy, except in a gated layer, where iga_gate_bwd applies it.
 //
 // Primitives are created once per shape and kept (creation JIT-compiles the kernel; a train
@@ -236,7 +236,7 @@ bool DwTapsEnabled() {
   return on;
 }
 
-// The kernel gradient of a kh x kw > 1 convolution as one sgemm per tap (benchmarks/conv_dw_sgemm.py):
+// The kernel gradient of a kh x kw > 1 convolution as one sgemm per tap (measured in docs/history/):
 // oneDNN's only kernel-gradient convolution on AVX2 (jit:avx2) ran at ~80 GFLOP/s on these layers,
 // half its forward rate. With x and dy copied into one zero-padded [n, h+2p, w+2p, .] row layout
 // (dy top-left), output pixel q reads x at q + i (w+2p) + j for tap (i, j), so the tap's gradient is
@@ -379,7 +379,7 @@ ffi::Error PhaseDeinterleave(F32 d, F32Out dy) {
 //       ReLU's output, so this is also the ReLU's backward), dg[b] = sum over pixels of d * P(y)
 // As XLA passes these were a multiply forward and, backward, a multiply (d * g), a product d * P(y)
 // materialised for the gate's dot, the deinterleave and the ReLU's select: about ten reads and writes
-// of an activation against three here (docs/BENCHMARKS.md, issue 17, session 11).
+// of an activation against three here (docs/history/).
 template <typename Y, typename O>
 ffi::Error CheckGate(int64_t phases, const Y& yd, const O& od, int64_t gn, int64_t go) {
   if (phases == 4) {
