@@ -67,6 +67,7 @@ def main() -> None:
 
     import cv2
     import numpy as np
+
     from iga_jax.data.sim import scene as S
 
     w, h = (int(x) for x in a.size.split("x"))

@@ -24,6 +24,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _timing import load_average, machine  # noqa: E402  (this script's folder is on sys.path)
+
 from iga_jax.data.augment import Options, augment  # noqa: E402
 from iga_jax.data.dataset import Dataset  # noqa: E402
 from iga_jax.data.sim import synth  # noqa: E402

@@ -48,9 +48,9 @@ def _dataset(root: Path, n: int, rng: np.random.Generator) -> Path:
 
 def bench_size(size: int, images: list[np.ndarray], data: Path, out: Path, repeats: int, threads: int, batch: int) -> dict:
     import torch
-    from iga_jax.data.cache_build import build_cache, read_records
 
     from iga_jax import encoders
+    from iga_jax.data.cache_build import build_cache, read_records
 
     vision = encoders.load_vision("owlvit-random:b32", image_size=size, threads=threads)
     text = encoders.load_text("minilm", threads=threads)
@@ -104,11 +104,11 @@ def _time_preprocess(vision, images):
 def bench_loader_vs_train(cache_dir: Path, steps: int = 5) -> dict:
     import jax
     from flax import nnx
-    from iga_jax.data.loader import train_dataset
-    from iga_jax.train.trainer import make_optimizer, train_step
 
     from iga_jax import config
     from iga_jax.cache import FeatureCache
+    from iga_jax.data.loader import train_dataset
+    from iga_jax.train.trainer import make_optimizer, train_step
 
     cfg = config.get_config("b32", ["model.text_dim=384"])  # the cache holds MiniLM embeddings
     cache = FeatureCache(cache_dir)

@@ -26,7 +26,6 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) 
 
 from iga_jax.data.dataset import Dataset  # noqa: E402
 from iga_jax.data.records import SceneRecord  # noqa: E402
-
 from iga_jax.errors import IgaError  # noqa: E402
 
 

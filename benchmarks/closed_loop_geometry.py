@@ -47,7 +47,6 @@ def main() -> None:
     a = ap.parse_args()
     from iga_jax.closedloop import run as cl
     from iga_jax.closedloop.execute import Criteria
-
     from iga_jax.gripper import Gripper
 
     for draw in a.draws.split(","):

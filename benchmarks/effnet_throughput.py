@@ -71,9 +71,8 @@ def tower_runtimes(repeats: int, threads: int) -> list[str]:
 
 
 def cache_build_rate(n: int, threads: int) -> dict:
-    from iga_jax.data.cache_build import build_cache, read_records
-
     from iga_jax import encoders
+    from iga_jax.data.cache_build import build_cache, read_records
 
     with tempfile.TemporaryDirectory() as tmp:
         data = _dataset(Path(tmp) / "data", n, np.random.default_rng(1))

@@ -14,11 +14,11 @@ import argparse
 
 import cv2
 import numpy as np
+
+from iga_jax import bundle as bundle_fmt
 from iga_jax.data.dataset import Dataset
 from iga_jax.deploy.controller import affordance_component
 from iga_jax.deploy.runtime import Perception
-
-from iga_jax import bundle as bundle_fmt
 
 
 def main() -> None:

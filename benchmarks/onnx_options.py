@@ -193,9 +193,9 @@ def main() -> None:
     args = p.parse_args()
 
     import onnxruntime as ort
-    from iga_jax.export.decoder import export_decoder
 
     from iga_jax import config
+    from iga_jax.export.decoder import export_decoder
 
     print(f"onnxruntime {ort.__version__}; {machine_line()}", flush=True)
     cfg = config.get_config(args.config).model
@@ -213,9 +213,8 @@ def main() -> None:
                   f"{cfg.map_hw}x{cfg.map_hw})", decoder_rows(dec, slims), [feeds], args.runs, args.creates)
 
         if args.vision:
-            from iga_jax.export.vision import export_vision
-
             from iga_jax import encoders
+            from iga_jax.export.vision import export_vision
 
             enc = encoders.load_vision("owlvit-random:b32", image_size=args.vision_size)
             vis = tmp / "vision.onnx"

@@ -18,7 +18,6 @@ from iga_jax.closedloop import recording as R
 from iga_jax.closedloop.execute import Criteria
 from iga_jax.closedloop.methods import make_method
 from iga_jax.closedloop.run import EvalSpec, load_scenes, run_task, task_order
-
 from iga_jax.gripper import Gripper
 
 

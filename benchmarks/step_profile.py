@@ -33,10 +33,10 @@ sys.path.insert(0, ROOT)  # this checkout's iga_jax, not an installed one
 import jax  # noqa: E402
 from _timing import load_line  # noqa: E402  (this script's folder is on sys.path)
 from flax import nnx  # noqa: E402
-from iga_jax.train.trainer import make_optimizer, train_step  # noqa: E402
 from train_throughput import inputs  # noqa: E402
 
 from iga_jax import config as config_lib  # noqa: E402
+from iga_jax.train.trainer import make_optimizer, train_step  # noqa: E402
 
 _SHAPE = re.compile(r"(f32|bf16|f16|s32|pred|u8)\[([0-9,]*)\]")
 

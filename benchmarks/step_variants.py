@@ -41,11 +41,11 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
 from flax import nnx  # noqa: E402
-from iga_jax.train.trainer import loss_fn, make_optimizer  # noqa: E402
 
 from iga_jax import config as config_lib  # noqa: E402
 from iga_jax.ops import onednn  # noqa: E402
 from iga_jax.ops import reference as model_lib  # noqa: E402
+from iga_jax.train.trainer import loss_fn, make_optimizer  # noqa: E402
 
 
 def _unfused_conv_bias(x, kernel, bias, pad, relu=False):

@@ -77,9 +77,8 @@ def _load() -> str:
 
 def eval_top1(forward, cache, batch: int) -> float:
     """top-1 hit over every sample of `cache` (all splits in cache order), batches padded to `batch`."""
-    from iga_jax.data.loader import eval_batches
-
     from iga_jax import metrics
+    from iga_jax.data.loader import eval_batches
 
     preds, regions, targets, ids = [], [], [], []
     for split in [s for s in ("train", "val", "test") if cache.manifest.get("splits", {}).get(s)]:
@@ -188,6 +187,7 @@ def setup_jax(loop: Loop):
     off the clock (as the twin's are); the first step's compile is on it."""
     import jax
     from flax import nnx
+
     from iga_jax.train.checkpoint import Checkpointer
     from iga_jax.train.evaluate import _forward
     from iga_jax.train.trainer import make_optimizer, train_step
@@ -348,10 +348,9 @@ def main() -> None:
             p.error("--seeds compares the two frameworks: it needs --frameworks jax torch and no --time-eval")
         sys.exit(run_seeds(seeds, args))
 
-    from iga_jax.train.trainer import widths_from_cache
-
     from iga_jax import config as config_lib
     from iga_jax.cache import FeatureCache
+    from iga_jax.train.trainer import widths_from_cache
 
     train_cache, eval_cache = FeatureCache(args.train_cache), FeatureCache(args.eval_cache)
     cfg = config_lib.get_config(args.config, [*args.overrides, f"train.steps={args.max_steps}"])

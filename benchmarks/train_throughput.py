@@ -40,10 +40,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from flax import nnx  # noqa: E402
-from iga_jax.train import parallel  # noqa: E402
-from iga_jax.train.trainer import make_optimizer, train_step  # noqa: E402
 
 from iga_jax import config as config_lib  # noqa: E402  (sets the XLA defaults before jax initialises)
+from iga_jax.train import parallel  # noqa: E402
+from iga_jax.train.trainer import make_optimizer, train_step  # noqa: E402
 
 
 def matmul_peak_gflops(sizes=(2048, 4096), reps: int = 5) -> float:

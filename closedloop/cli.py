@@ -10,7 +10,6 @@ import os
 from pathlib import Path
 
 from iga_jax.deploy import flags
-
 from iga_jax.errors import ConfigError
 
 DEFAULT_METHODS = "iganet,iganet-noaug,box-center-owl,box-center-gt,affordance-gt"
@@ -95,7 +94,6 @@ def parse_sensors(s: str) -> list[str]:
 
 def criteria_from(overrides: list[str]) -> dict:
     from iga_jax.closedloop.execute import Criteria
-
     from iga_jax.config import override_sections
 
     return dataclasses.asdict(override_sections({"criteria": Criteria()}, overrides)["criteria"])

@@ -26,11 +26,10 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+
 from iga_jax.data.sim.scene import LiveScene
-
-from iga_jax.gripper import Gripper
-
 from iga_jax.deploy.robots.base import ProtectiveStop, run_path
+from iga_jax.gripper import Gripper
 
 PALM_HALF_Y, PALM_HALF_Z = 0.012, 0.01  # the palm's size across the jaw axis and its thickness
 # The table's top in the base frame (data/sim/scene.py). A plain move whose fingertips are commanded

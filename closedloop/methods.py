@@ -123,7 +123,6 @@ class BoxCenterPerception(MapPerception):
 def planner_target(instruction: str, detections: Sequence[Detection], image_size: tuple[int, int]) -> int | None:
     """The detection the rules planner reads as the instruction's target (None if it names none)."""
     from iga_jax.deploy.planner import SceneSummary, rules_plan
-
     from iga_jax.errors import IgaError
 
     summary = SceneSummary([d.category for d in detections], [d.box for d in detections], image_size)
@@ -262,7 +261,6 @@ def make_method(name: str, *, bundle: str | None, bundle_noaug: str | None, owl:
     grasp_rule and gripper (iga_jax.gripper.Gripper's fields) are the controller's, the same for every method.
     """
     from iga_jax.deploy.safety import SafetyConfig
-
     from iga_jax.gripper import Gripper
 
     m = _make_method(name, bundle=bundle, bundle_noaug=bundle_noaug, owl=owl, threads=threads, owl_threshold=owl_threshold)

@@ -28,8 +28,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from iga_jax.deploy.recording import Recording, check_path, import_rerun, temp_path
 
+from iga_jax.deploy.recording import Recording, check_path, import_rerun, temp_path
 from iga_jax.errors import IgaError
 
 SAMPLE_HZ = 30.0  # executed-motion samples per simulated second (a 0.3 m/s move: one per cm)

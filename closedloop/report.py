@@ -13,10 +13,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from iga_jax.train.offline import offline_section
 
 from iga_jax import io
 from iga_jax.errors import InputError
+from iga_jax.train.offline import offline_section
 
 SEEN, UNSEEN = (1, 2, 3), (4, 5, 6)
 

@@ -86,12 +86,12 @@ def run_task(method, scene_json: dict, spec: dict, task: dict, crit, frames_dir:
     """One task: reload, render, hand the method what `sensor` sees, execute, judge (on the true scene);
     `recording` (closedloop/recording.py TaskRecording) records it for --rerun."""
     import cv2
+
     from iga_jax.closedloop import execute as ex
     from iga_jax.closedloop.methods import Observation
     from iga_jax.closedloop.sensor import get_sensor, observe
     from iga_jax.data.sim.scene import reload_scene
     from iga_jax.deploy.robots import waypoints
-
     from iga_jax.errors import IgaError
 
     t0 = time.perf_counter()
@@ -262,7 +262,6 @@ def recorder_for(job: Job):
     if job.recording is None:
         return None
     from iga_jax.closedloop.recording import PartRecorder
-
     from iga_jax.gripper import Gripper
 
     return PartRecorder(job.recording, Gripper.from_dict(job.method_kw.get("gripper") or {}))
@@ -301,7 +300,6 @@ def load_scenes(spec: EvalSpec) -> dict[int, tuple[dict, dict]]:
             found = (sc.raw.get("source") or {}).get("eval_seed")
             if found != spec.eval_seed:
                 from iga_jax.data.sim import draw_name
-
                 from iga_jax.errors import ConfigError
 
                 raise ConfigError(f"--eval-data {spec.eval_data}: scene eval-{k} is {draw_name(found)}, but {draw_name(spec.eval_seed)} was asked "
@@ -309,7 +307,6 @@ def load_scenes(spec: EvalSpec) -> dict[int, tuple[dict, dict]]:
             out[k] = (sc.raw, sc.load_sim())
         else:
             from iga_jax.data.sim import eval_scene
-
             from iga_jax.gripper import Gripper
 
             # Grasp tasks are checked against the stroke of the gripper the methods act with (--safety).

@@ -54,10 +54,9 @@ def parse(p: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespace:
 
 
 def _build(args: argparse.Namespace) -> int:
-    from iga_jax.data.cache_build import build_cache, check_files, in_shard, parse_shard, read_records
-
     from iga_jax import encoders
     from iga_jax.cache import FeatureCache
+    from iga_jax.data.cache_build import build_cache, check_files, in_shard, parse_shard, read_records
 
     cfg = config_lib.get_config(args.config, args.overrides)
     e = cfg.encoders

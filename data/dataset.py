@@ -28,6 +28,8 @@ from typing import Any
 
 import cv2
 import numpy as np
+
+from iga_jax import geometry, io
 from iga_jax.data.records import (
     DEPTH_UNIT_M,
     FORMAT,
@@ -40,8 +42,6 @@ from iga_jax.data.records import (
     TaskRecord,
     load_json,
 )
-
-from iga_jax import geometry, io
 from iga_jax.errors import DatasetError
 
 # ---------------------------------------------------------------- PNG helpers

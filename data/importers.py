@@ -24,6 +24,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from iga_jax import io
 from iga_jax.data.dataset import (
     DatasetError,
     affordance_png,
@@ -36,8 +38,6 @@ from iga_jax.data.dataset import (
 )
 from iga_jax.data.records import read_png
 from iga_jax.data.sim.grammar import DIRECTIONS
-
-from iga_jax import io
 
 MISSING_EFFECTS = {
     "depth": "`iga control` gives actions in image pixels (2-D) only; closed-loop simulation needs synthetic scenes",

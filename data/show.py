@@ -11,10 +11,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from iga_jax.data.dataset import Dataset
-from iga_jax.data.records import SceneRecord
 
 from iga_jax import io
+from iga_jax.data.dataset import Dataset
+from iga_jax.data.records import SceneRecord
 
 TILE_W = 320
 PALETTE = [(230, 25, 75), (60, 180, 75), (255, 225, 25), (0, 130, 200), (245, 130, 48), (145, 30, 180), (70, 240, 240), (240, 50, 230), (210, 245, 60), (250, 190, 212), (0, 128, 128), (170, 110, 40)]
@@ -119,7 +119,6 @@ def show(dataset: str | Path, out: str | Path, *, max_scenes: int = 16, split: s
     A generated scene's sheet starts with its source's RGB (before) next to it (after);
     generated=True: only generated scenes."""
     from iga_jax.data.dataset import encode_png
-
     from iga_jax.progress import progress_bar
 
     ds = Dataset(dataset)

@@ -15,8 +15,8 @@ from typing import Any
 
 import cv2
 import numpy as np
-from iga_jax.data.records import SCHEMA_PATH, load_json
 
+from iga_jax.data.records import SCHEMA_PATH, load_json
 from iga_jax.errors import DatasetError
 
 

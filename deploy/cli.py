@@ -109,7 +109,6 @@ def run(args: argparse.Namespace) -> int:
     from iga_jax.deploy.planner import make_planner
     from iga_jax.deploy.runtime import Perception
     from iga_jax.deploy.safety import load_safety
-
     from iga_jax.errors import CameraError, DepthError, SafetyRefusal
 
     if (args.depth is None) != (args.camera is None):

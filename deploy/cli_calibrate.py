@@ -51,9 +51,9 @@ def _intrinsics(path: str):
 def run(args: argparse.Namespace) -> int:
     import cv2
     import numpy as np
-    from iga_jax.deploy import calibrate
 
     from iga_jax import io
+    from iga_jax.deploy import calibrate
     from iga_jax.errors import CameraError
 
     try:

@@ -47,7 +47,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from iga_jax.deploy.cli import session_settings
     from iga_jax.deploy.serve import Controller, RequestIdFilter, is_loopback, make_server, read_token
-
     from iga_jax.errors import ConfigError
 
     # Refuse an unsafe binding before spending seconds on the bundle.

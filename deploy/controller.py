@@ -20,6 +20,7 @@ from typing import Any, Protocol
 
 import cv2
 import numpy as np
+
 from iga_jax.deploy import geometry
 from iga_jax.deploy.flags import (  # the rules are described there, with the flag
     DEFAULT_GRASP_RULE,
@@ -29,7 +30,6 @@ from iga_jax.deploy.guarded import guarded_descent
 from iga_jax.deploy.inputs import Camera, SceneObject, check_camera_matches, check_instruction, check_rgb
 from iga_jax.deploy.planner import Decision, SceneSummary, rules_plan
 from iga_jax.deploy.safety import SafetyConfig, check_action
-
 from iga_jax.errors import SafetyRefusal
 from iga_jax.geometry import box_from_mask
 

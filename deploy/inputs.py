@@ -24,9 +24,9 @@ from typing import Any
 
 import cv2
 import numpy as np
-from iga_jax.deploy.geometry import Intrinsics
 
 from iga_jax import io
+from iga_jax.deploy.geometry import Intrinsics
 from iga_jax.errors import CameraError, DepthError, ImageError, InstructionError
 
 MAX_INSTRUCTION_CHARS = 500  # far above any real command; longer text is a pasted log, not an instruction

@@ -43,9 +43,9 @@ from pathlib import Path
 from typing import Any
 
 from iga_jax import io
-from iga_jax.errors import ConfigError, SafetyRefusal
 from iga_jax.deploy.guarded import Descent
 from iga_jax.deploy.robots.drivers import RobotConfig
+from iga_jax.errors import ConfigError, SafetyRefusal
 from iga_jax.gripper import Gripper
 
 

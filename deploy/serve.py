@@ -237,7 +237,6 @@ class Controller:
         from iga_jax.deploy import inputs
         from iga_jax.deploy.controller import control
         from iga_jax.deploy.planner import make_planner
-
         from iga_jax.errors import DepthError
 
         camera = self.camera

@@ -193,9 +193,8 @@ def _export_text(run: Path, cfg, cache_info: dict[str, Any], t_fp_train: dict[st
                  instructions: Sequence[str] | None, tmp: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     """The text part in `tmp`: MiniLM as text.onnx (any instruction), or an instructions.npz table
     (the given instructions embedded now, else the training cache's own table). (card entry, fingerprint)."""
-    from iga_jax.export.text import export_minilm, export_table
-
     from iga_jax import encoders
+    from iga_jax.export.text import export_minilm, export_table
 
     t_spec = _spec(text_encoder, "minilm") or (t_fp_train.get("name") if _is_spec(t_fp_train.get("name"), "text") else None)
     # The run's decoder read each instruction as its cache's text encoder embedded it: with a

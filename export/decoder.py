@@ -9,11 +9,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from iga_jax.export.parity import TOLERANCE, write_checked
 
 from iga_jax import bundle as bundle_fmt
 from iga_jax import ops
 from iga_jax.config import ModelConfig
+from iga_jax.export.parity import TOLERANCE, write_checked
 
 INPUT_NAMES = ("vision", "text")
 OUTPUT_NAME = "logits"

@@ -18,9 +18,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from iga_jax.export.parity import TOLERANCE, write_checked
 
 from iga_jax.errors import ExportError
+from iga_jax.export.parity import TOLERANCE, write_checked
 
 INPUT_NAMES = ("input_ids", "attention_mask", "token_type_ids")
 OUTPUT_NAME = "sentence_embedding"  # not "embedding": that collides with a node name under dynamo

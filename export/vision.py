@@ -14,9 +14,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from iga_jax.export.parity import TOLERANCE, write_checked
 
 from iga_jax.encoders.onnx_tower import INPUT_NAME, OPSET, OUTPUT_NAME, write_onnx
+from iga_jax.export.parity import TOLERANCE, write_checked
 
 
 def export_vision(

@@ -34,10 +34,9 @@ def tiny_owlvit(path: Path, image_size: int = 128, patch: int = 16, width: int =
 
 
 def tiny_run(root: Path, cache: Path, overrides: list[str] = ()) -> Path:
+    from iga_jax import config
     from iga_jax.train.evaluate import eval_run
     from iga_jax.train.trainer import train
-
-    from iga_jax import config
 
     cfg = config.get_config("tiny", ["train.progress=false", "train.steps=10", "train.ckpt_every=10", "train.eval_every=0", *overrides])
     train(cfg, root, cache)

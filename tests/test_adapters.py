@@ -10,10 +10,10 @@ import sys
 import cv2
 import numpy as np
 import pytest
+
 from iga_jax.deploy.cameras.files import FilesCamera
 from iga_jax.deploy.robots import make_robot, tool_rotvec, waypoints
 from iga_jax.deploy.robots.sim import SimRobot
-
 from iga_jax.errors import ConfigError, ImageError
 
 GRASP = {"primitive": "grasp", "frame": "base", "units": "m", "position": [0.4, -0.1, 0.03], "angle_deg": 30.0}

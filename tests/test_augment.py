@@ -26,7 +26,6 @@ from iga_jax.data.augment.restyle import style_from_prompt  # noqa: E402
 from iga_jax.data.dataset import Dataset, mask_axis, mask_boxes  # noqa: E402
 from iga_jax.data.sim import grammar, synth  # noqa: E402
 from iga_jax.data.validate import validate  # noqa: E402
-
 from tests.conftest import ROOT, iga  # noqa: E402
 
 W, H = 160, 120

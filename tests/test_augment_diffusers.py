@@ -15,7 +15,6 @@ from iga_jax.data.augment import restyle as restyle_lib  # noqa: E402
 from iga_jax.data.dataset import Dataset  # noqa: E402
 from iga_jax.data.sim import synth  # noqa: E402
 from iga_jax.data.validate import validate  # noqa: E402
-
 from tests.tiny_diffusers import build_tiny_inpaint_pipeline  # noqa: E402
 
 

@@ -177,7 +177,6 @@ def test_augment_with_an_openai_compatible_server_end_to_end(server, tmp_path):
     from iga_jax.data.dataset import Dataset
     from iga_jax.data.sim import synth
     from iga_jax.data.validate import validate
-
     from tests.conftest import iga
 
     src = tmp_path / "src"

@@ -90,9 +90,8 @@ def _one_line_error(r):
 
 
 def test_build_contents(built, dataset, env, encs):
-    from iga_jax.data.cache_build import load_rgb, read_records
-
     from iga_jax.cache import FeatureCache
+    from iga_jax.data.cache_build import load_rgb, read_records
 
     c = FeatureCache(built)
     assert c.verify()["samples"] == 12
@@ -214,10 +213,9 @@ def test_refusals_other_fingerprint(built, dataset, encs, env, tmp_path):
 
 
 def test_trains_on_built_cache(built, tmp_path):
-    from iga_jax.train.trainer import train
-
     from iga_jax import config
     from iga_jax.errors import CacheError
+    from iga_jax.train.trainer import train
 
     cfg = config.get_config("tiny", ["model.text_dim=384", "train.steps=3", "train.batch_size=4", "train.eval_every=0", "train.progress=false"])
     train(cfg, tmp_path / "run", built)
@@ -228,10 +226,9 @@ def test_trains_on_built_cache(built, tmp_path):
 
 def test_resume_refuses_other_encoders(built, dataset, env, encs, tmp_path):
     # Same dims, other vision weights: resuming a run on it would mix two feature spaces.
-    from iga_jax.train.trainer import train
-
     from iga_jax import config, encoders
     from iga_jax.errors import RunDirError
+    from iga_jax.train.trainer import train
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("IGA_HOME", env["IGA_HOME"])
@@ -244,9 +241,8 @@ def test_resume_refuses_other_encoders(built, dataset, env, encs, tmp_path):
 
 
 def test_bad_records_and_specs(dataset, encs, env, tmp_path):
-    from iga_jax.data.cache_build import read_records
-
     from iga_jax.cache import FeatureCache
+    from iga_jax.data.cache_build import read_records
     from iga_jax.errors import InputError
 
     ds = tmp_path / "ds"
@@ -277,7 +273,6 @@ def test_bad_records_and_specs(dataset, encs, env, tmp_path):
 
 def test_seen_unseen_tags_carried_through_build_and_merge(dataset, encs, tmp_path):
     from iga_jax.data.cache_build import merge_caches, read_records
-
     from iga_jax.errors import InputError
 
     ds = tmp_path / "ds"
@@ -322,7 +317,6 @@ def test_seen_unseen_tags_carried_through_build_and_merge(dataset, encs, tmp_pat
 )
 def test_wrong_dtype_or_channels_named(tmp_path, image, why):
     from iga_jax.data.cache_build import load_rgb
-
     from iga_jax.errors import InputError
 
     path = tmp_path / "bad.png"

@@ -7,8 +7,8 @@ import json
 import cv2
 import numpy as np
 import pytest
-from iga_jax.deploy import calibrate
 
+from iga_jax.deploy import calibrate
 from tests.conftest import iga
 
 K = np.array([[800.0, 0, 320.0], [0, 800.0, 240.0], [0, 0, 1]])

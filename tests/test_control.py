@@ -68,10 +68,10 @@ def test_card_records_what_the_robot_needs(table_bundle):
 def test_robot_preprocessing_and_features_match_training(table_bundle, tiny_owlvit_dir, frame):
     """The controller's pixels are training's function's, bit for bit; its features match torch."""
     import torch
-    from iga_jax.deploy.inputs import load_rgb
-    from iga_jax.deploy.runtime import Perception
     from transformers import OwlViTForObjectDetection
 
+    from iga_jax.deploy.inputs import load_rgb
+    from iga_jax.deploy.runtime import Perception
     from iga_jax.preprocess import owlvit_pixels
 
     p = Perception(table_bundle)
@@ -347,7 +347,6 @@ def test_safety_limits_unit():
     """check_action alone, on hand-made actions: each refusal names its limit; the area uses the depth."""
     from iga_jax.deploy.geometry import Intrinsics
     from iga_jax.deploy.safety import SafetyConfig, check_action, target_area_m2
-
     from iga_jax.errors import SafetyRefusal
 
     cfg = SafetyConfig()
@@ -386,7 +385,6 @@ def test_a_safety_file_with_the_dropped_push_z_offset_is_refused_by_name(tmp_pat
     # The field was documented as the push's depth below the surface but never read: a user who
     # set it would believe the push runs where it does not. The push height is planned instead.
     from iga_jax.deploy.safety import load_safety
-
     from iga_jax.errors import ConfigError
 
     p = tmp_path / "safety.json"

@@ -12,10 +12,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+
 from iga_jax.data.dataset import Dataset, DatasetError, mask_boxes, mask_to_affordance
 from iga_jax.data.importers import import_folder, import_labelme
 from iga_jax.data.validate import validate
-
 from tests.conftest import iga
 
 H, W = 96, 128

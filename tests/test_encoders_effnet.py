@@ -197,9 +197,8 @@ def test_a_third_encoder_is_one_module(tmp_path, monkeypatch):
 @pytest.mark.slow
 def test_sharded_and_resumed_cache_builds_equal_one_build(home, tmp_path):
     """`iga cache build --shard i/n` + merge, and a rerun, give the one-shot build's features."""
-    from iga_jax.data.cache_build import build_cache, merge_caches, read_records
-
     from iga_jax.cache import FeatureCache
+    from iga_jax.data.cache_build import build_cache, merge_caches, read_records
     from tests.bundles import effnet_dataset
 
     data = effnet_dataset(tmp_path / "data", n_images=6)

@@ -84,10 +84,9 @@ def test_use_unreachable_handle_explains_offline_use(tmp_path, monkeypatch):
 
 def test_cache_built_with_use(use_dir, tmp_path, monkeypatch):
     # The builder with the USE path end to end: a 512-d text table in the cache.
-    from iga_jax.data.cache_build import build_cache, read_records
-
     from iga_jax import encoders
     from iga_jax.cache import FeatureCache
+    from iga_jax.data.cache_build import build_cache, read_records
     from tests.test_cache_build import make_dataset
 
     monkeypatch.setenv("IGA_HOME", str(tmp_path / "home"))

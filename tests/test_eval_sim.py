@@ -159,12 +159,11 @@ def test_a_resumed_job_with_other_criteria_another_bundle_or_version_is_rerun(tm
     """A finished job is resumed only when everything that decided its outcomes matches (run.job_key)."""
     import dataclasses
 
+    from iga_jax import io
     from iga_jax.closedloop import run as run_mod
     from iga_jax.closedloop.cli import criteria_from
     from iga_jax.data.sim import eval_scene
     from iga_jax.gripper import Gripper
-
-    from iga_jax import io
 
     sc, _, spec = eval_scene(1, tasks=20, width=320, height=240)
     crit = criteria_from([])

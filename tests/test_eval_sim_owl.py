@@ -12,8 +12,8 @@ import shutil
 
 import numpy as np
 import pytest
-from iga_jax.deploy.safety import SafetyConfig
 
+from iga_jax.deploy.safety import SafetyConfig
 from iga_jax.gripper import Gripper
 from tests.conftest import iga
 
@@ -45,7 +45,6 @@ def tiny_detector(path, image_size=128, patch=16):
 def owl_dir(tmp_path_factory):
     """A tiny OWL-ViT (128 px, patch 16: 64 boxes) with its processor, as a user would save one."""
     from iga_jax.closedloop import owl
-
     from iga_jax.encoders import owlvit
 
     d = tiny_detector(tmp_path_factory.mktemp("owl") / "tiny-owl")
@@ -148,7 +147,6 @@ def test_random_checkpoint_gets_a_processor_and_the_bundle_names_it(tmp_path):
     """The default source: the bundle's recorded vision encoder; a random-weight one without a
     tokenizer gets one written beside its weights (which keep their hash), then loads offline."""
     from iga_jax.closedloop import owl
-
     from iga_jax.encoders import owlvit, weights
     from iga_jax.errors import ConfigError
 

@@ -13,11 +13,11 @@ import types
 
 import numpy as np
 import pytest
+
 from iga_jax.deploy.guarded import Descent, guarded_descent
 from iga_jax.deploy.robots.base import tool_rotvec, waypoints
 from iga_jax.deploy.robots.drivers import RobotConfig
 from iga_jax.deploy.robots.ur5 import UR5
-
 from iga_jax.errors import ConfigError
 
 DOWN = [*tool_rotvec(90.0)]

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+
 from iga_jax.deploy import geometry
 from iga_jax.deploy.safety import SafetyConfig, check_action
-
 from iga_jax.errors import SafetyRefusal
 from iga_jax.gripper import Gripper
 

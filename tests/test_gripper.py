@@ -3,8 +3,8 @@
 import json
 
 import pytest
-from iga_jax.deploy.safety import SafetyConfig, load_safety
 
+from iga_jax.deploy.safety import SafetyConfig, load_safety
 from iga_jax.errors import ConfigError
 from iga_jax.gripper import Gripper
 

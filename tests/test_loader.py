@@ -7,9 +7,9 @@ import time
 
 import numpy as np
 import pytest
-from iga_jax.data import loader
 
 from iga_jax.cache import FeatureCache
+from iga_jax.data import loader
 
 
 @pytest.fixture

@@ -214,7 +214,6 @@ def test_conv_impl_trains_a_b16_shaped_model_close_to_float64(impl):
 
 def test_pointwise_dot_trains_the_same_model_close_to_float64_and_its_kernel_gradient_is_a_dot(tmp_path):
     from iga_jax.export.decoder import export_decoder
-
     from iga_jax.ops.reference import conv2d
 
     _assert_close_to_float64(("lax",), ["model.pointwise_dot=true"])

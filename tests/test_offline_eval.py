@@ -53,9 +53,8 @@ def run(tmp_path_factory, tiny_cache) -> Path:
 
 def _direct(run: Path, cache: Path, mask_of) -> dict:
     """metrics.summarize over the samples `mask_of(cache)` selects, predicted one at a time: no grouping code involved."""
-    from iga_jax.train.evaluate import load_run
-
     from iga_jax import metrics
+    from iga_jax.train.evaluate import load_run
 
     _, model, _ = load_run(run)
     c = FeatureCache(cache)

@@ -10,11 +10,11 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 import pytest
+
+from iga_jax.errors import ExportError
 from iga_jax.export.decoder import export_decoder
 from iga_jax.export.parity import rel_error
 from iga_jax.export.slim import slim_onnx
-
-from iga_jax.errors import ExportError
 
 
 @pytest.fixture(scope="module")
@@ -174,7 +174,6 @@ def test_session_flags_of_control_and_serve():
     from iga_jax.deploy import cli as control_cli
     from iga_jax.deploy import cli_serve
     from iga_jax.deploy.runtime import SessionSettings
-
     from iga_jax.errors import ConfigError
 
     for mod, base in ((control_cli, ["--bundle", "B", "--rgb", "x.png", "--instruction", "i", "--out", "a.json"]),

@@ -12,10 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
-from iga_jax.train.writers import read_metrics
 
 from iga_jax import config, ops
 from iga_jax.ops import onednn, reference
+from iga_jax.train.writers import read_metrics
 from tests.conftest import iga
 
 

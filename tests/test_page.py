@@ -150,7 +150,6 @@ def test_frame_without_a_source_is_404(table_bundle, tmp_path):
 
 def test_parse_instruction_knows_the_generators_parts():
     from iga_jax.data.sim.grammar import CATEGORY_INTENTS
-
     from iga_jax.instructions import PART_WORDS, parse_instruction
 
     parts = {p for cat, m in CATEGORY_INTENTS.items() for p in m.values() if p != cat}

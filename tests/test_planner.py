@@ -9,8 +9,8 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import numpy as np
 import pytest
-from iga_jax.deploy.planner import LLMPlanner, SceneSummary, make_planner, parse_reply, rules_plan
 
+from iga_jax.deploy.planner import LLMPlanner, SceneSummary, make_planner, parse_reply, rules_plan
 from iga_jax.errors import ConfigError, PlannerError
 
 SCENE = SceneSummary(["mug", "red block", "bowl"], [(10, 10, 50, 50), (100, 20, 140, 60), (200, 150, 260, 210)], (320, 240))

@@ -122,7 +122,6 @@ def test_bad_recording_path_is_one_line(table_bundle, frame, tmp_path, name, nee
 
 def test_jaw_boxes_stand_on_the_tool_point():
     from iga_jax.deploy.recording import jaw_boxes
-
     from iga_jax.gripper import Gripper
 
     g = Gripper()
@@ -149,6 +148,7 @@ def test_eval_sim_recording_with_two_workers_holds_every_task(tmp_path):
     assert "recording" in r.stdout and "(4 tasks)" in r.stdout
     assert not (tmp_path / "sim.rrd.parts").exists() and not list(tmp_path.glob(".sim.rrd*"))  # parts merged and removed
     import rerun.chunk as rc
+
     from iga_jax.deploy.recording import TASK_SLOT_S
 
     reader = rc.RrdReader(str(rrd))

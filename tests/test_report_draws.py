@@ -9,6 +9,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
+
 from iga_jax.closedloop import draws
 
 ROOT = Path(__file__).resolve().parents[1]

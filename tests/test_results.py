@@ -6,9 +6,9 @@ import json
 
 import numpy as np
 import pytest
+
 from iga_jax.deploy import controller, inputs
 from iga_jax.deploy.planner import SceneSummary, rules_plan
-
 from iga_jax.errors import ImageError, SafetyRefusal
 
 

@@ -5,9 +5,9 @@ import signal
 
 import numpy as np
 from flax import nnx
+
 from iga_jax.train.evaluate import load_run
 from iga_jax.train.writers import read_metrics
-
 from tests.conftest import iga
 
 ARGS = ["--config", "tiny", "train.steps=4", "train.ckpt_every=2", "train.log_every=1", "train.eval_every=0", "train.progress=false"]

@@ -8,8 +8,8 @@ import sys
 
 import numpy as np
 import pytest
-from iga_jax.train.writers import read_metrics
 
+from iga_jax.train.writers import read_metrics
 from tests.conftest import ROOT, iga
 
 ARGS = ["--config", "tiny", "train.steps=12", "train.log_every=1", "train.eval_every=0", "train.progress=false", "--compile-cache="]

@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 import pytest
-from iga_jax.closedloop.sensor import SENSORS, calibration_error, depth_edges, get_sensor, observe
 
+from iga_jax.closedloop.sensor import SENSORS, calibration_error, depth_edges, get_sensor, observe
 from iga_jax.errors import ConfigError
 
 D435 = SENSORS["d435"]

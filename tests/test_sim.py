@@ -294,7 +294,6 @@ def test_every_grasp_part_of_every_model_fits_the_default_stroke_but_a_squat_bot
     # piece an 85 mm gripper closes on (a box lid by its knob or bar, not across the 10-19 cm lid),
     # except the squat bottle's body: 7.8-9.9 cm wide, and its 4 cm neck is under the 4.8 cm cap.
     from iga_jax.deploy import geometry
-
     from iga_jax.gripper import Gripper
 
     assert scene.GRASP_MIN_MARGIN_M == min(geometry.GRASP_MARGINS_M)  # one margin, the controller's

@@ -2,10 +2,10 @@
 
 import numpy as np
 import pytest
-from iga_jax.train.evaluate import load_run, predict
-from iga_jax.train.trainer import train
 
 from iga_jax import config, metrics
+from iga_jax.train.evaluate import load_run, predict
+from iga_jax.train.trainer import train
 
 
 @pytest.fixture(scope="module")

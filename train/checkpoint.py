@@ -33,10 +33,10 @@ from typing import Any
 
 import jax
 import orbax.checkpoint as ocp
-from iga_jax.train import writers
 
 from iga_jax import io
 from iga_jax.errors import CheckpointError, RunDirError
+from iga_jax.train import writers
 
 log = logging.getLogger(__name__)
 

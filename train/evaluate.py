@@ -18,11 +18,11 @@ from typing import Any
 import jax
 import numpy as np
 from flax import nnx
-from iga_jax.data.loader import eval_batches
 
 from iga_jax import config as config_lib
 from iga_jax import io, metrics
 from iga_jax.cache import TAGS, UNKNOWN, FeatureCache, group_name
+from iga_jax.data.loader import eval_batches
 from iga_jax.errors import CacheError, RunDirError
 from iga_jax.fingerprints import encoders_differ
 from iga_jax.instructions import push_goal_mode

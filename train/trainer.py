@@ -35,17 +35,17 @@ import jax
 import numpy as np
 import optax
 from flax import nnx
-from iga_jax.data.loader import train_dataset
-from iga_jax.train import parallel
-from iga_jax.train.checkpoint import Checkpointer
-from iga_jax.train.evaluate import evaluate
-from iga_jax.train.writers import MetricWriter, heatmap_panel
 
 from iga_jax import config as config_lib
 from iga_jax import io, ops
 from iga_jax.cache import FeatureCache
+from iga_jax.data.loader import train_dataset
 from iga_jax.errors import CacheError, RunDirError, TrainingDiverged
 from iga_jax.loss import cross_entropy
+from iga_jax.train import parallel
+from iga_jax.train.checkpoint import Checkpointer
+from iga_jax.train.evaluate import evaluate
+from iga_jax.train.writers import MetricWriter, heatmap_panel
 
 # Fault injection for the resume and reliability tests: SIGKILL this process right after the
 # checkpoint of the given step is on disk. Real pre-emption, not a clean exit.

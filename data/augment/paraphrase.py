@@ -20,8 +20,8 @@ import re
 from collections import Counter
 
 import numpy as np
-from iga_jax.data.sim import grammar
 
+from iga_jax.data.sim import grammar
 from iga_jax.instructions import instruction_words
 
 # (pattern, alternatives); patterns match whole words, the first alternative-free match wins a span.

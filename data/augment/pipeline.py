@@ -33,6 +33,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from iga_jax import io
 from iga_jax.data.augment import paraphrase as para_lib
 from iga_jax.data.augment import prompts as prompt_lib
 from iga_jax.data.augment import restyle as restyle_lib
@@ -48,8 +50,6 @@ from iga_jax.data.dataset import (
     write_scene,
 )
 from iga_jax.data.records import SceneRecord, read_png
-
-from iga_jax import io
 
 OP_ROTATE, OP_RESTYLE, OP_PROMPT, OP_PARAPHRASE = 1, 2, 3, 4
 

@@ -23,8 +23,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from iga_jax.data.sim import textures
 
+from iga_jax.data.sim import textures
 from iga_jax.errors import IgaError
 
 OPENCV_VERSION = 1  # bump when the opencv restyle changes its output

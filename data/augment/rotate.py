@@ -28,8 +28,8 @@ import dataclasses
 
 import cv2
 import numpy as np
-from iga_jax.data.dataset import mask_axis, mask_boxes
 
+from iga_jax.data.dataset import mask_axis, mask_boxes
 from iga_jax.geometry import normalize_angle
 
 

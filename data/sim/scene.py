@@ -26,9 +26,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from iga_jax.data.dataset import affordance_png, encode_png, mask_axis, mask_boxes, mask_to_affordance
 from iga_jax.data.sim import grammar, objects, textures
-
 from iga_jax.gripper import Gripper
 
 SPEC_VERSION = 1

@@ -13,10 +13,10 @@ import os
 from pathlib import Path
 
 import numpy as np
-from iga_jax.data.dataset import DatasetError, claim_output, scene_complete, write_dataset_json, write_scene
-from iga_jax.data.sim import scene as scene_lib
 
 from iga_jax import io
+from iga_jax.data.dataset import DatasetError, claim_output, scene_complete, write_dataset_json, write_scene
+from iga_jax.data.sim import scene as scene_lib
 
 # The six evaluation scenes mirror the paper's: 1-3 seen objects and instructions, 4-6 unseen.
 # Fixed seeds, independent of --seed, so every user evaluates on the same six scenes.

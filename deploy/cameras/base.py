@@ -6,6 +6,7 @@ import dataclasses
 from typing import Protocol
 
 import numpy as np
+
 from iga_jax.deploy.inputs import Camera
 
 

@@ -8,7 +8,6 @@ from pathlib import Path
 
 from iga_jax.deploy.cameras.base import Frame
 from iga_jax.deploy.inputs import check_camera_matches, load_camera, load_depth, load_rgb
-
 from iga_jax.errors import ImageError
 
 

@@ -9,10 +9,10 @@ depth scale is read from the device, as reported by the SDK. Extrinsics come fro
 from __future__ import annotations
 
 import numpy as np
+
 from iga_jax.deploy.cameras.base import Frame
 from iga_jax.deploy.geometry import Intrinsics
 from iga_jax.deploy.inputs import Camera
-
 from iga_jax.errors import CameraError, ConfigError
 
 

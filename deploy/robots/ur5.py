@@ -23,7 +23,6 @@ from typing import Any
 
 from iga_jax.deploy.robots.base import Waypoint, run_path
 from iga_jax.deploy.robots.drivers import RobotConfig, make_gripper_driver
-
 from iga_jax.errors import ConfigError, IgaError
 
 CONTROL_HZ = 500.0  # ur-rtde's default control frequency (initPeriod/waitPeriod)

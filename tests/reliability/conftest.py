@@ -59,6 +59,7 @@ def params_digest(run: Path) -> dict[str, str]:
 
     import numpy as np
     from flax import nnx
+
     from iga_jax.train.evaluate import load_run
 
     _, model, step = load_run(run)

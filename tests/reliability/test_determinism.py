@@ -33,6 +33,7 @@ def _combine(items: dict[str, str]) -> str:
 
 def artefact_hashes(cache: Path, run: Path) -> dict[str, str]:
     from flax import nnx
+
     from iga_jax.train.checkpoint import Checkpointer
     from iga_jax.train.evaluate import load_run
 

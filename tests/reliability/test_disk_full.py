@@ -88,6 +88,7 @@ def test_cache_append_on_a_full_disk(small_cache, tmpfs, tmp_path, report):
 
 def test_checkpoint_save_on_a_full_disk(reference_run, tmpfs, report):
     from flax import nnx
+
     from iga_jax.train.checkpoint import Checkpointer, check_seal
     from iga_jax.train.evaluate import load_run
 

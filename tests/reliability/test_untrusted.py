@@ -82,10 +82,9 @@ class _Payload:
 
 
 def test_pickle_planted_in_a_cache_is_refused_unrun(small_cache, tmp_path, report):
-    from iga_jax.train.trainer import train
-
     from iga_jax import io
     from iga_jax.cache import FeatureCache, manifest_digest
+    from iga_jax.train.trainer import train
     from tests.reliability.conftest import tiny_config
 
     trials = 0
