@@ -161,15 +161,19 @@ def read_records(data: str | os.PathLike) -> Iterator[SampleRecord]:
             )
 
 
+def _load_npy(path: Path) -> np.ndarray:
+    try:
+        return np.load(path, allow_pickle=False)
+    except ValueError as e:
+        raise InputError(f"{path}: unreadable .npy ({e})") from None
+
+
 def load_rgb(path: Path) -> np.ndarray:
     """An 8-bit RGB image [H, W, 3] from a file, or a one-line InputError naming it."""
     if not path.exists():
         raise InputError(f"{path}: image file is missing")
     if path.suffix == ".npy":
-        try:
-            arr = np.load(path, allow_pickle=False)
-        except ValueError as e:
-            raise InputError(f"{path}: unreadable .npy ({e})") from None
+        arr = _load_npy(path)
         return check_rgb(arr, str(path))
     arr = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if arr is None:
@@ -183,10 +187,7 @@ def load_map(path: Path, what: str) -> np.ndarray:
     if not path.exists():
         raise InputError(f"{path}: {what} file is missing")
     if path.suffix == ".npy":
-        try:
-            arr = np.load(path, allow_pickle=False)
-        except ValueError as e:
-            raise InputError(f"{path}: unreadable .npy ({e})") from None
+        arr = _load_npy(path)
         if arr.dtype.kind not in "fiub":
             raise InputError(f"{path}: {what}: expected a numeric array, found dtype {arr.dtype}")
         arr = arr.astype(np.float32)

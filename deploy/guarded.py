@@ -22,10 +22,9 @@ numpy-free: deploy/ and the simulator import it.
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any
 
-from iga_jax.errors import ConfigError
+from iga_jax.gripper import positive_fields
 
 # A grasp whose fingertips are planned within this of the table is a touch-down grasp (the map rule
 # puts them GRASP_TABLE_CLEARANCE_M = 0.5 mm above it for a flat part; 1 mm of float slack on top).
@@ -46,18 +45,7 @@ class Descent:
 
     @classmethod
     def from_dict(cls, raw: Any, where: str = "descent") -> Descent:
-        names = {f.name for f in dataclasses.fields(cls)}
-        if not isinstance(raw, dict):
-            raise ConfigError(f"{where}: expected a JSON object with some of {sorted(names)}, found {raw!r}")
-        unknown = set(raw) - names
-        if unknown:
-            raise ConfigError(f"{where}: unknown field(s) {sorted(unknown)} (known: {sorted(names)})")
-        kw = {}
-        for name, value in raw.items():
-            if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
-                raise ConfigError(f"{where}.{name}: expected a positive number, found {value!r}")
-            kw[name] = float(value)
-        return cls(**kw)
+        return cls(**positive_fields(cls, raw, where))
 
 
 def guarded_descent(action: dict[str, Any], descent: Descent) -> dict[str, Any]:

@@ -31,15 +31,22 @@ class Gripper:
     @classmethod
     def from_dict(cls, raw: Any, where: str = "gripper") -> Gripper:
         """A gripper from a JSON object; every field optional, each a positive finite number."""
-        if not isinstance(raw, dict):
-            raise ConfigError(f"{where}: expected a JSON object with some of {sorted(f.name for f in dataclasses.fields(cls))}, found {raw!r}")
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(raw) - names
-        if unknown:
-            raise ConfigError(f"{where}: unknown field(s) {sorted(unknown)} (known: {sorted(names)})")
-        kw = {}
-        for name, value in raw.items():
-            if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
-                raise ConfigError(f"{where}.{name}: expected a positive number, found {value!r}")
-            kw[name] = float(value)
-        return cls(**kw)
+        return cls(**positive_fields(cls, raw, where))
+
+
+def positive_fields(cls: type, raw: Any, where: str) -> dict[str, float]:
+    """The keyword arguments of dataclass `cls` from a JSON object whose fields are all optional
+    positive finite numbers (the safety file's `gripper` and `descent` sections), or a one-line
+    ConfigError naming `where` and the field."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{where}: expected a JSON object with some of {sorted(names)}, found {raw!r}")
+    unknown = set(raw) - names
+    if unknown:
+        raise ConfigError(f"{where}: unknown field(s) {sorted(unknown)} (known: {sorted(names)})")
+    kw = {}
+    for name, value in raw.items():
+        if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
+            raise ConfigError(f"{where}.{name}: expected a positive number, found {value!r}")
+        kw[name] = float(value)
+    return kw
