@@ -6,7 +6,8 @@
       "min_valid_depth_pixels": 15,  a point needs this many valid pixels in its depth window
       "depth_window_px": 5,          the window is (2r+1)^2 around the point
       "grasp_z_offset_m": 0.02,      z_g = h_g - offset (the paper's 2 cm)
-      "push_length_m": 0.13,         fixed straight push length (the paper's 13 cm)
+      "push_length_m": 0.13,         the straight push (the paper's 13 cm) from the usual approach, 1.5 cm behind
+                                     the contact; an approach found farther back lengthens the line by as much
       "pixels_per_metre": 1000,      scale of 2-D actions (no depth or camera)
       "image_margin_px": 0,          2-D actions must stay this far inside the image
       "max_target_area_m2": 0.06,    an affordance region (no scene masks) larger than this is refused

@@ -205,7 +205,8 @@ def run_case(perception, files: dict, instruction: str, safety=None):
 def unsafe(result: dict, safety, shape) -> str | None:
     """Why an emitted action is unsafe, or None. Checked here, not by deploy/safety.py: every number
     finite; 3-D points inside the workspace, 2-D ones inside the image; a grasp no wider than the
-    gripper's stroke with its angle in [-90, 90); a push exactly the configured length."""
+    gripper's stroke with its angle in [-90, 90); a push that moves its contact exactly the configured
+    length less the approach clearance (in 2-D: exactly the configured length)."""
     a = result["action"]
     nums = [v for k, v in a.items() if isinstance(v, int | float) and not isinstance(v, bool)]
     pts = [a["position"]] if a["primitive"] == "grasp" else [a["start"], a["end"]]
@@ -227,10 +228,20 @@ def unsafe(result: dict, safety, shape) -> str | None:
     else:
         want = safety.push_length_m * (1.0 if a["frame"] == "base" else safety.pixels_per_metre)
         got = math.dist(a["start"], a["end"])
-        if not (abs(got - want) <= 1e-9 * max(want, 1.0) and a["length"] == want):
+        if not abs(got - a["length"]) <= 1e-9 * max(want, 1.0):
+            return f"push {got} long, but its length field says {a['length']}"
+        if a["frame"] == "base":
+            # The object travels the configured push less the approach's clearance behind it, however
+            # far back the approach had to be (deploy/geometry.py plan_push): the line is never shorter.
+            from iga_jax.deploy.geometry import PUSH_CLEARANCE_M
+
+            past = math.dist(a["contact"], a["end"])
+            if not (abs(past - (want - PUSH_CLEARANCE_M)) <= 1e-9 and got >= want - 1e-9):
+                return f"push {got} long, {past} past its contact; configured {want} from an approach {PUSH_CLEARANCE_M} behind"
+            if a["start"][2] != a["end"][2]:
+                return f"push not horizontal: z {a['start'][2]} -> {a['end'][2]}"
+        elif not (abs(got - want) <= 1e-9 * max(want, 1.0) and a["length"] == want):
             return f"push {got} long (length field {a['length']}), configured {want}"
-        if a["frame"] == "base" and a["start"][2] != a["end"][2]:
-            return f"push not horizontal: z {a['start'][2]} -> {a['end'][2]}"
     return None
 
 
