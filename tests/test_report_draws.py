@@ -69,8 +69,12 @@ def test_tests_and_docs_use_only_development_draws():
         if p.name == "test_report_draws.py":
             continue
         t = p.read_text(errors="replace")
-        used |= {int(x) for x in re.findall(r"--eval-seed[\"', ]+(\d+)", t)}
-        used |= {int(x) for x in re.findall(r"eval_seed=(\d+)", t)}
+        seeds = {int(x) for x in re.findall(r"--eval-seed[\"', ]+(\d+)", t)}
+        seeds |= {int(x) for x in re.findall(r"eval_seed=(\d+)", t)}
+        # A figure quoted on a commit's report draws names that commit in full: those seeds are its
+        # report draws (measured once, after the code was frozen), not draws anyone picked.
+        quoted = {s for c in re.findall(r"\b[0-9a-f]{40}\b", t) for s in draws.report_draws(c)}
+        used |= seeds - quoted
     assert used and used <= set(draws.DEVELOPMENT_DRAWS), sorted(used - set(draws.DEVELOPMENT_DRAWS))
 
 
