@@ -47,7 +47,8 @@ test: $(VENV)/.stamp-deps chromium
 CHROMIUM := /usr/bin/chromium
 chromium:
 	@test -x $(CHROMIUM) || { if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
-	  apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium; \
+	  for n in 1 2 3; do apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium && break; \
+	    echo "make: apt-get install chromium failed (try $$n of 3)" >&2; sleep 20; done; \
 	  else echo "make: $(CHROMIUM) is missing and cannot be installed here (not root with apt-get); tests/test_page.py will fail" >&2; fi; }
 
 # The fault-injection suite at full size (SIGKILLs, corruption, full disks, ...); `make test` runs
