@@ -1,21 +1,21 @@
-"""The demo's train step with and without its four epilogue changes (issue 17), and the PyTorch twin, interleaved.
+"""The demo's train step with and without its four epilogue changes, and the PyTorch twin, interleaved.
 
     .venv/bin/python benchmarks/step_variants.py [--rounds 40] [--batch 16]
 
-Issue 17's lever after the oneDNN convolutions: the memory-bound passes around them. Four changes
+The lever after the oneDNN convolutions (2026-12-22, docs/history/): the memory-bound passes around them. Four changes
 are shipped, and each can be undone here in the same process, so all variants are timed side by
 side, one step of each in turn (round robin), `--rounds` times:
 
   shipped        the model as it is: the Hadamard-gated layers as one C++ pass each way after
                  their oneDNN convolution, with the ReLU's mask and the x2 interleave
-                 (onednn.conv_relu_gate, session 11), bias + ReLU inside the oneDNN convolution
+                 (onednn.conv_relu_gate), bias + ReLU inside the oneDNN convolution
                  (onednn.conv_bias), the ungated x2 layers' interleave as C++ row copies
                  (onednn.interleave_phases)
   unfused_gate   the gate undone: conv_bias, the C++ interleave, then the gate as XLA multiplies
-                 with the tile's gradient as a batched dot (model.tile_hw): session 10's step
+                 with the tile's gradient as a batched dot (model.tile_hw): the step before conv_relu_gate
   xla_interleave that, and the interleave undone: XLA's concatenate of slices (model._interleave_phases)
   no_fused_bias  that, and conv_bias undone: oneDNN's convolution, then bias_add and ReLU as XLA passes
-  neither        that, and the tile's gradient as autodiff's reduction (session 9's code, before all four)
+  neither        that, and the tile's gradient as autodiff's reduction (the code before all four)
   torch          the PyTorch twin's eager step (benchmarks/torch_reference.py), 2 threads
 
 Each variant is its own jitted step (value_and_grad + the trainer's optax chain) over the same

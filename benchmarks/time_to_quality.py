@@ -44,8 +44,8 @@ one a warm start. Without it every run compiles cold.
 `--seeds 0,1,2` runs the whole comparison once per train.seed, each in a fresh process, and prints
 every seed and the median ratio. One seed is not enough: the first evaluation at or above the
 threshold moves with float rounding, and one evaluation interval either way moved a single seed's
-ratio by up to 0.3 (0.50-0.87x for codes whose same-step walls were 0.70-0.82, docs/BENCHMARKS.md,
-issue 17, session 11).
+ratio by up to 0.3 (0.50-0.87x for codes whose same-step walls were 0.70-0.82, docs/history/
+2026-12-22-gated-layers.md).
 Prints one JSON line per framework and a markdown table; `--out FILE` appends the JSON rows.
 Record the load average (printed) beside any number: on a shared machine it moves the wall time.
 """
@@ -231,7 +231,7 @@ def setup_torch(loop: Loop, threads: int):
     import torch_reference as tr
 
     # XLA:CPU computes with denormals flushed to zero; the twin does the same unless told to keep
-    # them (a denormal operand costs an x86 core a microcode assist; docs/BENCHMARKS.md, issue 17).
+    # them (a denormal operand costs an x86 core a microcode assist; docs/history/).
     # Set before torch's first parallel op: its worker threads inherit the mode when they start.
     torch.set_flush_denormal(loop.args.torch_denormals == "flush")
     torch.set_num_threads(threads)
@@ -330,7 +330,7 @@ def main() -> None:
     p.add_argument("--seeds", default="", metavar="S,S,...",
                    help="run the whole comparison once per train.seed (each in its own process, so each JAX run compiles cold) and "
                         "report every seed and the median ratio: the step at which a run first reaches --threshold moves with "
-                        "float rounding, so one seed's ratio can be one evaluation interval off (docs/BENCHMARKS.md, session 11)")
+                        "float rounding, so one seed's ratio can be one evaluation interval off (docs/history/2026-12-22-gated-layers.md)")
     p.add_argument("--out", default=None, help="append the JSON rows to this file")
     p.add_argument("--workdir", default=None, help="where checkpoints go (default: a temporary directory, removed after)")
     p.add_argument("overrides", nargs="*", metavar="OVERRIDE", help="config overrides section.field=value, e.g. train.lr=3e-3 train.ckpt_every=100")
