@@ -19,7 +19,6 @@ import dataclasses
 import hashlib
 import math
 import os
-import re
 import sys
 import tempfile
 from pathlib import Path
@@ -28,7 +27,8 @@ from typing import Any
 import numpy as np
 
 from iga_jax.data.dataset import affordance_png, encode_png, mask_axis, mask_boxes, mask_to_affordance
-from iga_jax.data.sim import grammar, objects, textures
+from iga_jax.data.sim import appearance, grammar, objects, textures
+from iga_jax.data.sim.appearance import APPEARANCES, appearance_rng, restyle_spec
 from iga_jax.gripper import Gripper
 
 SPEC_VERSION = 1
@@ -63,27 +63,6 @@ class SceneConfig:
     grasp_stroke_m: float = Gripper().stroke_m
 
 
-# ---------------------------------------------------------------- colours and sampling
-
-
-def _hsv(h: float, s: float, v: float) -> list[float]:
-    i = int(h * 6) % 6
-    f = h * 6 - int(h * 6)
-    p, q, t = v * (1 - s), v * (1 - f * s), v * (1 - (1 - f) * s)
-    return [round(c, 4) for c in [(v, t, p), (q, v, p), (p, v, t), (p, q, v), (t, p, v), (v, p, q)][i]]
-
-
-# Handles, heads and caps are often wood, black or metal; bodies can be any colour.
-_PLAIN = [[0.08, 0.08, 0.08], [0.45, 0.28, 0.14], [0.62, 0.62, 0.64], [0.85, 0.85, 0.82]]
-
-
-def _part_colour(rng: np.random.Generator, part_index: int) -> list[float]:
-    if part_index > 0 and rng.random() < 0.5:
-        base = _PLAIN[int(rng.integers(len(_PLAIN)))]
-        return [round(float(np.clip(c + rng.normal(0, 0.04), 0, 1)), 4) for c in base]
-    return _hsv(float(rng.random()), float(rng.uniform(0.35, 0.9)), float(rng.uniform(0.45, 0.95)))
-
-
 def _camera(rng: np.random.Generator, width: int, height: int) -> dict:
     tilt = math.radians(rng.uniform(25, 45))  # from vertical
     az = math.radians(rng.uniform(-10, 10))
@@ -94,24 +73,8 @@ def _camera(rng: np.random.Generator, width: int, height: int) -> dict:
     return {"width": width, "height": height, "eye": eye, "target": target, "up": up, "fov_deg": float(rng.uniform(42, 50)), "near": NEAR, "far": FAR}
 
 
-def _light(rng: np.random.Generator) -> dict:
-    az, el = rng.uniform(0, 2 * math.pi), math.radians(rng.uniform(35, 80))
-    warm = rng.uniform(-0.08, 0.08)
-    return {
-        "direction": [math.cos(az) * math.cos(el), math.sin(az) * math.cos(el), math.sin(el)],
-        "color": [1.0 + warm, 1.0, 1.0 - warm], "distance": 2.0, "ambient": float(rng.uniform(0.45, 0.65)),
-        "diffuse": float(rng.uniform(0.35, 0.55)), "specular": float(rng.uniform(0.0, 0.15)), "shadow": 1,
-    }
-
-
 def _table(rng: np.random.Generator) -> dict:
-    kind = textures.TABLE_KINDS[int(rng.integers(len(textures.TABLE_KINDS)))]
-    palette = {"wood": (0.07, 0.5, 0.65), "checker": (None, 0.25, 0.8), "marble": (None, 0.06, 0.85), "plain": (None, 0.2, 0.7), "linen": (0.1, 0.15, 0.82)}
-    h, s, v = palette[kind]
-    colour = _hsv(float(rng.random()) if h is None else h + float(rng.uniform(-0.03, 0.03)), s * float(rng.uniform(0.6, 1.2)), v * float(rng.uniform(0.85, 1.1)))
-    tex = {"kind": kind, "seed": int(rng.integers(2**31)), "colour": [min(1.0, c) for c in colour]}
-    if kind == "checker":
-        tex["cells"] = int(rng.integers(4, 12))
+    tex = appearance.table_texture(rng)
     urdf = objects.box_urdf("table", TABLE_SIZE, [1, 1, 1], 0.0)
     pos = [TABLE_CENTER[0], TABLE_CENTER[1], -TABLE_SIZE[2] / 2]
     return {"instance": 0, "kind": "table", "urdf": urdf, "fixed": True, "position": pos, "orientation": [0, 0, 0, 1], "textures": {"-1": tex}, "lateral_friction": 0.6}
@@ -120,7 +83,7 @@ def _table(rng: np.random.Generator) -> dict:
 def _model_body(rng: np.random.Generator, model: objects.Model, instance: int, cfg: SceneConfig) -> dict:
     scale = float(1.0 + rng.uniform(-cfg.scale_jitter, cfg.scale_jitter))
     parts = objects.lift(model.parts(scale))
-    colours = {name: _part_colour(rng, i) for i, (name, _) in enumerate(parts)}
+    colours = {name: appearance.part_colour(rng, i) for i, (name, _) in enumerate(parts)}
     tex = {}
     if rng.random() < cfg.texture_prob:
         kind = textures.OBJECT_KINDS[int(rng.integers(len(textures.OBJECT_KINDS)))]
@@ -135,144 +98,10 @@ def _model_body(rng: np.random.Generator, model: objects.Model, instance: int, c
 def _distractor_body(rng: np.random.Generator, instance: int) -> dict:
     if rng.random() < 0.5:
         s = float(rng.uniform(0.03, 0.05))
-        rgba = _hsv(float(rng.random()), float(rng.uniform(0.3, 0.9)), float(rng.uniform(0.4, 0.95)))
+        rgba = appearance.hsv(float(rng.random()), float(rng.uniform(0.3, 0.9)), float(rng.uniform(0.4, 0.95)))
         return {"instance": instance, "kind": "parts", "model": "cube", "category": "cube", "scale": s, "urdf": objects.box_urdf("cube", (s, s, s), rgba, 0.05 * (s / 0.04) ** 3, 0.0), "links": {}, "textures": {}, "lateral_friction": OBJECT_FRICTION, "distractor": True, "z_offset": s / 2}
     k = int(rng.integers(1000))
     return {"instance": instance, "kind": "urdf_file", "model": f"random_urdf_{k:03d}", "category": "random_urdf", "file": f"random_urdfs/{k:03d}/{k:03d}.urdf", "size": float(rng.uniform(0.04, 0.07)), "links": {}, "textures": {}, "lateral_friction": OBJECT_FRICTION, "distractor": True}
-
-
-# ---------------------------------------------------------------- appearance randomisation (--appearance strong)
-
-APPEARANCES = ("default", "strong")
-# Appended to the scene generator's seed-sequence key for the appearance generator: a stream of its
-# own, so drawing appearance consumes nothing of the geometry's (poses, models, tasks stay the same).
-APPEARANCE_KEY = 0xA77E
-MATERIAL_KINDS = ("stripes", "speckle", "checker", "marble", "wood", "linen")
-
-
-def appearance_rng(rng: np.random.Generator) -> np.random.Generator:
-    """The appearance generator of a scene drawn from `rng`: a child of rng's seed sequence under
-    APPEARANCE_KEY, read without advancing or spawning from `rng`."""
-    ss = getattr(rng.bit_generator, "seed_seq", None)
-    if not isinstance(ss, np.random.SeedSequence):
-        raise ValueError("appearance 'strong' needs a generator made from a seed (np.random.default_rng(seed))")
-    return np.random.default_rng(np.random.SeedSequence(ss.entropy, spawn_key=(*ss.spawn_key, APPEARANCE_KEY)))
-
-
-def _material(arng: np.random.Generator) -> dict:
-    kind = MATERIAL_KINDS[int(arng.integers(len(MATERIAL_KINDS)))]
-    # White: pybullet multiplies a texture by the link colour, so the pattern takes the part's colour.
-    desc = {"kind": kind, "seed": int(arng.integers(2**31)), "colour": [1.0, 1.0, 1.0]}
-    if kind in ("stripes", "wood"):
-        desc["freq"] = round(float(arng.uniform(3, 14)), 3)
-    elif kind == "checker":
-        desc["cells"] = int(arng.integers(3, 14))
-    return desc
-
-
-def recolour_urdf(urdf: str, old: dict[str, list[float]], new: dict[str, list[float]]) -> str:
-    """The URDF with part p's visuals recoloured from old[p] to new[p], each primitive keeping its
-    shade (its colour / the part colour) and the dark interiors unchanged. Visual materials only:
-    the collision shapes, masses and inertias, so the physics, are the same text."""
-
-    def sub(m: re.Match) -> str:
-        part, j, rgba = m.group(1), m.group(2), [float(x) for x in m.group(3).split()]
-        if part not in new or tuple(rgba) == tuple(objects.INTERIOR_RGBA):
-            return m.group(0)
-        o = old[part]
-        k = int(np.argmax(o))
-        shade = rgba[k] / o[k] if o[k] > 0 else 1.0
-        r, g, b = (min(1.0, c * shade) for c in new[part][:3])
-        return f'<material name="{part}_{j}"><color rgba="{r:.4f} {g:.4f} {b:.4f} {rgba[3]:.4f}"/>'
-
-    return re.sub(r'<material name="([^"]+?)_(\d+)"><color rgba="([^"]+)"/>', sub, urdf)
-
-
-def restyle_spec(spec: dict, arng: np.random.Generator) -> None:
-    """Strong appearance randomisation of a sampled spec, in place, from `arng` alone.
-
-    A held-out model must not be recognisable by colour: every part of every labelled object gets
-    a colour of any hue and often a material of its own (so a handle may differ from its body);
-    some parts take another object's colour; every distractor takes the colour (and material) of
-    a target's part; the table any texture and hue; the background (what the camera sees past the
-    table) a texture; the light a wider range. Only what is drawn changes, never a shape or pose.
-    """
-    labelled = [b for b in spec["bodies"] if b["kind"] == "parts" and not b.get("distractor") and b.get("colours")]
-    looks: list[tuple[list[float], dict | None]] = []  # (colour, material) of every labelled part, as worn
-    for b in labelled:
-        colours: dict[str, list[float]] = {}
-        tex: dict[str, dict] = {}
-        specular: dict[str, list[float]] = {}
-        for link, part in sorted(b["links"].items(), key=lambda kv: int(kv[0])):
-            if arng.random() < 0.8:
-                colours[part] = _hsv(float(arng.random()), float(arng.uniform(0.1, 0.95)), float(arng.uniform(0.2, 0.97)))
-            else:  # metal, wood, black, white: what handles and bodies are often made of, on any part
-                base = _PLAIN[int(arng.integers(len(_PLAIN)))]
-                colours[part] = [round(float(np.clip(c + arng.normal(0, 0.05), 0, 1)), 4) for c in base]
-            if arng.random() < 0.45:
-                tex[link] = _material(arng)
-            specular[link] = [round(float(arng.uniform(0.0, 0.9)), 3)] * 3
-        b["restyle"] = {"colours": colours}
-        b["textures"], b["specular"] = tex, specular
-    # Borrowed colours: a part wears another object's part colour, so no colour names an object.
-    for b in labelled:
-        others = [lk for ob in labelled if ob is not b for lk in [(ob["restyle"]["colours"][p], ob["textures"].get(li)) for li, p in ob["links"].items()]]
-        for link, part in b["links"].items():
-            if others and arng.random() < 0.25:
-                c, t = others[int(arng.integers(len(others)))]
-                b["restyle"]["colours"][part] = list(c)
-                if t is not None:
-                    b["textures"][link] = dict(t)
-                else:
-                    b["textures"].pop(link, None)
-    for b in labelled:
-        b["urdf"] = recolour_urdf(b["urdf"], b["colours"], b["restyle"]["colours"])
-        b["colours"] = b["restyle"].pop("colours")
-        del b["restyle"]
-        looks += [(b["colours"][part], b["textures"].get(link)) for link, part in sorted(b["links"].items(), key=lambda kv: int(kv[0]))]
-    # Distractors in the targets' colours and materials.
-    for b in spec["bodies"]:
-        if not b.get("distractor") or not looks:
-            continue
-        c, t = looks[int(arng.integers(len(looks)))]
-        b["rgba"] = {"-1": [*c[:3], 1.0]}
-        b["textures"] = {"-1": dict(t)} if t is not None else {}
-    table = spec["table"]
-    kind = textures.TABLE_KINDS[int(arng.integers(len(textures.TABLE_KINDS)))]
-    tdesc = {"kind": kind, "seed": int(arng.integers(2**31)),
-             "colour": [min(1.0, c) for c in _hsv(float(arng.random()), float(arng.uniform(0.05, 0.7)), float(arng.uniform(0.35, 0.95)))]}
-    if kind == "checker":
-        tdesc["cells"] = int(arng.integers(3, 14))
-    # The background the objects stand on: mats, sheets and cloths around the workspace, some in
-    # the targets' colours (the camera sees the table, rarely anything past it).
-    patches = []
-    for _ in range(int(arng.integers(1, 6))):
-        pk = MATERIAL_KINDS[int(arng.integers(len(MATERIAL_KINDS)))]
-        colour = looks[int(arng.integers(len(looks)))][0] if looks and arng.random() < 0.4 else _hsv(
-            float(arng.random()), float(arng.uniform(0.05, 0.9)), float(arng.uniform(0.3, 0.95)))
-        patches.append({"kind": pk, "seed": int(arng.integers(2**31)), "colour": [min(1.0, float(c)) for c in colour[:3]],
-                        "shape": "ellipse" if arng.random() < 0.3 else "rect",
-                        # Texture (u, v) in [0, 1] over the 1.6 x 1.4 m top; the workspace is its middle third.
-                        "center": [round(float(arng.uniform(0.25, 0.75)), 4), round(float(arng.uniform(0.25, 0.75)), 4)],
-                        "size": [round(float(arng.uniform(0.06, 0.3)), 4), round(float(arng.uniform(0.06, 0.3)), 4)],
-                        "angle": round(float(arng.uniform(0, 180)), 2)})
-    tdesc["patches"] = patches
-    # pybullet's box does not map its top face onto a texture as a picture (a four-colour test
-    # texture rendered as one colour over the whole view), so the table is drawn white and lit, and
-    # render() paints this picture on it in table coordinates (surface_picture), light and shadows kept.
-    table["textures"] = {}
-    spec["table_surface"] = tdesc
-    bkind = textures.BACKGROUND_KINDS[int(arng.integers(len(textures.BACKGROUND_KINDS)))]
-    spec["background"] = {"kind": bkind, "seed": int(arng.integers(2**31)),
-                          "colour": _hsv(float(arng.random()), float(arng.uniform(0.0, 0.6)), float(arng.uniform(0.25, 0.95))),
-                          "colour2": _hsv(float(arng.random()), float(arng.uniform(0.0, 0.6)), float(arng.uniform(0.2, 0.9)))}
-    az, el = arng.uniform(0, 2 * math.pi), math.radians(arng.uniform(25, 85))
-    warm = arng.uniform(-0.18, 0.18)
-    spec["light"] = {
-        "direction": [math.cos(az) * math.cos(el), math.sin(az) * math.cos(el), math.sin(el)],
-        "color": [1.0 + warm, 1.0, 1.0 - warm], "distance": 2.0, "ambient": float(arng.uniform(0.3, 0.75)),
-        "diffuse": float(arng.uniform(0.25, 0.65)), "specular": float(arng.uniform(0.0, 0.4)), "shadow": 1,
-    }
 
 
 def sample_spec(rng: np.random.Generator, cfg: SceneConfig, *, unseen_objects: bool | None) -> dict:
@@ -292,7 +121,7 @@ def sample_spec(rng: np.random.Generator, cfg: SceneConfig, *, unseen_objects: b
         bodies.append(_distractor_body(rng, len(chosen) + j + 1))
     return {
         "version": SPEC_VERSION, "time_step": TIME_STEP, "solver_iterations": SOLVER_ITERATIONS, "gravity": -9.81,
-        "table": _table(rng), "bodies": bodies, "camera": _camera(rng, cfg.width, cfg.height), "light": _light(rng),
+        "table": _table(rng), "bodies": bodies, "camera": _camera(rng, cfg.width, cfg.height), "light": appearance.light(rng),
     }
 
 
@@ -417,36 +246,11 @@ def render(pb, spec: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     seg = np.asarray(seg, np.int64).reshape(h, w).astype(np.int32)
     depth[seg < 0] = 0.0
     if "table_surface" in spec:  # --appearance strong: RGB only, depth and segmentation untouched
-        surface_picture(rgb, depth, seg, cam, spec["table_surface"])
+        appearance.surface_picture(rgb, depth, seg, intrinsics(cam), spec["table_surface"], TABLE_CENTER, TABLE_SIZE)
     if "background" in spec:  # --appearance strong: what the camera sees past the table
         bg = seg < 0
         rgb[bg] = textures.background(spec["background"], w, h)[bg]
     return rgb, depth, seg
-
-
-def surface_picture(rgb: np.ndarray, depth: np.ndarray, seg: np.ndarray, cam: dict, desc: dict) -> None:
-    """Paint the table's picture (textures.surface) on its pixels, in place: each pixel's base-frame
-    (x, y) from its depth picks the texel, and the white table's rendered colour (the light, its
-    colour and the shadows) multiplies it. The table is the first body built (unique id 0)."""
-    import cv2
-
-    table = (seg >= 0) & ((seg & ((1 << 24) - 1)) == 0)
-    if not table.any():
-        return
-    K = intrinsics(cam)
-    h, w = depth.shape
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    z = depth.astype(np.float64)
-    pc = np.stack([(u - K["cx"]) / K["fx"] * z, (v - K["cy"]) / K["fy"] * z, z, np.ones_like(z)]).reshape(4, -1)
-    xy = (np.asarray(K["cam_to_base"]) @ pc)[:2].reshape(2, h, w)
-    tex = textures.surface(desc)
-    n = tex.shape[0]
-    x0, y0 = TABLE_CENTER[0] - TABLE_SIZE[0] / 2, TABLE_CENTER[1] - TABLE_SIZE[1] / 2
-    col = ((xy[0] - x0) / TABLE_SIZE[0] * n - 0.5).astype(np.float32)
-    row = ((xy[1] - y0) / TABLE_SIZE[1] * n - 0.5).astype(np.float32)
-    texel = cv2.remap(tex, col, row, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    lit = rgb.astype(np.float32) * texel
-    rgb[table] = np.clip(lit[table] + 0.5, 0, 255).astype(np.uint8)
 
 
 def decode_seg(seg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
