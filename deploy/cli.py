@@ -24,10 +24,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "is in image pixels and marked 2-D. Exit codes: 3 safety refusal, 8 bundle, 10 image, "
         "11 depth, 12 instruction, 13 camera, 14 planner, 15 robot."
     )
-    flags.add_bundle(p)
+    flags.add_controller(p)
     p.add_argument("--rgb", required=True, help="colour image (PNG/JPEG, 8-bit, 3 channels) or .npy uint8 [H,W,3] RGB")
     p.add_argument("--depth", default=None, help="depth aligned to --rgb: 16-bit PNG (x depth_scale) or .npy float metres")
-    p.add_argument("--camera", default=None, help="CAM.json: intrinsics, depth_scale, T_base_camera or an extrinsics file")
     p.add_argument("--instruction", required=True, help="the command, e.g. \"pick up the mug by its handle\"")
     p.add_argument("--scene", default=None, help="SCENE.json: detections (category, box, mask or polygon) from an external detector")
     p.add_argument("--planner", default="rules", help="rules (offline intent grammar) or llm:<model> (OpenAI-compatible; "
@@ -35,8 +34,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--llm-timeout", type=float, default=30.0, help="seconds per LLM request")
     p.add_argument("--llm-retries", type=int, default=2, help="extra LLM attempts after a failure before falling back")
     p.add_argument("--llm-cache", default=None, help="directory of cached LLM replies (default $IGA_LLM_CACHE or ~/.cache/iga/llm)")
-    p.add_argument("--safety", default=None, help="safety JSON: workspace bounds, max depth, offsets, the gripper (see deploy/default_safety.json)")
-    flags.add_grasp_rule(p)
     p.add_argument("--out", required=True, help="action.json to write (also written, with the reason, when refused)")
     p.add_argument("--overlay", default=None, help="PNG: affordance heatmap over the RGB with the grasp or push drawn (refused: the heatmap, its peak and the reason)")
     p.add_argument("--rerun", default=None, metavar="FILE.rrd",
@@ -44,28 +41,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "the grasp with the gripper's jaws at the planned opening or the push path, or the refusal reason "
                         "(needs rerun-sdk: pip install 'iga-jax[viz]'; docs/EVAL.md 'Recordings')")
     p.add_argument("--timing", action="store_true", help="print per-stage latency (ms) to stderr")
-    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: all cores)")
-    add_session_arguments(p)
     p.add_argument("--robot", default=None, choices=["ur5"],
                    help="execute the action on a robot adapter: moveL moves, the approach as the action's guarded descent "
                         "(stopped on contact), the gripper through the --safety file's robot.gripper_driver (digital_output, robotiq or callback)")
     p.add_argument("--robot-host", default=None, help="robot IP for --robot ur5")
     p.add_argument("--dry-run", action="store_true", help="with --robot: print the waypoints, do not connect")
-
-
-def add_session_arguments(p: argparse.ArgumentParser) -> None:
-    """onnxruntime session options (iga_jax.deploy.runtime.SessionSettings; defaults measured in docs/BENCHMARKS.md)."""
-    p.add_argument("--ort-opt-level", default="all", choices=["disable", "basic", "extended", "all"],
-                   help="onnxruntime graph optimisation level (default all: the fastest measured)")
-    p.add_argument("--ort-spinning", default="on", choices=["on", "off"],
-                   help="let idle onnxruntime threads busy-wait between kernels (default on: fastest on idle cores; "
-                   "off was faster when other processes kept the cores busy, and leaves them more CPU)")
-
-
-def session_settings(args: argparse.Namespace):
-    from iga_jax.deploy.runtime import SessionSettings
-
-    return SessionSettings(threads=args.threads, opt_level=args.ort_opt_level, spinning=args.ort_spinning == "on")
 
 
 def _write(path: str, obj: dict) -> None:
@@ -134,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
     scene = inputs.load_scene(args.scene, (rgb.shape[1], rgb.shape[0])) if args.scene else []
     t_inputs = (time.perf_counter() - t0) * 1e3
     t0 = time.perf_counter()
-    perception = Perception(args.bundle, settings=session_settings(args))
+    perception = Perception(args.bundle, settings=flags.session_settings(args))
     t_load = (time.perf_counter() - t0) * 1e3
     bundle_info = {"path": str(args.bundle), "step": perception.card.get("step"), "text": perception.text_kind}
     try:

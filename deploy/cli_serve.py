@@ -19,10 +19,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "an uploaded image; it never moves a robot. Every response and log line carries a request id (X-Request-Id). "
         "The bundle is checked and loaded once."
     )
-    flags.add_bundle(p)
-    p.add_argument("--camera", default=None, help="CAM.json of the fixed camera (needed for 3-D actions)")
-    p.add_argument("--safety", default=None, help="safety JSON (workspace, gripper, limits; see deploy/default_safety.json)")
-    flags.add_grasp_rule(p, note="; as in 'iga control --grasp-rule'")
+    flags.add_controller(p, grasp_note="; as in 'iga control --grasp-rule'")
     p.add_argument("--source", default=None, metavar="SPEC",
                    help="a camera for GET /v1/frame and the page's 'camera frame' button: files:DIR (replays DIR/*_rgb.png, "
                    "*_depth.png and DIR/camera.json, looping) or realsense[:SERIAL] (needs --camera for T_base_camera and size)")
@@ -37,15 +34,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="most open connections (one thread each); past it, an immediate 503 (default 64)")
     p.add_argument("--read-timeout", type=float, default=10.0,
                    help="seconds a client has to send its whole request; a stalled or slow one is dropped (default 10)")
-    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: all cores)")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning"], help="stderr log level (default info: one line per request)")
-    from iga_jax.deploy.cli import add_session_arguments
-
-    add_session_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
-    from iga_jax.deploy.cli import session_settings
     from iga_jax.deploy.serve import Controller, RequestIdFilter, is_loopback, make_server, read_token
     from iga_jax.errors import ConfigError
 
@@ -60,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     logger = logging.getLogger()  # the root: every log line of the process carries the request id
     logger.addHandler(handler)
     logger.setLevel(args.log_level.upper())
-    controller = Controller(args.bundle, args.camera, args.safety, settings=session_settings(args), grasp_rule=args.grasp_rule,
+    controller = Controller(args.bundle, args.camera, args.safety, settings=flags.session_settings(args), grasp_rule=args.grasp_rule,
                             source=args.source)
     server = make_server(controller, args.host, args.port, token=token, max_in_flight=args.max_in_flight,
                          max_connections=args.max_connections, read_timeout=args.read_timeout)

@@ -172,7 +172,7 @@ def test_text_onnx_session_gets_the_settings(minilm_bundle):
 
 def test_session_flags_of_control_and_serve():
     from iga_jax.deploy import cli as control_cli
-    from iga_jax.deploy import cli_serve
+    from iga_jax.deploy import cli_serve, flags
     from iga_jax.deploy.runtime import SessionSettings
     from iga_jax.errors import ConfigError
 
@@ -180,9 +180,9 @@ def test_session_flags_of_control_and_serve():
                       (cli_serve, ["--bundle", "B"])):
         p = argparse.ArgumentParser()
         mod.add_arguments(p)
-        assert control_cli.session_settings(p.parse_args(base)) == SessionSettings()
+        assert flags.session_settings(p.parse_args(base)) == SessionSettings()
         args = p.parse_args([*base, "--threads", "1", "--ort-opt-level", "basic", "--ort-spinning", "off"])
-        assert control_cli.session_settings(args) == SessionSettings(threads=1, opt_level="basic", spinning=False)
+        assert flags.session_settings(args) == SessionSettings(threads=1, opt_level="basic", spinning=False)
         with pytest.raises(SystemExit):
             p.parse_args([*base, "--ort-opt-level", "fast"])
     with pytest.raises(ConfigError, match="optimisation level 'fast'"):
