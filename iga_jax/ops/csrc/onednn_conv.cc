@@ -327,48 +327,52 @@ ffi::Error CheckPhases(const Y& yd, const O& od) {
   return ffi::Error::Success();
 }
 
-ffi::Error PhaseInterleave(F32 y, F32Out out) {
-  auto yd = y.dimensions(), od = out->dimensions();
+// Both directions of the phase copy: check y [n, h+1, w+1, 4o] against out [n, 2h, 2w, o], then run
+// `row_copy(row, h, w, o)` for every row in [0, rows(n, h, w)) on the OpenMP team, one team at a time (ExecMutex).
+template <typename Y, typename O, typename Rows, typename RowCopy>
+ffi::Error OverPhaseRows(const Y& yd, const O& od, Rows rows, RowCopy row_copy) {
   if (auto e = CheckPhases(yd, od); e.failure()) return e;
-  const int64_t n = od[0], h = od[1] / 2, w = od[2] / 2, o = od[3];
-  const float* src = y.typed_data();
-  float* dst = out->typed_data();
-  std::lock_guard<std::mutex> lock(ExecMutex());  // one OpenMP team at a time (ExecMutex)
+  const int64_t h = od[1] / 2, w = od[2] / 2, o = od[3], count = rows(od[0], h, w);
+  std::lock_guard<std::mutex> lock(ExecMutex());
 #pragma omp parallel for schedule(static)
-  for (int64_t row = 0; row < n * 2 * h; ++row) {
-    const int64_t b = row / (2 * h), r = row % (2 * h);
-    for (int64_t col = 0; col < 2 * w; ++col) {
-      std::memcpy(dst + (row * 2 * w + col) * o, src + PhaseSource(b, r, col, h, w, o), sizeof(float) * o);
-    }
-  }
+  for (int64_t row = 0; row < count; ++row) row_copy(row, h, w, o);
   return ffi::Error::Success();
 }
 
+ffi::Error PhaseInterleave(F32 y, F32Out out) {
+  const float* src = y.typed_data();
+  float* dst = out->typed_data();
+  return OverPhaseRows(
+      y.dimensions(), out->dimensions(), [](int64_t n, int64_t h, int64_t) { return n * 2 * h; },
+      [&](int64_t row, int64_t h, int64_t w, int64_t o) {
+        const int64_t b = row / (2 * h), r = row % (2 * h);
+        for (int64_t col = 0; col < 2 * w; ++col) {
+          std::memcpy(dst + (row * 2 * w + col) * o, src + PhaseSource(b, r, col, h, w, o), sizeof(float) * o);
+        }
+      });
+}
+
 ffi::Error PhaseDeinterleave(F32 d, F32Out dy) {
-  auto od = d.dimensions(), yd = dy->dimensions();
-  if (auto e = CheckPhases(yd, od); e.failure()) return e;
-  const int64_t n = od[0], h = od[1] / 2, w = od[2] / 2, o = od[3];
   const float* src = d.typed_data();
   float* dst = dy->typed_data();
-  std::lock_guard<std::mutex> lock(ExecMutex());  // one OpenMP team at a time (ExecMutex)
-#pragma omp parallel for schedule(static)
-  for (int64_t row = 0; row < n * (h + 1); ++row) {
-    const int64_t b = row / (h + 1), p = row % (h + 1);
-    for (int64_t q = 0; q < w + 1; ++q) {
-      for (int64_t a = 0; a < 2; ++a) {
-        for (int64_t c = 0; c < 2; ++c) {
-          float* to = dst + (row * (w + 1) + q) * 4 * o + (2 * a + c) * o;
-          const int64_t from = PhaseReader(b, p, q, a, c, h, w, o);
-          if (from < 0) {
-            std::memset(to, 0, sizeof(float) * o);
-          } else {
-            std::memcpy(to, src + from, sizeof(float) * o);
+  return OverPhaseRows(
+      dy->dimensions(), d.dimensions(), [](int64_t n, int64_t h, int64_t) { return n * (h + 1); },
+      [&](int64_t row, int64_t h, int64_t w, int64_t o) {
+        const int64_t b = row / (h + 1), p = row % (h + 1);
+        for (int64_t q = 0; q < w + 1; ++q) {
+          for (int64_t a = 0; a < 2; ++a) {
+            for (int64_t c = 0; c < 2; ++c) {
+              float* to = dst + (row * (w + 1) + q) * 4 * o + (2 * a + c) * o;
+              const int64_t from = PhaseReader(b, p, q, a, c, h, w, o);
+              if (from < 0) {
+                std::memset(to, 0, sizeof(float) * o);
+              } else {
+                std::memcpy(to, src + from, sizeof(float) * o);
+              }
+            }
           }
         }
-      }
-    }
-  }
-  return ffi::Error::Success();
+      });
 }
 
 // The Hadamard gate of a ReLU'd layer, out = P(y) * g[b] per channel, fused with the x2 layer's
