@@ -7,24 +7,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-
-def _bytes_to_unicode() -> dict[int, str]:
-    """GPT-2/CLIP byte-level alphabet: every byte as a printable character."""
-    bs = list(range(ord("!"), ord("~") + 1)) + list(range(ord("¡"), ord("¬") + 1)) + list(range(ord("®"), ord("ÿ") + 1))
-    cs = bs[:]
-    n = 0
-    for b in range(256):
-        if b not in bs:
-            bs.append(b)
-            cs.append(256 + n)
-            n += 1
-    return dict(zip(bs, [chr(c) for c in cs], strict=True))
+from iga_jax.encoders.owlvit import bytes_to_unicode  # GPT-2/CLIP's byte-level alphabet
 
 
 def write_tiny_clip_tokenizer(d: Path) -> None:
     """vocab.json + merges.txt: every byte alone and word-final, no merges (CLIPTokenizer.from_pretrained reads them)."""
     d.mkdir(parents=True, exist_ok=True)
-    chars = list(_bytes_to_unicode().values())
+    chars = bytes_to_unicode()
     vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1}
     for c in chars:
         vocab.setdefault(c, len(vocab))

@@ -231,7 +231,7 @@ def load_random(target: str, *, spec: str, image_size: int = 0, threads: int = 2
 TOKENIZER_FILES = ("tokenizer.json", "vocab.json")  # either one means the directory has a tokenizer
 
 
-def _bytes_to_unicode() -> list[str]:
+def bytes_to_unicode() -> list[str]:
     """CLIP's (GPT-2's) byte -> printable character table, in its vocabulary order."""
     bs = list(range(ord("!"), ord("~") + 1)) + list(range(ord("¡"), ord("¬") + 1)) + list(range(ord("®"), ord("ÿ") + 1))
     cs = bs[:]
@@ -248,7 +248,7 @@ def bpe_files(words: Iterable[str]) -> tuple[dict[str, int], list[tuple[str, str
     """A byte-level CLIP BPE (vocab, merges): every byte, with and without the word-end mark `</w>`,
     plus left-to-right merges that spell each of `words` as one token; the specials last, as in CLIP
     (OWL-ViT's text tower pools at the highest id, the end-of-text token)."""
-    chars = _bytes_to_unicode()
+    chars = bytes_to_unicode()
     vocab = chars + [c + "</w>" for c in chars]
     seen, merges = set(vocab), []
     for w in dict.fromkeys(x for word in words for x in word.lower().split()):
