@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from iga_jax.data.sim.scene import LiveScene
+from iga_jax.data.sim.scene import LiveScene, quat_matrix, quat_yaw
 from iga_jax.deploy.robots.base import ProtectiveStop, run_path
 from iga_jax.gripper import Gripper
 
@@ -72,21 +72,12 @@ class Motion:
     pad_damping_n_s_per_m: float = 50.0
 
 
-def _quat_yaw(yaw: float) -> list[float]:
-    return [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]
-
-
 def pose_yaw(pose: Sequence[float]) -> float:
     """The jaw axis (tool x) of a downward pose [x, y, z, rx, ry, rz], as a yaw about base z."""
     import cv2
 
     R, _ = cv2.Rodrigues(np.asarray(pose[3:6], np.float64).reshape(3, 1))
     return math.atan2(R[1, 0], R[0, 0])
-
-
-def _quat_z_axis(q: Sequence[float]) -> np.ndarray:
-    x, y, z, w = q
-    return np.array([2 * (x * z + y * w), 2 * (y * z - x * w), 1 - 2 * (x * x + y * y)])
 
 
 class GripperBackend:
@@ -149,16 +140,16 @@ class GripperBackend:
     def _place(self, tcp: np.ndarray, yaw: float) -> None:
         """Put the gripper somewhere before it has touched anything (the only teleport)."""
         p = self.p
-        p.resetBasePositionAndOrientation(self.uid, self._palm_position(tcp), _quat_yaw(yaw))
+        p.resetBasePositionAndOrientation(self.uid, self._palm_position(tcp), quat_yaw(yaw))
         p.resetBaseVelocity(self.uid, [0, 0, 0], [0, 0, 0])
         if self.cid is None:
-            self.cid = p.createConstraint(self.uid, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], self._palm_position(tcp), childFrameOrientation=_quat_yaw(yaw))
+            self.cid = p.createConstraint(self.uid, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], self._palm_position(tcp), childFrameOrientation=quat_yaw(yaw))
         self.target = (np.asarray(tcp, np.float64), yaw)
         self._drive_constraint()
 
     def _drive_constraint(self) -> None:
         tcp, yaw = self.target
-        self.p.changeConstraint(self.cid, self._palm_position(tcp), _quat_yaw(yaw), maxForce=self.motion.hold_force_n)
+        self.p.changeConstraint(self.cid, self._palm_position(tcp), quat_yaw(yaw), maxForce=self.motion.hold_force_n)
 
     # ---- stepping
 
@@ -360,7 +351,7 @@ def judge_push(task: dict, crit: Criteria, p0, q0, p1, q1, goal0, goal1, touched
     dist = float(np.linalg.norm(move))
     want = instructed_direction(task, p0, goal0)
     ang = math.degrees(math.acos(float(np.clip(move @ want / max(dist, 1e-9), -1, 1)))) if dist > 1e-6 else 180.0
-    tilt = math.degrees(math.acos(float(np.clip(_quat_z_axis(q0) @ _quat_z_axis(q1), -1, 1))))
+    tilt = math.degrees(math.acos(float(np.clip(np.asarray(quat_matrix(q0))[:, 2] @ np.asarray(quat_matrix(q1))[:, 2], -1, 1))))
     m = {"moved_m": round(dist, 4), "angle_deg": round(ang, 1), "tilt_deg": round(tilt, 1), "touched": touched}
     closer = None
     if goal0 is not None:

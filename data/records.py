@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from iga_jax import io
+from iga_jax.camera import Intrinsics
 from iga_jax.errors import DatasetError
 
 FORMAT = "iga-dataset"
@@ -22,7 +23,6 @@ VERSION = 1
 SPLITS = ("train", "val", "test")
 SCHEMA_PATH = Path(__file__).with_name("schema") / "dataset-v1.schema.json"
 DEPTH_UNIT_M = 0.001
-
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,10 +36,17 @@ class Camera:
     cam_to_base: np.ndarray | None = None  # [4, 4], OpenCV camera axes -> robot base, metres
 
     @property
-    def K(self) -> np.ndarray | None:
+    def intrinsics(self) -> Intrinsics | None:
+        """The pinhole model (iga_jax.camera, the controller's), None without intrinsics."""
         if self.fx is None:
             return None
-        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], np.float64)
+        return Intrinsics(self.width, self.height, float(self.fx), float(self.fy), float(self.cx), float(self.cy))
+
+    @property
+    def K(self) -> np.ndarray | None:
+        """The 3x3 camera matrix, None without intrinsics."""
+        K = self.intrinsics
+        return None if K is None else K.K
 
     @classmethod
     def from_json(cls, d: dict) -> Camera:

@@ -10,6 +10,7 @@ import re
 
 import numpy as np
 
+from iga_jax import camera
 from iga_jax.data.sim import objects, textures
 
 # ---------------------------------------------------------------- colours and the default draws (--appearance default)
@@ -188,23 +189,19 @@ def restyle_spec(spec: dict, arng: np.random.Generator) -> None:
     }
 
 
-def surface_picture(rgb: np.ndarray, depth: np.ndarray, seg: np.ndarray, K: dict, desc: dict,
+def surface_picture(rgb: np.ndarray, depth: np.ndarray, seg: np.ndarray, cam: dict, desc: dict,
                     table_center: tuple[float, float], table_size: tuple[float, float, float]) -> None:
     """Paint the table's picture (textures.surface) on its pixels, in place: each pixel's base-frame
     (x, y) from its depth picks the texel, and the white table's rendered colour (the light, its
     colour and the shadows) multiplies it. The table is the first body built (unique id 0).
-    K: the scene camera's intrinsics (scene.intrinsics); the table top is `table_size` (x, y) around
+    cam: the scene.json camera (scene.intrinsics); the table top is `table_size` (x, y) around
     `table_center` in the base frame."""
     import cv2
 
     table = (seg >= 0) & ((seg & ((1 << 24) - 1)) == 0)
     if not table.any():
         return
-    h, w = depth.shape
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    z = depth.astype(np.float64)
-    pc = np.stack([(u - K["cx"]) / K["fx"] * z, (v - K["cy"]) / K["fy"] * z, z, np.ones_like(z)]).reshape(4, -1)
-    xy = (np.asarray(K["cam_to_base"]) @ pc)[:2].reshape(2, h, w)
+    xy = camera.image_to_base(depth, camera.Intrinsics.from_json(cam), np.asarray(cam["cam_to_base"]))[:2]
     tex = textures.surface(desc)
     n = tex.shape[0]
     x0, y0 = table_center[0] - table_size[0] / 2, table_center[1] - table_size[1] / 2

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from iga_jax import camera
 from iga_jax.data.dataset import affordance_png, encode_png, mask_axis, mask_boxes, mask_to_affordance
 from iga_jax.data.sim import appearance, grammar, objects, textures
 from iga_jax.data.sim.appearance import APPEARANCES, appearance_rng, restyle_spec
@@ -128,8 +129,19 @@ def sample_spec(rng: np.random.Generator, cfg: SceneConfig, *, unseen_objects: b
 # ---------------------------------------------------------------- pybullet plumbing
 
 
-def _quat_yaw(yaw: float) -> list[float]:
+def quat_yaw(yaw: float) -> list[float]:
+    """pybullet's quaternion [x, y, z, w] of a rotation by `yaw` (radians) about the base z axis."""
     return [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]
+
+
+def quat_matrix(q) -> list[list[float]]:
+    """The rotation matrix of pybullet's quaternion [x, y, z, w]."""
+    x, y, z, w = q
+    return [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ]
 
 
 def _urdf_path(text: str) -> str:
@@ -211,18 +223,16 @@ def camera_matrices(cam: dict) -> tuple[list[float], list[float]]:
 
 
 def intrinsics(cam: dict) -> dict:
-    """Pinhole intrinsics and camera-to-base extrinsics (OpenCV axes) of a spec camera.
+    """The scene.json camera of a spec camera: pinhole intrinsics and camera-to-base extrinsics
+    (OpenCV axes), from pybullet's matrices through iga_jax.camera, the controller's model.
 
     TinyRenderer samples pixel (u, v) at (u, v + 1) rather than the pixel centre, hence
     cy = H/2 - 1 and cx = W/2 (measured: deprojection is unbiased with these).
     """
     view, proj = camera_matrices(cam)
-    P = np.reshape(proj, (4, 4)).T
-    V = np.reshape(view, (4, 4)).T  # world -> OpenGL camera (x right, y up, looking down -z)
-    gl_to_cv = np.diag([1.0, -1.0, -1.0, 1.0])
-    cam_to_base = np.linalg.inv(gl_to_cv @ V)
     w, h = cam["width"], cam["height"]
-    return {"width": w, "height": h, "fx": float(P[0, 0] * w / 2), "fy": float(P[1, 1] * h / 2), "cx": w / 2.0, "cy": h / 2.0 - 1.0, "cam_to_base": cam_to_base.tolist()}
+    K, T = camera.from_opengl(view, proj, w, h, cx=w / 2.0, cy=h / 2.0 - 1.0)
+    return {**K.to_json(), "cam_to_base": T.tolist()}
 
 
 def render(pb, spec: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -336,14 +346,14 @@ def _place(pb, rng: np.random.Generator, spec: dict) -> dict[int, int]:
         for _ in range(30):
             x, y, yaw = rng.uniform(*WORKSPACE_X), rng.uniform(*WORKSPACE_Y), rng.uniform(-math.pi, math.pi)
             if b["kind"] == "urdf_file":
-                pb.resetBasePositionAndOrientation(uid, [x, y, 0.2], _quat_yaw(yaw))
+                pb.resetBasePositionAndOrientation(uid, [x, y, 0.2], quat_yaw(yaw))
                 lo, _ = pb.getAABB(uid)
                 z = 0.2 - lo[2] + 0.001 - float(pb.getDynamicsInfo(uid, -1)[3][2])
             else:
                 z = b.get("z_offset", 0.0) + 0.001
             # pybullet poses are of the base's centre of mass, not of the URDF frame: shift by it.
-            com = np.asarray(_quat_matrix(_quat_yaw(yaw))) @ np.asarray(pb.getDynamicsInfo(uid, -1)[3])
-            pb.resetBasePositionAndOrientation(uid, [x + com[0], y + com[1], z + com[2]], _quat_yaw(yaw))
+            com = np.asarray(quat_matrix(quat_yaw(yaw))) @ np.asarray(pb.getDynamicsInfo(uid, -1)[3])
+            pb.resetBasePositionAndOrientation(uid, [x + com[0], y + com[1], z + com[2]], quat_yaw(yaw))
             pb.performCollisionDetection()
             # 5 mm clearance from every body placed so far; the table is not checked (objects rest on it).
             if all(not pb.getClosestPoints(uid, uids[o["instance"]], 0.005) for o in kept):
@@ -363,7 +373,7 @@ def _place(pb, rng: np.random.Generator, spec: dict) -> dict[int, int]:
             pb.removeBody(uids.pop(b["instance"]))
             continue
         b["position"], b["orientation"] = [float(v) for v in pos], [float(v) for v in orn]
-        com = np.asarray(_quat_matrix(orn)) @ np.asarray(pb.getDynamicsInfo(uids[b["instance"]], -1)[3])
+        com = np.asarray(quat_matrix(orn)) @ np.asarray(pb.getDynamicsInfo(uids[b["instance"]], -1)[3])
         b["frame_position"] = [float(v) for v in np.asarray(pos) - com]  # the URDF frame's origin
         final.append(b)
     spec["bodies"] = final
@@ -375,20 +385,12 @@ def _place(pb, rng: np.random.Generator, spec: dict) -> dict[int, int]:
 # ---------------------------------------------------------------- labels and tasks
 
 
-def _project(point: list[float], cam: dict) -> list[float]:
-    K = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1]])
-    base_to_cam = np.linalg.inv(np.asarray(cam["cam_to_base"]))
-    pc = base_to_cam @ np.r_[point, 1.0]
-    uv = K @ (pc[:3] / pc[2])
-    return [float(uv[0]), float(uv[1])]
-
-
 def _base_axis(b: dict, part: str) -> tuple[list[float], list[float]]:
     """Centre and major axis (unit, base frame) of a part, from its primitives' points and the pose."""
     model = objects.MODELS[b["model"]]
     parts = dict(objects.lift(model.parts(b["scale"])))
     pts = objects.part_points([(part, parts[part])])[part]
-    R = np.asarray(_quat_matrix(b["orientation"]))
+    R = np.asarray(quat_matrix(b["orientation"]))
     world = pts @ R.T + np.asarray(b["frame_position"])
     c = (world.max(0) + world.min(0)) / 2
     w, v = np.linalg.eigh(np.cov((world - world.mean(0)).T))
@@ -396,15 +398,6 @@ def _base_axis(b: dict, part: str) -> tuple[list[float], list[float]]:
     if axis[np.argmax(np.abs(axis))] < 0:  # an axis has no sign: make its largest component positive
         axis = -axis
     return c.tolist(), (axis / np.linalg.norm(axis)).tolist()
-
-
-def _quat_matrix(q: list[float]) -> list[list[float]]:
-    x, y, z, w = q
-    return [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ]
 
 
 # Room for the fingers beside what they close on: the controller's smallest margin a side
@@ -435,7 +428,7 @@ def narrowest_piece_m(b: dict, part: str) -> float:
     A piece covered from above by another (`_covered`) does not count."""
     parts = dict(objects.lift(objects.MODELS[b["model"]].parts(b["scale"])))
     every = [q for prims in parts.values() for q in prims]
-    R = np.asarray(_quat_matrix(b["orientation"]))
+    R = np.asarray(quat_matrix(b["orientation"]))
     a = np.radians(np.arange(0.0, 180.0, 5.0))
     dirs = np.stack([np.cos(a), np.sin(a)], 1)
     best = math.inf
@@ -565,10 +558,16 @@ def generate(scene_id: str, split: str, rng: np.random.Generator, cfg: SceneConf
             task["goal"] = {"type": "direction", "name": ins.direction, "vector": list(grammar.DIRECTIONS[ins.direction][0])}
         else:
             g = next(o for o in labeled if o["instance"] == ins.goal_object)
-            task["goal"] = {"type": "point", "point": g["frame_position"], "object": g["instance"], "pixel": _project(g["frame_position"], cam)}
+            task["goal"] = {"type": "point", "point": g["frame_position"], "object": g["instance"], "pixel": _pixel(g["frame_position"], cam)}
         tasks.append(task)
     scene = {"id": scene_id, "split": split, "rgb": "rgb.png", "depth": "depth.png", "camera": cam, "objects": objects_json, "tasks": tasks, "sim": "sim.json"}
     return scene, images, spec
+
+
+def _pixel(point: list[float], cam: dict) -> list[float]:
+    """Where a base-frame point is in the scene's image (scene.json camera `cam`)."""
+    uv = camera.project(camera.Intrinsics.from_json(cam), np.asarray(cam["cam_to_base"]), point)
+    return [float(uv[0]), float(uv[1])]
 
 
 def _aabb(pb, uid: int) -> list[list[float]]:
