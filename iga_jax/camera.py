@@ -43,7 +43,8 @@ class Intrinsics:
 def deproject(K: Intrinsics, u, v, z) -> np.ndarray:
     """Pixel (u, v) at depth z (metres along the optical axis) -> camera-frame point [3]; arrays of
     pixels give [3, *shape]."""
-    return np.array([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z], np.float64)
+    x, y = (u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy
+    return np.array(np.broadcast_arrays(x, y, z), np.float64)
 
 
 def to_base(T_base_camera: np.ndarray, p_cam: np.ndarray) -> np.ndarray:

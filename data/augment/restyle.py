@@ -24,6 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from iga_jax.camera import Intrinsics, deproject
 from iga_jax.data.sim import textures
 from iga_jax.errors import IgaError
 
@@ -141,10 +142,10 @@ def table_coords(shape: tuple[int, int], camera: dict | None, tile_m: float = 0.
     h, w = shape
     n = float(textures.SIZE)
     if camera and camera.get("fx") and camera.get("cam_to_base"):
-        K = np.array([[camera["fx"], 0, camera["cx"]], [0, camera["fy"], camera["cy"]], [0, 0, 1]], np.float64)
+        K = Intrinsics(w, h, float(camera["fx"]), float(camera["fy"]), float(camera["cx"]), float(camera["cy"]))
         T = np.asarray(camera["cam_to_base"], np.float64)
         uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-        rays = np.linalg.solve(K, np.stack([uu.ravel(), vv.ravel(), np.ones(h * w)]))  # camera frame
+        rays = deproject(K, uu.ravel(), vv.ravel(), 1.0)  # camera frame, at unit depth
         d = T[:3, :3] @ rays
         o = T[:3, 3:4]
         with np.errstate(divide="ignore", invalid="ignore"):
