@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from iga_jax.data.sim.scene import LiveScene, quat_matrix, quat_yaw
+from iga_jax.data.sim.scene import LiveScene, quat_up, quat_yaw
 from iga_jax.deploy.robots.base import ProtectiveStop, run_path
 from iga_jax.gripper import Gripper
 
@@ -351,7 +351,7 @@ def judge_push(task: dict, crit: Criteria, p0, q0, p1, q1, goal0, goal1, touched
     dist = float(np.linalg.norm(move))
     want = instructed_direction(task, p0, goal0)
     ang = math.degrees(math.acos(float(np.clip(move @ want / max(dist, 1e-9), -1, 1)))) if dist > 1e-6 else 180.0
-    tilt = math.degrees(math.acos(float(np.clip(np.asarray(quat_matrix(q0))[:, 2] @ np.asarray(quat_matrix(q1))[:, 2], -1, 1))))
+    tilt = math.degrees(math.acos(float(np.clip(quat_up(q0) @ quat_up(q1), -1, 1))))
     m = {"moved_m": round(dist, 4), "angle_deg": round(ang, 1), "tilt_deg": round(tilt, 1), "touched": touched}
     closer = None
     if goal0 is not None:

@@ -147,12 +147,12 @@ class TaskRecording:
         self.rec.log("task/verdict", rr.TextDocument(f"**{verdict}**: {rec.get('reason', '')}\n\n{self.label}", media_type="text/markdown"))
 
     def _objects(self, live, when: str) -> None:
-        from iga_jax.closedloop.execute import _quat_z_axis  # the judge's up axis (its topple check)
+        from iga_jax.data.sim.scene import quat_up  # the judge's up axis (its topple check)
 
         rr = self.rec.rr
         ids = sorted(k for k in live.bodies if k != 0)  # 0 is the table
         poses = [live.pose(k) for k in ids]
-        up = [_quat_z_axis(q) * 0.06 for _, q in poses]  # unit already: a rotation's column
+        up = [quat_up(q) * 0.06 for _, q in poses]  # unit already: a rotation's column
         colour = (120, 200, 255) if when == "before" else (255, 160, 60)
         self.rec.log(f"world/objects/{when}", rr.Arrows3D(origins=[pos for pos, _ in poses], vectors=up, colors=[colour], radii=0.002,
                                                           show_labels=False,  # on hover: ten labels hide the scene

@@ -144,6 +144,12 @@ def quat_matrix(q) -> list[list[float]]:
     ]
 
 
+def quat_up(q) -> np.ndarray:
+    """The z axis of a body at pybullet's quaternion [x, y, z, w], in the base frame (quat_matrix's
+    third column): what a topple check compares."""
+    return np.asarray(quat_matrix(q))[:, 2]
+
+
 def _urdf_path(text: str) -> str:
     d = Path(tempfile.gettempdir()) / f"iga-urdf-{os.getuid()}"
     d.mkdir(parents=True, exist_ok=True)
