@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from iga_jax.deploy import geometry
+from iga_jax.deploy.depth import clean_depth
 from iga_jax.deploy.flags import (  # the rules are described there, with the flag
     DEFAULT_GRASP_RULE,
     GRASP_RULES,
@@ -201,6 +202,10 @@ def control(
                 end_hint = (u + end_hint[0] - gu, v + end_hint[1] - gv)
         if three_d:
             K, T = camera.intrinsics, camera.T_base_camera
+            # A real camera's frame: noise, flying pixels at edges, holes (deploy/depth.py); an exact
+            # frame passes through unchanged.
+            cleaned = clean_depth(depth, max_depth=safety.max_depth_m)
+            depth = cleaned.depth
             common = dict(radius=safety.depth_window_px, max_depth=safety.max_depth_m, min_valid=safety.min_valid_depth_pixels)
             if decision.primitive == "grasp" and grasp_rule == "map":
                 action = geometry.grasp_3d_map(aff, mask, (u, v), depth, K, T, safety.gripper, z_offset=safety.grasp_z_offset_m, **common)
@@ -217,6 +222,8 @@ def control(
             else:
                 action = geometry.push_2d((float(u), float(v)), end_hint, safety.push_length_m, safety.pixels_per_metre)
         if three_d:
+            action["depth_noise"] = {"rms_at_1m_m": round(cleaned.noise_coeff, 5), "flying_pixels_removed": cleaned.flying,
+                                     "holes_filled": cleaned.filled, "smoothed": cleaned.smoothed}
             action["guarded"] = guarded_descent(action, safety.descent)
         timer.lap("action")
         check_action(action, safety, (w, h), target=target, intrinsics=camera.intrinsics if three_d else None)

@@ -242,7 +242,8 @@ class HeightMap:
     res: float
     height: np.ndarray  # [n, n] float64
     known: np.ndarray  # [n, n] bool: some depth pixel fell in the cell
-    ground: float  # the table's height (a low percentile of the known cells)
+    ground: float  # the table's height (table_level: the median of the table's cells)
+    noise: float = 0.0  # RMS (m) of the table's cells about `ground`: 0 for exact depth (noise_tol)
 
     def cell(self, xy) -> tuple[float, float]:
         """(row, col) as floats of a base-frame (x, y)."""
@@ -308,7 +309,7 @@ def height_map(points: np.ndarray, centre_xy, *, res: float = HEIGHT_MAP_RES_M, 
     np.maximum.at(h, i[ok] * n + j[ok], points[ok, 2])
     h = h.reshape(n, n)
     known = np.isfinite(h)
-    ground = float(np.percentile(h[known], 10)) if known.any() else 0.0
+    ground, noise = table_level(h[known])
     # Unknown cells inside a seen surface (at least 3 of their 8 neighbours seen: sampling holes)
     # take their highest neighbour; the rest (beside a wall, in a shadow) are the table: an
     # object's top face is seen from an oblique camera, so filling more would only fatten objects.
@@ -316,7 +317,44 @@ def height_map(points: np.ndarray, centre_xy, *, res: float = HEIGHT_MAP_RES_M, 
     grown = cv2.dilate(np.where(known, h, -1e3).astype(np.float32), k)
     seen = cv2.filter2D(known.astype(np.float32), -1, k.astype(np.float32), borderType=cv2.BORDER_CONSTANT)
     h = np.where(known, h, np.where(seen >= 3, grown, ground))
-    return HeightMap(x0, y0, res, h.astype(np.float64), known, ground)
+    return HeightMap(x0, y0, res, h.astype(np.float64), known, ground, noise)
+
+
+TABLE_BAND_M = 0.003  # cells within this of the table's level (or NOISE_SIGMAS noise RMS) are the table's
+
+
+def table_level(heights: np.ndarray) -> tuple[float, float]:
+    """(the table's height, the RMS of its cells about it) from the known cells' heights.
+
+    Starting at a low percentile (the table is most of a map around one object, and nothing is
+    below it), the median of the cells within the band around the level, and the robust spread
+    (1.4826 MAD) of those cells, three times over. With exact depth every table cell has one
+    height: the level is that height and the spread 0. With a real camera's noise the low
+    percentile sits ~1.3 RMS below the table's typical cell, and the landing checks compared
+    against it would read the table's noise as surfaces standing on it."""
+    hs = np.asarray(heights, np.float64)
+    if hs.size == 0:
+        return 0.0, 0.0
+    level, spread = float(np.percentile(hs, 10)), 0.0
+    for _ in range(3):
+        near = hs[np.abs(hs - level) <= max(TABLE_BAND_M, NOISE_SIGMAS * spread)]
+        if near.size == 0:
+            break
+        level = float(np.median(near))
+        spread = 1.4826 * float(np.median(np.abs(near - level)))
+    return level, spread
+
+
+# A map cell is known to about its noise RMS, and a check compares the highest of the tens of cells
+# under a finger (or the fingers' footprint) against a level: the largest of 40 cells of Gaussian
+# noise exceeds 3.5 RMS with probability ~1%. So a height margin of a landing check is at least
+# this many RMS of the map's noise (HeightMap.noise), never below its exact-depth value.
+NOISE_SIGMAS = 3.5
+
+
+def noise_tol(hm: HeightMap, margin: float) -> float:
+    """A height margin of `margin` metres (exact depth), widened to NOISE_SIGMAS x the map's noise."""
+    return max(margin, NOISE_SIGMAS * hm.noise)
 
 
 # --- the map-based grasp rule ---------------------------------------------------------------------
@@ -358,7 +396,7 @@ def region_cells(hm: HeightMap, points: np.ndarray, in_region: np.ndarray, aff_v
     np.maximum.at(sc, idx, aff_values[in_region][ok].astype(np.float64))
     hr, sc = hr.reshape(n, n), sc.reshape(n, n)
     anyc = np.isfinite(hr)
-    return RegionCells(anyc, anyc & hm.known & (hr >= hm.height - 0.002), sc)
+    return RegionCells(anyc, anyc & hm.known & (hr >= hm.height - noise_tol(hm, 0.002)), sc)
 
 
 def best_point(hm: HeightMap, rc: RegionCells) -> tuple[np.ndarray, float]:
@@ -481,11 +519,14 @@ def fit_jaws(hm: HeightMap, point_xy, z_tip: float, angle_deg: float, gripper, p
             # within GRASP_REGION_REACH_M of the region a touch counts as on it where the surface is
             # no higher than the part's own top: never a cap standing over the shoulder it covers.
             # (Only when the region alone fails: the dilation is the only cost here.)
-            near = _cells_at(hm, _grown(region_top, hm.res), run) & (profile[i_lo : i_hi + 1] <= part_top + GRASP_REGION_STEP_M)
+            near = _cells_at(hm, _grown(region_top, hm.res), run) & (profile[i_lo : i_hi + 1] <= part_top + noise_tol(hm, GRASP_REGION_STEP_M))
             on = on | near
         if not on[:k].any() or not on[-k:].any():
             return JawFit(ang, z_tip, width, centre, 0.0, (math.nan, math.nan), False, "the pads would touch another part first")
     half_w = gripper.finger_width_m / 2
+    # Under a real camera's noise the landing spot's highest cell reads the table's noise: the
+    # clearance below the fingertips and the table's own tolerance both widen with it (noise_tol).
+    clearance = noise_tol(hm, GRASP_CLEARANCE_M)
     best = None
     for margin in GRASP_MARGINS_M:
         opening = width + 2 * margin
@@ -499,14 +540,14 @@ def fit_jaws(hm: HeightMap, point_xy, z_tip: float, angle_deg: float, gripper, p
             pts = centre[None, :] + side * A.reshape(-1, 1) * d[None, :] + C.reshape(-1, 1) * n[None, :]
             tops.append(float(hm.sample(pts).max()))
         # The table itself is no obstacle for fingertips held just above it.
-        fit = JawFit(ang, z_tip, width, centre, opening, (tops[0], tops[1]), max(tops) < max(z_tip - GRASP_CLEARANCE_M, hm.ground + 0.001), "")
+        fit = JawFit(ang, z_tip, width, centre, opening, (tops[0], tops[1]), max(tops) < max(z_tip - clearance, hm.ground + noise_tol(hm, 0.001)), "")
         if fit.ok:
             # The palm sits finger_length above the fingertips and spans the fingers' travel: what
             # stands taller between or beside the jaws (a bottle's cap over its shoulder) it would hit.
             span = np.arange(-(gripper.stroke_m / 2 + gripper.finger_thickness_m), gripper.stroke_m / 2 + gripper.finger_thickness_m + step / 2, step)
             A, C = np.meshgrid(span, np.arange(-half_w, half_w + step / 2, step))
             palm_top = float(hm.sample(centre[None, :] + A.reshape(-1, 1) * d[None, :] + C.reshape(-1, 1) * n[None, :]).max())
-            if palm_top >= z_tip + gripper.finger_length_m - GRASP_CLEARANCE_M:
+            if palm_top >= z_tip + gripper.finger_length_m - clearance:
                 return dataclasses.replace(fit, ok=False, why=f"the palm would hit a surface {palm_top * 100:.1f} cm high")
             return dataclasses.replace(fit, why="clear")
         best = best or fit
@@ -685,7 +726,7 @@ def pad_clearance(hm: HeightMap, fit: JawFit, part: np.ndarray, gripper, cap: fl
     and where they land, stay from any surface that is not the part and stands above the fingertips.
     A pad that passes 2 mm from a teapot's body beside its handle touches the body where the body
     bulges out of the camera's sight; calibration errors of a few millimetres do the same."""
-    obstacle = (hm.height > fit.z_tip + 0.002) & ~part  # 2 mm: the table's own noise is no obstacle
+    obstacle = (hm.height > fit.z_tip + noise_tol(hm, 0.002)) & ~part  # 2 mm: the table's own noise is no obstacle
     if not obstacle.any():
         return cap
     dist = cv2.distanceTransform((~obstacle).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * hm.res
@@ -780,6 +821,7 @@ def grasp_3d_map(
         "finger_landing_top_m": [round(float(x), 4) for x in fit.finger_top_m],
         "best_point": [float(point[0]), float(point[1])],
         "ground_height_m": round(hm.ground, 4),
+        "height_map_noise_m": round(hm.noise, 5),
         "pixel": [int(u), int(v)],
         "depth": d,
         "valid_depth_pixels": nvalid,
@@ -863,7 +905,7 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
     nrm = np.array([-d[1], d[0]])
     # A flat object (scissors 6 mm, a blade 3 mm) is an object above half its height.
     h_pt = float(hm.sample(np.asarray(point_xy, np.float64)[None, :])[0]) - hm.ground
-    min_h = min(PUSH_OBJECT_MIN_M, max(0.0015, 0.5 * h_pt))
+    min_h = min(PUSH_OBJECT_MIN_M, max(noise_tol(hm, 0.0015), 0.5 * h_pt))
     blob = _blob(hm, point_xy, min_h)
     if blob is None:
         c = np.asarray(point_xy, np.float64)
@@ -940,6 +982,7 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
             "direction": [float(d[0]), float(d[1]), 0.0],
             "edge_behind_centre_m": round(back, 4),
             "ground_height_m": round(hm.ground, 4),
+            "height_map_noise_m": round(hm.noise, 5),
         }
     raise SafetyRefusal(f"the push's approach is blocked: {why} (lines through the centre at ({c[0]:.3f}, {c[1]:.3f}) and up to {100 * max(abs(o) for o in offsets):.0f} cm beside it)")
 
@@ -1011,4 +1054,5 @@ def push_3d_planned(
         "turned_deg": plan["turned_deg"],
         "object_found": plan["object_found"],
         "ground_height_m": plan["ground_height_m"],
+        "height_map_noise_m": plan["height_map_noise_m"],
     }
