@@ -309,7 +309,14 @@ def height_map(points: np.ndarray, centre_xy, *, res: float = HEIGHT_MAP_RES_M, 
     np.maximum.at(h, i[ok] * n + j[ok], points[ok, 2])
     h = h.reshape(n, n)
     known = np.isfinite(h)
-    ground, noise = table_level(h[known])
+    rr, cc = np.nonzero(known)
+    ground, noise, tilt = table_level(h[known], np.stack([(cc + 0.5) * res - half, (rr + 0.5) * res - half], 1))
+    if math.hypot(*tilt) > TABLE_TILT_MIN:
+        # The table is flat and level in the base frame: a tilt of its cells is the hand-eye
+        # calibration's rotation error (0.2 deg tilts 16 cm by 0.6 mm), levelled out about the map's
+        # centre so that what stands on the table is measured from the table beneath it.
+        yy, xx = np.mgrid[0:n, 0:n]
+        h = h - (tilt[0] * ((xx + 0.5) * res - half) + tilt[1] * ((yy + 0.5) * res - half))
     # Unknown cells inside a seen surface (at least 3 of their 8 neighbours seen: sampling holes)
     # take their highest neighbour; the rest (beside a wall, in a shadow) are the table: an
     # object's top face is seen from an oblique camera, so filling more would only fatten objects.
@@ -320,29 +327,44 @@ def height_map(points: np.ndarray, centre_xy, *, res: float = HEIGHT_MAP_RES_M, 
     return HeightMap(x0, y0, res, h.astype(np.float64), known, ground, noise)
 
 
-TABLE_BAND_M = 0.003  # cells within this of the table's level (or NOISE_SIGMAS noise RMS) are the table's
+TABLE_BAND_M = 0.003  # cells within this of the table's plane (or NOISE_SIGMAS noise RMS) are the table's
+TABLE_FIT_BAND_MIN = 0.001  # ... then within this (or NOISE_SIGMAS RMS) of the plane fitted
+TABLE_TILT_MIN = 3e-4  # rad (0.02 deg: 0.05 mm over the map): a smaller tilt is left as it is (exact depth has none)
 
 
-def table_level(heights: np.ndarray) -> tuple[float, float]:
-    """(the table's height, the RMS of its cells about it) from the known cells' heights.
+def table_level(heights: np.ndarray, xy: np.ndarray | None = None) -> tuple[float, float, tuple[float, float]]:
+    """(the table's height at xy = 0, the RMS of its cells about its plane, the plane's slope
+    (dz/dx, dz/dy)) from the known cells' heights [N] at their offsets `xy` [N, 2] from the map's centre.
 
     Starting at a low percentile (the table is most of a map around one object, and nothing is
-    below it), the median of the cells within the band around the level, and the robust spread
-    (1.4826 MAD) of those cells, three times over. With exact depth every table cell has one
-    height: the level is that height and the spread 0. With a real camera's noise the low
-    percentile sits ~1.3 RMS below the table's typical cell, and the landing checks compared
-    against it would read the table's noise as surfaces standing on it."""
+    below it), a plane through the cells within the band around the current one (TABLE_BAND_M,
+    then TABLE_FIT_BAND_MIN or NOISE_SIGMAS RMS) (least squares,
+    or the median level without `xy`), and the robust spread (1.4826 MAD) of those cells about
+    it, three times over. With exact depth every table cell has one height: the level is that
+    height, the slope and the spread 0. With a real camera's noise the low percentile sits ~1.3
+    RMS below the table's typical cell, and landing checks compared against it would read the
+    table's noise as surfaces standing on it."""
     hs = np.asarray(heights, np.float64)
     if hs.size == 0:
-        return 0.0, 0.0
-    level, spread = float(np.percentile(hs, 10)), 0.0
-    for _ in range(3):
-        near = hs[np.abs(hs - level) <= max(TABLE_BAND_M, NOISE_SIGMAS * spread)]
-        if near.size == 0:
+        return 0.0, 0.0, (0.0, 0.0)
+    level, slope, spread = float(np.percentile(hs, 10)), np.zeros(2), 0.0
+    A = None if xy is None else np.c_[np.ones(len(hs)), np.asarray(xy, np.float64)]
+    for it in range(3):
+        plane = level if A is None else A @ np.r_[level, slope]
+        # After the first pass the band is the table's own noise: a 3 mm blade lying on it stays out
+        # of the fit (exact depth: 1 mm), or it would tilt the plane toward itself.
+        band = TABLE_BAND_M if it == 0 else max(TABLE_FIT_BAND_MIN, NOISE_SIGMAS * spread)
+        sel = np.abs(hs - plane) <= band
+        if sel.sum() < 3:
             break
-        level = float(np.median(near))
-        spread = 1.4826 * float(np.median(np.abs(near - level)))
-    return level, spread
+        if A is None:
+            level = float(np.median(hs[sel]))
+        else:
+            coef = np.linalg.lstsq(A[sel], hs[sel], rcond=None)[0]
+            level, slope = float(coef[0]), coef[1:]
+        plane = level if A is None else A @ np.r_[level, slope]
+        spread = 1.4826 * float(np.median(np.abs(hs[sel] - (plane if A is None else plane[sel]))))
+    return level, spread, (float(slope[0]), float(slope[1]))
 
 
 # A map cell is known to about its noise RMS, and a check compares the highest of the tens of cells
@@ -880,6 +902,18 @@ def _footprint_top(hm: HeightMap, centre: np.ndarray, d: np.ndarray, gripper) ->
     return float(hm.sample(foot).max())
 
 
+# A real camera loses the outermost pixels of every depth edge (its holes and flying pixels, which
+# deploy/depth.py removes: 1-3 px, 1.5-4.5 mm at 0.8 m) and its hand-eye calibration is known to a
+# few millimetres (docs/EVAL.md "Sensing"), so an object's back edge on a noisy map may lie this much
+# farther back than seen: the push's approach keeps the extra distance. Exact depth: none.
+PUSH_EDGE_MARGIN_M = 0.005
+NOISY_MAP_M = 0.0002  # a map whose table noise exceeds this (RMS) came from a real camera
+
+
+def edge_margin(hm: HeightMap) -> float:
+    return PUSH_EDGE_MARGIN_M if hm.noise > NOISY_MAP_M else 0.0
+
+
 PUSH_VIEW_MARGIN_PX = 4  # an approach or contact projecting closer than this to the image border is not seen
 
 
@@ -952,7 +986,8 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
             why = "the object's back edge is outside the camera's view"
             continue
         approach, unseen = None, False
-        for t in np.arange(PUSH_CLEARANCE_M, PUSH_CLEARANCE_M + PUSH_APPROACH_SEARCH_M, step):
+        clearance = PUSH_CLEARANCE_M + edge_margin(hm)
+        for t in np.arange(clearance, clearance + PUSH_APPROACH_SEARCH_M, step):
             cand = contact - d * t
             if in_view is not None and not in_view(cand):
                 unseen = True

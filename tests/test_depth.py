@@ -158,7 +158,7 @@ def test_the_landing_check_reads_noise_on_the_table_as_the_table_but_not_a_neigh
     rng = np.random.default_rng(0)
     h = np.where((np.abs(X) < 0.01) & (np.abs(Y) < 0.04), 0.005, 0.0) + rng.normal(0, 0.0008, X.shape)
     h = np.where((X > 0.03) & (X < 0.07) & (np.abs(Y) < 0.05), 0.04, h)
-    level, noise = geometry.table_level(h.ravel())
+    level, noise, _ = geometry.table_level(h.ravel())
     hm = geometry.HeightMap(-0.16, -0.16, res, h, np.ones_like(h, bool), level, noise)
     assert noise == pytest.approx(0.0008, rel=0.25)
     fit = geometry.plan_map_grasp(hm, (0.0, 0.0), 0.005, Gripper(), z_offset=0.02)
