@@ -1,7 +1,9 @@
 """Closed loop under ideal and D435 sensing, side by side, on one draw.
 
     PYTHONPATH=$PWD python benchmarks/closed_loop_sensor.py --eval-seed 7 --report /tmp/sensing-7 \
-        [--methods affordance-gt,box-center-gt] [--scenes 1-6] [--tasks 20] [--workers 2]
+        [--methods affordance-gt,box-center-gt] [--scenes 1-6] [--tasks 20] [--workers 2] [--bundle DIR]
+
+Without --eval-seed it runs the six paper scenes. --bundle is the iganet methods' bundle.
 
 Runs `iga eval sim --sensor ideal,d435` once (every method under both conditions, one report.md
 with the side-by-side table) and prints one JSON line: per condition and method the success
@@ -22,17 +24,20 @@ from pathlib import Path
 
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--eval-seed", type=int, required=True)
+    ap.add_argument("--eval-seed", type=int, default=None, help="a development draw; omitted: the paper scenes")
     ap.add_argument("--report", required=True)
     ap.add_argument("--methods", default="affordance-gt,box-center-gt")
     ap.add_argument("--scenes", default="1-6")
     ap.add_argument("--tasks", type=int, default=20)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--bundle", default=None, help="the bundle of the iganet methods")
     a = ap.parse_args()
     load0 = os.getloadavg()
     t0 = time.time()
     cmd = [sys.executable, "-m", "iga_jax.cli", "eval", "sim", "--methods", a.methods, "--scenes", a.scenes, "--tasks", str(a.tasks),
-           "--workers", str(a.workers), "--eval-seed", str(a.eval_seed), "--sensor", "ideal,d435", "--report", a.report]
+           "--workers", str(a.workers), "--sensor", "ideal,d435", "--report", a.report]
+    cmd += ["--eval-seed", str(a.eval_seed)] if a.eval_seed is not None else []
+    cmd += ["--bundle", a.bundle] if a.bundle else []
     r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode:
         print(r.stderr[-2000:], file=sys.stderr)
