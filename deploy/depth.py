@@ -45,8 +45,8 @@ FLYING_TOL_SIGMAS = 3.0  # ... plus this many RMS of the difference of two noisy
 # A reading on a surface keeps 5 of its 8 neighbours on that surface beside a straight edge (the
 # other 3 are the edge's own holes and flying pixels), 3-4 at a corner; a flying pixel agrees with
 # at most the one or two flying pixels beside it. Two passes: a flying pixel that leaned on another
-# loses it. (Measured on a 5 cm step under the D435 model: pixels more than 2 cm off the true
-# surface, 244 raw, 60 after one pass at 2, 2 after two passes at 4.)
+# loses it. (Measured on a 5 cm step under the D435 model: readings more than 2 cm off the true
+# surface, 171 raw, 60 after one pass at 2, 2 after two passes at 4.)
 FLYING_MIN_SUPPORT = 4
 FLYING_PASSES = 2
 HOLE_MIN_NEIGHBOURS = 5  # of 8: a hole surrounded by one surface, not the gap at an edge
