@@ -242,7 +242,7 @@ class HeightMap:
     res: float
     height: np.ndarray  # [n, n] float64
     known: np.ndarray  # [n, n] bool: some depth pixel fell in the cell
-    ground: float  # the table's height (table_level: the median of the table's cells)
+    ground: float  # the table's height (table_level: its fitted plane at the map's centre; the map is levelled to it)
     noise: float = 0.0  # RMS (m) of the table's cells about `ground`: 0 for exact depth (noise_tol)
 
     def cell(self, xy) -> tuple[float, float]:
