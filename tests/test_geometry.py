@@ -722,3 +722,84 @@ def test_map_rule_low_part_beside_a_flat_surface_is_closed_on_from_a_shallower_b
     assert fit.ok and fit.z_tip == pytest.approx(0.007)
     assert abs(abs(fit.angle_deg) - 90.0) <= 10.0 and fit.width_m == pytest.approx(0.02, abs=RES)
     assert max(fit.finger_top_m) == pytest.approx(0.004)
+
+
+def test_push_on_a_long_low_tool_spreads_the_fingers_across_it():
+    # A bar 20 cm long (x), 2 cm wide, 1.5 cm high (a knife's handle, a hammer's shaft) pushed along
+    # +y, across it: the fingers spread to the full 8.5 cm stroke, both meeting the bar (their
+    # centres +-(4.25 + 0.6) cm across the line, inside its +-10 cm), so the tool is pushed at two
+    # points 9.7 cm apart instead of turning about one. Its back edge is y = -1 cm.
+    hm = _hm(lambda X, Y: np.where((np.abs(X) <= 0.10) & (np.abs(Y) <= 0.01), 0.015, 0.0))
+    plan = geometry.plan_push(hm, (0.0, 0.0), (0.0, 1.0), Gripper(), length_m=0.13)
+    assert plan["opening_m"] == pytest.approx(0.085)
+    assert plan["contact"][:2] == pytest.approx([0.0, -0.01], abs=RES)
+    assert plan["approach"][1] == pytest.approx(-0.01 - geometry.PUSH_CLEARANCE_M, abs=RES)
+    # Diagonal (45 deg): each finger line meets the bar at a different depth; the approach is behind
+    # the rear one (the finger at +x meets the bar's back edge ~4.85 + 1.4 cm behind the centre).
+    diag = _hm(lambda X, Y: np.where((np.abs((X + Y) / math.sqrt(2)) <= 0.10) & (np.abs((X - Y) / math.sqrt(2)) <= 0.01), 0.015, 0.0))
+    plan = geometry.plan_push(diag, (0.0, 0.0), (0.0, 1.0), Gripper(), length_m=0.13)
+    assert plan["opening_m"] == pytest.approx(0.085)
+    assert plan["contact"][1] == pytest.approx(-(0.0485 + 0.006 + 0.01 * math.sqrt(2)), abs=2 * RES)
+    # A round object, and a long one too tall to pass under the palm: the closed fingers, as before.
+    cyl = _hm(lambda X, Y: np.where(np.hypot(X - 0.05, Y - 0.02) <= 0.03, 0.08, 0.0))
+    assert geometry.plan_push(cyl, (0.05, 0.02), (1.0, 0.0), Gripper(), length_m=0.13)["opening_m"] == 0.0
+    tall = _hm(lambda X, Y: np.where((np.abs(X) <= 0.10) & (np.abs(Y) <= 0.02), 0.06, 0.0))
+    assert geometry.plan_push(tall, (0.0, 0.0), (0.0, 1.0), Gripper(), length_m=0.13)["opening_m"] == 0.0
+
+
+def test_spread_push_with_a_neighbour_behind_one_finger_falls_back_to_closed_fingers():
+    # The bar of the test above and two 4 cm tall blocks behind it, 3 cm either side of the centre
+    # line (|x| 3-12 cm, y -7 to -2 cm): spread fingers (centres >= 4 cm apart, each keeping 1 cm of
+    # room) find no spot on any line, the closed fingers on the centre line (|x| <= 1.2 cm) do.
+    def fill(X, Y):
+        bar = (np.abs(X) <= 0.10) & (np.abs(Y) <= 0.01)
+        block = (np.abs(X) >= 0.03) & (np.abs(X) <= 0.12) & (Y >= -0.07) & (Y <= -0.02)
+        return np.where(bar, 0.015, np.where(block, 0.04, 0.0))
+
+    plan = geometry.plan_push(_hm(fill), (0.0, 0.0), (0.0, 1.0), Gripper(), length_m=0.13)
+    assert plan["opening_m"] == 0.0 and plan["line_offset_m"] == 0.0
+    assert plan["contact"][:2] == pytest.approx([0.0, -0.01], abs=RES)
+
+
+def _top_down_view(fill, centre=(0.5, 0.0), height=0.8):
+    """A camera `height` above `centre` looking straight down at surfaces fill(x, y) -> z: K, T, depth."""
+    K = geometry.Intrinsics(640, 480, fx=600.0, fy=600.0, cx=320.0, cy=240.0)
+    T = np.array([[1, 0, 0, centre[0]], [0, -1, 0, centre[1]], [0, 0, -1, height], [0, 0, 0, 1]], float)
+    uu, vv = np.meshgrid(np.arange(640.0), np.arange(480.0))
+    # A vertical ray: z = height - surface; iterate once (the surface under the ray's foot at table height).
+    x = centre[0] + (uu - K.cx) / K.fx * height
+    y = centre[1] - (vv - K.cy) / K.fy * height
+    z = height - fill(x, y)
+    x = centre[0] + (uu - K.cx) / K.fx * z
+    y = centre[1] - (vv - K.cy) / K.fy * z
+    return K, T, (height - fill(x, y)).astype(np.float32)
+
+
+def test_push_map_holds_a_long_tool_pushed_by_its_head_whole():
+    # A spatula along x: a 4 mm head (x 62-70 cm, 6 cm wide) and a 1.2 cm handle (x 44-62 cm, 2 cm
+    # wide), pushed along +y at its head (66, 0) cm. By hand (volume under the surface): head
+    # 8 x 6 x 0.4 = 19.2 cm^3 at x = 66, handle 18 x 2 x 1.2 = 43.2 cm^3 at x = 53: x = 57 cm. A
+    # +-16 cm map around the head cuts the handle at x = 50 (28.8 cm^3 at 56): x = 60 cm, 3 cm toward
+    # the head, and the tool turns away from the line.
+    def fill(X, Y):
+        head = (X >= 0.62) & (X <= 0.70) & (np.abs(Y) <= 0.03)
+        handle = (X >= 0.44) & (X < 0.62) & (np.abs(Y) <= 0.01)
+        return np.where(handle, 0.012, np.where(head, 0.004, 0.0))
+
+    K, T, depth = _top_down_view(fill)
+    start = geometry.project(K, T, [0.66, 0.0, 0.004])
+    end = geometry.project(K, T, [0.66, 0.1, 0.004])
+    plan = geometry.push_3d_planned((int(round(start[0])), int(round(start[1]))), (float(end[0]), float(end[1])), depth, K, T, Gripper(),
+                                    radius=1, max_depth=3.0, min_valid=3, length_m=0.13)
+    assert plan["object_centre"][0] == pytest.approx(0.57, abs=0.006)
+    # A longer handle (x 30-62 cm: 36 cm from the point, beyond the +-24 cm map): the map is built
+    # again around the object. By hand: handle 32 x 2 x 1.2 = 76.8 cm^3 at x = 46 -> x = 50 cm.
+    def longer(X, Y):
+        head = (X >= 0.62) & (X <= 0.70) & (np.abs(Y) <= 0.03)
+        handle = (X >= 0.30) & (X < 0.62) & (np.abs(Y) <= 0.01)
+        return np.where(handle, 0.012, np.where(head, 0.004, 0.0))
+
+    K, T, depth = _top_down_view(longer)
+    plan = geometry.push_3d_planned((int(round(start[0])), int(round(start[1]))), (float(end[0]), float(end[1])), depth, K, T, Gripper(),
+                                    radius=1, max_depth=3.0, min_valid=3, length_m=0.13)
+    assert plan["object_centre"][0] == pytest.approx(0.50, abs=0.006)
