@@ -22,7 +22,7 @@ from pathlib import Path
 
 # --eval-seed values looked at while tuning (docs/EVAL.md "Development draws" says where each was
 # used). The six paper scenes (no --eval-seed) are development scenes too.
-DEVELOPMENT_DRAWS: tuple[int, ...] = (0, 1, 2, 3, 7, 11, 12, 13)
+DEVELOPMENT_DRAWS: tuple[int, ...] = (0, 1, 2, 3, 6, 7, 8, 9, 10, 11, 12, 13)
 # Report-draw seeds lie in [REPORT_LOW, REPORT_HIGH): far above any hand-typed seed, inside int32
 # so every numpy and JSON consumer takes them.
 REPORT_LOW, REPORT_HIGH = 1_000_000, 2**31 - 1

@@ -834,6 +834,16 @@ def _object_min_h(hm: HeightMap, point_xy) -> float:
     return min(PUSH_OBJECT_MIN_M, max(0.0015, 0.5 * h_pt))
 
 
+def _palm_top(hm: HeightMap, centre: np.ndarray, d: np.ndarray, gripper) -> float:
+    """The highest surface under the palm at `centre` (the jaw axis across the push): it spans the
+    fingers' full travel across, a finger's width along, as in fit_jaws."""
+    n = np.array([-d[1], d[0]])
+    step = hm.res / 2
+    half_a, half_b = gripper.stroke_m / 2 + gripper.finger_thickness_m, gripper.finger_width_m / 2
+    A, B = np.meshgrid(np.arange(-half_a, half_a + step / 2, step), np.arange(-half_b, half_b + step / 2, step))
+    return float(hm.sample(centre[None, :] + A.reshape(-1, 1) * n[None, :] + B.reshape(-1, 1) * d[None, :]).max())
+
+
 def _footprint_top(hm: HeightMap, centre: np.ndarray, d: np.ndarray, gripper) -> float:
     """The highest surface under the closed fingers at `centre`, the jaw axis across the push."""
     n = np.array([-d[1], d[0]])
@@ -846,76 +856,11 @@ def _footprint_top(hm: HeightMap, centre: np.ndarray, d: np.ndarray, gripper) ->
 
 # The push's map reaches +-24 cm around the affordance point: a 30 cm ladle or spatula pushed by
 # its head lies whole in it. On the +-16 cm grasp map its handle's far end was cut off, the volume
-# centroid (the push line) fell 2-4 cm toward the head, and the tool turned away from the line.
+# centroid (the push line) fell 2-5 cm toward the head, and the fingers could be planned onto the
+# unseen handle (the map holds only the table off its edge).
 PUSH_MAP_HALF_M = 0.24
+PUSH_PALM_CLEARANCE_M = 0.005  # the palm passes at least this far above what is under it at the approach
 PUSH_VIEW_MARGIN_PX = 4  # an approach or contact projecting closer than this to the image border is not seen
-
-# A long tool (a hammer, ladle, spatula, knife, brush) pushed by the 2.4 cm face of the closed
-# fingers turns about that one contact as soon as the line misses its centre of mass by a few
-# millimetres (the height map cannot see a steel blade's weight), and slides off sideways. Two
-# contacts far apart across the push hold it square (a line pusher): the fingers spread to the
-# widest opening at which both still meet the tool, used only on an elongated object low enough
-# to pass under the palm, and only with the fingers' centres at least PUSH_SPREAD_MIN_M apart.
-PUSH_SPREAD_ELONGATION = 2.0  # the blob's long axis / short axis (sqrt of the second moments)
-PUSH_SPREAD_MIN_M = 0.04
-PUSH_SPREAD_STEP_M = 0.005
-# Spread fingers descend beside the tool, where neighbours stand: each keeps this much room all
-# round from anything but the tool. A neighbour's side lies 5-10 mm beyond the top the camera sees (a
-# finger 4 mm from a 3.6 cm box's seen top struck it on the way down).
-PUSH_SPREAD_CLEAR_M = 0.01
-
-
-def _elongation(hm: HeightMap, blob: np.ndarray) -> float:
-    rr, cc = np.nonzero(blob)
-    if rr.size < 3:
-        return 1.0
-    ev = np.linalg.eigvalsh(np.cov(np.stack([rr, cc]).astype(np.float64)))
-    return float(math.sqrt(max(ev[1], 1e-12) / max(ev[0], 0.25)))  # a quarter cell^2: a one-cell-wide line
-
-
-def _back_edge(hm: HeightMap, blob: np.ndarray, c_line: np.ndarray, d: np.ndarray, nrm: np.ndarray, offset: float, half: float, ts: np.ndarray) -> float | None:
-    """The farthest distance behind `c_line` (along -d) at which a finger centred `offset` across the
-    push, `half` wide to either side, meets the object; None when it meets nothing."""
-    step = hm.res / 2
-    back = None
-    for o in np.arange(offset - half, offset + half + step / 2, step):
-        on = _cells_at(hm, blob, (c_line + nrm * o)[None, :] - ts[:, None] * d[None, :])
-        if on.any():
-            b = float(ts[np.flatnonzero(on).max()]) + step / 2
-            back = b if back is None else max(back, b)
-    return back
-
-
-def _spread(hm: HeightMap, blob: np.ndarray, c_line: np.ndarray, d: np.ndarray, gripper, ts: np.ndarray) -> tuple[float, float] | None:
-    """(opening, back edge) of the widest spread at which both fingers' centre lines meet the
-    object, the fingers symmetric about the push line; None when no spread of PUSH_SPREAD_MIN_M does."""
-    nrm = np.array([-d[1], d[0]])
-    t = gripper.finger_thickness_m
-    # A diagonal tool lies ahead of the centre on one side of the line and behind it on the other.
-    ts = np.concatenate([-ts[:0:-1], ts])
-    for opening in np.arange(gripper.stroke_m, PUSH_SPREAD_MIN_M - t - 1e-9, -PUSH_SPREAD_STEP_M):
-        off = opening / 2 + t / 2
-        if all(_back_edge(hm, blob, c_line, d, nrm, s * off, 0.0, ts) is not None for s in (-1.0, 1.0)):
-            backs = [_back_edge(hm, blob, c_line, d, nrm, s * off, t / 2, ts) for s in (-1.0, 1.0)]
-            return float(opening), max(b for b in backs if b is not None)
-    return None
-
-
-def _fingers_top(hm: HeightMap, centre: np.ndarray, d: np.ndarray, gripper, opening: float, others: HeightMap | None = None) -> float:
-    """The highest surface under the fingers at `centre`: closed (opening 0), or each of the two
-    spread `opening` apart across the push, and within PUSH_SPREAD_CLEAR_M of them on `others`
-    (the map without the pushed object)."""
-    if opening <= 0:
-        return _footprint_top(hm, centre, d, gripper)
-    nrm = np.array([-d[1], d[0]])
-    off = opening / 2 + gripper.finger_thickness_m / 2
-    m = PUSH_SPREAD_CLEAR_M
-    half = dataclasses.replace(gripper, finger_thickness_m=gripper.finger_thickness_m / 2)
-    room = dataclasses.replace(gripper, finger_thickness_m=gripper.finger_thickness_m / 2 + m, finger_width_m=gripper.finger_width_m + 2 * m)
-    tops = [_footprint_top(hm, centre + s * off * nrm, d, half) for s in (-1.0, 1.0)]
-    if others is not None:
-        tops += [_footprint_top(others, centre + s * off * nrm, d, room) for s in (-1.0, 1.0)]
-    return max(tops)
 
 
 def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float, in_view=None) -> dict:
@@ -965,12 +910,7 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
         across = (np.stack(hm.xy(rr, cc), 1) - c) @ nrm
         half_w = (float(across.max()) - float(across.min()) + hm.res) / 2
     offsets = [o for o in PUSH_OFFSETS_M if abs(o) <= PUSH_NEAR_OFFSET_M + 1e-9 or abs(o) <= PUSH_OFFSET_HALF_WIDTH_FRAC * half_w + 1e-9]
-    # The palm passes PUSH_HEIGHT_M + finger_length above the table: only what is lower goes between spread fingers.
-    spread_ok = found and obj_h < gripper.finger_length_m - 0.01 and _elongation(hm, blob) >= PUSH_SPREAD_ELONGATION
-    others = dataclasses.replace(hm, height=np.where(blob, hm.ground, hm.height)) if spread_ok else None
-    # Spread on every line first (a long tool), then closed on every line.
-    tries = [(o, sp) for sp in ((True, False) if spread_ok else (False,)) for o in (offsets if found else (0.0,))]
-    for off, spread in tries:
+    for off in offsets if found else (0.0,):
         c_line = c + nrm * off
         on = _cells_at(hm, blob, c_line[None, :] - ts[:, None] * d[None, :])
         if found and not on.any():
@@ -978,28 +918,13 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
         # Nothing stands out of the table at the point (a flat object, or no depth relief): the
         # contact is the affordance point itself.
         back = float(ts[np.flatnonzero(on).max()]) + step / 2 if found else 0.0
-        opening = 0.0
-        if spread:
-            sp = _spread(hm, blob, c_line, d, gripper, ts)
-            if sp is None:
-                continue
-            opening, back = sp
         contact = c_line - d * back
         # Below half the height of what the fingers meet first (the object within
         # PUSH_CONTACT_DEPTH_M ahead of the contact), so they meet it rather than pass over it: a
         # knife pushed at its 3 mm blade is pushed 2 mm high, not at half its 1.6 cm handle.
-        # Spread, the lower of what the two fingers meet first.
-        n_ahead = int(round(PUSH_CONTACT_DEPTH_M / step)) + 1
-        heights = []
-        for s in ((-1.0, 1.0) if opening > 0 else (0.0,)):
-            c_f = contact + nrm * s * (opening / 2 + gripper.finger_thickness_m / 2)
-            ahead = c_f[None, :] + np.arange(0.0, back + PUSH_CONTACT_DEPTH_M + step / 2, step)[:, None] * d[None, :]
-            hit = _cells_at(hm, blob, ahead) if found else np.zeros(len(ahead), bool)
-            if hit.any():  # from the finger's own first touch (the contact itself when closed)
-                first = int(np.flatnonzero(hit).min()) if opening > 0 else 0
-                ahead, hit = ahead[first : first + n_ahead], hit[first : first + n_ahead]
-            heights.append(float(hm.sample(ahead[hit]).max()) - hm.ground if hit.any() else obj_h)
-        local_h = min(heights)
+        ahead = contact[None, :] + np.arange(0.0, PUSH_CONTACT_DEPTH_M + step / 2, step)[:, None] * d[None, :]
+        hit = _cells_at(hm, blob, ahead) if found else np.zeros(len(ahead), bool)
+        local_h = float(hm.sample(ahead[hit]).max()) - hm.ground if hit.any() else obj_h
         z = hm.ground + min(PUSH_HEIGHT_M, max(0.002, 0.5 * local_h))
         if in_view is not None and not in_view(contact - d * step):
             why = "the object's back edge is outside the camera's view"
@@ -1007,17 +932,22 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
         approach, unseen = None, False
         for t in np.arange(PUSH_CLEARANCE_M, PUSH_CLEARANCE_M + PUSH_APPROACH_SEARCH_M, step):
             cand = contact - d * t
-            fingers = [cand] if opening <= 0 else [cand + s * (opening / 2 + gripper.finger_thickness_m) * nrm for s in (-1.0, 1.0)]
-            if in_view is not None and not all(in_view(f) for f in fingers):
+            if in_view is not None and not in_view(cand):
                 unseen = True
                 break
-            top = _fingers_top(hm, cand, d, gripper, opening, others)
-            if top <= hm.ground + min_h:
+            top = _footprint_top(hm, cand, d, gripper)
+            # The palm comes down finger_length above the fingertips and spans the stroke: a tall
+            # neighbour beside the approach (a 10 cm bottle 4 cm aside) stops it there, and the
+            # push line, shifted to the touch, runs over the object ("moved only 0.0 cm").
+            palm = _palm_top(hm, cand, d, gripper)
+            if top <= hm.ground + min_h and palm < z + gripper.finger_length_m - PUSH_PALM_CLEARANCE_M:
                 approach = cand
                 break
+            if top <= hm.ground + min_h:
+                top = palm
         if approach is None:
             why = ("the approach behind the object is outside the camera's view" if unseen else
-                   f"a surface {100 * (top - hm.ground):.1f} cm above the table behind the object, where the {'spread' if opening > 0 else 'closed'} fingers would descend")
+                   f"a surface {100 * (top - hm.ground):.1f} cm above the table behind the object, where the closed fingers or the palm would descend")
             continue
         # The object travels the same distance however far back the fingers had to descend:
         # length_m is the push from the usual approach, PUSH_CLEARANCE_M behind the contact, so an
@@ -1033,7 +963,6 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
             "object_found": found,
             "end": [float(end[0]), float(end[1]), float(z)],
             "length_m": float(np.linalg.norm(end - approach)),
-            "opening_m": round(opening, 4),
             "direction": [float(d[0]), float(d[1]), 0.0],
             "edge_behind_centre_m": round(back, 4),
             "ground_height_m": round(hm.ground, 4),
@@ -1097,7 +1026,6 @@ def push_3d_planned(
         pts, _ = base_points(depth_m, K, T_base_camera, max_depth, around=(np.r_[mid, p[2]], PUSH_MAP_HALF_M))
         hm = height_map(pts, mid, half=PUSH_MAP_HALF_M)
     h, w = np.asarray(depth_m).shape
-
     size = hm.height.shape[0] * hm.res
 
     def in_view(xy) -> bool:
@@ -1122,7 +1050,6 @@ def push_3d_planned(
         "edge_behind_centre_m": plan["edge_behind_centre_m"],
         "line_offset_m": plan["line_offset_m"],
         "turned_deg": plan["turned_deg"],
-        "opening_m": plan["opening_m"],
         "object_found": plan["object_found"],
         "ground_height_m": plan["ground_height_m"],
     }

@@ -724,41 +724,23 @@ def test_map_rule_low_part_beside_a_flat_surface_is_closed_on_from_a_shallower_b
     assert max(fit.finger_top_m) == pytest.approx(0.004)
 
 
-def test_push_on_a_long_low_tool_spreads_the_fingers_across_it():
-    # A bar 20 cm long (x), 2 cm wide, 1.5 cm high (a knife's handle, a hammer's shaft) pushed along
-    # +y, across it: the fingers spread to the full 8.5 cm stroke, both meeting the bar (their
-    # centres +-(4.25 + 0.6) cm across the line, inside its +-10 cm), so the tool is pushed at two
-    # points 9.7 cm apart instead of turning about one. Its back edge is y = -1 cm.
-    hm = _hm(lambda X, Y: np.where((np.abs(X) <= 0.10) & (np.abs(Y) <= 0.01), 0.015, 0.0))
-    plan = geometry.plan_push(hm, (0.0, 0.0), (0.0, 1.0), Gripper(), length_m=0.13)
-    assert plan["opening_m"] == pytest.approx(0.085)
-    assert plan["contact"][:2] == pytest.approx([0.0, -0.01], abs=RES)
-    assert plan["approach"][1] == pytest.approx(-0.01 - geometry.PUSH_CLEARANCE_M, abs=RES)
-    # Diagonal (45 deg): each finger line meets the bar at a different depth; the approach is behind
-    # the rear one (the finger at +x meets the bar's back edge ~4.85 + 1.4 cm behind the centre).
-    diag = _hm(lambda X, Y: np.where((np.abs((X + Y) / math.sqrt(2)) <= 0.10) & (np.abs((X - Y) / math.sqrt(2)) <= 0.01), 0.015, 0.0))
-    plan = geometry.plan_push(diag, (0.0, 0.0), (0.0, 1.0), Gripper(), length_m=0.13)
-    assert plan["opening_m"] == pytest.approx(0.085)
-    assert plan["contact"][1] == pytest.approx(-(0.0485 + 0.006 + 0.01 * math.sqrt(2)), abs=2 * RES)
-    # A round object, and a long one too tall to pass under the palm: the closed fingers, as before.
-    cyl = _hm(lambda X, Y: np.where(np.hypot(X - 0.05, Y - 0.02) <= 0.03, 0.08, 0.0))
-    assert geometry.plan_push(cyl, (0.05, 0.02), (1.0, 0.0), Gripper(), length_m=0.13)["opening_m"] == 0.0
-    tall = _hm(lambda X, Y: np.where((np.abs(X) <= 0.10) & (np.abs(Y) <= 0.02), 0.06, 0.0))
-    assert geometry.plan_push(tall, (0.0, 0.0), (0.0, 1.0), Gripper(), length_m=0.13)["opening_m"] == 0.0
-
-
-def test_spread_push_with_a_neighbour_behind_one_finger_falls_back_to_closed_fingers():
-    # The bar of the test above and two 4 cm tall blocks behind it, 3 cm either side of the centre
-    # line (|x| 3-12 cm, y -7 to -2 cm): spread fingers (centres >= 4 cm apart, each keeping 1 cm of
-    # room) find no spot on any line, the closed fingers on the centre line (|x| <= 1.2 cm) do.
+def test_push_approach_beside_a_tall_neighbour_keeps_the_palm_clear():
+    # The 6 cm cylinder of test_push_plan_starts_behind_the_object_through_its_centre, and a 12 cm
+    # tall bottle (2 cm radius) 4 cm to the side of the usual approach (x = 0.5, y = 6 cm). The
+    # closed fingers' footprint (1.2 cm across) is clear there, but the palm spans the stroke
+    # (+-5.45 cm across the push) 6 cm above the fingertips and would come down on the bottle: the
+    # approach moves to a line where the palm is clear, never onto the bottle.
     def fill(X, Y):
-        bar = (np.abs(X) <= 0.10) & (np.abs(Y) <= 0.01)
-        block = (np.abs(X) >= 0.03) & (np.abs(X) <= 0.12) & (Y >= -0.07) & (Y <= -0.02)
-        return np.where(bar, 0.015, np.where(block, 0.04, 0.0))
+        cyl = np.hypot(X - 0.05, Y - 0.02) <= 0.03
+        bottle = np.hypot(X - 0.005, Y - 0.06) <= 0.02
+        return np.where(cyl, 0.08, np.where(bottle, 0.12, 0.0))
 
-    plan = geometry.plan_push(_hm(fill), (0.0, 0.0), (0.0, 1.0), Gripper(), length_m=0.13)
-    assert plan["opening_m"] == 0.0 and plan["line_offset_m"] == 0.0
-    assert plan["contact"][:2] == pytest.approx([0.0, -0.01], abs=RES)
+    hm = _hm(fill)
+    plan = geometry.plan_push(hm, (0.05, 0.02), (1.0, 0.0), Gripper(), length_m=0.13)
+    a = np.asarray(plan["approach"][:2])
+    palm = geometry._palm_top(hm, a, np.array([1.0, 0.0]), Gripper())
+    assert palm < plan["approach"][2] + Gripper().finger_length_m - geometry.PUSH_PALM_CLEARANCE_M
+    assert not (plan["line_offset_m"] == 0.0 and plan["approach"][0] == pytest.approx(0.005, abs=RES))
 
 
 def _top_down_view(fill, centre=(0.5, 0.0), height=0.8):

@@ -121,12 +121,10 @@ def waypoints(action: dict[str, Any], approach: float = 0.10, lift: float = 0.15
             Waypoint("lift", (x, y, z + lift, *r)),
         ]
     s, e, d = action["start"], action["end"], action["direction"]
-    # The closed jaws' flat side faces the push: jaw axis perpendicular to the direction. A long
-    # tool is pushed by the two fingers spread across the push (the plan's `opening_m`).
+    # The closed jaws' flat side faces the push: jaw axis perpendicular to the direction.
     r = tool_rotvec(math.degrees(math.atan2(d[1], d[0])) + 90.0)
-    spread = float(action.get("opening_m") or 0.0)
     return [
-        Waypoint("spread", None, "open", spread) if spread > 0 else Waypoint("close", None, "close"),
+        Waypoint("close", None, "close"),
         Waypoint("pre_push", (s[0], s[1], s[2] + approach, *r)),
         *_guard_start(s[0], s[1], r, g),
         Waypoint("push_start", (s[0], s[1], s[2], *r), guard=g),
