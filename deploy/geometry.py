@@ -854,10 +854,10 @@ def _footprint_top(hm: HeightMap, centre: np.ndarray, d: np.ndarray, gripper) ->
     return float(hm.sample(foot).max())
 
 
-# The push's map reaches +-24 cm around the affordance point: a 30 cm ladle or spatula pushed by
-# its head lies whole in it. On the +-16 cm grasp map its handle's far end was cut off, the volume
-# centroid (the push line) fell 2-5 cm toward the head, and the fingers could be planned onto the
-# unseen handle (the map holds only the table off its edge).
+# An object that runs off the +-16 cm map around the affordance point (a 30 cm ladle or spatula
+# pushed by its head) is mapped again +-24 cm around its middle: cut off, the volume centroid (the
+# push line) fell 2-5 cm toward the head, and the fingers could be planned onto the unseen handle
+# (the map holds only the table off its edge).
 PUSH_MAP_HALF_M = 0.24
 PUSH_PALM_CLEARANCE_M = 0.005  # the palm passes at least this far above what is under it at the approach
 PUSH_VIEW_MARGIN_PX = 4  # an approach or contact projecting closer than this to the image border is not seen
@@ -1012,14 +1012,14 @@ def push_3d_planned(
     base = push_3d(start, end_hint, depth_m, K, T_base_camera, radius=radius, max_depth=max_depth, min_valid=min_valid, z_offset=0.0, length_m=length_m,
                    end_is_place=end_is_place)
     p = np.asarray(base["start"], np.float64)
-    pts, _ = base_points(depth_m, K, T_base_camera, max_depth, around=(p, PUSH_MAP_HALF_M))
-    hm = height_map(pts, p[:2], half=PUSH_MAP_HALF_M)
+    pts, _ = base_points(depth_m, K, T_base_camera, max_depth, around=(p, HEIGHT_MAP_HALF_M))
+    hm = height_map(pts, p[:2])
     min_h = _object_min_h(hm, p[:2])
     for _ in range(3):
         blob = _blob(hm, p[:2], min_h)
         if blob is None or not (blob[0].any() or blob[-1].any() or blob[:, 0].any() or blob[:, -1].any()):
             break
-        # The object runs off the map (a hammer pushed by its head): the map again, centred on the
+        # The object runs off the map (a hammer pushed by its head): a larger map, centred on the
         # middle of what is seen of it, until the whole object is on it.
         rr, cc = np.nonzero(blob)
         mid = hm.xy((rr.min() + rr.max()) / 2, (cc.min() + cc.max()) / 2)

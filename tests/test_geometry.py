@@ -373,8 +373,8 @@ def test_antipodal_straight_walls_face_the_pads():
 
 
 def _blocked_centre_line(wide: bool):
-    # A cylinder 8 cm high at (5, 2) cm, radius 7 cm (wide) or 3 cm; a 10 cm tall box behind it
-    # (x <= 1.9 cm) covering y in [0.5, 3.5] cm. The closed fingers' footprint reaches 1.2 cm
+    # A cylinder 8 cm high at (5, 2) cm, radius 7 cm (wide) or 3 cm; a 5 cm tall box behind it
+    # (x <= 1.9 cm) covering y in [0.5, 3.5] cm, under the palm (6 cm above the fingertips). The closed fingers' footprint reaches 1.2 cm
     # (finger thickness) either side of the line: every line within 2 cm of the centre is blocked
     # (2 + 2 - 1.2 = 2.8 < 3.5), the lines 3 cm aside are clear (2 + 3 - 1.2 = 3.8 > 3.5).
     r = 0.07 if wide else 0.03
@@ -382,7 +382,7 @@ def _blocked_centre_line(wide: bool):
     def fill(X, Y):
         cyl = np.hypot(X - 0.05, Y - 0.02) <= r
         wall = (X >= -0.10) & (X <= 0.019) & (np.abs(Y - 0.02) <= 0.015)
-        return np.where(wall, 0.10, np.where(cyl, 0.08, 0.0))
+        return np.where(wall, 0.05, np.where(cyl, 0.08, 0.0))
 
     return _hm(fill)
 
@@ -541,7 +541,7 @@ def test_pad_clearance_is_the_distance_from_the_pads_to_what_is_not_the_part():
 
 
 def test_push_blocked_on_every_line_is_turned_within_the_instruction():
-    # The 6 cm cylinder 8 cm high at (5, 2) cm pushed along +x, a 10 cm wall behind it at x <= 1.2 cm,
+    # The 6 cm cylinder 8 cm high at (5, 2) cm pushed along +x, a 5 cm wall (under the palm) behind it at x <= 1.2 cm,
     # y in [0, 5] cm. Straight, the lines 0, +-1 and +-2 cm aside (a narrow object: within 2 cm) put
     # the closed fingers (1.2 cm either side of the line) over y in [-1.2, 5.2] cm, on the wall all
     # along the approach search: refused. Turned by +-10 deg still on the wall; turned by +20 deg
@@ -549,7 +549,7 @@ def test_push_blocked_on_every_line_is_turned_within_the_instruction():
     def fill(X, Y):
         cyl = np.hypot(X - 0.05, Y - 0.02) <= 0.03
         wall = (X >= -0.10) & (X <= 0.012) & (Y >= 0.0) & (Y <= 0.05)
-        return np.where(wall, 0.10, np.where(cyl, 0.08, 0.0))
+        return np.where(wall, 0.05, np.where(cyl, 0.08, 0.0))
 
     hm = _hm(fill)
     with pytest.raises(SafetyRefusal, match="blocked"):
