@@ -892,6 +892,22 @@ def _blob(hm: HeightMap, xy, min_h: float) -> np.ndarray | None:
     return mask[1:-1, 1:-1] > 0
 
 
+def _object_min_h(hm: HeightMap, point_xy) -> float:
+    """How high above the table a surface is an object: a flat one (scissors 6 mm, a blade 3 mm) above half its height."""
+    h_pt = float(hm.sample(np.asarray(point_xy, np.float64)[None, :])[0]) - hm.ground
+    return min(PUSH_OBJECT_MIN_M, max(noise_tol(hm, 0.0015), 0.5 * h_pt))
+
+
+def _palm_top(hm: HeightMap, centre: np.ndarray, d: np.ndarray, gripper) -> float:
+    """The highest surface under the palm at `centre` (the jaw axis across the push): it spans the
+    fingers' full travel across, a finger's width along, as in fit_jaws."""
+    n = np.array([-d[1], d[0]])
+    step = hm.res / 2
+    half_a, half_b = gripper.stroke_m / 2 + gripper.finger_thickness_m, gripper.finger_width_m / 2
+    A, B = np.meshgrid(np.arange(-half_a, half_a + step / 2, step), np.arange(-half_b, half_b + step / 2, step))
+    return float(hm.sample(centre[None, :] + A.reshape(-1, 1) * n[None, :] + B.reshape(-1, 1) * d[None, :]).max())
+
+
 def _footprint_top(hm: HeightMap, centre: np.ndarray, d: np.ndarray, gripper) -> float:
     """The highest surface under the closed fingers at `centre`, the jaw axis across the push."""
     n = np.array([-d[1], d[0]])
@@ -914,6 +930,12 @@ def edge_margin(hm: HeightMap) -> float:
     return PUSH_EDGE_MARGIN_M if hm.noise > NOISY_MAP_M else 0.0
 
 
+# An object that runs off the +-16 cm map around the affordance point (a 30 cm ladle or spatula
+# pushed by its head) is mapped again +-24 cm around its middle: cut off, the volume centroid (the
+# push line) fell 2-5 cm toward the head, and the fingers could be planned onto the unseen handle
+# (the map holds only the table off its edge).
+PUSH_MAP_HALF_M = 0.24
+PUSH_PALM_CLEARANCE_M = 0.005  # the palm passes at least this far above what is under it at the approach
 PUSH_VIEW_MARGIN_PX = 4  # an approach or contact projecting closer than this to the image border is not seen
 
 
@@ -937,9 +959,7 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
     d = np.asarray(direction_xy, np.float64)
     d = d / max(float(np.linalg.norm(d)), 1e-12)
     nrm = np.array([-d[1], d[0]])
-    # A flat object (scissors 6 mm, a blade 3 mm) is an object above half its height.
-    h_pt = float(hm.sample(np.asarray(point_xy, np.float64)[None, :])[0]) - hm.ground
-    min_h = min(PUSH_OBJECT_MIN_M, max(noise_tol(hm, 0.0015), 0.5 * h_pt))
+    min_h = _object_min_h(hm, point_xy)
     blob = _blob(hm, point_xy, min_h)
     if blob is None:
         c = np.asarray(point_xy, np.float64)
@@ -954,7 +974,7 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
         c = hm.xy(float((rr * wgt).sum() / wgt.sum()), float((cc * wgt).sum() / wgt.sum()))
     obj_h = float(hm.height[blob].max()) - hm.ground if blob.any() else PUSH_OBJECT_MIN_M
     step = hm.res / 2
-    ts = np.arange(0.0, HEIGHT_MAP_HALF_M - 0.01, step)
+    ts = np.arange(0.0, hm.height.shape[0] * hm.res / 2 - 0.01, step)
     why = "no contact with the object on any line"
     found = bool(blob.any())
     # A line farther from the centre than PUSH_NEAR_OFFSET_M is tried only on a wide object, within
@@ -993,12 +1013,18 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
                 unseen = True
                 break
             top = _footprint_top(hm, cand, d, gripper)
-            if top <= hm.ground + min_h:
+            # The palm comes down finger_length above the fingertips and spans the stroke: a tall
+            # neighbour beside the approach (a 10 cm bottle 4 cm aside) stops it there, and the
+            # push line, shifted to the touch, runs over the object ("moved only 0.0 cm").
+            palm = _palm_top(hm, cand, d, gripper)
+            if top <= hm.ground + min_h and palm < z + gripper.finger_length_m - PUSH_PALM_CLEARANCE_M:
                 approach = cand
                 break
+            if top <= hm.ground + min_h:
+                top = palm
         if approach is None:
             why = ("the approach behind the object is outside the camera's view" if unseen else
-                   f"a surface {100 * (top - hm.ground):.1f} cm above the table behind the object, where the closed fingers would descend")
+                   f"a surface {100 * (top - hm.ground):.1f} cm above the table behind the object, where the closed fingers or the palm would descend")
             continue
         # The object travels the same distance however far back the fingers had to descend:
         # length_m is the push from the usual approach, PUSH_CLEARANCE_M behind the contact, so an
@@ -1066,9 +1092,24 @@ def push_3d_planned(
     p = np.asarray(base["start"], np.float64)
     pts, _ = base_points(depth_m, K, T_base_camera, max_depth, around=(p, HEIGHT_MAP_HALF_M))
     hm = height_map(pts, p[:2])
+    min_h = _object_min_h(hm, p[:2])
+    for _ in range(3):
+        blob = _blob(hm, p[:2], min_h)
+        if blob is None or not (blob[0].any() or blob[-1].any() or blob[:, 0].any() or blob[:, -1].any()):
+            break
+        # The object runs off the map (a hammer pushed by its head): a larger map, centred on the
+        # middle of what is seen of it, until the whole object is on it.
+        rr, cc = np.nonzero(blob)
+        mid = hm.xy((rr.min() + rr.max()) / 2, (cc.min() + cc.max()) / 2)
+        pts, _ = base_points(depth_m, K, T_base_camera, max_depth, around=(np.r_[mid, p[2]], PUSH_MAP_HALF_M))
+        hm = height_map(pts, mid, half=PUSH_MAP_HALF_M)
     h, w = np.asarray(depth_m).shape
+    size = hm.height.shape[0] * hm.res
 
     def in_view(xy) -> bool:
+        # Off the map is unseen too: the map holds only the table there.
+        if not (hm.x0 + 0.01 <= float(xy[0]) <= hm.x0 + size - 0.01 and hm.y0 + 0.01 <= float(xy[1]) <= hm.y0 + size - 0.01):
+            return False
         uv = project(K, T_base_camera, [float(xy[0]), float(xy[1]), hm.ground])
         m = PUSH_VIEW_MARGIN_PX
         return bool(m <= uv[0] < w - m and m <= uv[1] < h - m)
