@@ -242,7 +242,8 @@ class HeightMap:
     res: float
     height: np.ndarray  # [n, n] float64
     known: np.ndarray  # [n, n] bool: some depth pixel fell in the cell
-    ground: float  # the table's height (a low percentile of the known cells)
+    ground: float  # the table's height (table_level: its fitted plane at the map's centre; the map is levelled to it)
+    noise: float = 0.0  # RMS (m) of the table's cells about `ground`: 0 for exact depth (noise_tol)
 
     def cell(self, xy) -> tuple[float, float]:
         """(row, col) as floats of a base-frame (x, y)."""
@@ -308,7 +309,14 @@ def height_map(points: np.ndarray, centre_xy, *, res: float = HEIGHT_MAP_RES_M, 
     np.maximum.at(h, i[ok] * n + j[ok], points[ok, 2])
     h = h.reshape(n, n)
     known = np.isfinite(h)
-    ground = float(np.percentile(h[known], 10)) if known.any() else 0.0
+    rr, cc = np.nonzero(known)
+    ground, noise, tilt = table_level(h[known], np.stack([(cc + 0.5) * res - half, (rr + 0.5) * res - half], 1))
+    if math.hypot(*tilt) > TABLE_TILT_MIN:
+        # The table is flat and level in the base frame: a tilt of its cells is the hand-eye
+        # calibration's rotation error (0.2 deg tilts 16 cm by 0.6 mm), levelled out about the map's
+        # centre so that what stands on the table is measured from the table beneath it.
+        yy, xx = np.mgrid[0:n, 0:n]
+        h = h - (tilt[0] * ((xx + 0.5) * res - half) + tilt[1] * ((yy + 0.5) * res - half))
     # Unknown cells inside a seen surface (at least 3 of their 8 neighbours seen: sampling holes)
     # take their highest neighbour; the rest (beside a wall, in a shadow) are the table: an
     # object's top face is seen from an oblique camera, so filling more would only fatten objects.
@@ -316,7 +324,59 @@ def height_map(points: np.ndarray, centre_xy, *, res: float = HEIGHT_MAP_RES_M, 
     grown = cv2.dilate(np.where(known, h, -1e3).astype(np.float32), k)
     seen = cv2.filter2D(known.astype(np.float32), -1, k.astype(np.float32), borderType=cv2.BORDER_CONSTANT)
     h = np.where(known, h, np.where(seen >= 3, grown, ground))
-    return HeightMap(x0, y0, res, h.astype(np.float64), known, ground)
+    return HeightMap(x0, y0, res, h.astype(np.float64), known, ground, noise)
+
+
+TABLE_BAND_M = 0.003  # cells within this of the table's plane (or NOISE_SIGMAS noise RMS) are the table's
+TABLE_FIT_BAND_MIN = 0.001  # ... then within this (or NOISE_SIGMAS RMS) of the plane fitted
+TABLE_TILT_MIN = 3e-4  # rad (0.02 deg: 0.05 mm over the map): a smaller tilt is left as it is (exact depth has none)
+
+
+def table_level(heights: np.ndarray, xy: np.ndarray | None = None) -> tuple[float, float, tuple[float, float]]:
+    """(the table's height at xy = 0, the RMS of its cells about its plane, the plane's slope
+    (dz/dx, dz/dy)) from the known cells' heights [N] at their offsets `xy` [N, 2] from the map's centre.
+
+    Starting at a low percentile (the table is most of a map around one object, and nothing is
+    below it), a plane through the cells within the band around the current one (TABLE_BAND_M,
+    then TABLE_FIT_BAND_MIN or NOISE_SIGMAS RMS) (least squares,
+    or the median level without `xy`), and the robust spread (1.4826 MAD) of those cells about
+    it, three times over. With exact depth every table cell has one height: the level is that
+    height, the slope and the spread 0. With a real camera's noise the low percentile sits ~1.3
+    RMS below the table's typical cell, and landing checks compared against it would read the
+    table's noise as surfaces standing on it."""
+    hs = np.asarray(heights, np.float64)
+    if hs.size == 0:
+        return 0.0, 0.0, (0.0, 0.0)
+    level, slope, spread = float(np.percentile(hs, 10)), np.zeros(2), 0.0
+    A = None if xy is None else np.c_[np.ones(len(hs)), np.asarray(xy, np.float64)]
+    for it in range(3):
+        plane = level if A is None else A @ np.r_[level, slope]
+        # After the first pass the band is the table's own noise: a 3 mm blade lying on it stays out
+        # of the fit (exact depth: 1 mm), or it would tilt the plane toward itself.
+        band = TABLE_BAND_M if it == 0 else max(TABLE_FIT_BAND_MIN, NOISE_SIGMAS * spread)
+        sel = np.abs(hs - plane) <= band
+        if sel.sum() < 3:
+            break
+        if A is None:
+            level = float(np.median(hs[sel]))
+        else:
+            coef = np.linalg.lstsq(A[sel], hs[sel], rcond=None)[0]
+            level, slope = float(coef[0]), coef[1:]
+        plane = level if A is None else A @ np.r_[level, slope]
+        spread = 1.4826 * float(np.median(np.abs(hs[sel] - (plane if A is None else plane[sel]))))
+    return level, spread, (float(slope[0]), float(slope[1]))
+
+
+# A map cell is known to about its noise RMS, and a check compares the highest of the tens of cells
+# under a finger (or the fingers' footprint) against a level: the largest of 40 cells of Gaussian
+# noise exceeds 3.5 RMS with probability ~1%. So a height margin of a landing check is at least
+# this many RMS of the map's noise (HeightMap.noise), never below its exact-depth value.
+NOISE_SIGMAS = 3.5
+
+
+def noise_tol(hm: HeightMap, margin: float) -> float:
+    """A height margin of `margin` metres (exact depth), widened to NOISE_SIGMAS x the map's noise."""
+    return max(margin, NOISE_SIGMAS * hm.noise)
 
 
 # --- the map-based grasp rule ---------------------------------------------------------------------
@@ -358,7 +418,7 @@ def region_cells(hm: HeightMap, points: np.ndarray, in_region: np.ndarray, aff_v
     np.maximum.at(sc, idx, aff_values[in_region][ok].astype(np.float64))
     hr, sc = hr.reshape(n, n), sc.reshape(n, n)
     anyc = np.isfinite(hr)
-    return RegionCells(anyc, anyc & hm.known & (hr >= hm.height - 0.002), sc)
+    return RegionCells(anyc, anyc & hm.known & (hr >= hm.height - noise_tol(hm, 0.002)), sc)
 
 
 def best_point(hm: HeightMap, rc: RegionCells) -> tuple[np.ndarray, float]:
@@ -481,11 +541,14 @@ def fit_jaws(hm: HeightMap, point_xy, z_tip: float, angle_deg: float, gripper, p
             # within GRASP_REGION_REACH_M of the region a touch counts as on it where the surface is
             # no higher than the part's own top: never a cap standing over the shoulder it covers.
             # (Only when the region alone fails: the dilation is the only cost here.)
-            near = _cells_at(hm, _grown(region_top, hm.res), run) & (profile[i_lo : i_hi + 1] <= part_top + GRASP_REGION_STEP_M)
+            near = _cells_at(hm, _grown(region_top, hm.res), run) & (profile[i_lo : i_hi + 1] <= part_top + noise_tol(hm, GRASP_REGION_STEP_M))
             on = on | near
         if not on[:k].any() or not on[-k:].any():
             return JawFit(ang, z_tip, width, centre, 0.0, (math.nan, math.nan), False, "the pads would touch another part first")
     half_w = gripper.finger_width_m / 2
+    # Under a real camera's noise the landing spot's highest cell reads the table's noise: the
+    # clearance below the fingertips and the table's own tolerance both widen with it (noise_tol).
+    clearance = noise_tol(hm, GRASP_CLEARANCE_M)
     best = None
     for margin in GRASP_MARGINS_M:
         opening = width + 2 * margin
@@ -499,14 +562,14 @@ def fit_jaws(hm: HeightMap, point_xy, z_tip: float, angle_deg: float, gripper, p
             pts = centre[None, :] + side * A.reshape(-1, 1) * d[None, :] + C.reshape(-1, 1) * n[None, :]
             tops.append(float(hm.sample(pts).max()))
         # The table itself is no obstacle for fingertips held just above it.
-        fit = JawFit(ang, z_tip, width, centre, opening, (tops[0], tops[1]), max(tops) < max(z_tip - GRASP_CLEARANCE_M, hm.ground + 0.001), "")
+        fit = JawFit(ang, z_tip, width, centre, opening, (tops[0], tops[1]), max(tops) < max(z_tip - clearance, hm.ground + noise_tol(hm, 0.001)), "")
         if fit.ok:
             # The palm sits finger_length above the fingertips and spans the fingers' travel: what
             # stands taller between or beside the jaws (a bottle's cap over its shoulder) it would hit.
             span = np.arange(-(gripper.stroke_m / 2 + gripper.finger_thickness_m), gripper.stroke_m / 2 + gripper.finger_thickness_m + step / 2, step)
             A, C = np.meshgrid(span, np.arange(-half_w, half_w + step / 2, step))
             palm_top = float(hm.sample(centre[None, :] + A.reshape(-1, 1) * d[None, :] + C.reshape(-1, 1) * n[None, :]).max())
-            if palm_top >= z_tip + gripper.finger_length_m - GRASP_CLEARANCE_M:
+            if palm_top >= z_tip + gripper.finger_length_m - clearance:
                 return dataclasses.replace(fit, ok=False, why=f"the palm would hit a surface {palm_top * 100:.1f} cm high")
             return dataclasses.replace(fit, why="clear")
         best = best or fit
@@ -685,7 +748,7 @@ def pad_clearance(hm: HeightMap, fit: JawFit, part: np.ndarray, gripper, cap: fl
     and where they land, stay from any surface that is not the part and stands above the fingertips.
     A pad that passes 2 mm from a teapot's body beside its handle touches the body where the body
     bulges out of the camera's sight; calibration errors of a few millimetres do the same."""
-    obstacle = (hm.height > fit.z_tip + 0.002) & ~part  # 2 mm: the table's own noise is no obstacle
+    obstacle = (hm.height > fit.z_tip + noise_tol(hm, 0.002)) & ~part  # 2 mm: the table's own noise is no obstacle
     if not obstacle.any():
         return cap
     dist = cv2.distanceTransform((~obstacle).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * hm.res
@@ -780,6 +843,7 @@ def grasp_3d_map(
         "finger_landing_top_m": [round(float(x), 4) for x in fit.finger_top_m],
         "best_point": [float(point[0]), float(point[1])],
         "ground_height_m": round(hm.ground, 4),
+        "height_map_noise_m": round(hm.noise, 5),
         "pixel": [int(u), int(v)],
         "depth": d,
         "valid_depth_pixels": nvalid,
@@ -828,6 +892,22 @@ def _blob(hm: HeightMap, xy, min_h: float) -> np.ndarray | None:
     return mask[1:-1, 1:-1] > 0
 
 
+def _object_min_h(hm: HeightMap, point_xy) -> float:
+    """How high above the table a surface is an object: a flat one (scissors 6 mm, a blade 3 mm) above half its height."""
+    h_pt = float(hm.sample(np.asarray(point_xy, np.float64)[None, :])[0]) - hm.ground
+    return min(PUSH_OBJECT_MIN_M, max(noise_tol(hm, 0.0015), 0.5 * h_pt))
+
+
+def _palm_top(hm: HeightMap, centre: np.ndarray, d: np.ndarray, gripper) -> float:
+    """The highest surface under the palm at `centre` (the jaw axis across the push): it spans the
+    fingers' full travel across, a finger's width along, as in fit_jaws."""
+    n = np.array([-d[1], d[0]])
+    step = hm.res / 2
+    half_a, half_b = gripper.stroke_m / 2 + gripper.finger_thickness_m, gripper.finger_width_m / 2
+    A, B = np.meshgrid(np.arange(-half_a, half_a + step / 2, step), np.arange(-half_b, half_b + step / 2, step))
+    return float(hm.sample(centre[None, :] + A.reshape(-1, 1) * n[None, :] + B.reshape(-1, 1) * d[None, :]).max())
+
+
 def _footprint_top(hm: HeightMap, centre: np.ndarray, d: np.ndarray, gripper) -> float:
     """The highest surface under the closed fingers at `centre`, the jaw axis across the push."""
     n = np.array([-d[1], d[0]])
@@ -838,6 +918,24 @@ def _footprint_top(hm: HeightMap, centre: np.ndarray, d: np.ndarray, gripper) ->
     return float(hm.sample(foot).max())
 
 
+# A real camera loses the outermost pixels of every depth edge (its holes and flying pixels, which
+# deploy/depth.py removes: 1-3 px, 1.5-4.5 mm at 0.8 m) and its hand-eye calibration is known to a
+# few millimetres (docs/EVAL.md "Sensing"), so an object's back edge on a noisy map may lie this much
+# farther back than seen: the push's approach keeps the extra distance. Exact depth: none.
+PUSH_EDGE_MARGIN_M = 0.005
+NOISY_MAP_M = 0.0002  # a map whose table noise exceeds this (RMS) came from a real camera
+
+
+def edge_margin(hm: HeightMap) -> float:
+    return PUSH_EDGE_MARGIN_M if hm.noise > NOISY_MAP_M else 0.0
+
+
+# An object that runs off the +-16 cm map around the affordance point (a 30 cm ladle or spatula
+# pushed by its head) is mapped again +-24 cm around its middle: cut off, the volume centroid (the
+# push line) fell 2-5 cm toward the head, and the fingers could be planned onto the unseen handle
+# (the map holds only the table off its edge).
+PUSH_MAP_HALF_M = 0.24
+PUSH_PALM_CLEARANCE_M = 0.005  # the palm passes at least this far above what is under it at the approach
 PUSH_VIEW_MARGIN_PX = 4  # an approach or contact projecting closer than this to the image border is not seen
 
 
@@ -861,9 +959,7 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
     d = np.asarray(direction_xy, np.float64)
     d = d / max(float(np.linalg.norm(d)), 1e-12)
     nrm = np.array([-d[1], d[0]])
-    # A flat object (scissors 6 mm, a blade 3 mm) is an object above half its height.
-    h_pt = float(hm.sample(np.asarray(point_xy, np.float64)[None, :])[0]) - hm.ground
-    min_h = min(PUSH_OBJECT_MIN_M, max(0.0015, 0.5 * h_pt))
+    min_h = _object_min_h(hm, point_xy)
     blob = _blob(hm, point_xy, min_h)
     if blob is None:
         c = np.asarray(point_xy, np.float64)
@@ -878,7 +974,7 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
         c = hm.xy(float((rr * wgt).sum() / wgt.sum()), float((cc * wgt).sum() / wgt.sum()))
     obj_h = float(hm.height[blob].max()) - hm.ground if blob.any() else PUSH_OBJECT_MIN_M
     step = hm.res / 2
-    ts = np.arange(0.0, HEIGHT_MAP_HALF_M - 0.01, step)
+    ts = np.arange(0.0, hm.height.shape[0] * hm.res / 2 - 0.01, step)
     why = "no contact with the object on any line"
     found = bool(blob.any())
     # A line farther from the centre than PUSH_NEAR_OFFSET_M is tried only on a wide object, within
@@ -910,18 +1006,25 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
             why = "the object's back edge is outside the camera's view"
             continue
         approach, unseen = None, False
-        for t in np.arange(PUSH_CLEARANCE_M, PUSH_CLEARANCE_M + PUSH_APPROACH_SEARCH_M, step):
+        clearance = PUSH_CLEARANCE_M + edge_margin(hm)
+        for t in np.arange(clearance, clearance + PUSH_APPROACH_SEARCH_M, step):
             cand = contact - d * t
             if in_view is not None and not in_view(cand):
                 unseen = True
                 break
             top = _footprint_top(hm, cand, d, gripper)
-            if top <= hm.ground + min_h:
+            # The palm comes down finger_length above the fingertips and spans the stroke: a tall
+            # neighbour beside the approach (a 10 cm bottle 4 cm aside) stops it there, and the
+            # push line, shifted to the touch, runs over the object ("moved only 0.0 cm").
+            palm = _palm_top(hm, cand, d, gripper)
+            if top <= hm.ground + min_h and palm < z + gripper.finger_length_m - PUSH_PALM_CLEARANCE_M:
                 approach = cand
                 break
+            if top <= hm.ground + min_h:
+                top = palm
         if approach is None:
             why = ("the approach behind the object is outside the camera's view" if unseen else
-                   f"a surface {100 * (top - hm.ground):.1f} cm above the table behind the object, where the closed fingers would descend")
+                   f"a surface {100 * (top - hm.ground):.1f} cm above the table behind the object, where the closed fingers or the palm would descend")
             continue
         # The object travels the same distance however far back the fingers had to descend:
         # length_m is the push from the usual approach, PUSH_CLEARANCE_M behind the contact, so an
@@ -940,6 +1043,7 @@ def plan_push(hm: HeightMap, point_xy, direction_xy, gripper, *, length_m: float
             "direction": [float(d[0]), float(d[1]), 0.0],
             "edge_behind_centre_m": round(back, 4),
             "ground_height_m": round(hm.ground, 4),
+            "height_map_noise_m": round(hm.noise, 5),
         }
     raise SafetyRefusal(f"the push's approach is blocked: {why} (lines through the centre at ({c[0]:.3f}, {c[1]:.3f}) and up to {100 * max(abs(o) for o in offsets):.0f} cm beside it)")
 
@@ -988,9 +1092,24 @@ def push_3d_planned(
     p = np.asarray(base["start"], np.float64)
     pts, _ = base_points(depth_m, K, T_base_camera, max_depth, around=(p, HEIGHT_MAP_HALF_M))
     hm = height_map(pts, p[:2])
+    min_h = _object_min_h(hm, p[:2])
+    for _ in range(3):
+        blob = _blob(hm, p[:2], min_h)
+        if blob is None or not (blob[0].any() or blob[-1].any() or blob[:, 0].any() or blob[:, -1].any()):
+            break
+        # The object runs off the map (a hammer pushed by its head): a larger map, centred on the
+        # middle of what is seen of it, until the whole object is on it.
+        rr, cc = np.nonzero(blob)
+        mid = hm.xy((rr.min() + rr.max()) / 2, (cc.min() + cc.max()) / 2)
+        pts, _ = base_points(depth_m, K, T_base_camera, max_depth, around=(np.r_[mid, p[2]], PUSH_MAP_HALF_M))
+        hm = height_map(pts, mid, half=PUSH_MAP_HALF_M)
     h, w = np.asarray(depth_m).shape
+    size = hm.height.shape[0] * hm.res
 
     def in_view(xy) -> bool:
+        # Off the map is unseen too: the map holds only the table there.
+        if not (hm.x0 + 0.01 <= float(xy[0]) <= hm.x0 + size - 0.01 and hm.y0 + 0.01 <= float(xy[1]) <= hm.y0 + size - 0.01):
+            return False
         uv = project(K, T_base_camera, [float(xy[0]), float(xy[1]), hm.ground])
         m = PUSH_VIEW_MARGIN_PX
         return bool(m <= uv[0] < w - m and m <= uv[1] < h - m)
@@ -1011,4 +1130,5 @@ def push_3d_planned(
         "turned_deg": plan["turned_deg"],
         "object_found": plan["object_found"],
         "ground_height_m": plan["ground_height_m"],
+        "height_map_noise_m": plan["height_map_noise_m"],
     }

@@ -373,8 +373,8 @@ def test_antipodal_straight_walls_face_the_pads():
 
 
 def _blocked_centre_line(wide: bool):
-    # A cylinder 8 cm high at (5, 2) cm, radius 7 cm (wide) or 3 cm; a 10 cm tall box behind it
-    # (x <= 1.9 cm) covering y in [0.5, 3.5] cm. The closed fingers' footprint reaches 1.2 cm
+    # A cylinder 8 cm high at (5, 2) cm, radius 7 cm (wide) or 3 cm; a 5 cm tall box behind it
+    # (x <= 1.9 cm) covering y in [0.5, 3.5] cm, under the palm (6 cm above the fingertips). The closed fingers' footprint reaches 1.2 cm
     # (finger thickness) either side of the line: every line within 2 cm of the centre is blocked
     # (2 + 2 - 1.2 = 2.8 < 3.5), the lines 3 cm aside are clear (2 + 3 - 1.2 = 3.8 > 3.5).
     r = 0.07 if wide else 0.03
@@ -382,7 +382,7 @@ def _blocked_centre_line(wide: bool):
     def fill(X, Y):
         cyl = np.hypot(X - 0.05, Y - 0.02) <= r
         wall = (X >= -0.10) & (X <= 0.019) & (np.abs(Y - 0.02) <= 0.015)
-        return np.where(wall, 0.10, np.where(cyl, 0.08, 0.0))
+        return np.where(wall, 0.05, np.where(cyl, 0.08, 0.0))
 
     return _hm(fill)
 
@@ -541,7 +541,7 @@ def test_pad_clearance_is_the_distance_from_the_pads_to_what_is_not_the_part():
 
 
 def test_push_blocked_on_every_line_is_turned_within_the_instruction():
-    # The 6 cm cylinder 8 cm high at (5, 2) cm pushed along +x, a 10 cm wall behind it at x <= 1.2 cm,
+    # The 6 cm cylinder 8 cm high at (5, 2) cm pushed along +x, a 5 cm wall (under the palm) behind it at x <= 1.2 cm,
     # y in [0, 5] cm. Straight, the lines 0, +-1 and +-2 cm aside (a narrow object: within 2 cm) put
     # the closed fingers (1.2 cm either side of the line) over y in [-1.2, 5.2] cm, on the wall all
     # along the approach search: refused. Turned by +-10 deg still on the wall; turned by +20 deg
@@ -549,7 +549,7 @@ def test_push_blocked_on_every_line_is_turned_within_the_instruction():
     def fill(X, Y):
         cyl = np.hypot(X - 0.05, Y - 0.02) <= 0.03
         wall = (X >= -0.10) & (X <= 0.012) & (Y >= 0.0) & (Y <= 0.05)
-        return np.where(wall, 0.10, np.where(cyl, 0.08, 0.0))
+        return np.where(wall, 0.05, np.where(cyl, 0.08, 0.0))
 
     hm = _hm(fill)
     with pytest.raises(SafetyRefusal, match="blocked"):
@@ -722,3 +722,66 @@ def test_map_rule_low_part_beside_a_flat_surface_is_closed_on_from_a_shallower_b
     assert fit.ok and fit.z_tip == pytest.approx(0.007)
     assert abs(abs(fit.angle_deg) - 90.0) <= 10.0 and fit.width_m == pytest.approx(0.02, abs=RES)
     assert max(fit.finger_top_m) == pytest.approx(0.004)
+
+
+def test_push_approach_beside_a_tall_neighbour_keeps_the_palm_clear():
+    # The 6 cm cylinder of test_push_plan_starts_behind_the_object_through_its_centre, and a 12 cm
+    # tall bottle (2 cm radius) 4 cm to the side of the usual approach (x = 0.5, y = 6 cm). The
+    # closed fingers' footprint (1.2 cm across) is clear there, but the palm spans the stroke
+    # (+-5.45 cm across the push) 6 cm above the fingertips and would come down on the bottle: the
+    # approach moves to a line where the palm is clear, never onto the bottle.
+    def fill(X, Y):
+        cyl = np.hypot(X - 0.05, Y - 0.02) <= 0.03
+        bottle = np.hypot(X - 0.005, Y - 0.06) <= 0.02
+        return np.where(cyl, 0.08, np.where(bottle, 0.12, 0.0))
+
+    hm = _hm(fill)
+    plan = geometry.plan_push(hm, (0.05, 0.02), (1.0, 0.0), Gripper(), length_m=0.13)
+    a = np.asarray(plan["approach"][:2])
+    palm = geometry._palm_top(hm, a, np.array([1.0, 0.0]), Gripper())
+    assert palm < plan["approach"][2] + Gripper().finger_length_m - geometry.PUSH_PALM_CLEARANCE_M
+    assert not (plan["line_offset_m"] == 0.0 and plan["approach"][0] == pytest.approx(0.005, abs=RES))
+
+
+def _top_down_view(fill, centre=(0.5, 0.0), height=0.8):
+    """A camera `height` above `centre` looking straight down at surfaces fill(x, y) -> z: K, T, depth."""
+    K = geometry.Intrinsics(640, 480, fx=600.0, fy=600.0, cx=320.0, cy=240.0)
+    T = np.array([[1, 0, 0, centre[0]], [0, -1, 0, centre[1]], [0, 0, -1, height], [0, 0, 0, 1]], float)
+    uu, vv = np.meshgrid(np.arange(640.0), np.arange(480.0))
+    # A vertical ray: z = height - surface; iterate once (the surface under the ray's foot at table height).
+    x = centre[0] + (uu - K.cx) / K.fx * height
+    y = centre[1] - (vv - K.cy) / K.fy * height
+    z = height - fill(x, y)
+    x = centre[0] + (uu - K.cx) / K.fx * z
+    y = centre[1] - (vv - K.cy) / K.fy * z
+    return K, T, (height - fill(x, y)).astype(np.float32)
+
+
+def test_push_map_holds_a_long_tool_pushed_by_its_head_whole():
+    # A spatula along x: a 4 mm head (x 62-70 cm, 6 cm wide) and a 1.2 cm handle (x 44-62 cm, 2 cm
+    # wide), pushed along +y at its head (66, 0) cm. By hand (volume under the surface): head
+    # 8 x 6 x 0.4 = 19.2 cm^3 at x = 66, handle 18 x 2 x 1.2 = 43.2 cm^3 at x = 53: x = 57 cm. A
+    # +-16 cm map around the head cuts the handle at x = 50 (28.8 cm^3 at 56): x = 60 cm, 3 cm toward
+    # the head, and the tool turns away from the line.
+    def fill(X, Y):
+        head = (X >= 0.62) & (X <= 0.70) & (np.abs(Y) <= 0.03)
+        handle = (X >= 0.44) & (X < 0.62) & (np.abs(Y) <= 0.01)
+        return np.where(handle, 0.012, np.where(head, 0.004, 0.0))
+
+    K, T, depth = _top_down_view(fill)
+    start = geometry.project(K, T, [0.66, 0.0, 0.004])
+    end = geometry.project(K, T, [0.66, 0.1, 0.004])
+    plan = geometry.push_3d_planned((int(round(start[0])), int(round(start[1]))), (float(end[0]), float(end[1])), depth, K, T, Gripper(),
+                                    radius=1, max_depth=3.0, min_valid=3, length_m=0.13)
+    assert plan["object_centre"][0] == pytest.approx(0.57, abs=0.006)
+    # A longer handle (x 30-62 cm: 36 cm from the point, beyond the +-24 cm map): the map is built
+    # again around the object. By hand: handle 32 x 2 x 1.2 = 76.8 cm^3 at x = 46 -> x = 50 cm.
+    def longer(X, Y):
+        head = (X >= 0.62) & (X <= 0.70) & (np.abs(Y) <= 0.03)
+        handle = (X >= 0.30) & (X < 0.62) & (np.abs(Y) <= 0.01)
+        return np.where(handle, 0.012, np.where(head, 0.004, 0.0))
+
+    K, T, depth = _top_down_view(longer)
+    plan = geometry.push_3d_planned((int(round(start[0])), int(round(start[1]))), (float(end[0]), float(end[1])), depth, K, T, Gripper(),
+                                    radius=1, max_depth=3.0, min_valid=3, length_m=0.13)
+    assert plan["object_centre"][0] == pytest.approx(0.50, abs=0.006)
