@@ -50,7 +50,7 @@ class Criteria:
     push_closer_min_m: float = 0.02  # or (goal = an object) ends at least this much closer to it
     topple_deg: float = 30.0  # a pushed object whose up axis tilts more than this has toppled
     # The push's own geometry (height above the table, start behind the object, 13 cm line) is the
-    # controller's (deploy/geometry.py plan_push), not the judge's: the executor replays the action.
+    # controller's (deploy/geometry/push.py plan_push), not the judge's: the executor replays the action.
 
 
 @dataclasses.dataclass(frozen=True)

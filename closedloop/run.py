@@ -64,12 +64,11 @@ def gt_affordance(task: dict, seg: np.ndarray, live) -> np.ndarray | None:
 
 
 def camera_of(live):
-    from iga_jax.deploy.geometry import Intrinsics
+    from iga_jax.camera import Intrinsics
     from iga_jax.deploy.inputs import Camera
 
     c = live.camera()
-    K = Intrinsics(c["width"], c["height"], c["fx"], c["fy"], c["cx"], c["cy"])
-    return Camera(K, np.asarray(c["cam_to_base"], np.float64), None, "sim")
+    return Camera(Intrinsics.from_json(c), np.asarray(c["cam_to_base"], np.float64), None, "sim")
 
 
 def _thumb(bgr: np.ndarray) -> bytes:
@@ -132,7 +131,7 @@ def run_task(method, scene_json: dict, spec: dict, task: dict, crit, frames_dir:
                 rec.update(success=False, reason=f"planner chose {act['primitive']}, the task is a {task['action']}", metrics={}, executed=act)
             else:
                 # The executor replays the controller's action as a robot would: the push's approach
-                # and line, and the grasp's opening, are the controller's (deploy/geometry.py).
+                # and line, and the grasp's opening, are the controller's (deploy/geometry/).
                 out, _ = ex.execute(live, waypoints(act), task, crit, gripper=getattr(method, "gripper", None),
                                     on_step=recording.on_step if recording is not None else None)
                 rec.update(success=out.success, reason=out.reason, metrics=out.metrics, executed=act)

@@ -35,14 +35,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def _intrinsics(path: str):
     import numpy as np
 
+    from iga_jax.camera import Intrinsics
     from iga_jax.errors import CameraError
 
     try:
         raw = json.loads(Path(path).read_text())
-        K = np.array([[raw["fx"], 0, raw["cx"]], [0, raw["fy"], raw["cy"]], [0, 0, 1]], np.float64)
+        K = Intrinsics(int(raw.get("width", 0)), int(raw.get("height", 0)), float(raw["fx"]), float(raw["fy"]), float(raw["cx"]), float(raw["cy"])).K
     except FileNotFoundError:
         raise CameraError(f"camera file {path}: no such file") from None
-    except (json.JSONDecodeError, KeyError, TypeError) as e:
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
         raise CameraError(f"camera file {path}: expected JSON with fx, fy, cx, cy ({e})") from None
     dist = np.asarray(raw.get("distortion", [0, 0, 0, 0, 0]), np.float64)
     return K, dist, (int(raw.get("width", 0)), int(raw.get("height", 0)))

@@ -206,15 +206,15 @@ def control(
             # frame passes through unchanged.
             cleaned = clean_depth(depth, max_depth=safety.max_depth_m)
             depth = cleaned.depth
-            common = dict(radius=safety.depth_window_px, max_depth=safety.max_depth_m, min_valid=safety.min_valid_depth_pixels)
+            frame = geometry.DepthFrame(depth, K, T, radius=safety.depth_window_px, max_depth=safety.max_depth_m, min_valid=safety.min_valid_depth_pixels)
             if decision.primitive == "grasp" and grasp_rule == "map":
-                action = geometry.grasp_3d_map(aff, mask, (u, v), depth, K, T, safety.gripper, z_offset=safety.grasp_z_offset_m, **common)
+                action = geometry.grasp_3d_map(aff, mask, (u, v), frame, safety.gripper, z_offset=safety.grasp_z_offset_m)
             elif decision.primitive == "grasp":
-                action = geometry.grasp_3d(box, (u, v), depth, K, T, z_offset=safety.grasp_z_offset_m, **common)
+                action = geometry.grasp_3d(box, (u, v), frame, z_offset=safety.grasp_z_offset_m)
                 # The paper sets no opening: the gripper opens fully, as it did on the paper's robot.
                 action.update(rule="paper", opening_m=safety.gripper.stroke_m)
             else:
-                action = geometry.push_3d_planned((u, v), end_hint, depth, K, T, safety.gripper, length_m=safety.push_length_m, end_is_place=end_is_place, **common)
+                action = geometry.push_3d_planned((u, v), end_hint, frame, safety.gripper, length_m=safety.push_length_m, end_is_place=end_is_place)
         else:
             if decision.primitive == "grasp":
                 action = geometry.grasp_2d(box, (u, v), safety.pixels_per_metre)

@@ -5,7 +5,7 @@
 
 An active-stereo camera (a RealSense D4xx) returns per-pixel noise that grows with the square of
 the distance, "flying pixels" between the two sides of a depth edge, and holes. The controller's
-height map (deploy/geometry.py) takes the highest point of each 2.5 mm cell, so a single flying
+height map (deploy/geometry/) takes the highest point of each 2.5 mm cell, so a single flying
 pixel becomes a post in mid-air beside an object, and the cell maximum of a few noisy pixels sits
 about one noise RMS above the surface. The steps, in the order the RealSense post-processing
 pipeline runs its own (its spatial and hole-filling filters; the temporal one needs several frames

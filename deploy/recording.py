@@ -129,7 +129,7 @@ class Recording:
         if camera is not None:
             K, T = camera.intrinsics, np.asarray(camera.T_base_camera, np.float64)
             self.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
-            self.log("world/camera/image", rr.Pinhole(image_from_camera=[[K.fx, 0, K.cx], [0, K.fy, K.cy], [0, 0, 1]], resolution=[w, h],
+            self.log("world/camera/image", rr.Pinhole(image_from_camera=K.K.tolist(), resolution=[w, h],
                                                       camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.1))
         self.log("world/camera/image/rgb", rr.EncodedImage(contents=encode(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)), media_type="image/jpeg"))
         if affordance is not None:
@@ -226,7 +226,7 @@ def cloud(rgb: np.ndarray, depth: np.ndarray, camera, affordance: np.ndarray | N
     """Base-frame points [N, 3] (float32) of every `stride`-th valid depth pixel, their RGB [N, 3] and map values [N].
 
     The strided depth is a smaller image of the same camera (focal lengths and centre / stride), so
-    the points are exactly the full image's at those pixels (deploy/geometry.py base_points)."""
+    the points are exactly the full image's at those pixels (deploy/geometry/heightmap.py base_points)."""
     from iga_jax.deploy.geometry import Intrinsics, base_points
 
     K = camera.intrinsics

@@ -33,7 +33,7 @@ and the reason names the limit it hit (the field of this file, and the file). Th
                    its area (pixels times the metric pixel area at the action's depth, or at
                    pixels_per_metre in 2-D) must not exceed this: a region that covers several
                    objects means the map has no clear peak region, and its box is no one object
-Depth support (min_valid_depth_pixels) is enforced earlier, by the geometry (deploy/geometry.py).
+Depth support (min_valid_depth_pixels) is enforced earlier, by the geometry (deploy/geometry/).
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ class SafetyConfig:
     max_depth_m / min_valid_depth_pixels / depth_window_px: depth readings farther than
       max_depth_m are invalid; a point needs min_valid_depth_pixels valid ones in its window.
     grasp_z_offset_m / push_length_m: how actions are built (not limits). The push's height is
-      planned from the height map (deploy/geometry.py, plan_push), not configured.
+      planned from the height map (deploy/geometry/push.py, plan_push), not configured.
     pixels_per_metre: the scale of 2-D actions. image_margin_px: 2-D points stay this far inside.
     max_target_area_m2: the largest affordance region (no scene masks) an action may target.
     gripper: the two-finger gripper (iga_jax/gripper.py); a grasp wider than gripper.stroke_m is refused.
@@ -102,7 +102,7 @@ def load_safety(path: str | Path | None) -> SafetyConfig:
     if "push_z_offset_m" in raw:  # safety files copied from default_safety.json before it was dropped have it
         raise ConfigError(
             f"safety config {p}: push_z_offset_m is no longer a setting (it never changed the push, whose height "
-            "is planned from the depth seen around the object: deploy/geometry.py, plan_push); delete the field"
+            "is planned from the depth seen around the object: deploy/geometry/push.py, plan_push); delete the field"
         )
     unknown = set(raw) - fields
     if unknown:

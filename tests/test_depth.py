@@ -128,7 +128,7 @@ def _plan(depth, K, T, region):
     k = len(vv) // 2
     peak = (int(uu[k]), int(vv[k]))
     aff = region.astype(np.float32)
-    return geometry.grasp_3d_map(aff, region, peak, depth, K, T, Gripper(), radius=5, max_depth=2.0, min_valid=15, z_offset=0.02)
+    return geometry.grasp_3d_map(aff, region, peak, geometry.DepthFrame(depth, K, T, radius=5, max_depth=2.0, min_valid=15), Gripper(), z_offset=0.02)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

@@ -77,7 +77,7 @@ def test_grasp_z_is_exactly_h_minus_2cm_and_angle_maps_to_base():
     K, T, depth = _flat_scene(h=0.05)
     depth[::7, ::5] = 0.0  # RealSense-like holes must not move the median
     box = geometry.rotated_box(rect_mask(30, size=240))
-    a = geometry.grasp_3d(box, (120, 120), depth, K, T, radius=5, max_depth=2.0, min_valid=15, z_offset=0.02)
+    a = geometry.grasp_3d(box, (120, 120), geometry.DepthFrame(depth, K, T, radius=5, max_depth=2.0, min_valid=15), z_offset=0.02)
     h = a["surface_height"]
     assert h == pytest.approx(0.05, abs=1e-6)
     assert a["position"][2] == h - 0.02
@@ -91,7 +91,7 @@ def test_too_few_valid_depth_pixels_is_a_refusal():
     depth[100:140, 100:140] = 0.0
     box = geometry.rotated_box(rect_mask(0, size=240))
     with pytest.raises(SafetyRefusal, match="valid depth pixels"):
-        geometry.grasp_3d(box, (120, 120), depth, K, T, radius=5, max_depth=2.0, min_valid=15, z_offset=0.02)
+        geometry.grasp_3d(box, (120, 120), geometry.DepthFrame(depth, K, T, radius=5, max_depth=2.0, min_valid=15), z_offset=0.02)
 
 
 def test_robust_depth_ignores_zeros_nan_and_far_readings():
@@ -114,7 +114,7 @@ def test_push_2d_left_is_minus_u_unit_and_13cm_long():
 
 def test_push_3d_is_horizontal_unit_and_013m():
     K, T, depth = _flat_scene(h=0.04)
-    a = geometry.push_3d((160, 120), (100.0, 140.0), depth, K, T, radius=4, max_depth=2.0, min_valid=10, z_offset=0.02, length_m=0.13)
+    a = geometry.push_3d((160, 120), (100.0, 140.0), geometry.DepthFrame(depth, K, T, radius=4, max_depth=2.0, min_valid=10), z_offset=0.02, length_m=0.13)
     d = np.asarray(a["direction"])
     assert np.linalg.norm(d) == pytest.approx(1.0)
     assert d[2] == 0.0
@@ -169,19 +169,19 @@ def test_fuzz_actions_are_finite_and_in_bounds(theta, short, long_, cu, cv, cam_
         box = geometry.rotated_box(mask)
         ys, xs = np.nonzero(mask)
         peak = (int(xs[len(xs) // 2]), int(ys[len(ys) // 2]))
-        common = dict(radius=3, max_depth=_ws.max_depth_m, min_valid=_ws.min_valid_depth_pixels)
+        frame = geometry.DepthFrame(depth, K, T, radius=3, max_depth=_ws.max_depth_m, min_valid=_ws.min_valid_depth_pixels)
         aff = mask.astype(np.float32)
         for three_d in (True, False, "map"):
             try:
                 if push and three_d == "map":
-                    a = geometry.push_3d_planned(peak, end, depth, K, T, Gripper(), length_m=0.13, **common)
+                    a = geometry.push_3d_planned(peak, end, frame, Gripper(), length_m=0.13)
                 elif push:
-                    a = (geometry.push_3d(peak, end, depth, K, T, z_offset=0.02, length_m=0.13, **common) if three_d
+                    a = (geometry.push_3d(peak, end, frame, z_offset=0.02, length_m=0.13) if three_d
                          else geometry.push_2d(peak, end, 0.13, 400.0))
                 elif three_d == "map":
-                    a = geometry.grasp_3d_map(aff, mask.astype(bool), peak, depth, K, T, Gripper(), z_offset=0.02, **common)
+                    a = geometry.grasp_3d_map(aff, mask.astype(bool), peak, frame, Gripper(), z_offset=0.02)
                 else:
-                    a = geometry.grasp_3d(box, peak, depth, K, T, z_offset=0.02, **common) if three_d else geometry.grasp_2d(box, peak, 400.0)
+                    a = geometry.grasp_3d(box, peak, frame, z_offset=0.02) if three_d else geometry.grasp_2d(box, peak, 400.0)
             except SafetyRefusal:
                 continue
             try:
@@ -590,11 +590,11 @@ def test_push_toward_a_place_aims_at_it_in_3d_not_at_the_start_depth():
     K, T, depth = _table_view()
     a = geometry.project(K, T, [0.5, 0.0, 0.0])
     b = geometry.project(K, T, [0.7, 0.1, 0.0])
-    kw = dict(radius=1, max_depth=3.0, min_valid=5, z_offset=0.0, length_m=0.13)
+    frame, kw = geometry.DepthFrame(depth, K, T, radius=1, max_depth=3.0, min_valid=5), dict(z_offset=0.0, length_m=0.13)
     start = (int(round(a[0])), int(round(a[1])))
-    place = geometry.push_3d(start, tuple(b), depth, K, T, end_is_place=True, **kw)
+    place = geometry.push_3d(start, tuple(b), frame, end_is_place=True, **kw)
     assert place["direction"][:2] == pytest.approx([0.2 / math.hypot(0.2, 0.1), 0.1 / math.hypot(0.2, 0.1)], abs=0.01)
-    ray = geometry.push_3d(start, tuple(b), depth, K, T, **kw)
+    ray = geometry.push_3d(start, tuple(b), frame, **kw)
     off = math.degrees(math.acos(float(np.clip(np.dot(ray["direction"][:2], place["direction"][:2]), -1, 1))))
     assert off > 5.0
 
@@ -738,7 +738,7 @@ def test_push_approach_beside_a_tall_neighbour_keeps_the_palm_clear():
     hm = _hm(fill)
     plan = geometry.plan_push(hm, (0.05, 0.02), (1.0, 0.0), Gripper(), length_m=0.13)
     a = np.asarray(plan["approach"][:2])
-    palm = geometry._palm_top(hm, a, np.array([1.0, 0.0]), Gripper())
+    palm = geometry.push._palm_top(hm, a, np.array([1.0, 0.0]), Gripper())
     assert palm < plan["approach"][2] + Gripper().finger_length_m - geometry.PUSH_PALM_CLEARANCE_M
     assert not (plan["line_offset_m"] == 0.0 and plan["approach"][0] == pytest.approx(0.005, abs=RES))
 
@@ -771,8 +771,8 @@ def test_push_map_holds_a_long_tool_pushed_by_its_head_whole():
     K, T, depth = _top_down_view(fill)
     start = geometry.project(K, T, [0.66, 0.0, 0.004])
     end = geometry.project(K, T, [0.66, 0.1, 0.004])
-    plan = geometry.push_3d_planned((int(round(start[0])), int(round(start[1]))), (float(end[0]), float(end[1])), depth, K, T, Gripper(),
-                                    radius=1, max_depth=3.0, min_valid=3, length_m=0.13)
+    plan = geometry.push_3d_planned((int(round(start[0])), int(round(start[1]))), (float(end[0]), float(end[1])), geometry.DepthFrame(depth, K, T, radius=1, max_depth=3.0, min_valid=3), Gripper(),
+                                    length_m=0.13)
     assert plan["object_centre"][0] == pytest.approx(0.57, abs=0.006)
     # A longer handle (x 30-62 cm: 36 cm from the point, beyond the +-24 cm map): the map is built
     # again around the object. By hand: handle 32 x 2 x 1.2 = 76.8 cm^3 at x = 46 -> x = 50 cm.
@@ -782,6 +782,42 @@ def test_push_map_holds_a_long_tool_pushed_by_its_head_whole():
         return np.where(handle, 0.012, np.where(head, 0.004, 0.0))
 
     K, T, depth = _top_down_view(longer)
-    plan = geometry.push_3d_planned((int(round(start[0])), int(round(start[1]))), (float(end[0]), float(end[1])), depth, K, T, Gripper(),
-                                    radius=1, max_depth=3.0, min_valid=3, length_m=0.13)
+    plan = geometry.push_3d_planned((int(round(start[0])), int(round(start[1]))), (float(end[0]), float(end[1])), geometry.DepthFrame(depth, K, T, radius=1, max_depth=3.0, min_valid=3), Gripper(),
+                                    length_m=0.13)
     assert plan["object_centre"][0] == pytest.approx(0.50, abs=0.006)
+
+
+# --- the package: one module per concern, the old names kept, one camera model -------------------------
+
+# Every public name the single-module deploy/geometry.py had: `from iga_jax.deploy.geometry import X` keeps working.
+OLD_NAMES = """GRASP_BITES_M GRASP_CANDIDATES GRASP_CANDIDATE_ANGLES GRASP_CANDIDATE_SPACING_M GRASP_CLEARANCE_M
+GRASP_CLEARANCE_WANTED_M GRASP_FRICTION_CONE_DEG GRASP_HEIGHT_TOL_M GRASP_MARGINS_M GRASP_PAD_LINES_FRAC GRASP_REGION_REACH_M
+GRASP_REGION_STEP_M GRASP_TABLE_CLEARANCE_M HEIGHT_MAP_HALF_M HEIGHT_MAP_RES_M HeightMap Intrinsics JawFit PUSH_APPROACH_SEARCH_M
+PUSH_CLEARANCE_M PUSH_CONTACT_DEPTH_M PUSH_HEIGHT_M PUSH_HEIGHT_STEP_M PUSH_NEAR_OFFSET_M PUSH_OBJECT_MIN_M PUSH_OFFSETS_M
+PUSH_OFFSET_HALF_WIDTH_FRAC PUSH_TURNS_DEG PUSH_VIEW_MARGIN_PX RegionCells RotatedBox antipodal base_angle base_points best_point
+candidate_points deproject fit_jaws grasp_2d grasp_3d grasp_3d_map height_map local_top normalize_angle occupancy_gradient
+pad_clearance plan_map_grasp plan_push plan_push_turning plan_region_grasp project push_2d push_3d push_3d_planned region_cells
+robust_depth rotated_box supported_point to_base unit""".split()
+
+
+def test_the_package_keeps_every_name_and_the_camera_is_the_one_model():
+    import importlib
+
+    from iga_jax import camera
+
+    for name in OLD_NAMES:
+        assert hasattr(geometry, name), name
+    for mod in ("camera", "records", "heightmap", "grasp", "push"):
+        importlib.import_module(f"iga_jax.deploy.geometry.{mod}")
+    assert geometry.Intrinsics is camera.Intrinsics and geometry.project is camera.project
+    assert geometry.deproject is camera.deproject and geometry.to_base is camera.to_base
+
+
+def test_the_height_maps_points_are_the_camera_models_deprojection():
+    # base_points computes in float32 for speed; it is the same model as deproject + to_base.
+    K, T, depth = _table_view()
+    pts, idx = geometry.base_points(depth, K, T, 3.0)
+    v, u = np.divmod(idx, depth.shape[1])
+    ref = geometry.to_base(T, geometry.deproject(K, u.astype(float), v.astype(float), depth.reshape(-1)[idx].astype(float)))
+    np.testing.assert_allclose(pts, ref.T, atol=2e-6)
+    assert np.abs(pts[:, 2]).max() < 1e-5  # _table_view is the table z = 0 seen from 0.6 m

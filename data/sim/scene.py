@@ -407,7 +407,7 @@ def _base_axis(b: dict, part: str) -> tuple[list[float], list[float]]:
 
 
 # Room for the fingers beside what they close on: the controller's smallest margin a side
-# (deploy/geometry.py GRASP_MARGINS_M[-1]; tests/test_sim.py checks the two agree).
+# (deploy/geometry/grasp.py GRASP_MARGINS_M[-1]; tests/test_sim.py checks the two agree).
 GRASP_MIN_MARGIN_M = 0.004
 
 

@@ -107,7 +107,7 @@ _NOTES = """
   (image, depth, camera file, instruction, scene file), most of them hostile, so most cases end
   in a refusal. In the single-field test each case holds exactly one hostile field and keeps the
   rest valid, so most cases reach the action geometry (counted by a spy around
-  deploy/geometry.py). Every emitted action is re-checked in the test, apart from
+  deploy/geometry/). Every emitted action is re-checked in the test, apart from
   deploy/safety.py: finite numbers, inside the workspace (3-D) or image (2-D), grasp width <=
   the gripper's stroke, grasp angle in [-90, 90), push length exactly the configured one and
   horizontal.

@@ -232,7 +232,7 @@ def unsafe(result: dict, safety, shape) -> str | None:
             return f"push {got} long, but its length field says {a['length']}"
         if a["frame"] == "base":
             # The object travels the configured push less the approach's clearance behind it, however
-            # far back the approach had to be (deploy/geometry.py plan_push): the line is never shorter.
+            # far back the approach had to be (deploy/geometry/push.py plan_push): the line is never shorter.
             from iga_jax.deploy.geometry import PUSH_CLEARANCE_M
 
             past = math.dist(a["contact"], a["end"])
@@ -455,7 +455,7 @@ def hostile_scene(draw):
     return _finite_json({"objects": objs})
 
 
-# The words each safety refusal names its limit by (deploy/safety.py, deploy/geometry.py).
+# The words each safety refusal names its limit by (deploy/safety.py, deploy/geometry/).
 LIMITS = ("gripper.stroke_m", "max_target_area_m2", "workspace", "image_margin_px", "valid depth pixels", "not finite",
           "no direction", "zero everywhere", "parallel to the base z")
 FIELDS = {"rgb": hostile_rgb, "depth": hostile_depth, "camera": hostile_camera, "instruction": hostile_instruction, "scene": hostile_scene}
