@@ -39,6 +39,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "in the targets' colours; a table picture with mats and cloths; a wider light. Drawn from a generator "
                         "of its own: the scenes' geometry, masks, parts, tasks and maps are the default's, pixel for pixel. "
                         "Not with --eval-scenes (the evaluation scenes keep one look)")
+    s.add_argument("--shapes", choices=["fixed", "varied"], default="fixed",
+                   help="fixed: every object is one of the model table's two or three parameter sets per category (the "
+                        "datasets so far). varied: each training object gets proportions of its own (body radius and "
+                        "height, rim, handle size, position and thickness, spout length and angle, ...), drawn from the "
+                        "span of its category's training models widened by 15%%, and never within a margin of a held-out "
+                        "model; held-out models and the held-out categories (teapot, ladle) stay exactly the table's. "
+                        "Drawn from a generator of its own: the categories, colours, camera and light are the fixed "
+                        "run's. Not with --eval-scenes (every report measures the same scenes)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing output directory")
     w = sub.add_parser("show", help="write contact sheets: part masks, and each task's instruction over its affordance")
     w.add_argument("dir", help="dataset directory")
@@ -115,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
         workers = args.workers or os.cpu_count() or 1
         res = synthesize(args.out, scenes=args.scenes, seed=args.seed, workers=workers, width=w, height=h, val_frac=args.val,
                          test_frac=args.test, eval_scenes=args.eval_scenes, tasks=args.tasks, eval_seed=args.eval_seed, overwrite=args.overwrite, progress=True,
-                         appearance=args.appearance)
+                         appearance=args.appearance, shapes=args.shapes)
         info = dataset.Dataset(args.out).info()
         print(f"wrote {res['written']} scenes ({res['skipped']} already there) to {res['path']}: {info['scenes']}, {info['tasks']} tasks, {res['bytes_written'] / 1e6:.1f} MB written")
         return 0

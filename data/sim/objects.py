@@ -119,22 +119,22 @@ def _ring(r, z, t, h, n=12, shade=1.0) -> list[Prim]:
 # ---------------------------------------------------------------- builders (one per shape family)
 
 
-def mug(r=0.04, h=0.095, reach=0.035, shape="C", square=False, **_) -> Parts:
+def mug(r=0.04, h=0.095, reach=0.035, shape="C", square=False, handle_lo=0.2, handle_hi=0.85, handle_t=0.011, handle_w=0.012, **_) -> Parts:
     body = [_box(2 * r, 2 * r, h, z=h / 2) if square else _cyl(r, h, z=h / 2), _interior(r * 0.84 if not square else r * 0.8, h)]
-    return [("body", body), ("handle", _c_handle(r, h * 0.2, h * 0.85, reach, shape=shape))]
+    return [("body", body), ("handle", _c_handle(r, h * handle_lo, h * handle_hi, reach, t=handle_t, w=handle_w, shape=shape))]
 
 
-def kettle(r=0.07, h=0.13, handle="top", spout_len=0.07, **_) -> Parts:
+def kettle(r=0.07, h=0.13, handle="top", spout_len=0.07, post_h=0.05, post_x=0.55, side_reach=0.04, spout_ang=0.8, spout_r=0.011,
+           spout_z=0.35, **_) -> Parts:
     body = [_cyl(r, h, z=h / 2), _cyl(r * 0.25, 0.015, z=h + 0.0075, shade=0.7)]  # body + lid knob
-    if handle == "top":  # an arch over the lid: two posts and a bar, along x
-        post = 0.05
-        hnd = [_box(0.012, 0.014, post, x=sx * r * 0.55, z=h + post / 2) for sx in (-1, 1)] + [_box(r * 1.1 + 0.012, 0.016, 0.014, z=h + post)]
+    if handle == "top":  # an arch over the lid: two posts (at +-post_x * r) and a bar, along x
+        hnd = [_box(0.012, 0.014, post_h, x=sx * r * post_x, z=h + post_h / 2) for sx in (-1, 1)] + [_box(2 * post_x * r + 0.012, 0.016, 0.014, z=h + post_h)]
     else:
-        hnd = _c_handle(r, h * 0.25, h * 0.85, 0.04, t=0.014, w=0.016, side=-1.0)
-    ang = 0.8  # spout tilted up from horizontal, pointing +x
+        hnd = _c_handle(r, h * 0.25, h * 0.85, side_reach, t=0.014, w=0.016, side=-1.0)
+    ang = spout_ang  # spout tilted up from horizontal, pointing +x
     L = spout_len
-    cx, cz = r + 0.5 * L * math.cos(ang) - 0.01, h * 0.35 + 0.5 * L * math.sin(ang)
-    spout = [_cyl(0.011, L, x=cx, z=cz, rpy=(0.0, math.pi / 2 - ang, 0.0))]
+    cx, cz = r + 0.5 * L * math.cos(ang) - 0.01, h * spout_z + 0.5 * L * math.sin(ang)
+    spout = [_cyl(spout_r, L, x=cx, z=cz, rpy=(0.0, math.pi / 2 - ang, 0.0))]
     return [("body", body), ("handle", hnd), ("spout", spout)]
 
 
@@ -147,25 +147,25 @@ def teapot(r=0.06, foot=0.02, spout_len=0.07, **_) -> Parts:
     return [("body", body), ("handle", hnd), ("spout", spout)]
 
 
-def pan(r=0.11, h=0.035, handle_len=0.16, square=False, **_) -> Parts:
+def pan(r=0.11, h=0.035, handle_len=0.16, square=False, handle_w=0.022, handle_t=0.014, handle_z=0.75, **_) -> Parts:
     base = _box(2 * r, 2 * r, h, z=h / 2) if square else _cyl(r, h, z=h / 2)
     body = [base, _interior(r * 0.88, h)]
-    hnd = [_box(handle_len, 0.022, 0.014, x=r + handle_len / 2 - 0.005, z=h * 0.75)]
+    hnd = [_box(handle_len, handle_w, handle_t, x=r + handle_len / 2 - 0.005, z=h * handle_z)]
     return [("pan", body), ("handle", hnd)]
 
 
-def knife(blade_len=0.14, blade_w=0.024, handle_len=0.1, handle_t=0.016, **_) -> Parts:
+def knife(blade_len=0.14, blade_w=0.024, handle_len=0.1, handle_t=0.016, handle_w=0.02, **_) -> Parts:
     blade = [_box(blade_len, blade_w, 0.003, x=blade_len / 2, z=0.0015, density=STEEL_DENSITY)]
-    handle = [_box(handle_len, 0.02, handle_t, x=-handle_len / 2, z=handle_t / 2)]
+    handle = [_box(handle_len, handle_w, handle_t, x=-handle_len / 2, z=handle_t / 2)]
     return [("handle", handle), ("blade", blade)]
 
 
-def spatula(head_len=0.07, head_w=0.06, handle_len=0.18, round_handle=False, **_) -> Parts:
+def spatula(head_len=0.07, head_w=0.06, handle_len=0.18, round_handle=False, handle_w=0.02, **_) -> Parts:
     head = [_box(head_len, head_w, 0.004, x=head_len / 2, z=0.002)]
     if round_handle:
         handle = [_cyl(0.009, handle_len, x=-handle_len / 2, z=0.009, rpy=(0.0, math.pi / 2, 0.0))]
     else:
-        handle = [_box(handle_len, 0.02, 0.012, x=-handle_len / 2, z=0.006)]
+        handle = [_box(handle_len, handle_w, 0.012, x=-handle_len / 2, z=0.006)]
     return [("handle", handle), ("head", head)]
 
 
@@ -189,9 +189,9 @@ def bottle(r=0.035, h=0.17, neck_r=0.015, neck_h=0.03, cap_h=0.022, square=False
     return [("body", body), ("cap", cap)]
 
 
-def scissors(blade_len=0.1, loop=0.035, **_) -> Parts:
-    a = 0.12  # the half-angle between the blades (closed scissors: small)
-    blades = [_box(blade_len, 0.012, 0.004, x=blade_len / 2 * math.cos(s * a), y=blade_len / 2 * math.sin(s * a), z=0.002, yaw=s * a, density=STEEL_DENSITY) for s in (-1, 1)]
+def scissors(blade_len=0.1, loop=0.035, blade_w=0.012, open_ang=0.12, **_) -> Parts:
+    a = open_ang  # the half-angle between the blades (closed scissors: small)
+    blades = [_box(blade_len, blade_w, 0.004, x=blade_len / 2 * math.cos(s * a), y=blade_len / 2 * math.sin(s * a), z=0.002, yaw=s * a, density=STEEL_DENSITY) for s in (-1, 1)]
     handles = []
     for s in (-1, 1):  # two square loops behind the pivot
         cy = s * (loop / 2 + 0.004)
@@ -331,6 +331,128 @@ CATEGORIES = sorted({m.category for m in MODELS.values()})
 def models(unseen: bool | None = None, category: str | None = None) -> list[Model]:
     """Models in table order; unseen=False gives the training set, True the held-out one."""
     return [m for m in MODELS.values() if (unseen is None or m.unseen == unseen) and (category is None or m.category == category)]
+
+
+# ---------------------------------------------------------------- procedural variation (--shapes varied)
+
+SHAPES = ("fixed", "varied")
+# Appended to the scene generator's seed-sequence key for the shape generator: a stream of its own,
+# so varying the shapes consumes nothing of the scene's (categories, base models, colours, camera,
+# poses are drawn as with "fixed"; only the models' proportions differ).
+SHAPES_KEY = 0x5A9E
+# A continuous parameter is drawn from the span of the category's training models' values,
+# widened by this fraction each way: real instances of a category spread wider than 2-3 sets.
+SPAN_WIDEN = 0.15
+# Parameters the table's models leave at the builder's default (handle position and thickness,
+# spout angle, ...) get a range of their own: (low, high), absolute. Each range holds the default.
+DETAIL_RANGES: dict[str, dict[str, tuple[float, float]]] = {
+    "mug": {"handle_lo": (0.12, 0.3), "handle_hi": (0.75, 0.9), "handle_t": (0.009, 0.014), "handle_w": (0.010, 0.016)},
+    "cup": {"handle_lo": (0.12, 0.3), "handle_hi": (0.75, 0.9), "handle_t": (0.009, 0.013), "handle_w": (0.010, 0.015)},
+    "kettle": {"post_h": (0.04, 0.065), "post_x": (0.45, 0.65), "side_reach": (0.035, 0.05), "spout_ang": (0.6, 1.0),
+               "spout_r": (0.009, 0.014), "spout_z": (0.25, 0.45)},
+    "pan": {"handle_w": (0.018, 0.028), "handle_t": (0.011, 0.017), "handle_z": (0.6, 0.85)},
+    "knife": {"handle_w": (0.016, 0.024)},
+    "spatula": {"handle_w": (0.016, 0.024)},
+    "scissors": {"blade_w": (0.010, 0.015), "open_ang": (0.08, 0.2)},
+}
+# Hard limits on a drawn value where the widened span would break the model: a bottle wider than
+# 7.2 cm no longer fits the default gripper (85 mm stroke, 4 mm a side) across its body.
+PARAM_CAPS: dict[str, dict[str, tuple[float, float]]] = {"bottle": {"r": (0.0, 0.036)}}
+# A varied training model stays at least this far from every held-out model of its category: the
+# largest relative (log) difference over the table's parameters, after the best common scale
+# within the scene's scale jitter (`shape_distance`). The fixed training models keep a larger one.
+HELD_OUT_MARGIN = 0.06
+MAX_DRAWS = 64  # rejection sampling: tries before a variant is given up for the base model itself
+
+
+def _builder_defaults(category: str) -> dict:
+    import inspect
+
+    sig = inspect.signature(BUILDERS[category])
+    return {k: v.default for k, v in sig.parameters.items() if v.default is not inspect.Parameter.empty}
+
+
+def full_params(model: Model) -> dict:
+    """Every builder parameter of `model`, its table values over the builder's defaults."""
+    return {**_builder_defaults(model.category), **model.params}
+
+
+def table_params(category: str) -> list[str]:
+    """The continuous parameters any table model of `category` sets: the ones that define a model."""
+    return sorted({k for m in models(category=category) for k, v in m.params.items() if isinstance(v, float)})
+
+
+def shape_distance(a: dict, b: dict, keys: Sequence[str], scale_jitter: float) -> float:
+    """How far two parameter sets of one category are apart as shapes: inf if a discrete choice
+    (handle kind, square body, ...) differs; else the largest |log a_k - log b_k - s| over `keys`,
+    for the best common log-scale s the scene's scale jitter could apply to one against the other."""
+    for k in set(a) | set(b):
+        if not isinstance(a.get(k), float) and a.get(k) != b.get(k):
+            return math.inf
+    d = np.array([math.log(a[k] / b[k]) for k in keys])
+    if d.size == 0:
+        return 0.0
+    lim = math.log((1 + scale_jitter) / (1 - scale_jitter))
+    s = float(np.clip((d.max() + d.min()) / 2, -lim, lim))
+    return float(np.abs(d - s).max())
+
+
+def variation_ranges(category: str) -> dict[str, tuple[float, float]]:
+    """(low, high) of every continuous parameter a varied model of `category` draws."""
+    seen = [full_params(m) for m in models(unseen=False, category=category)]
+    if not seen:
+        raise ValueError(f"{category}: a held-out category has no training models to vary")
+    out = {}
+    for k, v in seen[0].items():
+        if isinstance(v, float):
+            vals = [p[k] for p in seen]
+            out[k] = (min(vals) / (1 + SPAN_WIDEN), max(vals) * (1 + SPAN_WIDEN))
+    out.update(DETAIL_RANGES.get(category, {}))
+    for k, (lo, hi) in PARAM_CAPS.get(category, {}).items():
+        out[k] = (max(out[k][0], lo), min(out[k][1], hi))
+    return out
+
+
+def shape_rng(rng: np.random.Generator) -> np.random.Generator:
+    """The shape generator of a scene drawn from `rng`: a child of rng's seed sequence under
+    SHAPES_KEY, read without advancing or spawning from `rng` (as the appearance generator)."""
+    ss = getattr(rng.bit_generator, "seed_seq", None)
+    if not isinstance(ss, np.random.SeedSequence):
+        raise ValueError("shapes 'varied' needs a generator made from a seed (np.random.default_rng(seed))")
+    return np.random.default_rng(np.random.SeedSequence(ss.entropy, spawn_key=(*ss.spawn_key, SHAPES_KEY)))
+
+
+def vary(model: Model, srng: np.random.Generator, scale_jitter: float) -> Model:
+    """A new training model of `model`'s category: each continuous parameter drawn uniformly from
+    `variation_ranges`, each discrete one (handle kind, square, ...) from the values the category's
+    training models use, redrawn while it lies within HELD_OUT_MARGIN of a held-out model
+    (`shape_distance`). The name stays the base model's (the split and the reports key on it);
+    the parameters travel in the scene spec. A held-out model is never varied."""
+    if model.unseen:
+        raise ValueError(f"{model.name}: held-out models are never varied")
+    seen = [full_params(m) for m in models(unseen=False, category=model.category)]
+    held = [full_params(m) for m in models(unseen=True, category=model.category)]
+    keys = table_params(model.category)
+    ranges = variation_ranges(model.category)
+    base = full_params(model)
+    for _ in range(MAX_DRAWS):
+        params = {}
+        for k, v in base.items():
+            if isinstance(v, float):
+                lo, hi = ranges[k]
+                params[k] = round(float(srng.uniform(lo, hi)), 5)
+            else:
+                options = sorted({p[k] for p in seen}, key=repr)
+                params[k] = options[int(srng.integers(len(options)))]
+        if all(shape_distance(params, h, keys, scale_jitter) >= HELD_OUT_MARGIN for h in held):
+            return dataclasses.replace(model, params=params)
+    return model
+
+
+def body_model(b: dict) -> Model:
+    """The model of a spec body: the table's, or its varied parameters (`vary`) where it has them."""
+    m = MODELS[b["model"]]
+    return dataclasses.replace(m, params=b["params"]) if "params" in b else m
 
 
 # ---------------------------------------------------------------- URDF

@@ -58,6 +58,10 @@ class SceneConfig:
     # distractors in the targets' colours, any table, a background behind the table and a wider
     # light, all drawn from a generator of their own, so geometry and labels are the default's.
     appearance: str = "default"
+    # "fixed": every model is one of the table's parameter sets (objects.MODELS). "varied": each
+    # training model's proportions, handle and spout are drawn afresh (objects.vary) from a generator
+    # of its own; held-out models and categories stay exactly the table's.
+    shapes: str = "fixed"
     # A grasp task is written only when its part has a piece a gripper of this stroke can close
     # on (part_fits_stroke); otherwise another task is drawn. The robot's default gripper.
     grasp_stroke_m: float = Gripper().stroke_m
@@ -125,11 +129,14 @@ def _model_body(rng: np.random.Generator, model: objects.Model, instance: int, c
     if rng.random() < cfg.texture_prob:
         kind = textures.OBJECT_KINDS[int(rng.integers(len(textures.OBJECT_KINDS)))]
         tex["-1"] = {"kind": kind, "seed": int(rng.integers(2**31)), "colour": [1.0, 1.0, 1.0]}
-    return {
+    body = {
         "instance": instance, "kind": "parts", "model": model.name, "category": model.category, "scale": scale,
         "urdf": objects.build_urdf(model.name, parts, colours), "links": {str(i - 1): name for i, (name, _) in enumerate(parts)},
         "colours": colours, "textures": tex, "lateral_friction": OBJECT_FRICTION, "unseen": model.unseen,
     }
+    if model != objects.MODELS[model.name]:  # a varied model (--shapes varied): objects.body_model rebuilds it
+        body["params"] = dict(model.params)
+    return body
 
 
 def _distractor_body(rng: np.random.Generator, instance: int) -> dict:
@@ -280,6 +287,9 @@ def sample_spec(rng: np.random.Generator, cfg: SceneConfig, *, unseen_objects: b
 
     unseen_objects: False -> training models only; True -> held-out models only; None -> both.
     """
+    if cfg.shapes not in objects.SHAPES:
+        raise ValueError(f"shapes: expected one of {', '.join(objects.SHAPES)}, found {cfg.shapes!r}")
+    srng = objects.shape_rng(rng) if cfg.shapes == "varied" else None
     pool = objects.models(unseen=unseen_objects)
     cats = sorted({m.category for m in pool})
     n = int(rng.integers(cfg.targets[0], cfg.targets[1] + 1))
@@ -287,7 +297,10 @@ def sample_spec(rng: np.random.Generator, cfg: SceneConfig, *, unseen_objects: b
     bodies = []
     for i, cat in enumerate(chosen):
         options = [m for m in pool if m.category == cat]
-        bodies.append(_model_body(rng, options[int(rng.integers(len(options)))], i + 1, cfg))
+        model = options[int(rng.integers(len(options)))]
+        if srng is not None and not model.unseen:
+            model = objects.vary(model, srng, cfg.scale_jitter)
+        bodies.append(_model_body(rng, model, i + 1, cfg))
     for j in range(int(rng.integers(cfg.distractors[0], cfg.distractors[1] + 1))):
         bodies.append(_distractor_body(rng, len(chosen) + j + 1))
     return {
@@ -581,8 +594,7 @@ def _project(point: list[float], cam: dict) -> list[float]:
 
 def _base_axis(b: dict, part: str) -> tuple[list[float], list[float]]:
     """Centre and major axis (unit, base frame) of a part, from its primitives' points and the pose."""
-    model = objects.MODELS[b["model"]]
-    parts = dict(objects.lift(model.parts(b["scale"])))
+    parts = dict(objects.lift(objects.body_model(b).parts(b["scale"])))
     pts = objects.part_points([(part, parts[part])])[part]
     R = np.asarray(_quat_matrix(b["orientation"]))
     world = pts @ R.T + np.asarray(b["frame_position"])
@@ -629,7 +641,7 @@ def narrowest_piece_m(b: dict, part: str) -> float:
     pose: per primitive, the smallest extent along a horizontal jaw axis (every 5 deg). A parallel
     gripper closes on a part across one such piece (a lid's knob, a handle's bar, a blade) or not at all.
     A piece covered from above by another (`_covered`) does not count."""
-    parts = dict(objects.lift(objects.MODELS[b["model"]].parts(b["scale"])))
+    parts = dict(objects.lift(objects.body_model(b).parts(b["scale"])))
     every = [q for prims in parts.values() for q in prims]
     R = np.asarray(_quat_matrix(b["orientation"]))
     a = np.radians(np.arange(0.0, 180.0, 5.0))

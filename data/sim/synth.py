@@ -16,6 +16,7 @@ import numpy as np
 
 from iga_jax import io
 from iga_jax.data.dataset import DatasetError, claim_output, scene_complete, write_dataset_json, write_scene
+from iga_jax.data.sim import objects
 from iga_jax.data.sim import scene as scene_lib
 
 # The six evaluation scenes mirror the paper's: 1-3 seen objects and instructions, 4-6 unseen.
@@ -58,6 +59,8 @@ def _job(args: tuple) -> tuple[str, str, int]:
     sc["source"] = {"generator": "iga data synth", "seed": seed, "index": index}
     if cfg.appearance != "default":
         sc["source"]["appearance"] = cfg.appearance
+    if cfg.shapes != "fixed":
+        sc["source"]["shapes"] = cfg.shapes
     write_scene(scenes_dir, sc, images, {"sim.json": spec})
     return sid, split, sum(len(v) for v in images.values())
 
@@ -111,15 +114,20 @@ def _eval_job(args: tuple) -> tuple[str, str, int]:
 
 def synthesize(out: str | os.PathLike, *, scenes: int, seed: int = 0, workers: int = 1, width: int = 640, height: int = 480,
                val_frac: float = 0.1, test_frac: float = 0.1, eval_scenes: bool = False, tasks: int = 20,
-               eval_seed: int | None = None, overwrite: bool = False, progress: bool = False, appearance: str = "default") -> dict:
+               eval_seed: int | None = None, overwrite: bool = False, progress: bool = False, appearance: str = "default",
+               shapes: str = "fixed") -> dict:
     """Write a dataset of `scenes` random scenes (or the six evaluation scenes, or a fresh draw of
-    them with `eval_seed`). Returns a summary. appearance: scene_lib.SceneConfig.appearance."""
+    them with `eval_seed`). Returns a summary. appearance, shapes: scene_lib.SceneConfig's."""
     out = Path(out)
     if appearance not in scene_lib.APPEARANCES:
         raise DatasetError(f"--appearance: expected one of {', '.join(scene_lib.APPEARANCES)}, found {appearance!r}")
     if appearance != "default" and eval_scenes:
         raise DatasetError("--appearance: the evaluation scenes keep the default appearance (every report measures the same scenes)")
-    cfg = dataclasses.asdict(scene_lib.SceneConfig(width=width, height=height, appearance=appearance))
+    if shapes not in objects.SHAPES:
+        raise DatasetError(f"--shapes: expected one of {', '.join(objects.SHAPES)}, found {shapes!r}")
+    if shapes != "fixed" and eval_scenes:
+        raise DatasetError("--shapes: the evaluation scenes keep the model table's shapes (every report measures the same scenes)")
+    cfg = dataclasses.asdict(scene_lib.SceneConfig(width=width, height=height, appearance=appearance, shapes=shapes))
     if eval_seed is not None and not eval_scenes:
         raise DatasetError("--eval-seed draws evaluation scenes: give it with --eval-scenes")
     if eval_scenes:
@@ -134,6 +142,8 @@ def synthesize(out: str | os.PathLike, *, scenes: int, seed: int = 0, workers: i
         args = {"scenes": scenes, "seed": seed, "width": width, "height": height, "val_frac": val_frac, "test_frac": test_frac}
         if appearance != "default":  # absent by default: synth.json of the datasets so far stays as it was (resume)
             args["appearance"] = appearance
+        if shapes != "fixed":  # likewise absent by default
+            args["shapes"] = shapes
         jobs = [(str(out), seed, i, split, cfg) for i, split in enumerate(plan(scenes, val_frac, test_frac))]
         fn = _job
     claim_output(out, args, overwrite, "iga data synth", "synth.json")
