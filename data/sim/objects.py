@@ -360,7 +360,9 @@ DETAIL_RANGES: dict[str, dict[str, tuple[float, float]]] = {
 PARAM_CAPS: dict[str, dict[str, tuple[float, float]]] = {"bottle": {"r": (0.0, 0.036)}}
 # A varied training model stays at least this far from every held-out model of its category: the
 # largest relative (log) difference over the table's parameters, after the best common scale
-# within the scene's scale jitter (`shape_distance`). The fixed training models keep a larger one.
+# within the scene's scale jitter (`shape_distance`). Of the fixed training models, cup_small (6.7%)
+# and hammer_claw (7.7%) are the nearest to a held-out one. scissors_office is scissors_kitchen
+# scaled by 1/1.2, inside the jitter, so their distance is 0: only a varied pair of scissors differs in shape.
 HELD_OUT_MARGIN = 0.06
 MAX_DRAWS = 64  # rejection sampling: tries before a variant is given up for the base model itself
 
