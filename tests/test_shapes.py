@@ -211,3 +211,29 @@ def test_cli_shapes_flag_documented_and_refused_on_the_evaluation_scenes(tmp_pat
     assert r.returncode != 0 and "--shapes" in r.stderr and "Traceback" not in r.stderr
     r = iga("data", "synth", "--out", str(tmp_path / "e"), "--scenes", "1", "--shapes", "odd")
     assert r.returncode != 0 and "Traceback" not in r.stderr
+
+
+def test_ablation_rows_split_each_intent_by_object_split():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import shape_variation_ablation as ab
+
+    # Four samples on 4x4 maps: the prediction's peak is inside the region for samples 0 and 3 only.
+    region = np.zeros((4, 4, 4), bool)
+    region[:, 0, 0] = True
+    pred = np.full((4, 4, 4), 1.0 / 15)
+    pred[:, 0, 0] = 0.0
+    pred[:, 3, 3] = 1.0
+    pred[[0, 3]] = pred[[0, 3]][:, ::-1, ::-1]  # peak moved onto (0, 0)
+    pred /= pred.sum((1, 2), keepdims=True)
+    d = {"pred": pred, "target": region / region.sum((1, 2), keepdims=True), "region": region,
+         "image_id": np.array(["d1/0", "d1/0", "d2/0", "d2/1"]), "object_split": np.array(["seen", "unseen", "seen", "unseen"]),
+         "intent": np.array(["pour", "pour", "open", "pour"])}
+    r = ab.rows(d)
+    assert r["all"] == {"n": 4, "top1_hit": 0.5}
+    assert r["seen"]["top1_hit"] == 0.5 and r["unseen"]["top1_hit"] == 0.5
+    assert r["intent:pour"] == {"n": 3, "top1_hit": pytest.approx(2 / 3)}
+    assert r["intent:pour/unseen"] == {"n": 2, "top1_hit": 0.5}
+    assert r["intent:open/seen"] == {"n": 1, "top1_hit": 0.0} and "intent:open/unseen" not in r
