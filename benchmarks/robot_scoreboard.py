@@ -122,6 +122,8 @@ def main(argv: list[str] | None = None) -> int:
              f"bundle {a.bundle}; {a.tasks} tasks x scenes {a.scenes}; {a.workers} workers; machine {os.cpu_count()} cores"
              + ("; **the tree differs from the commit**" if dirty else ""), ""]
     met_all = True
+    pooled_res: dict = {"results": []}
+    pooled_jobs: list[dict] = []
     for seed in seeds:
         rep = out / f"draw-{seed}"
         load0, t0 = os.getloadavg(), time.time()
@@ -135,9 +137,14 @@ def main(argv: list[str] | None = None) -> int:
         res = json.loads((rep / "results.json").read_text())
         jobs = [json.loads(p.read_text()) for p in (rep / "jobs").glob("*.json")]
         summary = summarise(res, jobs, a.workers)
+        pooled_res.update(sensors=res["sensors"], methods=res["methods"])
+        pooled_res["results"] += res["results"]
+        pooled_jobs += jobs
         met_all &= all(ok for _, ok, _ in checks(summary))
         parts += [table(seed, summary), "",
                   f"wall {time.time() - t0:.0f} s; load average {load0[0]:.2f} before, {os.getloadavg()[0]:.2f} after", ""]
+    # The draws pooled: what a target on "the report draws" (not "every draw") is read against.
+    parts += [table(len(seeds), summarise(pooled_res, pooled_jobs, a.workers)).replace(f"### report draw {len(seeds)}", f"### the {len(seeds)} report draws pooled"), ""]
     parts.append(f"All targets met on every draw: {'yes' if met_all else '**no**'}")
     text = "\n".join(parts) + "\n"
     tmp = out / "scoreboard.md.tmp"
