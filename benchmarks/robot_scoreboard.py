@@ -5,7 +5,7 @@
 
 For each report draw of the commit (closedloop/draws.py: seeds nobody picked) it runs one
 `iga eval sim --sensor ideal,d435` over the six scenes, then prints a markdown table per draw and
-checks the targets of docs/EVAL.md "What the scoreboard promises":
+checks the targets of docs/EVAL.md "What the scoreboard promises" (per draw, then pooled):
 
 - affordance-gt >= 90% of all tasks and >= 85% of its grasps on every draw, ideal sensing;
 - affordance-gt >= 85% under D435; IGANet loses <= 5 points against ideal;
