@@ -21,6 +21,8 @@ import sys
 import time
 from pathlib import Path
 
+from robot_scoreboard import summarise  # the one tally of a two-sensor report (this folder is on sys.path)
+
 
 def main() -> int:
     ap = argparse.ArgumentParser()
@@ -46,18 +48,12 @@ def main() -> int:
     jobs = [json.loads(p.read_text()) for p in Path(a.report, "jobs").glob("*.json")]
     out = {"command": " ".join(cmd[1:]), "wall_s": round(time.time() - t0, 1), "loadavg_before": [round(x, 2) for x in load0],
            "loadavg_after": [round(x, 2) for x in os.getloadavg()], "tasks_per_s_all": res.get("tasks_per_s"), "conditions": {}}
-    for s in res["sensors"]:
-        rs = [t for t in res["results"] if t.get("sensor", "ideal") == s]
-        secs = sum(j["wall_s"] for j in jobs if j.get("sensor", "ideal") == s)
-        cond = {"tasks_per_s": round(len(rs) / (secs / a.workers), 3) if secs else None}
-        for m in res["methods"]:
-            mr = [t for t in rs if t["method"] == m]
-            g = [t for t in mr if t["action"] == "grasp"]
-            nb = [t for t in mr if t["part"] != "body"]
-            cond[m] = {"all": f"{sum(t['success'] for t in mr)}/{len(mr)}", "grasp": f"{sum(t['success'] for t in g)}/{len(g)}",
-                       "non_body": f"{sum(t['success'] for t in nb)}/{len(nb)}",
-                       "protective_stops": sum(1 for t in mr if t["reason"].startswith("protective stop"))}
-        out["conditions"][s] = cond
+    for s, cond in summarise(res, jobs, a.workers).items():
+        tps = cond["tasks_per_s"]
+        row = {"tasks_per_s": round(tps, 3) if tps == tps else None}
+        for m, v in cond["methods"].items():
+            row[m] = {k: f"{v[k][0]}/{v[k][1]}" for k in ("all", "grasp", "non_body")} | {"protective_stops": v["protective_stops"]}
+        out["conditions"][s] = row
     print(json.dumps(out))
     return 0
 

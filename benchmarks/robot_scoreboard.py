@@ -84,8 +84,8 @@ def checks(summary: dict) -> list[tuple[str, bool, str]]:
     return out
 
 
-def table(seed: int, summary: dict) -> str:
-    lines = [f"### report draw {seed}", "", "| sensor | method | all | grasps | non-body | protective stops |", "|---|---|---|---|---|---|"]
+def table(title: str, summary: dict) -> str:
+    lines = [f"### {title}", "", "| sensor | method | all | grasps | non-body | protective stops |", "|---|---|---|---|---|---|"]
     for s, cond in summary.items():
         for m, v in cond["methods"].items():
             cells = [f"{k}/{n} ({_pct(k, n):.1f}%)" for k, n in (v["all"], v["grasp"], v["non_body"])]
@@ -141,10 +141,10 @@ def main(argv: list[str] | None = None) -> int:
         pooled_res["results"] += res["results"]
         pooled_jobs += jobs
         met_all &= all(ok for _, ok, _ in checks(summary))
-        parts += [table(seed, summary), "",
+        parts += [table(f"report draw {seed}", summary), "",
                   f"wall {time.time() - t0:.0f} s; load average {load0[0]:.2f} before, {os.getloadavg()[0]:.2f} after", ""]
     # The draws pooled: what a target on "the report draws" (not "every draw") is read against.
-    parts += [table(len(seeds), summarise(pooled_res, pooled_jobs, a.workers)).replace(f"### report draw {len(seeds)}", f"### the {len(seeds)} report draws pooled"), ""]
+    parts += [table(f"the {len(seeds)} report draws pooled", summarise(pooled_res, pooled_jobs, a.workers)), ""]
     parts.append(f"All targets met on every draw: {'yes' if met_all else '**no**'}")
     text = "\n".join(parts) + "\n"
     tmp = out / "scoreboard.md.tmp"

@@ -54,7 +54,8 @@ def test_summary_and_checks():
     assert not got["ceiling >= 85% (d435)"][0]  # 8/10
     assert got["IGANet loses <= 5 pts (d435)"] == (False, "+10.0 pts")
     assert got[">= 2 tasks/s (ideal)"][0] and got[">= 2 tasks/s (d435)"][0]
-    md = m.table(5, s)
+    md = m.table("report draw 5", s)
+    assert md.startswith("### report draw 5\n")
     assert "| ideal | affordance-gt | 9/10 (90.0%) | 5/6 (83.3%) | 7/8 (87.5%) | 0 |" in md
 
 
