@@ -63,11 +63,15 @@ DEMO_DIR    ?= demo_out
 # DEMO=small (default): minutes on 2 cores. DEMO=full: the larger budget the README's headline numbers use.
 DEMO        ?= small
 ifeq ($(DEMO),full)
-DEMO_SCENES ?= 1500
-DEMO_AUG    ?= --rotations 2 --restyle 1 --paraphrases 2
+# The model to ship: 960 scenes and 3000 steps fit the seen objects better than the small recipe
+# (offline seen top-1 0.87-0.88 against 0.78-0.87, docs/QUALITY.md "The training levers, ranked").
+# No restyle: it lowered unseen top-1 by 0.09 and triples the cache. The augmentation is the small
+# recipe's, so that the augmented-against-unaugmented comparison is the same one at both sizes.
+DEMO_SCENES ?= 960
+DEMO_AUG    ?= --rotations 1 --paraphrases 1
 DEMO_STEPS  ?= 3000
 DEMO_TASKS  ?= 20
-DEMO_BUDGET ?= roughly 1.5-2 hours (an estimate scaled from the small budget's stage times; not timed)
+DEMO_BUDGET ?= about 65 minutes from a fresh clone on 2 idle cores (an estimate from the stages' rates; the timed figure is in the README)
 else
 # 480 scenes (was 120): scenes are cheap next to steps; at the same 1000 steps offline top-1 on unseen
 # objects and phrasings rose from 0.45 to 0.62 (docs/BENCHMARKS.md, "The demo's training set").
