@@ -60,7 +60,7 @@ lint: $(VENV)/.stamp-deps
 	$(BIN)/ruff check .
 
 DEMO_DIR    ?= demo_out
-# DEMO=small (default): minutes on 2 cores. DEMO=full: the larger budget the README's headline numbers use.
+# DEMO=small (default): about 20 minutes on 2 cores. DEMO=full: the model to ship, about an hour.
 DEMO        ?= small
 ifeq ($(DEMO),full)
 # The model to ship: 960 scenes and 3000 steps fit the seen objects better than the small recipe
@@ -71,7 +71,7 @@ DEMO_SCENES ?= 960
 DEMO_AUG    ?= --rotations 1 --paraphrases 1
 DEMO_STEPS  ?= 3000
 DEMO_TASKS  ?= 20
-DEMO_BUDGET ?= about 65 minutes from a fresh clone on 2 idle cores (an estimate from the stages' rates; the timed figure is in the README)
+DEMO_BUDGET ?= about 64 minutes from a fresh clone, venv install included (timed on 2 idle cores: 63 min 57 s; docs/PERFORMANCE.md)
 else
 # 480 scenes (was 120): scenes are cheap next to steps; at the same 1000 steps offline top-1 on unseen
 # objects and phrasings rose from 0.45 to 0.62 (docs/BENCHMARKS.md, "The demo's training set").
