@@ -24,18 +24,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-
-
-def parse_named(items: list[str], flag: str) -> dict[str, str]:
-    out: dict[str, str] = {}
-    for it in items:
-        name, sep, path = it.partition("=")
-        if not sep or not name or not path:
-            raise SystemExit(f"{flag} {it!r}: expected NAME=PATH")
-        if name in out:
-            raise SystemExit(f"{flag}: the name {name!r} is given twice")
-        out[name] = path
-    return out
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from shape_variation_ablation import _named as parse_named  # noqa: E402  one NAME=PATH parser and one predictor for both
+from shape_variation_ablation import predict_cache  # noqa: E402
 
 
 def scenes_dir(cache_arg: str) -> tuple[Path, Path]:
@@ -69,31 +60,25 @@ def object_at(scene: dict, scene_dir: Path, yx: tuple[int, int], hw: tuple[int, 
     return hit
 
 
-def peaks(model, run: str, cache_dir: Path, scenes: Path) -> list[dict]:
-    """One row per test-split sample: target model, its split, top-1 hit, what holds the peak."""
+def peaks(model, cfg, run: str, cache_dir: Path, scenes: Path) -> list[dict]:
+    """One row per sample: target model, its split, top-1 hit, what holds the peak."""
     from iga_jax import metrics
-    from iga_jax.cache import FeatureCache
-    from iga_jax.train.evaluate import check_encoders, predict
 
-    cache = FeatureCache(cache_dir)
-    check_encoders(run, cache)
+    d = predict_cache(model, cfg, run, str(cache_dir))
+    hit = metrics.top1_hit(d["pred"], d["region"])
+    hw = d["pred"].shape[1:]
     rows, masks, scene_json = [], {}, {}
-    for split in (s for s, n in cache.manifest.get("splits", {}).items() if n):
-        out = predict(model, cache, split, 32)
-        pred = metrics.softmax_map(out["logits"])
-        hit = metrics.top1_hit(pred, out["region"])
-        hw = pred.shape[1:]
-        for i, sid in enumerate(cache.meta("sample_id")[cache.indices(split)]):
-            scene_id, task_id = str(sid).rsplit("/", 1)
-            if scene_id not in scene_json:
-                scene_json[scene_id] = json.loads((scenes / scene_id / "scene.json").read_text())
-            sc = scene_json[scene_id]
-            task = next(t for t in sc["tasks"] if t["id"] == task_id)
-            target = next(o for o in sc["objects"] if o["id"] == task["target"])
-            yx = np.unravel_index(int(np.argmax(pred[i])), hw)
-            on = object_at(sc, scenes / scene_id, yx, hw, masks)
-            rows.append({"model": target["model"], "split": target["split"], "hit": bool(hit[i]),
-                         "peak_on": "table" if on is None else ("target" if on["id"] == target["id"] else on["model"])})
+    for i, sid in enumerate(d["sample_id"]):
+        scene_id, task_id = str(sid).rsplit("/", 1)
+        if scene_id not in scene_json:
+            scene_json[scene_id] = json.loads((scenes / scene_id / "scene.json").read_text())
+        sc = scene_json[scene_id]
+        task = next(t for t in sc["tasks"] if t["id"] == task_id)
+        target = next(o for o in sc["objects"] if o["id"] == task["target"])
+        yx = np.unravel_index(int(np.argmax(d["pred"][i])), hw)
+        on = object_at(sc, scenes / scene_id, yx, hw, masks)
+        rows.append({"model": target["model"], "split": target["split"], "hit": bool(hit[i]),
+                     "peak_on": "table" if on is None else ("target" if on["id"] == target["id"] else on["model"])})
     return rows
 
 
@@ -136,8 +121,8 @@ def main(argv: list[str] | None = None) -> int:
     out: dict[str, dict] = {}
     for rname, run in runs.items():
         try:
-            _, model, step = load_run(run)
-            rows = {c: peaks(model, run, *caches[c]) for c in caches}
+            cfg, model, step = load_run(run)
+            rows = {c: peaks(model, cfg, run, *caches[c]) for c in caches}
         except IgaError as e:
             raise SystemExit(f"{rname}: {e}") from None
         out[rname] = {"step": step, "pooled": tally([r for c in pooled for r in rows[c]]), **{c: tally(rows[c]) for c in extra}}

@@ -13,7 +13,6 @@ is evaluated offline only (`iga eval`, benchmarks/grounding_by_object.py).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import sys
@@ -23,7 +22,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from iga_jax import camera  # noqa: E402
+from iga_jax import camera, io  # noqa: E402
 from iga_jax.cache.format import manifest_digest  # noqa: E402
 
 SCALE_M = 0.02  # 2 cm -> 1.0: the vision features' own std is about 2 per channel
@@ -58,14 +57,6 @@ def height_channels(scene_dir: Path, hw: int) -> np.ndarray:
     return heights(d.astype(np.float64) * 0.001, camera.Intrinsics.from_json(cam), np.asarray(cam["cam_to_base"], np.float64), hw)
 
 
-def sha(p: Path) -> str:
-    h = hashlib.sha256()
-    with open(p, "rb") as fh:
-        for b in iter(lambda: fh.read(1 << 20), b""):
-            h.update(b)
-    return h.hexdigest()
-
-
 def main(src: str, out: str, scenes: str) -> None:
     src, out, scenes = Path(src), Path(out), Path(scenes)
     if not (src / "manifest.json").is_file():
@@ -88,7 +79,7 @@ def main(src: str, out: str, scenes: str) -> None:
         extra = np.stack([height_channels(scenes / rid[r], v.shape[1]) for r in range(len(v))]).astype(v.dtype)
         nv = np.concatenate([v, extra], axis=-1)
         np.save(od / "vision.npy", nv)
-        sh["files"]["vision.npy"] = {"sha256": sha(od / "vision.npy"), "bytes": (od / "vision.npy").stat().st_size}
+        sh["files"]["vision.npy"] = {"sha256": io.sha256_file(od / "vision.npy"), "bytes": (od / "vision.npy").stat().st_size}
     hwc = m["shapes"]["vision"]
     m["shapes"]["vision"] = [hwc[0], hwc[1], hwc[2] + FOLD * FOLD]
     enc = m["encoders"]["vision"]

@@ -26,6 +26,8 @@ def _named(items: list[str], flag: str) -> dict[str, str]:
         name, sep, path = it.partition("=")
         if not sep or not name or not path:
             sys.exit(f"{flag} {it!r}: expected NAME=PATH")
+        if name in out:
+            sys.exit(f"{flag}: the name {name!r} is given twice")
         out[name] = path
     return out
 
@@ -47,7 +49,7 @@ def predict_cache(model, cfg, run: str, cache_dir: str) -> dict[str, np.ndarray]
         out = predict(model, cache, split, cfg.train.eval_batch)
         idx = cache.indices(split)
         cols = {"pred": metrics.softmax_map(out["logits"]), "target": out["target"], "region": out["region"],
-                **{f: cache.meta(f)[idx] for f in ("image_id", "split", "object_split", "instruction_split", "intent")}}
+                **{f: cache.meta(f)[idx] for f in ("sample_id", "image_id", "split", "object_split", "instruction_split", "intent")}}
         for k, v in cols.items():
             parts.setdefault(k, []).append(v)
     return {k: np.concatenate(v) for k, v in parts.items()}
