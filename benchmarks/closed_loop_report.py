@@ -254,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--commit", default=None, help="the commit measured (default: HEAD; then uncommitted changes are refused)")
     ap.add_argument("--allow-one-seed", action="store_true", help="accept one training seed (checks only: the figures need two)")
     ap.add_argument("--scenes", default="1-6", help="evaluation scenes (all six for figures to quote; fewer for checks)")
-    ap.add_argument("--no-paper", action="store_true", help="skip the paper scenes (development scenes; checks only)")
+    ap.add_argument("--no-paper", action="store_true", help="skip the paper scenes: they are development scenes and never enter the mean of the report draws, so the quoted figures stay complete (saves one draw's time)")
     a = ap.parse_args(argv)
     from iga_jax.closedloop import draws as draws_lib
 
